@@ -1,0 +1,1 @@
+"""The ``mrnetvlad`` command line: one entry point, one module per subcommand."""

@@ -1,0 +1,23 @@
+"""``mrnetvlad demo``: the main job on the Corridor dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="evaluate BR, BR+MLR, BR+SPC on Corridor and draw matches (~3 min on 2 cores)",
+                       description="Builds a k-means vocabulary on Corridor's database with ImageNet VGG-16 weights, "
+                       "evaluates BR, BR+MLR and BR+SPC, prints Recall@N, writes OUT/results.json and OUT/matches.png.")
+    p.add_argument("--data", type=Path, default=None, help="Corridor folder (default $MRNETVLAD_DATA/corridor)")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default outputs/demo)")
+    p.add_argument("--weights", default="auto", help="encoder weights (see `mrnetvlad extract --help`)")
+    p.add_argument("--resize", default="320x240", help="demo resolution (default 320x240)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mrnetvlad.pipelines.demo import DemoConfig, main
+
+    main(DemoConfig(weights=args.weights, resize=args.resize), data=args.data, out=args.out)
+    return 0

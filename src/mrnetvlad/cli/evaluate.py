@@ -1,0 +1,43 @@
+"""``mrnetvlad evaluate --dataset SPEC --json FILE``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mrnetvlad.cli.common import add_model_args
+from mrnetvlad.config import VARIANTS
+
+
+def register(sub) -> None:
+    p = sub.add_parser("evaluate", help="Recall@N of a descriptor variant on a dataset",
+                       description="Describe a dataset's database and queries, search with faiss and print "
+                       "Recall@N with bootstrap 95%% intervals; writes results JSON and per-query predictions.")
+    p.add_argument("--dataset", required=True, help="vprbench:DIR, traverses:Q,DB[,tol], csv:Q.csv,DB.csv, utm:Q,DB, "
+                   "mat:FILE[,ROOT], patchnetvlad:QLIST,DBLIST,GT.npz[,ROOT] or a name (corridor, nordland64, ...)")
+    p.add_argument("--variant", action="append", choices=list(VARIANTS), help="BR (default), BR+MLR or BR+SPC; repeat for several")
+    p.add_argument("--json", type=Path, default=None, help="results JSON to write (predictions are written beside it)")
+    p.add_argument("--radius", type=float, default=None, help="localisation radius overriding the dataset's default")
+    p.add_argument("--index", default="flat", help="faiss index: flat (exact), ivfpq, or a faiss factory string")
+    p.add_argument("--top-k", type=int, default=100, help="predictions kept per query (default 100)")
+    p.add_argument("--vocabulary", default=None, help="k-means vocabulary cache file (.npz), reused when it matches")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals (0: none)")
+    add_model_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mrnetvlad.pipelines.demo import format_table
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig, main
+
+    conf = EvaluateConfig(
+        dataset=args.dataset, variants=args.variant or ["BR"], resize=args.resize, scales=args.scales,
+        weights=args.weights, checkpoint=args.checkpoint, vocabulary=args.vocabulary, batch_size=args.batch_size,
+        top_k=args.top_k, index=args.index, radius=args.radius, seed=args.seed, bootstrap=args.bootstrap,
+        skip_small_levels=args.skip_small_levels,
+    )
+    res = main(conf, args.json)
+    variants = res["variants"] if "variants" in res else {res["variant"]: res}
+    print(format_table(variants))
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,79 @@
+"""Entry point of the ``mrnetvlad`` command.
+
+Each subcommand lives in its own module under :mod:`mrnetvlad.cli` and exposes
+``register(subparsers)``, which adds its parser and sets ``func`` to a function taking the parsed
+arguments. Subcommands only parse and call library pipelines; they hold no logic of their own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from mrnetvlad import __version__
+from mrnetvlad.errors import MRNetVLADError
+
+# Module names under mrnetvlad.cli, in the order they are listed in --help.
+COMMAND_MODULES = [
+    "demo",
+    "extract",
+    "evaluate",
+    "recall",
+    "compare",
+    "plot",
+    "train",
+    "cluster",
+    "fit_pca",
+    "convert",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser with every subcommand registered."""
+    parser = argparse.ArgumentParser(
+        prog="mrnetvlad",
+        description="MultiRes-NetVLAD visual place recognition: extract descriptors, "
+        "evaluate Recall@N, train.",
+    )
+    parser.add_argument("--version", action="version", version=f"mrnetvlad {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show full tracebacks for errors (for bug reports)"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"mrnetvlad.cli.{name}").register(sub)
+    return parser
+
+
+class _ArgumentParserError(MRNetVLADError):
+    pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code (also used as ``sys.exit`` status)."""
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    args = parser.parse_args(argv)
+    # Our own progress messages at INFO; third-party libraries (faiss, PIL) stay at WARNING.
+    logging.basicConfig(level=logging.WARNING, format="%(message)s", stream=sys.stderr)
+    logging.getLogger("mrnetvlad").setLevel(logging.DEBUG if args.debug else logging.INFO)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        result = args.func(args)
+    except MRNetVLADError as err:
+        if args.debug:
+            raise
+        print(f"mrnetvlad {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print(f"mrnetvlad {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result) if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

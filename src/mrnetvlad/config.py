@@ -1,0 +1,177 @@
+"""Typed configuration: dataclasses with YAML presets (``mrnetvlad/presets/*.yaml``).
+
+Every dataclass converts to and from plain dicts (for checkpoints, feature-file attributes and
+results JSON), and refuses unknown or ill-typed fields with an error naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.preprocessing import PreprocessingConfig
+
+T = TypeVar("T")
+
+VARIANTS = ("BR", "BR+MLR", "BR+SPC")
+
+
+def parse_resize(text: str | None) -> tuple[int, int] | None:
+    """``"640x480"`` -> (640, 480) as (width, height); ``None``/``"none"`` keeps the image size."""
+    if text is None or str(text).lower() in ("", "none", "native"):
+        return None
+    if isinstance(text, (list, tuple)) and len(text) == 2:
+        w, h = int(text[0]), int(text[1])
+    else:
+        m = re.fullmatch(r"\s*(\d+)\s*[xX*,]\s*(\d+)\s*", str(text))
+        if not m:
+            raise MRNetVLADError(f"resize: {text!r} is not WIDTHxHEIGHT, e.g. 640x480")
+        w, h = int(m.group(1)), int(m.group(2))
+    if w < 1 or h < 1 or w > 16384 or h > 16384:
+        raise MRNetVLADError(f"resize: {w}x{h} is out of range, expected 1..16384 per side")
+    return (w, h)
+
+
+def check_variant(variant: str) -> str:
+    """Return ``variant`` if it is one of BR, BR+MLR, BR+SPC, else raise naming the field."""
+    if variant not in VARIANTS:
+        raise MRNetVLADError(f"variant: unknown {variant!r}, expected one of {', '.join(VARIANTS)}")
+    return variant
+
+
+@dataclass
+class ModelConfig:
+    """Architecture and input settings of a MR-NetVLAD model (stored in every checkpoint)."""
+
+    num_clusters: int = 64
+    encoder_dim: int = 512
+    scales: str = "1-10"
+    resize: list[int] | None = field(default_factory=lambda: [640, 480])
+    trainable: str = "conv4+conv5"
+    vlad_bias: bool = False
+    preprocessing: PreprocessingConfig = field(default_factory=PreprocessingConfig)
+    # Levels too small for a conv5_3 map: error (default) or skip them, logged.
+    skip_small_levels: bool = False
+    weights: str = "auto"
+
+    def validate(self) -> None:
+        from mrnetvlad.models.pyramid import parse_scales
+
+        if self.num_clusters < 1:
+            raise MRNetVLADError(f"num_clusters: expected >= 1, got {self.num_clusters}")
+        if self.encoder_dim != 512:
+            raise MRNetVLADError(f"encoder_dim: VGG-16 conv5_3 has 512 channels, got {self.encoder_dim}")
+        parse_scales(self.scales)
+        if self.resize is not None:
+            self.resize = list(parse_resize(self.resize))
+        self.preprocessing.validate()
+
+
+def _coerce(tp: Any, value: Any, name: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, prefix=f"{name}.")
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, name)
+            except MRNetVLADError:
+                continue
+        raise MRNetVLADError(f"{name}: {value!r} does not fit type {tp}")
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise MRNetVLADError(f"{name}: expected a list, got {value!r}")
+        (inner, *_) = typing.get_args(tp) or (Any,)
+        return [_coerce(inner, v, f"{name}[]") for v in value]
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise MRNetVLADError(f"{name}: expected a mapping, got {value!r}")
+        return dict(value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise MRNetVLADError(f"{name}: expected true/false, got {value!r}")
+    if tp in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MRNetVLADError(f"{name}: expected a number, got {value!r}")
+        if tp is int and float(value) != int(value):
+            raise MRNetVLADError(f"{name}: expected an integer, got {value!r}")
+        return tp(value)
+    if tp is str:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)
+        if not isinstance(value, str):
+            raise MRNetVLADError(f"{name}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
+    """Build dataclass ``cls`` from a dict, refusing unknown fields and wrong types."""
+    if data is None:
+        return cls()
+    if isinstance(data, cls):
+        return data
+    if not isinstance(data, dict):
+        raise MRNetVLADError(f"{prefix or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise MRNetVLADError(f"{prefix}{unknown[0]}: unknown field, expected one of {sorted(names)}")
+    kwargs = {k: _coerce(hints[k], v, f"{prefix}{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict:
+    """A dataclass as a plain, JSON-serialisable dict."""
+    return dataclasses.asdict(obj)
+
+
+def load_yaml(path: Path) -> dict:
+    """Read a YAML mapping with a clear error for a missing or malformed file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise MRNetVLADError(f"{path}: cannot read config ({err.strerror})") from err
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise MRNetVLADError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise MRNetVLADError(f"{path}: expected a YAML mapping at the top level")
+    return data
+
+
+def list_presets() -> list[str]:
+    """Names of the presets shipped in the package."""
+    root = resources.files("mrnetvlad") / "presets"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_preset(name: str) -> dict:
+    """The YAML mapping of a shipped preset."""
+    root = resources.files("mrnetvlad") / "presets"
+    target = root / f"{name}.yaml"
+    if not target.is_file():
+        raise MRNetVLADError(f"preset: unknown {name!r}, expected one of {', '.join(list_presets()) or '(none)'}")
+    return yaml.safe_load(target.read_text()) or {}

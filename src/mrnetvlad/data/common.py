@@ -1,0 +1,90 @@
+"""Helpers shared by the dataset readers: image listing, path checks, positives by radius."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mrnetvlad.errors import MRNetVLADError
+
+#: File suffixes treated as images when a reader lists a folder.
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
+
+#: Localisation radius (metres) per dataset family, as used in the paper.
+DEFAULT_RADII: dict[str, float] = {
+    "pittsburgh": 25.0,
+    "tokyo": 25.0,
+    "oxford": 40.0,
+    "kudamm": 50.0,
+}
+
+#: Radius used when a reader has positions but nothing says which dataset family it is.
+FALLBACK_RADIUS = 25.0
+
+
+def list_images(folder: str | Path, what: str = "image folder") -> list[Path]:
+    """Image files directly inside ``folder``, sorted by file name.
+
+    Raises:
+        MRNetVLADError: the folder does not exist or holds no image files.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MRNetVLADError(f"{what} {folder}: no such directory")
+    files = sorted(
+        (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+        key=lambda p: p.name,
+    )
+    if not files:
+        raise MRNetVLADError(
+            f"{what} {folder}: no image files (expected {', '.join(IMAGE_SUFFIXES[:3])}, ...)"
+        )
+    return files
+
+
+def check_exist(paths: Sequence[Path], what: str, limit: int = 3) -> None:
+    """Raise :class:`MRNetVLADError` naming the first missing files of ``paths``."""
+    missing = [p for p in paths if not Path(p).is_file()]
+    if missing:
+        shown = ", ".join(str(p) for p in missing[:limit])
+        more = f" and {len(missing) - limit} more" if len(missing) > limit else ""
+        raise MRNetVLADError(f"{what}: {len(missing)} image(s) missing: {shown}{more}")
+
+
+def positives_within_radius(
+    query_positions: np.ndarray, db_positions: np.ndarray, radius: float
+) -> list[np.ndarray]:
+    """Database indices within ``radius`` (inclusive, Euclidean) of each query position.
+
+    Uses a KD tree over the database, so it scales to Pittsburgh 250k / Tokyo 24/7 sizes.
+    Each returned array is sorted ascending.
+    """
+    q = np.asarray(query_positions, dtype=np.float64)
+    d = np.asarray(db_positions, dtype=np.float64)
+    if q.ndim != 2 or d.ndim != 2 or q.shape[1] != d.shape[1]:
+        raise MRNetVLADError(
+            f"positions: query {q.shape} and database {d.shape} must be (N, D) with equal D"
+        )
+    if not np.isfinite(q).all() or not np.isfinite(d).all():
+        raise MRNetVLADError("positions: non-finite coordinates (NaN or inf)")
+    if radius is None or not radius > 0:
+        raise MRNetVLADError(f"radius must be > 0, got {radius}")
+    tree = cKDTree(d)
+    hits = tree.query_ball_point(q, r=float(radius))
+    return [np.sort(np.asarray(h, dtype=np.int64)) for h in hits]
+
+
+def read_lines(path: str | Path, what: str) -> list[str]:
+    """Non-empty stripped lines of a text file (an image list)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise MRNetVLADError(f"{what} {path}: cannot read ({err.strerror or err})") from err
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        raise MRNetVLADError(f"{what} {path}: empty list")
+    return lines

@@ -1,0 +1,87 @@
+"""The one Dataset abstraction every reader returns.
+
+A place-recognition test set is a list of query images, a list of database images and, for each
+query, the database indices that count as correct (its *positives*). Readers of every format
+(VPR-Bench folders, NetVLAD ``.mat`` specs, Patch-NetVLAD lists, UTM-named folders, aligned
+traverses, CSV) build this object and validate it, so that scoring never sees a mismatch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+
+
+@dataclass
+class Dataset:
+    """Queries, database and ground truth of one evaluation (or training) set.
+
+    Attributes:
+        name: short name for tables and results files.
+        queries: query image paths, in ground-truth order.
+        database: database image paths, in ground-truth order.
+        positives: for each query, an int64 array of database indices that are correct.
+        query_positions: optional (Nq, 2) float array (UTM metres or frame index).
+        db_positions: optional (Ndb, 2) float array.
+        radius: localisation radius used to derive ``positives`` from positions, if any.
+        db_group_size: database images per place (12 for Tokyo 24/7 panoramas); recall is
+            computed over unique groups ``index // db_group_size``.
+        meta: free-form extra information (source files, notes) recorded in results.
+    """
+
+    name: str
+    queries: list[Path]
+    database: list[Path]
+    positives: list[np.ndarray]
+    query_positions: np.ndarray | None = None
+    db_positions: np.ndarray | None = None
+    radius: float | None = None
+    db_group_size: int = 1
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.queries = [Path(p) for p in self.queries]
+        self.database = [Path(p) for p in self.database]
+        self.positives = [np.asarray(p, dtype=np.int64).reshape(-1) for p in self.positives]
+        self.validate()
+
+    @property
+    def num_queries(self) -> int:
+        return len(self.queries)
+
+    @property
+    def num_database(self) -> int:
+        return len(self.database)
+
+    def validate(self) -> None:
+        """Raise :class:`MRNetVLADError` if the parts of the dataset do not fit together."""
+        if not self.queries:
+            raise MRNetVLADError(f"dataset '{self.name}': no query images")
+        if not self.database:
+            raise MRNetVLADError(f"dataset '{self.name}': no database images")
+        if len(self.positives) != len(self.queries):
+            raise MRNetVLADError(
+                f"dataset '{self.name}': ground truth has {len(self.positives)} rows but there are "
+                f"{len(self.queries)} queries"
+            )
+        n_db = len(self.database)
+        for qi, pos in enumerate(self.positives):
+            if pos.size and (pos.min() < 0 or pos.max() >= n_db):
+                raise MRNetVLADError(
+                    f"dataset '{self.name}': ground truth of query {qi} names database index "
+                    f"{int(pos.max() if pos.max() >= n_db else pos.min())}, expected 0..{n_db - 1}"
+                )
+        for label, pos_arr, n in (
+            ("query_positions", self.query_positions, len(self.queries)),
+            ("db_positions", self.db_positions, n_db),
+        ):
+            if pos_arr is not None and len(pos_arr) != n:
+                raise MRNetVLADError(
+                    f"dataset '{self.name}': {label} has {len(pos_arr)} rows, expected {n}"
+                )
+        if self.db_group_size < 1:
+            raise MRNetVLADError(f"dataset '{self.name}': db_group_size must be >= 1")

@@ -1,0 +1,25 @@
+"""The project's error type and its mapping to exit codes.
+
+Every problem the *user* can fix (a missing file, a malformed option, a dataset whose parts do
+not match) is raised as :class:`MRNetVLADError` with a one-line message that names the file or
+field and what was expected. The CLI prints that line to stderr and exits with code 2. Anything
+else escaping is a bug and is shown with its traceback.
+"""
+
+from __future__ import annotations
+
+EXIT_USER_ERROR = 2
+
+
+class MRNetVLADError(Exception):
+    """A user-facing error: bad input, bad configuration, missing data or weights."""
+
+    exit_code = EXIT_USER_ERROR
+
+    def __init__(self, message: str) -> None:
+        # One line, always: multi-line messages break the "one clear line" contract.
+        super().__init__(" ".join(str(message).split()))
+
+    @property
+    def message(self) -> str:
+        return str(self)

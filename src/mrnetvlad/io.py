@@ -1,0 +1,72 @@
+"""Atomic file output: write to a temporary file beside the target, then rename.
+
+A reader (or a re-run after a crash) sees either the old file or the complete new one, never a
+half-written one. Temporary files are removed when the write fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mrnetvlad.errors import MRNetVLADError
+
+
+def check_writable_dir(path: Path, what: str = "output") -> None:
+    """Fail early, with a clear message, if files cannot be created in ``path``'s folder."""
+    folder = Path(path).parent if not Path(path).is_dir() else Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".mrnetvlad-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise MRNetVLADError(f"{what} {path}: cannot write in {folder} ({err.strerror})") from None
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path in the target's folder; on success it replaces ``path``."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or ".tmp")
+        os.close(fd)
+    except OSError as err:
+        raise MRNetVLADError(f"output {path}: cannot write in {path.parent} ({err.strerror})") from None
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as fh:  # make the bytes durable before the rename
+            os.fsync(fh.fileno())
+        os.replace(tmp_path, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink()
+        raise
+
+
+def write_json(path: str | Path, data: Any) -> Path:
+    """Write JSON atomically (indent 2, keys in insertion order)."""
+    with atomic_path(path, ".json.tmp") as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    return Path(path)
+
+
+def _json_default(obj: Any):
+    import numpy as np
+
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

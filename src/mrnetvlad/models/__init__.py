@@ -1,0 +1,1 @@
+"""mrnetvlad.models"""

@@ -1,0 +1,166 @@
+"""The MultiRes-NetVLAD layer (paper eq. 5-6) and the SPC variant.
+
+One vocabulary of K centres is shared by every resolution. For each level l the soft-assignment
+``S^l = softmax_k(w_k . x + b_k)`` weighs the residuals to each centre; the residuals are summed
+over every position of every level, intra-normalised per centre, then L2-normalised. The
+descriptor has K * D entries whatever the number of levels.
+
+The residual sum is computed without a (B, K, D, N) tensor:
+``sum_n a_kn (x_n - c_k) = (A X^T)_k - (sum_n a_kn) c_k``: one batched matrix product per level.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mrnetvlad.errors import MRNetVLADError
+
+SPC_GRIDS = (1, 2, 4)  # whole image + 2x2 + 4x4 = 21 regions (SPE-NetVLAD's 3 levels)
+
+
+class MultiResNetVLAD(nn.Module):
+    """NetVLAD pooling over the union of the features of several pyramid levels.
+
+    Args:
+        num_clusters: K, the vocabulary size (64 in the paper).
+        dim: D, the feature dimension (512 for VGG-16 conv5_3).
+        normalize_input: L2-normalise each local feature before assignment (NetVLAD does).
+        bias: give the 1x1 assignment conv a bias ("vladv2"); the reference's default "vladv1"
+            init has none.
+    """
+
+    def __init__(self, num_clusters: int = 64, dim: int = 512, normalize_input: bool = True, bias: bool = False) -> None:
+        super().__init__()
+        if num_clusters < 1 or dim < 1:
+            raise MRNetVLADError(f"netvlad: num_clusters and dim must be >= 1, got {num_clusters}, {dim}")
+        self.num_clusters = num_clusters
+        self.dim = dim
+        self.normalize_input = normalize_input
+        self.conv = nn.Conv2d(dim, num_clusters, kernel_size=1, bias=bias)
+        self.centroids = nn.Parameter(torch.rand(num_clusters, dim))
+        self.register_buffer("initialised", torch.tensor(False))
+
+    @property
+    def output_dim(self) -> int:
+        return self.num_clusters * self.dim
+
+    # -- vocabulary ---------------------------------------------------------------------------
+    def init_from_clusters(self, centroids: np.ndarray, descriptors: np.ndarray) -> float:
+        """NetVLAD's "vladv1" initialisation from k-means centres of L2-normalised features.
+
+        ``alpha = -log(0.01) / mean(top1 - top2)`` of the dot products between the normalised
+        centres and the sampled descriptors; the assignment weights are ``alpha * c / |c|``.
+        Returns alpha.
+        """
+        centroids = np.asarray(centroids, dtype=np.float32)
+        descriptors = np.asarray(descriptors, dtype=np.float32)
+        if centroids.shape != (self.num_clusters, self.dim):
+            raise MRNetVLADError(
+                f"vocabulary: centroids have shape {centroids.shape}, expected ({self.num_clusters}, {self.dim})"
+            )
+        if not np.isfinite(centroids).all():
+            raise MRNetVLADError("vocabulary: centroids contain NaN or inf")
+        unit = centroids / np.maximum(np.linalg.norm(centroids, axis=1, keepdims=True), 1e-12)
+        dots = descriptors @ unit.T  # (N, K)
+        top2 = -np.partition(-dots, 1, axis=1)[:, :2]
+        gap = float(np.mean(top2[:, 0] - top2[:, 1]))
+        alpha = -math.log(0.01) / max(gap, 1e-12)
+        with torch.no_grad():
+            self.centroids.copy_(torch.from_numpy(centroids))
+            self.conv.weight.copy_(torch.from_numpy(alpha * unit)[:, :, None, None])
+            if self.conv.bias is not None:
+                self.conv.bias.zero_()
+            self.initialised.fill_(True)
+        return alpha
+
+    # -- aggregation --------------------------------------------------------------------------
+    def _flatten(self, feat: torch.Tensor) -> torch.Tensor:
+        if feat.dim() != 4 or feat.shape[1] != self.dim:
+            raise MRNetVLADError(f"netvlad: features must be (B, {self.dim}, H, W), got {tuple(feat.shape)}")
+        x = feat.flatten(2)  # (B, D, N)
+        if self.normalize_input:
+            x = F.normalize(x, p=2, dim=1)
+        return x
+
+    def soft_assign(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, D, N) normalised features -> (B, K, N) soft-assignment."""
+        logits = F.conv1d(x, self.conv.weight.flatten(2), self.conv.bias)
+        return torch.softmax(logits, dim=1)
+
+    def aggregate_assigned(self, a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Residual sums (B, K, D) from the assignment ``a`` (B, K, N) and features ``x`` (B, D, N).
+
+        ``sum_n a_kn (x_n - c_k) = (a x^T)_k - (sum_n a_kn) c_k``: one matrix product.
+        """
+        return torch.baddbmm(
+            torch.bmm(a, x.transpose(1, 2)), a.sum(-1).unsqueeze(-1), self.centroids.unsqueeze(0).expand(a.shape[0], -1, -1)
+        ) if False else torch.bmm(a, x.transpose(1, 2)) - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
+
+    def residual_sums(self, levels: list[torch.Tensor]) -> torch.Tensor:
+        """Un-normalised residual sums (B, K, D) over every position of every level (eq. 5-6)."""
+        if not levels:
+            raise MRNetVLADError("netvlad: no feature levels to aggregate")
+        total = None
+        for feat in levels:
+            x = self._flatten(feat)
+            a = self.soft_assign(x)
+            part = torch.bmm(a, x.transpose(1, 2)) - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
+            total = part if total is None else total + part
+        return total
+
+    @staticmethod
+    def normalize(vlad: torch.Tensor) -> torch.Tensor:
+        """Intra-normalise (per centre, over D), flatten, L2-normalise: (B, ..., K, D) -> (B, K*D*...)."""
+        vlad = F.normalize(vlad, p=2, dim=-1)
+        return F.normalize(vlad.flatten(1), p=2, dim=1)
+
+    def forward(self, levels: list[torch.Tensor] | torch.Tensor) -> torch.Tensor:
+        """MR-NetVLAD descriptor (B, K*D) of one feature map or a list of pyramid levels."""
+        if isinstance(levels, torch.Tensor):
+            levels = [levels]
+        return self.normalize(self.residual_sums(levels))
+
+    # -- spatial pyramid concatenation ---------------------------------------------------------
+    def spc_region_sums(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
+        """Un-normalised residual sums of every SPC region: (B, R, K, D), R = sum(g*g).
+
+        Regions split the map at ``floor(i * size / g)``; these boundaries nest, so the finest
+        grid's sums are computed with one matrix product and coarser grids are their block sums.
+        """
+        finest = max(grids)
+        if any(finest % g for g in grids):
+            raise MRNetVLADError(f"spc: every grid must divide the finest one, got {grids}")
+        b, _, h, w = feat.shape
+        x = self._flatten(feat)
+        a = self.soft_assign(x)  # (B, K, N)
+        rows = (torch.arange(h, device=feat.device) * finest) // h
+        cols = (torch.arange(w, device=feat.device) * finest) // w
+        region = (rows[:, None] * finest + cols[None, :]).flatten()  # (N,)
+        onehot = F.one_hot(region, finest * finest).to(a.dtype)  # (N, R)
+        k = self.num_clusters
+        # (B, K, R, N) weights of each position for each region and centre
+        ar = a.unsqueeze(2) * onehot.t().unsqueeze(0).unsqueeze(0)
+        ar = ar.reshape(b, k * finest * finest, -1)
+        sums = torch.bmm(ar, x.transpose(1, 2)).view(b, k, finest * finest, self.dim)
+        mass = ar.sum(-1).view(b, k, finest * finest, 1)
+        fine = (sums - mass * self.centroids.view(1, k, 1, self.dim)).permute(0, 2, 1, 3)
+        fine = fine.reshape(b, finest, finest, k, self.dim)
+        out = []
+        for g in grids:
+            s = finest // g
+            out.append(fine.reshape(b, g, s, g, s, k, self.dim).sum(dim=(2, 4)).reshape(b, g * g, k, self.dim))
+        return torch.cat(out, dim=1)
+
+    def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
+        """BR+SPC descriptor (B, R*K*D): each region's VLAD intra-normalised, concatenated, L2."""
+        return self.normalize(self.spc_region_sums(feat, grids))
+
+
+def spc_num_regions(grids: tuple[int, ...] = SPC_GRIDS) -> int:
+    """How many regions the spatial pyramid has (21 for 1+4+16)."""
+    return sum(g * g for g in grids)

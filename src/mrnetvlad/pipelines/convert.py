@@ -1,0 +1,16 @@
+"""``mrnetvlad convert``: released checkpoints of other implementations -> mrnetvlad checkpoint.
+See :mod:`mrnetvlad.training.released` for the layouts and the ``--trust-checkpoint`` rule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mrnetvlad.training.released import convert
+
+
+def main(src: str | Path, out: str | Path, wpca: str | Path | None = None, flags: str | Path | None = None,
+         trust: bool = False, scales: str | None = None, resize: list[int] | None = None) -> dict:
+    """Convert and write ``out``; returns a summary."""
+    model = convert(src, out, wpca, flags, trust, scales, resize)
+    return {"checkpoint": str(out), "num_clusters": model.config.num_clusters, "scales": model.config.scales,
+            "pca": model.whitening_shapes()}

@@ -1,0 +1,142 @@
+"""``mrnetvlad demo``: the main job on real data, in a few minutes on a 2-core CPU.
+
+On the Corridor dataset (VPR-Bench layout) with ImageNet VGG-16 weights: build the k-means
+vocabulary from the database, evaluate BR, BR+MLR and BR+SPC from one encoder pass per image,
+print the Recall@N table, write ``OUT/results.json`` and a PNG grid of queries with their top-3
+matches. The images (160x120) are upsampled to 320x240 so every level of the L=10 pyramid has a
+non-empty conv5_3 map (a level needs >= 16 px per side).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mrnetvlad.config import VARIANTS, to_dict
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.pipelines.evaluate import (
+    EvaluateConfig,
+    describe_dataset,
+    score_variant,
+    variant_results,
+    write_predictions,
+)
+
+log = logging.getLogger(__name__)
+
+CORRIDOR_HELP = (
+    "the Corridor dataset (VPR-Bench layout: query/, ref/, ground_truth_new.npy) was not found; "
+    "pass --data DIR, or set MRNETVLAD_DATA to a folder holding corridor/; it is part of the "
+    "VPR-Bench datasets (Zaffar et al., IJCV 2021), which must be downloaded by hand on an offline machine"
+)
+
+
+@dataclass
+class DemoConfig:
+    """Settings of the demo (chosen to finish in <= 5 minutes on a 2-core CPU)."""
+
+    resize: str = "320x240"
+    scales: str = "1-10"
+    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    weights: str = "auto"
+    batch_size: int = 8
+    grid_queries: int = 8
+    seed: int = 0
+
+
+default_conf = to_dict(DemoConfig())
+
+
+def find_corridor(data: Path | None) -> Path:
+    """Where the Corridor data is: ``data``, then ``$MRNETVLAD_DATA/corridor``."""
+    candidates = []
+    if data is not None:
+        candidates += [Path(data), Path(data) / "corridor"]
+    elif os.environ.get("MRNETVLAD_DATA"):
+        candidates.append(Path(os.environ["MRNETVLAD_DATA"]) / "corridor")
+    for c in candidates:
+        if (c / "ground_truth_new.npy").is_file() and (c / "query").is_dir() and (c / "ref").is_dir():
+            return c
+    where = f" (looked in {', '.join(str(c) for c in candidates)})" if candidates else ""
+    raise MRNetVLADError(CORRIDOR_HELP + where)
+
+
+def main(conf: DemoConfig | None = None, data: Path | None = None, out: Path = Path("outputs/demo"), progress: bool = True) -> dict:
+    """Run the demo; returns the results dict written to ``out/results.json``."""
+    conf = conf or DemoConfig()
+    folder = find_corridor(data)
+    out = Path(out)
+    check_writable_dir(out / "results.json", "demo output")
+    ev = EvaluateConfig(
+        dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
+        weights=conf.weights, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
+    )
+    from mrnetvlad.data.registry import load_dataset
+
+    t0 = time.perf_counter()
+    dataset = load_dataset(ev.dataset)
+    print(f"demo: Corridor from {folder}: {dataset.num_queries} queries, {dataset.num_database} database images")
+    print(f"demo: settings: resize {conf.resize} (images upsampled so all L=10 levels fit), scales {conf.scales}, "
+          "untrained: ImageNet VGG-16 + k-means vocabulary on the database")
+    q, db, extra = describe_dataset(dataset, ev, progress)
+    variants = {}
+    runs = {}
+    for v in conf.variants:
+        run = score_variant(dataset, v, q[v], db[v], ev)
+        runs[v] = run
+        pred = write_predictions(out / f"predictions.{v.replace('+', '_')}.npz", run, dataset)
+        variants[v] = variant_results(run, dataset, pred, ev, extra)
+    elapsed = time.perf_counter() - t0
+    grid = out / "matches.png"
+    _draw_grid(dataset, runs[conf.variants[-1]], grid, conf.grid_queries)
+    results = {
+        "dataset": "corridor",
+        "variants": variants,
+        "wall_seconds": round(elapsed, 1),
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
+        "config": to_dict(conf),
+        "matches_png": grid.name,
+    }
+    write_json(out / "results.json", results)
+    print(format_table(variants))
+    print(f"demo: {elapsed:.0f} s; wrote {out / 'results.json'} and {grid}")
+    return results
+
+
+def format_table(variants: dict) -> str:
+    """A Recall@N table (percent, with 95% bootstrap intervals for R@1)."""
+    ns = [n for n in ("1", "5", "10", "20") if all(n in r["recalls"] for r in variants.values())]
+    head = f"{'variant':<8} " + " ".join(f"R@{n:<5}" for n in ns) + "  R@1 95% CI"
+    lines = [head, "-" * len(head)]
+    for v, r in variants.items():
+        ci = r.get("intervals", {}).get("1")
+        ci_txt = f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else ""
+        lines.append(f"{v:<8} " + " ".join(f"{100 * r['recalls'][n]:<7.1f}" for n in ns) + f" {ci_txt}")
+    return "\n".join(lines)
+
+
+def _draw_grid(dataset, run, path: Path, num_queries: int) -> None:
+    from mrnetvlad.evaluation.plots import plot_qualitative_grid
+
+    n = dataset.num_queries
+    # Show the failures first (up to half the rows), then evenly spaced queries.
+    wrong = [i for i in range(n) if int(run.predictions[i, 0]) not in set(dataset.positives[i].tolist())]
+    picks = wrong[: num_queries // 2]
+    for i in range(num_queries):
+        j = round(i * (n - 1) / max(1, num_queries - 1))
+        if len(picks) < num_queries and j not in picks:
+            picks.append(j)
+    picks = sorted(picks)
+    plot_qualitative_grid(
+        [dataset.queries[i] for i in picks],
+        [[dataset.database[j] for j in run.predictions[i, :3]] for i in picks],
+        [[int(j) in set(dataset.positives[i].tolist()) for j in run.predictions[i, :3]] for i in picks],
+        path,
+        query_titles=[f"query {dataset.queries[i].name}" for i in picks],
+        title=f"Corridor, {run.variant}: top-3 matches (green correct, red wrong)",
+    )

@@ -1,0 +1,93 @@
+"""``mrnetvlad extract``: global descriptors of an image folder into an h5 feature file.
+
+Resumable and kill-safe (see :mod:`mrnetvlad.pipelines.features`): re-running skips images
+already in the file and recomputes only missing batches.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mrnetvlad.config import check_variant, parse_resize, to_dict
+from mrnetvlad.data.images import iter_batches, list_images
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import check_writable_dir
+from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.features import PartWriter, check_compatible, list_names
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ExtractConfig:
+    """Settings of ``extract``."""
+
+    variant: str = "BR"
+    scales: str | None = None
+    resize: str | None = "640x480"
+    batch_size: int = 8
+    weights: str = "auto"
+    checkpoint: str | None = None
+    vocabulary: str | None = None
+    dtype: str = "float32"
+    seed: int = 0
+    skip_small_levels: bool = False
+
+
+default_conf = to_dict(ExtractConfig())
+
+
+def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progress: bool = True) -> Path:
+    """Describe every image under ``images_dir`` into ``out`` (h5); returns ``out``."""
+    conf = conf or ExtractConfig()
+    check_variant(conf.variant)
+    if conf.dtype not in ("float32", "float16"):
+        raise MRNetVLADError(f"dtype: expected float32 or float16, got {conf.dtype!r}")
+    parse_resize(conf.resize)
+    images_dir, out = Path(images_dir), Path(out)
+    paths = list_images(images_dir)
+    check_writable_dir(out, "feature file")
+    seed_everything(conf.seed)
+    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels)
+    vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
+    if conf.checkpoint is None:
+        ensure_vocabulary(model, paths, cache_file=vocab_file, progress=progress)
+    names = [p.relative_to(images_dir).as_posix() for p in paths]
+    run_config = {
+        "variant": conf.variant,
+        "model": to_dict(model.config),
+        "checkpoint": str(conf.checkpoint) if conf.checkpoint else None,
+        "vocabulary": None if conf.checkpoint else str(vocab_file.name),
+        "dtype": conf.dtype,
+        "dim": model.descriptor_dim(conf.variant),
+    }
+    done: set[str] = set()
+    if out.is_file():
+        check_compatible(out, run_config)
+        done = set(list_names(out))
+    writer = PartWriter(out, run_config)
+    batches = [list(range(i, min(len(paths), i + conf.batch_size))) for i in range(0, len(paths), conf.batch_size)]
+    todo = [b for b, idx in enumerate(batches) if not writer.done(b) and any(names[i] not in done for i in idx)]
+    log.info("extract: %d images, %d already done, %d batches to compute", len(paths), len(done), len(todo))
+    dtype = np.float16 if conf.dtype == "float16" else np.float32
+    bar = tqdm(total=sum(len(batches[b]) for b in todo), desc="extract", unit="img", disable=not progress)
+    model.eval()
+    with torch.inference_mode():
+        for b in todo:
+            idx = batches[b]
+            parts = []  # without --resize a batch may split into groups of equal image size
+            for sub, batch in iter_batches([paths[i] for i in idx], model.config.resize, len(idx)):
+                out_t = model.describe_batch(batch, (conf.variant,), source=f"image {paths[idx[sub[0]]]}")
+                parts.append(out_t[conf.variant].float().cpu().numpy().astype(dtype))
+            writer.write(b, [names[i] for i in idx], np.concatenate(parts))
+            bar.update(len(idx))
+    bar.close()
+    written = writer.finalise(len(batches))
+    log.info("extract: wrote %d new descriptors to %s", written, out)
+    return out

@@ -1,0 +1,131 @@
+"""Global-descriptor feature files (h5) in the layout hloc reads.
+
+One group per image path relative to the image folder, holding dataset ``global_descriptor``;
+the extraction configuration is a JSON string in the file attribute ``mrnetvlad_config``.
+
+Writing is kill-safe: each batch is first saved as its own part file (``OUT.parts/``, atomic
+rename), and the h5 file is assembled from the parts into a temporary file that replaces
+``OUT`` at the end. Killing the process at any moment loses at most the batch in flight; a
+re-run recomputes exactly the missing batches (batch boundaries are fixed by the sorted image
+list, so results are byte-identical to an uninterrupted run).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path
+
+CONFIG_ATTR = "mrnetvlad_config"
+DATASET = "global_descriptor"
+
+
+def read_config(path: Path) -> dict | None:
+    """The extraction configuration stored in an h5 feature file (None if absent)."""
+    try:
+        with h5py.File(path, "r") as fh:
+            raw = fh.attrs.get(CONFIG_ATTR)
+    except OSError as err:
+        raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
+    return json.loads(raw) if raw is not None else None
+
+
+def list_names(path: Path) -> list[str]:
+    """Names (relative image paths) of every descriptor in an h5 feature file."""
+    names: list[str] = []
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Dataset) and name.endswith("/" + DATASET):
+            names.append(name[: -len(DATASET) - 1])
+
+    try:
+        with h5py.File(path, "r") as fh:
+            fh.visititems(visit)
+    except OSError as err:
+        raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
+    return names
+
+
+def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.ndarray:
+    """Descriptors of ``names`` (in that order) from an h5 feature file."""
+    names = list(names)
+    with h5py.File(path, "r") as fh:
+        missing = [n for n in names if f"{n}/{DATASET}" not in fh]
+        if missing:
+            raise MRNetVLADError(f"feature file {path}: has no descriptor for {missing[0]!r} ({len(missing)} missing)")
+        if not names:
+            return np.zeros((0, 0), dtype=dtype)
+        first = fh[f"{names[0]}/{DATASET}"]
+        out = np.empty((len(names), first.shape[-1]), dtype=dtype)
+        for i, n in enumerate(names):
+            out[i] = fh[f"{n}/{DATASET}"][()]
+    return out
+
+
+def check_compatible(path: Path, config: dict) -> None:
+    """Refuse to append to ``path`` when it was made with another configuration."""
+    old = read_config(path)
+    if old is not None and old != config:
+        diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+        raise MRNetVLADError(
+            f"feature file {path}: was made with another configuration (differs in {', '.join(diff)}); "
+            "write to a new file or use the same settings"
+        )
+
+
+class PartWriter:
+    """Per-batch part files beside the output, assembled into the h5 file at the end."""
+
+    def __init__(self, out: Path, config: dict) -> None:
+        self.out = Path(out)
+        self.dir = self.out.with_name(self.out.name + ".parts")
+        self.config = config
+        self.dir.mkdir(parents=True, exist_ok=True)
+        cfg_file = self.dir / "config.json"
+        if cfg_file.is_file():
+            if json.loads(cfg_file.read_text()) != config:
+                raise MRNetVLADError(
+                    f"{self.dir}: holds an interrupted extraction with another configuration; delete it or use the same settings"
+                )
+        else:
+            with atomic_path(cfg_file) as tmp:
+                tmp.write_text(json.dumps(config, sort_keys=True))
+
+    def part_path(self, batch_index: int) -> Path:
+        return self.dir / f"batch_{batch_index:07d}.npz"
+
+    def done(self, batch_index: int) -> bool:
+        return self.part_path(batch_index).is_file()
+
+    def write(self, batch_index: int, names: list[str], descriptors: np.ndarray) -> None:
+        with atomic_path(self.part_path(batch_index), ".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, names=np.array(names, dtype=str), descriptors=descriptors)
+
+    def finalise(self, num_batches: int) -> int:
+        """Write every part into ``out`` (appending to an existing file), atomically."""
+        written = 0
+        with atomic_path(self.out, ".h5.tmp") as tmp:
+            if self.out.is_file():
+                shutil.copyfile(self.out, tmp)
+            with h5py.File(tmp, "a") as fh:
+                fh.attrs[CONFIG_ATTR] = json.dumps(self.config, sort_keys=True)
+                for b in range(num_batches):
+                    part = self.part_path(b)
+                    if not part.is_file():
+                        continue
+                    with np.load(part, allow_pickle=False) as data:
+                        for name, desc in zip(data["names"].tolist(), data["descriptors"]):
+                            if f"{name}/{DATASET}" in fh:
+                                continue
+                            fh.create_group(name).create_dataset(DATASET, data=desc)
+                            written += 1
+        shutil.rmtree(self.dir, ignore_errors=True)
+        return written

@@ -1,0 +1,35 @@
+"""``mrnetvlad fit-pca``: PCA-whitening on the *training* database, appended to a checkpoint.
+
+The training set is the one recorded in the checkpoint's training config (``dataset`` and
+``frames``), unless ``dataset`` is given; the test set is never looked at.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.checkpoint import load_checkpoint, read_checkpoint
+from mrnetvlad.training.pca import append_pca, fit_pca
+
+
+def main(checkpoint: str | Path, out: str | Path | None = None, dataset: str | None = None, frames: list[int] | None = None,
+         dim: int = 4096, variants: tuple[str, ...] = ("BR", "BR+MLR"), scales: str | None = None,
+         batch_size: int = 8, progress: bool = True) -> dict:
+    """Fit PCA per variant on the training database; writes ``out`` (default: in place)."""
+    from mrnetvlad.pipelines.train import load_split
+
+    data = read_checkpoint(checkpoint)
+    if dataset is None:
+        tc = data.get("train_config")
+        if not isinstance(tc, str):
+            raise MRNetVLADError(f"checkpoint {checkpoint}: records no training set; pass --dataset (a training set)")
+        tc = json.loads(tc)
+        dataset, frames = tc["dataset"], tc.get("frames")
+        scales = scales or tc.get("test_scales")
+    train_set = load_split(dataset, frames)
+    model = load_checkpoint(checkpoint)
+    dims = fit_pca(model, train_set.database, variants, dim, scales, None, batch_size, progress)
+    path = append_pca(checkpoint, model, out)
+    return {"checkpoint": str(path), "dims": dims, "train_database": train_set.num_database, "dataset": dataset}

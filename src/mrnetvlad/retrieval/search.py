@@ -1,0 +1,216 @@
+"""Nearest-neighbour search of query descriptors in a database with faiss.
+
+Exact search (``index="flat"``) is inner product on L2-normalised float32 vectors, i.e. cosine
+similarity, which for unit descriptors ranks exactly like Euclidean distance. The database is
+added and the queries searched in chunks of ``chunk_size`` rows, each chunk converted to float32
+and normalised on its own: a float16 descriptor file is never expanded whole, and no float64
+matrix of the database is ever made.
+
+For databases too large for float32 in memory, ``index`` may name a compressed faiss index:
+``"ivfpq"`` picks IVF-PQ parameters from the database size and dimension, or any faiss factory
+string (``"IVF1024,PQ64"``, ``"IVF4096,PQ32x8"``, ``"HNSW32"``, ...) is used as given, always
+with the inner-product metric, trained on (a seeded sample of) the database. The parameters
+actually used are returned by :func:`search_with_info` / :func:`resolve_index_config` so they can
+be recorded in the results.
+
+``k`` larger than the database is clamped to the database size (the returned arrays then have
+``num_database`` columns). Compressed indices may find fewer than ``k`` candidates for a query;
+those slots hold index ``-1`` and similarity ``-inf`` (scoring ignores them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import faiss
+import numpy as np
+from tqdm import tqdm
+
+from mrnetvlad.errors import MRNetVLADError
+
+#: Largest number of database vectors used to train a compressed index (seeded sample).
+DEFAULT_MAX_TRAIN = 100_000
+
+
+def _as_2d(x: np.ndarray, label: str) -> np.ndarray:
+    if not isinstance(x, np.ndarray) and not hasattr(x, "shape"):
+        x = np.asarray(x)
+    if x.ndim != 2:
+        raise MRNetVLADError(f"{label} descriptors must be a 2-D array (N, dim), got shape {tuple(x.shape)}")
+    if x.shape[0] == 0:
+        raise MRNetVLADError(f"{label} descriptors: empty array")
+    if np.dtype(x.dtype).kind != "f":
+        raise MRNetVLADError(f"{label} descriptors must be floating point, got {x.dtype}")
+    return x
+
+
+def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
+    """A float32, row-L2-normalised copy of ``x`` (zero rows stay zero)."""
+    out = np.array(x, dtype=np.float32, copy=True)
+    if not np.isfinite(out).all():
+        raise MRNetVLADError(f"{label}: non-finite values (NaN or inf)")
+    norms = np.linalg.norm(out, axis=1, keepdims=True)
+    np.divide(out, norms, out=out, where=norms > 0)
+    return out
+
+
+def _divisor_at_most(n: int, limit: int) -> int:
+    for m in range(min(limit, n), 0, -1):
+        if n % m == 0:
+            return m
+    return 1
+
+
+def resolve_index_config(
+    index: str, num_database: int, dim: int, index_params: dict | None = None
+) -> dict:
+    """The effective index configuration for a database of ``num_database`` x ``dim``.
+
+    Returns a dict with ``index`` (the name asked for), ``factory`` (the faiss factory string),
+    ``metric`` (``"inner_product"``), ``nprobe`` (IVF indices), ``train_size`` and ``seed``.
+    """
+    params = dict(index_params or {})
+    name = (index or "flat").strip()
+    seed = int(params.pop("seed", 0))
+    max_train = int(params.pop("max_train", DEFAULT_MAX_TRAIN))
+    nprobe = params.pop("nprobe", None)
+    if name.lower() in ("flat", "exact", "flatip"):
+        factory = "Flat"
+    elif name.lower() == "ivfpq":
+        # faiss k-means wants >= 39 training points per centroid: size nlist and the PQ code
+        # book (2**nbits centroids per sub-quantiser) to what the database can train.
+        nlist_default = max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
+        nlist = max(1, min(int(params.pop("nlist", nlist_default)), num_database))
+        m = int(params.pop("m", _divisor_at_most(dim, 64)))
+        if m < 1 or dim % m:
+            raise MRNetVLADError(f"index ivfpq: m={m} must divide the descriptor dimension {dim}")
+        nbits_default = 8
+        while nbits_default > 4 and num_database < 39 * 2**nbits_default:
+            nbits_default -= 1
+        nbits = int(params.pop("nbits", nbits_default))
+        factory = f"IVF{nlist},PQ{m}x{nbits}"
+        if nprobe is None:
+            nprobe = max(1, min(nlist, 32))
+    else:
+        factory = name
+    if params:
+        raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")
+    if nprobe is None and factory.upper().startswith("IVF"):
+        nprobe = 16
+    return {
+        "index": name,
+        "factory": factory,
+        "metric": "inner_product",
+        "nprobe": None if nprobe is None else int(nprobe),
+        "train_size": 0 if factory == "Flat" else int(min(num_database, max_train)),
+        "seed": seed,
+        "num_database": int(num_database),
+        "dim": int(dim),
+    }
+
+
+def build_index(
+    database: np.ndarray,
+    index: str = "flat",
+    chunk_size: int = 1024,
+    index_params: dict | None = None,
+) -> tuple[faiss.Index, dict]:
+    """Build (train if needed) and fill a faiss inner-product index over ``database``.
+
+    Returns ``(faiss_index, config)``, ``config`` as from :func:`resolve_index_config`.
+    """
+    database = _as_2d(database, "database")
+    if chunk_size < 1:
+        raise MRNetVLADError(f"chunk_size must be >= 1, got {chunk_size}")
+    n, dim = database.shape
+    cfg = resolve_index_config(index, n, dim, index_params)
+    try:
+        if cfg["factory"] == "Flat":
+            fidx = faiss.IndexFlatIP(dim)
+        else:
+            fidx = faiss.index_factory(dim, cfg["factory"], faiss.METRIC_INNER_PRODUCT)
+    except RuntimeError as err:
+        raise MRNetVLADError(f"index '{index}': faiss cannot build '{cfg['factory']}' ({str(err).splitlines()[0]})") from err
+    if not fidx.is_trained:
+        rng = np.random.default_rng(cfg["seed"])
+        sel = np.sort(rng.choice(n, size=cfg["train_size"], replace=False))
+        train = normalize_chunk(database[sel], "database")
+        try:
+            fidx.train(train)
+        except RuntimeError as err:
+            raise MRNetVLADError(f"index '{cfg['factory']}': training failed ({str(err).splitlines()[0]})") from err
+        del train
+    if cfg["nprobe"] is not None:
+        try:
+            faiss.extract_index_ivf(fidx).nprobe = cfg["nprobe"]
+        except RuntimeError:
+            pass
+    starts = range(0, n, chunk_size)
+    for s in tqdm(starts, desc="index database", unit="chunk", disable=len(starts) < 8 or None):
+        fidx.add(normalize_chunk(database[s : s + chunk_size], "database"))
+    return fidx, cfg
+
+
+def search_index(
+    fidx: faiss.Index, queries: np.ndarray, k: int, chunk_size: int = 1024
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top-``k`` of each query in a built index; queries normalised and searched in chunks."""
+    queries = _as_2d(queries, "query")
+    if queries.shape[1] != fidx.d:
+        raise MRNetVLADError(
+            f"query descriptors have dimension {queries.shape[1]} but the database has {fidx.d}"
+        )
+    if k < 1:
+        raise MRNetVLADError(f"k must be >= 1, got {k}")
+    k = min(int(k), int(fidx.ntotal))
+    nq = queries.shape[0]
+    sims = np.empty((nq, k), dtype=np.float32)
+    idx = np.empty((nq, k), dtype=np.int64)
+    starts = range(0, nq, chunk_size)
+    for s in tqdm(starts, desc="search", unit="chunk", disable=len(starts) < 8 or None):
+        d, i = fidx.search(normalize_chunk(queries[s : s + chunk_size], "query"), k)
+        sims[s : s + len(d)] = d
+        idx[s : s + len(i)] = i
+    sims[idx < 0] = -np.inf
+    return sims, idx
+
+
+def search_with_info(
+    database: np.ndarray,
+    queries: np.ndarray,
+    k: int,
+    index: str = "flat",
+    chunk_size: int = 1024,
+    index_params: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Like :func:`search`, also returning the index configuration used (for results)."""
+    fidx, cfg = build_index(database, index=index, chunk_size=chunk_size, index_params=index_params)
+    sims, idx = search_index(fidx, queries, k, chunk_size=chunk_size)
+    cfg["k"] = int(idx.shape[1])
+    return sims, idx, cfg
+
+
+def search(
+    database: np.ndarray,
+    queries: np.ndarray,
+    k: int,
+    index: str = "flat",
+    chunk_size: int = 1024,
+    index_params: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top-``k`` database matches of every query by cosine similarity.
+
+    Args:
+        database: (Ndb, dim) float32 or float16 descriptors (need not be normalised).
+        queries: (Nq, dim) descriptors, same dimension.
+        k: matches per query; clamped to Ndb.
+        index: ``"flat"`` (exact), ``"ivfpq"`` or a faiss factory string (see module doc).
+        chunk_size: rows converted/normalised/searched at a time.
+        index_params: e.g. ``{"nprobe": 32, "nlist": 1024, "m": 64, "seed": 0}``.
+
+    Returns:
+        ``(similarities, indices)``: float32 and int64 arrays of shape (Nq, min(k, Ndb)),
+        best first.
+    """
+    sims, idx, _ = search_with_info(database, queries, k, index, chunk_size, index_params)
+    return sims, idx

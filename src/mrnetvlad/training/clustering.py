@@ -1,0 +1,158 @@
+"""Vocabulary initialisation: k-means on sampled, L2-normalised multi-resolution features.
+
+As in the NetVLAD reference (and the paper's code): up to ``max_descriptors`` (50k) local
+features are sampled from database images, a fixed number per image, from the *union* of all
+pyramid levels (the same ``MRNetVLAD.encode_levels`` used everywhere), then clustered with faiss
+k-means (100 iterations). The layer is initialised with NetVLAD's "vladv1" rule
+(:meth:`MultiResNetVLAD.init_from_clusters`). Results can be cached in an ``.npz`` file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from mrnetvlad.data.images import iter_batches
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ClusterConfig:
+    """Settings of the vocabulary k-means."""
+
+    max_descriptors: int = 50000
+    min_per_image: int = 100
+    max_images: int = 500
+    niter: int = 100
+    seed: int = 123
+    batch_size: int = 8
+
+
+def sample_features(levels: Sequence[torch.Tensor], per_image: int, generator: torch.Generator) -> torch.Tensor:
+    """``per_image`` random L2-normalised features per image from the union of its levels.
+
+    ``levels``: (B, D, h, w) maps of one batch. Returns (B * min(per_image, N), D) float32.
+    """
+    union = torch.cat([lv.flatten(2) for lv in levels], dim=2)  # (B, D, N)
+    union = F.normalize(union.float(), p=2, dim=1)
+    b, _, n = union.shape
+    take = min(per_image, n)
+    idx = torch.stack([torch.randperm(n, generator=generator)[:take] for _ in range(b)])  # (B, take)
+    picked = torch.gather(union, 2, idx.unsqueeze(1).expand(-1, union.shape[1], -1))
+    return picked.permute(0, 2, 1).reshape(-1, union.shape[1]).cpu()
+
+
+def kmeans(features: np.ndarray, k: int, niter: int = 100, seed: int = 123) -> np.ndarray:
+    """faiss k-means centres (k, d) float32 of (n, d) float32 features."""
+    import faiss
+
+    features = np.ascontiguousarray(features, dtype=np.float32)
+    if features.shape[0] < k:
+        raise MRNetVLADError(
+            f"vocabulary: {features.shape[0]} sampled features are fewer than the {k} clusters asked; "
+            "use more images or larger images"
+        )
+    km = faiss.Kmeans(features.shape[1], k, niter=niter, seed=seed, verbose=False, spherical=False)
+    km.train(features)
+    return np.asarray(km.centroids, dtype=np.float32).reshape(k, features.shape[1])
+
+
+def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
+    info = {
+        "scales": model.config.scales,
+        "resize": model.config.resize,
+        "num_clusters": model.config.num_clusters,
+        "weights": model.config.weights,
+        "num_images": len(paths),
+        "first": str(paths[0]) if paths else "",
+        "conf": vars(conf),
+    }
+    return json.dumps(info, sort_keys=True, default=str)
+
+
+def build_vocabulary(
+    model,
+    paths: Sequence[str | Path],
+    conf: ClusterConfig | None = None,
+    cache_file: str | Path | None = None,
+    progress: bool = True,
+    keep_levels: bool = False,
+    keep_budget_bytes: int = 2 * 1024**3,
+) -> tuple[float, dict[int, list[torch.Tensor]]]:
+    """Fit the model's vocabulary on ``paths`` (database images) and initialise its layer.
+
+    Args:
+        model: a :class:`~mrnetvlad.models.model.MRNetVLAD`.
+        paths: database image paths; up to ``conf.max_images`` are sampled (seeded).
+        cache_file: ``.npz`` holding centroids and the sampled descriptors; reused if it was
+            made with the same settings, written atomically otherwise.
+        keep_levels: also return the encoded pyramid of each sampled image (float16, while
+            under ``keep_budget_bytes``) so callers can aggregate them without re-encoding.
+
+    Returns:
+        ``(alpha, {image index: levels})``.
+    """
+    conf = conf or ClusterConfig()
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise MRNetVLADError("vocabulary: no images to cluster")
+    key = _cache_key(model, paths, conf)
+    if cache_file is not None and Path(cache_file).is_file():
+        try:
+            with np.load(cache_file, allow_pickle=False) as data:
+                if str(data["key"]) == key:
+                    alpha = model.pool.init_from_clusters(data["centroids"], data["descriptors"])
+                    log.info("vocabulary: reused %s", cache_file)
+                    return alpha, {}
+        except (OSError, KeyError, ValueError):
+            log.warning("vocabulary: cache %s unreadable, rebuilding", cache_file)
+    rng = np.random.default_rng(conf.seed)
+    n_img = min(conf.max_images, len(paths))
+    chosen = np.sort(rng.choice(len(paths), size=n_img, replace=False)) if n_img < len(paths) else np.arange(len(paths))
+    per_image = max(conf.min_per_image, math.ceil(conf.max_descriptors / n_img))
+    generator = torch.Generator().manual_seed(conf.seed)
+    kept: dict[int, list[torch.Tensor]] = {}
+    kept_bytes = 0
+    samples = []
+    was_training = model.training
+    model.eval()
+    bar = tqdm(total=n_img, desc="vocabulary features", unit="img", disable=not progress, leave=False)
+    with torch.inference_mode():
+        sub = [paths[i] for i in chosen]
+        for idx, batch in iter_batches(sub, model.config.resize, conf.batch_size):
+            levels = model.encode_levels(batch, multires=True, source=f"image {sub[idx[0]]}")
+            samples.append(sample_features(levels, per_image, generator))
+            if keep_levels:
+                size = sum(lv.numel() for lv in levels) * 2
+                if kept_bytes + size <= keep_budget_bytes:
+                    for j, i in enumerate(idx):
+                        kept[int(chosen[i])] = [lv[j : j + 1].to(torch.float16).cpu() for lv in levels]
+                    kept_bytes += size
+            bar.update(len(idx))
+    bar.close()
+    model.train(was_training)
+    descriptors = torch.cat(samples).numpy()
+    if descriptors.shape[0] > conf.max_descriptors:
+        pick = rng.choice(descriptors.shape[0], size=conf.max_descriptors, replace=False)
+        descriptors = descriptors[np.sort(pick)]
+    centroids = kmeans(descriptors, model.config.num_clusters, conf.niter, conf.seed)
+    alpha = model.pool.init_from_clusters(centroids, descriptors)
+    log.info("vocabulary: %d centres from %d features of %d images, alpha %.2f",
+             centroids.shape[0], descriptors.shape[0], n_img, alpha)
+    if cache_file is not None:
+        with atomic_path(cache_file, ".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, key=np.array(key), centroids=centroids, descriptors=descriptors.astype(np.float32))
+    return alpha, kept

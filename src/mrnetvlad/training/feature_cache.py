@@ -1,0 +1,242 @@
+"""What training runs images through: the training descriptor, the mining feature cache, and
+the optional frozen-prefix cache.
+
+* :class:`TrainEncoder` makes the *training* descriptor of images: MR-NetVLAD over the union of
+  every pyramid level (``model.encode_levels`` + ``model.pool``, exactly the BR+MLR variant of the
+  model's pyramid; L=1 is vanilla NetVLAD), or with ``random_resize`` each image subsampled by
+  a factor drawn per image and iteration (the paper's resize-augmentation baseline).
+* :func:`refresh_descriptors` rebuilds the mining cache of every training image (float16,
+  batched, progress bar), via ``model.describe_many`` (or the prefix cache), shardable across
+  DDP ranks.
+* :class:`PrefixCache` (``cache_frozen_prefix: true``): when conv1-conv4 are frozen
+  (``trainable: conv5``), the output of ``encoder.features[:24]`` (after the 4th max-pool) of
+  each pyramid level of each image never changes, so it is computed once, stored (float16 by
+  default) and training runs only ``features[24:]`` (conv5) + pooling. In float32 this is exactly
+  the full forward (same operations in the same order); float16 storage rounds the cached maps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mrnetvlad.data.images import iter_batches, load_tensor
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path
+from mrnetvlad.models.pyramid import ENCODER_STRIDE, build_pyramid, level_size
+
+log = logging.getLogger(__name__)
+
+#: ``encoder.features`` index where conv5 starts (conv5_1); ``features[:24]`` ends with pool4.
+PREFIX_SPLIT = 24
+
+_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def level_keys(model) -> list[str]:
+    """Names of the model's pyramid levels (stride factor, or ``g<i>`` for Gaussian levels)."""
+    spec = model.pyramid
+    if spec.mode == "stride":
+        return [str(f) for f in spec.factors]
+    return [f"{spec}#{i}" for i in range(spec.num_levels)]
+
+
+class PrefixCache:
+    """Frozen ``encoder.features[:split]`` outputs of every pyramid level of a set of images.
+
+    Args:
+        paths: the images (all must be resized to one size, ``resize``).
+        resize: (width, height) the model uses.
+        split: first encoder index *not* cached (24: conv5 trains).
+        dtype: storage dtype name (``float16``, ``float32``).
+    """
+
+    def __init__(self, paths: Sequence[str | Path], resize: Sequence[int], split: int = PREFIX_SPLIT, dtype: str = "float16") -> None:
+        if resize is None:
+            raise MRNetVLADError("cache_frozen_prefix: needs a fixed resize (all images one size)")
+        if dtype not in _DTYPES:
+            raise MRNetVLADError(f"prefix_dtype: expected one of {sorted(_DTYPES)}, got {dtype!r}")
+        self.paths = [str(Path(p)) for p in paths]
+        self.row = {p: i for i, p in enumerate(self.paths)}
+        self.resize = [int(resize[0]), int(resize[1])]
+        self.split = split
+        self.dtype = dtype
+        self.levels: dict[str, torch.Tensor] = {}
+
+    def key(self, model) -> str:
+        digest = hashlib.sha1("\n".join(self.paths).encode()).hexdigest()
+        enc = hashlib.sha1()
+        for p in model.encoder.features[: self.split].parameters():
+            enc.update(p.detach().cpu().float().numpy().tobytes()[:4096])
+        return json.dumps({"paths": digest, "resize": self.resize, "split": self.split, "dtype": self.dtype,
+                           "weights": enc.hexdigest(), "prep": str(model.config.preprocessing)}, sort_keys=True)
+
+    def check_frozen(self, model) -> None:
+        first = model.encoder.first_trainable_index()
+        if first is not None and first < self.split:
+            raise MRNetVLADError(
+                f"cache_frozen_prefix: encoder layer {first} trains but is inside the cached prefix "
+                f"(features[:{self.split}]); use trainable: conv5"
+            )
+
+    def rows(self, paths: Sequence[str | Path]) -> list[int]:
+        try:
+            return [self.row[str(Path(p))] for p in paths]
+        except KeyError as err:
+            raise MRNetVLADError(f"prefix cache: image {err.args[0]} was not cached") from None
+
+    @torch.inference_mode()
+    def build(self, model, keys: Sequence[str] | None = None, batch_size: int = 8, progress: bool = True,
+              file: str | Path | None = None) -> None:
+        """Compute (or load from ``file`` when it matches) the prefix maps of the given levels."""
+        self.check_frozen(model)
+        wanted = list(keys or level_keys(model))
+        key = self.key(model)
+        if file is not None and Path(file).is_file():
+            data = torch.load(str(file), map_location="cpu", weights_only=True)
+            if data.get("key") == key and all(k in data["levels"] for k in wanted):
+                self.levels = dict(data["levels"])
+                log.info("prefix cache: reused %s", file)
+                return
+        h, w = self.resize[1], self.resize[0]
+        spec = model.pyramid
+        todo = [i for i, k in enumerate(level_keys(model)) if k in wanted]
+        for i in todo:
+            lh, lw = level_size(h, w, spec, i)
+            if min(lh, lw) < ENCODER_STRIDE:
+                raise MRNetVLADError(f"prefix cache: pyramid level {level_keys(model)[i]} is empty at {w}x{h}")
+        store: dict[str, torch.Tensor] = {}
+        prefix = model.encoder.features[: self.split]
+        bar = tqdm(total=len(self.paths), desc="prefix cache", unit="img", disable=not progress, leave=False)
+        for idx, batch in iter_batches(self.paths, self.resize, batch_size):
+            x = model.normalize_input(batch.to(model.device))
+            pyr = build_pyramid(x, spec)
+            for i in todo:
+                out = prefix(pyr[i]).to(_DTYPES[self.dtype]).cpu()
+                k = level_keys(model)[i]
+                if k not in store:
+                    store[k] = torch.zeros((len(self.paths), *out.shape[1:]), dtype=out.dtype)
+                store[k][idx] = out
+            bar.update(len(idx))
+        bar.close()
+        self.levels.update(store)
+        if file is not None:
+            with atomic_path(file, ".pt") as tmp:
+                torch.save({"key": key, "levels": self.levels}, tmp)
+
+    def encode(self, model, rows: Sequence[int], keys: Sequence[str] | None = None) -> list[torch.Tensor]:
+        """conv5_3 maps of the given levels of the given rows (grad through conv5 if enabled)."""
+        keys = list(keys or level_keys(model))
+        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        suffix = model.encoder.features[self.split :]
+        out = []
+        for k in keys:
+            if k not in self.levels:
+                raise MRNetVLADError(f"prefix cache: level {k} was not cached")
+            out.append(suffix(self.levels[k][idx].to(model.device).float()))
+        return out
+
+    def memory_bytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.levels.values())
+
+
+class TrainEncoder:
+    """The training descriptor of images given by index into ``paths``.
+
+    Args:
+        model: the :class:`~mrnetvlad.models.model.MRNetVLAD` being trained.
+        paths: every training image (queries first, then database, by convention).
+        prefix: a built :class:`PrefixCache` (``cache_frozen_prefix``) or None (full forward).
+        random_resize: factors for the resize-augmentation mode (one level per image), or None.
+    """
+
+    def __init__(self, model, paths: Sequence[str | Path], prefix: PrefixCache | None = None,
+                 random_resize: Sequence[int] | None = None) -> None:
+        self.model = model
+        self.paths = [Path(p) for p in paths]
+        self.prefix = prefix
+        self.random_resize = list(random_resize) if random_resize else None
+        self.prefix_rows = prefix.rows(self.paths) if prefix is not None else None
+
+    def _images(self, indices: Sequence[int]) -> torch.Tensor:
+        return torch.stack([load_tensor(self.paths[i], self.model.config.resize) for i in indices])
+
+    def levels(self, indices: Sequence[int]) -> list[torch.Tensor]:
+        """conv5_3 maps (B, D, h, w) of every pyramid level of the images (as trained)."""
+        if self.prefix is not None:
+            return self.prefix.encode(self.model, [self.prefix_rows[i] for i in indices])
+        return self.model.encode_levels(self._images(indices), multires=True)
+
+    def describe(self, indices: Sequence[int], generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, K*D) training descriptors (with grad where the model trains)."""
+        if self.random_resize is None:
+            return self.model.pool(self.levels(indices))
+        factors = torch.tensor(self.random_resize)
+        pick = factors[torch.randint(len(factors), (len(indices),), generator=generator)].tolist()
+        out = []
+        for i, f in zip(indices, pick):
+            if self.prefix is not None:
+                raise MRNetVLADError("random_resize: not supported with cache_frozen_prefix")
+            x = self.model.normalize_input(self._images([i]).to(self.model.device))[..., :: int(f), :: int(f)]
+            out.append(self.model.pool(self.model.encoder(x)))
+        return torch.cat(out)
+
+
+@torch.inference_mode()
+def refresh_descriptors(
+    encoder: TrainEncoder,
+    indices: Sequence[int] | None = None,
+    batch_size: int = 8,
+    progress: bool = True,
+    rank: int = 0,
+    world_size: int = 1,
+    desc: str = "feature cache",
+) -> np.ndarray:
+    """Float16 (N, K*D) training descriptors of the images (all by default) for mining.
+
+    With ``world_size > 1`` each rank computes the rows ``rank::world_size`` and the shards are
+    all-gathered (every rank ends with the whole cache).
+    """
+    model = encoder.model
+    indices = list(range(len(encoder.paths))) if indices is None else list(indices)
+    mine = indices[rank::world_size]
+    was = model.training
+    model.eval()
+    try:
+        if encoder.prefix is None:
+            # The training descriptor without augmentation: BR+MLR of the model's pyramid (== BR
+            # for L=1), through the model's own batched describe.
+            saved = dict(model.whitening)
+            model.whitening.clear()
+            try:
+                part = model.describe_many([encoder.paths[i] for i in mine], ("BR+MLR",), batch_size=batch_size,
+                                           progress=progress, desc=desc, dtype=np.float16)["BR+MLR"]
+            finally:
+                model.whitening.update(saved)
+        else:
+            part = np.zeros((len(mine), model.pool.output_dim), dtype=np.float16)
+            bar = tqdm(total=len(mine), desc=desc, unit="img", disable=not progress, leave=False)
+            for s in range(0, len(mine), batch_size):
+                chunk = mine[s : s + batch_size]
+                part[s : s + len(chunk)] = model.pool(encoder.levels(chunk)).float().cpu().numpy()
+                bar.update(len(chunk))
+            bar.close()
+    finally:
+        model.train(was)
+    if world_size == 1:
+        return part
+    import torch.distributed as dist
+
+    shards: list = [None] * world_size
+    dist.all_gather_object(shards, part)
+    out = np.zeros((len(indices), model.pool.output_dim), dtype=np.float16)
+    for r, shard in enumerate(shards):
+        out[r::world_size] = shard
+    return out

@@ -1,0 +1,55 @@
+"""PCA-whitening fitted on the *training* database (the paper's code fitted it on the test
+database; this never does), appended to a checkpoint."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+from mrnetvlad.config import check_variant
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
+from mrnetvlad.models.model import MRNetVLAD, _whitening_key
+from mrnetvlad.models.whitening import PCAWhitening
+
+log = logging.getLogger(__name__)
+
+
+def fit_pca(
+    model: MRNetVLAD,
+    train_database: Sequence[Path],
+    variants: Sequence[str] = ("BR", "BR+MLR"),
+    dim: int = 4096,
+    scales: str | None = None,
+    prefix=None,
+    batch_size: int = 8,
+    progress: bool = True,
+) -> dict[str, int]:
+    """Fit and attach one PCA-whitening layer per variant on ``train_database`` descriptors.
+
+    Any PCA already attached to those variants is removed first (fitted on raw descriptors).
+    Returns ``{variant: output dim}``.
+    """
+    from mrnetvlad.pipelines.train import describe_set
+
+    if len(train_database) < 2:
+        raise MRNetVLADError("fit-pca: need at least 2 training database images")
+    for v in variants:
+        check_variant(v)
+        model.whitening.pop(_whitening_key(v), None)
+    desc = describe_set(model, list(train_database), variants, scales, prefix, batch_size, progress, "pca descriptors")
+    dims = {}
+    for v in variants:
+        layer = PCAWhitening.fit(desc[v], dim)
+        model.set_whitening(v, layer)
+        dims[v] = layer.out_dim
+        log.info("pca %s: %d -> %d dims on %d training database images", v, layer.in_dim, layer.out_dim, len(train_database))
+    return dims
+
+
+def append_pca(checkpoint: str | Path, model: MRNetVLAD, out: str | Path | None = None) -> Path:
+    """Write ``checkpoint`` (every extra entry kept) with ``model``'s PCA layers added."""
+    data = read_checkpoint(checkpoint)
+    extras = {k: v for k, v in data.items() if k not in ("format", "version", "config", "state_dict", "whitening")}
+    return save_checkpoint(model, out or checkpoint, **extras)

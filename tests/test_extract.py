@@ -1,0 +1,75 @@
+"""``extract``: hloc-style h5 layout, resumable, refuses another configuration."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from PIL import Image
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.pipelines.extract import ExtractConfig, main
+from mrnetvlad.pipelines.features import list_names, read_config, read_descriptors
+
+
+@pytest.fixture()
+def image_dir(tmp_path):
+    rng = np.random.default_rng(0)
+    root = tmp_path / "imgs"
+    (root / "sub").mkdir(parents=True)
+    for i in range(5):
+        folder = root if i < 3 else root / "sub"
+        Image.fromarray(rng.integers(0, 255, (40, 56, 3), dtype=np.uint8)).save(folder / f"im{i}.png")
+    (root / "notes.txt").write_text("not an image")  # non-image files are skipped
+    return root
+
+
+def conf(**kw):
+    base = dict(variant="BR+MLR", scales="1,2", resize="64x48", batch_size=2, weights="random", seed=0)
+    base.update(kw)
+    return ExtractConfig(**base)
+
+
+def test_layout_and_resume(image_dir, tmp_path):
+    out = tmp_path / "feats.h5"
+    main(image_dir, out, conf(), progress=False)
+    names = sorted(list_names(out))
+    assert names == ["im0.png", "im1.png", "im2.png", "sub/im3.png", "sub/im4.png"]
+    with h5py.File(out) as fh:
+        assert fh["sub/im3.png/global_descriptor"].shape == (64 * 512,)
+    cfg = read_config(out)
+    assert cfg["variant"] == "BR+MLR" and cfg["model"]["scales"] == "1,2"
+    first = read_descriptors(out, names)
+    assert np.allclose(np.linalg.norm(first, axis=1), 1.0, atol=1e-5)
+    assert not (tmp_path / "feats.h5.parts").exists()
+    # add an image and re-run: only it is computed, the others are kept byte for byte
+    Image.fromarray(np.full((40, 56, 3), 90, dtype=np.uint8)).save(image_dir / "im9.png")
+    main(image_dir, out, conf(), progress=False)
+    again = sorted(list_names(out))
+    assert again == sorted([*names, "im9.png"])
+    assert np.array_equal(read_descriptors(out, names), first)
+
+
+def test_refuses_other_configuration(image_dir, tmp_path):
+    out = tmp_path / "feats.h5"
+    main(image_dir, out, conf(), progress=False)
+    before = out.read_bytes()
+    with pytest.raises(MRNetVLADError, match="another configuration"):
+        main(image_dir, out, conf(variant="BR"), progress=False)
+    assert out.read_bytes() == before
+
+
+def test_float16_and_bad_inputs(image_dir, tmp_path):
+    out = tmp_path / "f16.h5"
+    main(image_dir, out, conf(dtype="float16", variant="BR"), progress=False)
+    with h5py.File(out) as fh:
+        assert fh["im0.png/global_descriptor"].dtype == np.float16
+    with pytest.raises(MRNetVLADError, match="resize"):
+        main(image_dir, tmp_path / "x.h5", conf(resize="64by48"), progress=False)
+    with pytest.raises(MRNetVLADError, match="contains no images"):
+        (tmp_path / "empty").mkdir()
+        main(tmp_path / "empty", tmp_path / "y.h5", conf(), progress=False)
+    (image_dir / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    with pytest.raises(MRNetVLADError, match="broken.jpg"):
+        main(image_dir, tmp_path / "z.h5", conf(), progress=False)
+    assert not (tmp_path / "z.h5").exists()
