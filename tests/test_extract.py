@@ -66,7 +66,7 @@ def test_float16_and_bad_inputs(image_dir, tmp_path):
         assert fh["im0.png/global_descriptor"].dtype == np.float16
     with pytest.raises(MRNetVLADError, match="resize"):
         main(image_dir, tmp_path / "x.h5", conf(resize="64by48"), progress=False)
-    with pytest.raises(MRNetVLADError, match="contains no images"):
+    with pytest.raises(MRNetVLADError, match="no image files"):
         (tmp_path / "empty").mkdir()
         main(tmp_path / "empty", tmp_path / "y.h5", conf(), progress=False)
     (image_dir / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")

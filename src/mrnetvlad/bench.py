@@ -317,10 +317,14 @@ def bench_p1(sizes: Sizes, device: torch.device) -> list[dict]:
             return torch.bmm(a, xt), torch.einsum("kd,bdn->bkn", weight, x)
 
         times = time_side_by_side(
-            {"optimised": optimised, "oracle": oracle, "floor": floor, "aggregate": aggregate_step,
-             "layer_floor": assign_floor},
-            max(3, sizes.repeats), device,
+            {"optimised": optimised, "floor": floor, "aggregate": aggregate_step, "layer_floor": assign_floor},
+            max(5, 2 * sizes.repeats), device,
         )
+        # the oracle is slow: fewer repeats, each interleaved with the optimised path
+        slow = time_side_by_side({"oracle": oracle, "optimised": optimised}, max(2, sizes.repeats // 2), device,
+                                 warmup=False)
+        times["oracle"] = slow["oracle"]
+        times["optimised"] += slow["optimised"]
         diff = float((optimised() - oracle()).abs().max())
     mem_opt = peak_tensor_bytes(lambda: torch.inference_mode()(optimised)())
     mem_loop = peak_tensor_bytes(lambda: torch.inference_mode()(oracle)())
@@ -501,7 +505,7 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
     from mrnetvlad.retrieval.search import build_index, search_index
     from mrnetvlad.training.clustering import ClusterConfig
 
-    ds = load_dataset("corridor")
+    ds = load_dataset("corridor", data_root=DATA_ROOT)
     nq = sizes.p5_images or ds.num_queries
     nd = sizes.p5_images or ds.num_database
     queries, database = ds.queries[:nq], ds.database[:nd]

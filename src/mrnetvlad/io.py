@@ -26,7 +26,8 @@ def check_writable_dir(path: Path, what: str = "output") -> None:
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        raise MRNetVLADError(f"{what} {path}: cannot write in {folder} ({err.strerror})") from None
+        reason = "a file is in the way of the folder" if isinstance(err, (FileExistsError, NotADirectoryError)) else err.strerror
+        raise MRNetVLADError(f"{what} {path}: cannot write in {folder} ({reason})") from None
 
 
 @contextlib.contextmanager
@@ -51,11 +52,16 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
         raise
 
 
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (UTF-8)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
 def write_json(path: str | Path, data: Any) -> Path:
     """Write JSON atomically (indent 2, keys in insertion order)."""
-    with atomic_path(path, ".json.tmp") as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    return Path(path)
+    return atomic_write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n")
 
 
 def _json_default(obj: Any):

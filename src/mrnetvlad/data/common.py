@@ -8,10 +8,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.errors import MRNetVLADError
 
+__all__ = ["IMAGE_SUFFIXES", "list_images", "check_exist", "positives_within_radius", "read_lines"]
+
 #: File suffixes treated as images when a reader lists a folder.
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
+IMAGE_SUFFIXES = IMAGE_EXTENSIONS
 
 #: Localisation radius (metres) per dataset family, as used in the paper.
 DEFAULT_RADII: dict[str, float] = {
@@ -23,26 +26,6 @@ DEFAULT_RADII: dict[str, float] = {
 
 #: Radius used when a reader has positions but nothing says which dataset family it is.
 FALLBACK_RADIUS = 25.0
-
-
-def list_images(folder: str | Path, what: str = "image folder") -> list[Path]:
-    """Image files directly inside ``folder``, sorted by file name.
-
-    Raises:
-        MRNetVLADError: the folder does not exist or holds no image files.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise MRNetVLADError(f"{what} {folder}: no such directory")
-    files = sorted(
-        (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
-        key=lambda p: p.name,
-    )
-    if not files:
-        raise MRNetVLADError(
-            f"{what} {folder}: no image files (expected {', '.join(IMAGE_SUFFIXES[:3])}, ...)"
-        )
-    return files
 
 
 def check_exist(paths: Sequence[Path], what: str, limit: int = 3) -> None:

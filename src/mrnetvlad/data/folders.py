@@ -9,7 +9,6 @@ import numpy as np
 
 from mrnetvlad.data.common import (
     FALLBACK_RADIUS,
-    IMAGE_SUFFIXES,
     check_exist,
     list_images,
     positives_within_radius,
@@ -75,18 +74,6 @@ def parse_utm_name(path: str | Path) -> tuple[float, float]:
         ) from err
 
 
-def _list_images_recursive(folder: Path, what: str) -> list[Path]:
-    if not folder.is_dir():
-        raise MRNetVLADError(f"{what} {folder}: no such directory")
-    files = sorted(
-        (p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
-        key=lambda p: p.relative_to(folder).as_posix(),
-    )
-    if not files:
-        raise MRNetVLADError(f"{what} {folder}: no image files")
-    return files
-
-
 def read_utm_folders(
     query_dir: str | Path,
     db_dir: str | Path,
@@ -98,8 +85,8 @@ def read_utm_folders(
     Positives are database images within ``radius`` metres (default 25 m).
     """
     radius = FALLBACK_RADIUS if radius is None else float(radius)
-    queries = _list_images_recursive(Path(query_dir), "UTM query folder")
-    database = _list_images_recursive(Path(db_dir), "UTM database folder")
+    queries = list_images(query_dir, "UTM query folder", recursive=True)
+    database = list_images(db_dir, "UTM database folder", recursive=True)
     q_pos = np.array([parse_utm_name(p) for p in queries], dtype=np.float64)
     d_pos = np.array([parse_utm_name(p) for p in database], dtype=np.float64)
     return Dataset(

@@ -24,15 +24,25 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", "
 Image.MAX_IMAGE_PIXELS = 20000 * 20000
 
 
-def list_images(folder: Path, recursive: bool = True) -> list[Path]:
-    """Sorted image files under ``folder`` (by extension; other files are skipped, see docs)."""
+def list_images(folder: str | Path, what: str = "image folder", recursive: bool = False) -> list[Path]:
+    """Image files in ``folder`` (by extension), sorted by their path relative to it.
+
+    Other files are skipped (documented behaviour: an image folder may hold notes, lists).
+    ``recursive`` includes sub-folders.
+
+    Raises:
+        MRNetVLADError: the folder does not exist or holds no image files.
+    """
     folder = Path(folder)
     if not folder.is_dir():
-        raise MRNetVLADError(f"image folder {folder} does not exist or is not a folder")
-    pattern = "**/*" if recursive else "*"
-    files = sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        raise MRNetVLADError(f"{what} {folder}: no such directory")
+    candidates = folder.rglob("*") if recursive else folder.iterdir()
+    files = sorted(
+        (p for p in candidates if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
+        key=lambda p: p.relative_to(folder).as_posix(),
+    )
     if not files:
-        raise MRNetVLADError(f"image folder {folder} contains no images ({', '.join(IMAGE_EXTENSIONS)})")
+        raise MRNetVLADError(f"{what} {folder}: no image files (expected {', '.join(IMAGE_EXTENSIONS[:3])}, ...)")
     return files
 
 

@@ -16,7 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.evaluation.results import atomic_path
+from mrnetvlad.io import atomic_path
 
 ImageLike = np.ndarray | str | Path
 

@@ -89,7 +89,12 @@ class MultiResNetVLAD(nn.Module):
 
     def soft_assign(self, x: torch.Tensor) -> torch.Tensor:
         """(B, D, N) normalised features -> (B, K, N) soft-assignment."""
-        logits = F.conv1d(x, self.conv.weight.flatten(2), self.conv.bias)
+        # one batched matrix product (K, D) x (B, D, N): the same as the 1x1 conv, without
+        # mkldnn's per-call cost or matmul's copy of x to fold the batch
+        weight = self.conv.weight.flatten(1).unsqueeze(0).expand(x.shape[0], -1, -1)
+        logits = torch.bmm(weight.to(x.dtype), x)
+        if self.conv.bias is not None:
+            logits = logits + self.conv.bias.view(1, -1, 1)
         return torch.softmax(logits, dim=1)
 
     def aggregate_assigned(self, a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -97,21 +102,24 @@ class MultiResNetVLAD(nn.Module):
 
         ``sum_n a_kn (x_n - c_k) = (a x^T)_k - (sum_n a_kn) c_k``: one matrix product.
         """
-        return torch.baddbmm(
-            torch.bmm(a, x.transpose(1, 2)), a.sum(-1).unsqueeze(-1), self.centroids.unsqueeze(0).expand(a.shape[0], -1, -1)
-        ) if False else torch.bmm(a, x.transpose(1, 2)) - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
+        return torch.bmm(a, x.transpose(1, 2)) - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
 
     def residual_sums(self, levels: list[torch.Tensor]) -> torch.Tensor:
-        """Un-normalised residual sums (B, K, D) over every position of every level (eq. 5-6)."""
+        """Un-normalised residual sums (B, K, D) over every position of every level (eq. 5-6).
+
+        Per level one assignment product and one aggregation product ``a x^T``; the assignment
+        masses are summed and the centres subtracted once, at the end:
+        ``sum_l (A_l X_l^T) - (sum_l sum_n a_kn) c_k``.
+        """
         if not levels:
             raise MRNetVLADError("netvlad: no feature levels to aggregate")
-        total = None
+        sums = mass = None
         for feat in levels:
             x = self._flatten(feat)
             a = self.soft_assign(x)
-            part = torch.bmm(a, x.transpose(1, 2)) - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
-            total = part if total is None else total + part
-        return total
+            part, m = torch.bmm(a, x.transpose(1, 2)), a.sum(-1)
+            sums, mass = (part, m) if sums is None else (sums + part, mass + m)
+        return sums - mass.unsqueeze(-1) * self.centroids.unsqueeze(0)
 
     @staticmethod
     def normalize(vlad: torch.Tensor) -> torch.Tensor:

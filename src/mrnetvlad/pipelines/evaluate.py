@@ -19,9 +19,10 @@ from mrnetvlad.config import check_variant, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation import results as results_io
 from mrnetvlad.evaluation.intervals import bootstrap_recall_intervals
 from mrnetvlad.evaluation.recall import first_correct_rank, recall_at_n
-from mrnetvlad.io import atomic_path, check_writable_dir, write_json
+from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.pipelines.common import (
     describe_images,
     ensure_vocabulary,
@@ -106,18 +107,12 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
 
 
 def write_predictions(path: Path, run: VariantRun, dataset: Dataset) -> Path:
-    """Per-query top-k database indices and similarities as ``.npz`` (atomic)."""
-    with atomic_path(path, ".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                predictions=run.predictions.astype(np.int64),
-                similarities=run.similarities.astype(np.float32),
-                queries=np.array([str(p) for p in dataset.queries]),
-                database=np.array([str(p) for p in dataset.database]),
-                db_group_size=np.int64(dataset.db_group_size),
-            )
-    return path
+    """Per-query top-k indices, similarities and the ground truth used (``.npz``, atomic)."""
+    return results_io.write_predictions(
+        path, run.predictions, run.similarities, positives=dataset.positives,
+        db_group_size=dataset.db_group_size,
+        query_names=[str(p) for p in dataset.queries], database_names=[str(p) for p in dataset.database],
+    )
 
 
 def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | None, conf: EvaluateConfig, extra: dict) -> dict:

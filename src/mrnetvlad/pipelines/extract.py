@@ -50,8 +50,10 @@ def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progres
     if conf.dtype not in ("float32", "float16"):
         raise MRNetVLADError(f"dtype: expected float32 or float16, got {conf.dtype!r}")
     parse_resize(conf.resize)
+    if int(conf.batch_size) < 1:
+        raise MRNetVLADError(f"batch_size: expected >= 1, got {conf.batch_size}")
     images_dir, out = Path(images_dir), Path(out)
-    paths = list_images(images_dir)
+    paths = list_images(images_dir, recursive=True)
     check_writable_dir(out, "feature file")
     seed_everything(conf.seed)
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels)
@@ -73,11 +75,25 @@ def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progres
         done = set(list_names(out))
     writer = PartWriter(out, run_config)
     batches = [list(range(i, min(len(paths), i + conf.batch_size))) for i in range(0, len(paths), conf.batch_size)]
-    todo = [b for b, idx in enumerate(batches) if not writer.done(b) and any(names[i] not in done for i in idx)]
+    todo = [b for b, idx in enumerate(batches)
+            if any(names[i] not in done for i in idx) and not writer.done(b, [names[i] for i in idx])]
     log.info("extract: %d images, %d already done, %d batches to compute", len(paths), len(done), len(todo))
     dtype = np.float16 if conf.dtype == "float16" else np.float32
     bar = tqdm(total=sum(len(batches[b]) for b in todo), desc="extract", unit="img", disable=not progress)
     model.eval()
+    try:
+        _extract_batches(model, conf, writer, todo, batches, paths, names, dtype, bar)
+    except BaseException:
+        writer.discard_if_empty()
+        raise
+    bar.close()
+    written = writer.finalise(len(batches))
+    log.info("extract: wrote %d new descriptors to %s", written, out)
+    return out
+
+
+def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],
+                     paths: list[Path], names: list[str], dtype, bar) -> None:
     with torch.inference_mode():
         for b in todo:
             idx = batches[b]
@@ -87,7 +103,3 @@ def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progres
                 parts.append(out_t[conf.variant].float().cpu().numpy().astype(dtype))
             writer.write(b, [names[i] for i in idx], np.concatenate(parts))
             bar.update(len(idx))
-    bar.close()
-    written = writer.finalise(len(batches))
-    log.info("extract: wrote %d new descriptors to %s", written, out)
-    return out

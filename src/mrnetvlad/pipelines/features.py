@@ -34,7 +34,15 @@ def read_config(path: Path) -> dict | None:
             raw = fh.attrs.get(CONFIG_ATTR)
     except OSError as err:
         raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
-    return json.loads(raw) if raw is not None else None
+    if raw is None:
+        return None
+    try:
+        config = json.loads(raw)
+    except (TypeError, ValueError) as err:
+        raise MRNetVLADError(f"feature file {path}: attribute {CONFIG_ATTR} is not a JSON configuration ({err})") from None
+    if not isinstance(config, dict):
+        raise MRNetVLADError(f"feature file {path}: attribute {CONFIG_ATTR} is not a JSON mapping")
+    return config
 
 
 def list_names(path: Path) -> list[str]:
@@ -56,16 +64,23 @@ def list_names(path: Path) -> list[str]:
 def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.ndarray:
     """Descriptors of ``names`` (in that order) from an h5 feature file."""
     names = list(names)
-    with h5py.File(path, "r") as fh:
-        missing = [n for n in names if f"{n}/{DATASET}" not in fh]
-        if missing:
-            raise MRNetVLADError(f"feature file {path}: has no descriptor for {missing[0]!r} ({len(missing)} missing)")
-        if not names:
-            return np.zeros((0, 0), dtype=dtype)
-        first = fh[f"{names[0]}/{DATASET}"]
-        out = np.empty((len(names), first.shape[-1]), dtype=dtype)
-        for i, n in enumerate(names):
-            out[i] = fh[f"{n}/{DATASET}"][()]
+    try:
+        with h5py.File(path, "r") as fh:
+            missing = [n for n in names if f"{n}/{DATASET}" not in fh]
+            if missing:
+                raise MRNetVLADError(f"feature file {path}: has no descriptor for {missing[0]!r} ({len(missing)} missing)")
+            if not names:
+                return np.zeros((0, 0), dtype=dtype)
+            first = fh[f"{names[0]}/{DATASET}"]
+            if not isinstance(first, h5py.Dataset) or len(first.shape) != 1:
+                raise MRNetVLADError(f"feature file {path}: {names[0]}/{DATASET} is not a 1-D descriptor")
+            out = np.empty((len(names), first.shape[-1]), dtype=dtype)
+            for i, n in enumerate(names):
+                out[i] = fh[f"{n}/{DATASET}"][()]
+    except MRNetVLADError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as err:  # corrupt file, wrong shapes or types
+        raise MRNetVLADError(f"feature file {path}: cannot read descriptors ({type(err).__name__}: {err})") from None
     return out
 
 
@@ -101,8 +116,24 @@ class PartWriter:
     def part_path(self, batch_index: int) -> Path:
         return self.dir / f"batch_{batch_index:07d}.npz"
 
-    def done(self, batch_index: int) -> bool:
-        return self.part_path(batch_index).is_file()
+    def done(self, batch_index: int, names: list[str] | None = None) -> bool:
+        """Whether batch ``batch_index`` has its part file (holding exactly ``names`` if given:
+        when the image list changed between runs, batch boundaries shift and old parts are redone)."""
+        part = self.part_path(batch_index)
+        if not part.is_file():
+            return False
+        if names is None:
+            return True
+        try:
+            with np.load(part, allow_pickle=False) as data:
+                return data["names"].tolist() == list(names)
+        except (OSError, ValueError, KeyError):
+            return False
+
+    def discard_if_empty(self) -> None:
+        """Remove the parts folder when no batch was written (a run that failed at its start)."""
+        if not any(self.dir.glob("batch_*.npz")):
+            shutil.rmtree(self.dir, ignore_errors=True)
 
     def write(self, batch_index: int, names: list[str], descriptors: np.ndarray) -> None:
         with atomic_path(self.part_path(batch_index), ".npz") as tmp:
@@ -112,6 +143,9 @@ class PartWriter:
     def finalise(self, num_batches: int) -> int:
         """Write every part into ``out`` (appending to an existing file), atomically."""
         written = 0
+        # Temporary files of an earlier assembly that was killed (SIGKILL skips their cleanup).
+        for stale in self.out.parent.glob(f".{self.out.name}.*.h5.tmp"):
+            stale.unlink(missing_ok=True)
         with atomic_path(self.out, ".h5.tmp") as tmp:
             if self.out.is_file():
                 shutil.copyfile(self.out, tmp)

@@ -194,16 +194,21 @@ def recall_file(
 ) -> tuple[str, dict]:
     """Score a results file (ours or the paper's); optionally write the scores as JSON.
 
-    Returns ``(table_text, document)``.
+    A multi-variant results file is scored variant by variant (``FILE#VARIANT`` picks one);
+    the document is then ``{"runs": [...]}``. Returns ``(table_text, document)``.
     """
     import json
 
-    run = load_results(path)
-    scored = rescore(run, ns, n_boot, seed)
-    doc = _doc_for_json(run, scored)
+    runs = load_all_results(path)
+    tables, docs = [], []
+    for run in runs:
+        scored = rescore(run, ns, n_boot, seed)
+        docs.append(_doc_for_json(run, scored))
+        tables.append(format_recall_table(run.label, scored))
+    doc = docs[0] if len(docs) == 1 else {"runs": docs}
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(doc, indent=2) + "\n")
-    return format_recall_table(run.label, scored), doc
+    return "\n\n".join(tables), doc
 
 
 def check_same_queries(a: RunResults, b: RunResults) -> None:

@@ -8,11 +8,11 @@ model:
   trainable: conv5
   weights: auto
 dataset: nordland64
-frames: [0, 2400, 40]
+frames: [0, 2400, 60]
 val_dataset: nordland64
-val_frames: [2210, 2400, 20]
+val_frames: [2210, 2400, 30]
 test_dataset: nordland64
-test_frames: [2400, 3576, 40]
+test_frames: [2400, 3576, 60]
 test_variants: [BR, BR+MLR]
 test_scales: "1,2,4"
 mining:
@@ -23,11 +23,11 @@ mining:
   margin: 0.1
 cluster:
   max_descriptors: 5000
-  max_images: 60
+  max_images: 40
   niter: 20
 lr: 0.001
 epochs: 2
-queries_per_epoch: 20
+queries_per_epoch: 12
 batch_queries: 4
 cache_refresh: 1000
 recall_ns: [1, 5, 10]

@@ -37,7 +37,8 @@ def fit_pca(
         raise MRNetVLADError("fit-pca: need at least 2 training database images")
     for v in variants:
         check_variant(v)
-        model.whitening.pop(_whitening_key(v), None)
+        if _whitening_key(v) in model.whitening:
+            del model.whitening[_whitening_key(v)]
     desc = describe_set(model, list(train_database), variants, scales, prefix, batch_size, progress, "pca descriptors")
     dims = {}
     for v in variants:

@@ -1,0 +1,185 @@
+"""Results files and the recall / compare / plot commands, on fixtures and the paper's files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mrnetvlad.cli.main import main
+from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.intervals import mcnemar_exact
+from mrnetvlad.evaluation.recall import correct_at_n, first_correct_rank
+from mrnetvlad.evaluation.results import atomic_path, load_results, write_predictions, write_results
+from mrnetvlad.pipelines.score import compare_runs, save_run
+
+
+def _dataset(nq=40, ndb=60, seed=0):
+    rng = np.random.default_rng(seed)
+    pos = [np.sort(rng.choice(ndb, size=2, replace=False)) for _ in range(nq)]
+    return Dataset(name="toy", queries=[f"q{i}.jpg" for i in range(nq)],
+                   database=[f"d{i}.jpg" for i in range(ndb)], positives=pos)
+
+
+def _predictions(ds, p_hit, seed):
+    rng = np.random.default_rng(seed)
+    preds = np.empty((ds.num_queries, 10), dtype=np.int64)
+    for i, pos in enumerate(ds.positives):
+        others = np.setdiff1d(np.arange(ds.num_database), pos)
+        row = rng.choice(others, 10, replace=False)
+        if rng.random() < p_hit:
+            row[rng.integers(0, 3)] = pos[0]
+        preds[i] = row
+    return preds
+
+
+def test_save_run_and_reload(tmp_path):
+    ds = _dataset()
+    preds = _predictions(ds, 0.6, 1)
+    sims = np.sort(np.random.default_rng(0).random(preds.shape).astype(np.float32), axis=1)[:, ::-1]
+    out = save_run(tmp_path / "run.json", preds, sims, ds, config={"variant": "BR"}, ns=(1, 5, 10, 20), n_boot=300)
+    doc = json.loads(out.read_text())
+    assert set(doc["recalls"]) == {"1", "5", "10"}  # 20 > k dropped
+    assert doc["num_queries"] == 40 and doc["predictions_file"] == "run.predictions.npz"
+    assert doc["intervals"]["n_boot"] == 300 and doc["config"]["dataset"] == "toy"
+    run = load_results(out)
+    assert run.source == "mrnetvlad" and run.has_predictions
+    np.testing.assert_array_equal(run.predictions, preds)
+    assert all(np.array_equal(a, b) for a, b in zip(run.positives, ds.positives, strict=True))
+    expected = np.mean(first_correct_rank(preds, ds.positives) == 0)
+    assert doc["recalls"]["1"] == expected
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_results_writer_is_atomic_and_validates(tmp_path):
+    target = tmp_path / "r.json"
+    write_results(target, {"1": 0.5}, 2)
+    before = target.read_text()
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half written")
+        raise RuntimeError("crash mid-write")
+    assert target.read_text() == before  # failed write left the old file untouched
+    assert not list(tmp_path.glob(".r.json.*"))  # and no temp file behind
+    write_results(target, {"1": 0.75}, 4)
+    assert json.loads(target.read_text())["recalls"] == {"1": 0.75}
+    with pytest.raises(MRNetVLADError, match="3 ground-truth rows for 2 queries"):
+        write_predictions(tmp_path / "p.npz", np.zeros((2, 3), dtype=np.int64),
+                          positives=[np.array([0])] * 3)
+
+
+def test_reader_accepts_lead_style_files(tmp_path):
+    """Results with a bare intervals dict and an npz with 'predictions'/'queries' keys."""
+    preds = np.array([[0, 1], [1, 0]])
+    np.savez(tmp_path / "x.predictions.npz", predictions=preds, similarities=np.ones((2, 2), np.float32),
+             queries=np.array(["a", "b"]), db_group_size=np.int64(1),
+             positives_flat=np.array([0, 0]), positives_offsets=np.array([0, 1, 2]))
+    doc = {"variants": {"BR": {"recalls": {"1": 0.5}, "intervals": {"1": [0.1, 0.9]}, "num_queries": 2,
+                               "predictions_file": "x.predictions.npz", "config": {}}}}
+    (tmp_path / "x.json").write_text(json.dumps(doc))
+    run = load_results(tmp_path / "x.json")
+    assert run.query_names == ["a", "b"] and run.intervals["recalls"]["1"] == [0.1, 0.9]
+    assert list(first_correct_rank(run.predictions, run.positives)) == [0, 1]
+    with pytest.raises(MRNetVLADError, match="choose one"):
+        load_results(tmp_path / "x.json", variant="BR+MLR")
+
+
+def test_reader_rebuilds_missing_ground_truth_from_dataset_spec(tmp_path):
+    from PIL import Image
+
+    root = tmp_path / "vpr"
+    for sub in ("query", "ref"):
+        for i in range(3):
+            (root / sub).mkdir(parents=True, exist_ok=True)
+            Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(root / sub / f"{i}.jpg")
+    gt = np.empty((3, 2), dtype=object)
+    for i in range(3):
+        gt[i, 0], gt[i, 1] = i, [i]
+    np.save(root / "ground_truth_new.npy", gt, allow_pickle=True)
+    np.savez(tmp_path / "p.npz", predictions=np.array([[0, 1], [2, 1], [0, 2]]),
+             queries=np.array([str(root / "query" / f"{i}.jpg") for i in range(3)]))
+    doc = {"variants": {"BR": {"recalls": {"1": 1 / 3}, "num_queries": 3, "predictions_file": "p.npz",
+                               "config": {"dataset": f"vprbench:{root}"}},
+                        "BR+MLR": {"recalls": {"1": 1 / 3}, "num_queries": 3, "predictions_file": "p.npz",
+                                   "config": {"dataset": f"vprbench:{root}"}}}}
+    (tmp_path / "r.json").write_text(json.dumps(doc))
+    run = load_results(f"{tmp_path / 'r.json'}#BR")
+    assert [list(p) for p in run.positives] == [[0], [1], [2]]
+    assert list(first_correct_rank(run.predictions, run.positives)) == [0, 1, 1]
+    rc = main(["recall", str(tmp_path / "r.json"), "--ns", "1,2", "--bootstrap", "0",
+               "--json", str(tmp_path / "s.json")])
+    out = json.loads((tmp_path / "s.json").read_text())
+    assert rc == 0 and [r["recalls"] for r in out["runs"]] == [{"1": 1 / 3, "2": 1.0}] * 2
+    assert all(r["matches_stored"] for r in out["runs"])
+
+
+def test_compare_refuses_different_queries(tmp_path):
+    ds = _dataset()
+    a = save_run(tmp_path / "a.json", _predictions(ds, 0.5, 1), None, ds, n_boot=0, ns=(1, 5))
+    ds2 = _dataset(seed=5)
+    b = save_run(tmp_path / "b.json", _predictions(ds2, 0.5, 2), None, ds2, n_boot=0, ns=(1, 5))
+    with pytest.raises(MRNetVLADError, match="positives of query"):
+        compare_runs(load_results(a), load_results(b), ns=(1,), n_boot=10)
+    rc = main(["compare", str(a), str(b), "--bootstrap", "10"])
+    assert rc == 2
+
+
+def test_cli_recall_on_our_file(tmp_path, capsys):
+    ds = _dataset()
+    preds = _predictions(ds, 0.7, 3)
+    run = save_run(tmp_path / "run.json", preds, None, ds, n_boot=100, ns=(1, 5, 10))
+    rc = main(["recall", str(run), "--json", str(tmp_path / "score.json"), "--ns", "1,5", "--bootstrap", "200"])
+    assert rc == 0
+    doc = json.loads((tmp_path / "score.json").read_text())
+    assert doc["matches_stored"] is True and set(doc["recalls"]) == {"1", "5"}
+    assert "matches the file's recalls exactly" in capsys.readouterr().out
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    rc = main(["recall", str(tmp_path / "missing.json")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "missing.json" in err and "\n" not in err
+
+
+@pytest.mark.realdata
+def test_cli_recall_paper_file(reference_dir, tmp_path, capsys):
+    f = reference_dir / "paper-results" / "10L_MR-NetVLAD" / "BR" / "tokyo247_recall.json"
+    rc = main(["recall", str(f), "--json", str(tmp_path / "out.json"), "--ns", "1-100", "--bootstrap", "0"])
+    assert rc == 0
+    doc = json.loads((tmp_path / "out.json").read_text())
+    released = json.loads(json.loads(f.read_text()))["recalls"]
+    assert [doc["recalls"][str(n)] for n in range(1, 101)] == released
+    assert doc["matches_stored"] is True and doc["num_queries"] == 315
+    out = capsys.readouterr().out
+    assert "61.59%" in out
+
+
+@pytest.mark.realdata
+def test_cli_compare_paper_files(reference_dir, tmp_path, capsys):
+    base = reference_dir / "paper-results"
+    a, b = base / "10L_MR-NetVLAD" / "BR" / "tokyo247_recall.json", base / "1L_MR-NetVLAD" / "tokyo247_recall.json"
+    rc = main(["compare", str(a), str(b), "--json", str(tmp_path / "cmp.json"), "--bootstrap", "2000"])
+    assert rc == 0
+    cmp = json.loads((tmp_path / "cmp.json").read_text())
+    ra, rb = load_results(a), load_results(b)
+    ca = correct_at_n(first_correct_rank(ra.predictions, ra.positives), 1)
+    cb = correct_at_n(first_correct_rank(rb.predictions, rb.positives), 1)
+    assert cmp["mcnemar_r1"] == mcnemar_exact(ca, cb)
+    d1 = cmp["difference"]["1"]
+    assert d1["difference"] == pytest.approx(ra.recalls["1"] - rb.recalls["1"])
+    assert d1["low"] < d1["difference"] < d1["high"]
+    assert "McNemar" in capsys.readouterr().out
+    # Kudamm (280) vs Tokyo (315): different queries, refused
+    rc = main(["compare", str(a), str(base / "1L_MR-NetVLAD" / "berlinKudamm_recall.json")])
+    assert rc == 2 and "different queries" in capsys.readouterr().err
+
+
+@pytest.mark.realdata
+def test_cli_plot_recall_mixes_ours_and_paper(reference_dir, tmp_path):
+    ds = _dataset()
+    ours = save_run(tmp_path / "ours.json", _predictions(ds, 0.6, 4), None, ds, n_boot=100, ns=(1, 5, 10))
+    paper = reference_dir / "paper-results" / "DenseVLAD" / "pittsburgh30k-test_recall.json"  # recalls only
+    out = tmp_path / "curves.png"
+    rc = main(["plot", "recall", str(ours), str(paper), "--out", str(out), "--title", "test"])
+    assert rc == 0 and out.stat().st_size > 2000

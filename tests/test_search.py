@@ -1,0 +1,101 @@
+"""faiss search: exact results, chunking, float16, clamping, compressed index."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mrnetvlad.retrieval.search as search_mod
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.retrieval.search import resolve_index_config, search, search_with_info
+
+
+def _data(n_db=400, n_q=50, dim=32, seed=0):
+    rng = np.random.default_rng(seed)
+    db = rng.standard_normal((n_db, dim)).astype(np.float32)
+    q = db[rng.integers(0, n_db, n_q)] + 0.05 * rng.standard_normal((n_q, dim)).astype(np.float32)
+    return db, q
+
+
+def _brute(db, q, k):
+    dbn = db / np.linalg.norm(db, axis=1, keepdims=True)
+    qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+    s = qn.astype(np.float64) @ dbn.astype(np.float64).T  # small test arrays only
+    idx = np.argsort(-s, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(s, idx, axis=1), idx
+
+
+def test_exact_matches_brute_force():
+    db, q = _data()
+    sims, idx = search(db, q, 10)
+    assert sims.dtype == np.float32 and idx.dtype == np.int64 and idx.shape == (50, 10)
+    ref_s, ref_i = _brute(db, q, 10)
+    np.testing.assert_allclose(sims, ref_s, atol=1e-5)
+    assert (idx[:, 0] == ref_i[:, 0]).all()
+    assert np.all(np.diff(sims, axis=1) <= 1e-6)  # best first
+
+
+def test_chunking_and_float16_never_expand_whole_database(monkeypatch):
+    db, q = _data(n_db=300, n_q=40)
+    calls = []
+    real = search_mod.normalize_chunk
+
+    def spy(x, label="descriptors"):
+        calls.append((label, x.shape[0], x.dtype))
+        out = real(x, label)
+        assert out.dtype == np.float32
+        return out
+
+    monkeypatch.setattr(search_mod, "normalize_chunk", spy)
+    s16, i16 = search(db.astype(np.float16), q.astype(np.float16), 5, chunk_size=64)
+    assert max(n for _, n, _ in calls) <= 64
+    assert sum(n for lbl, n, _ in calls if lbl == "database") == 300
+    assert all(dt == np.float16 for _, _, dt in calls)
+    s32, i32 = search(db, q, 5, chunk_size=1000)
+    assert (i16[:, 0] == i32[:, 0]).mean() > 0.95
+    np.testing.assert_allclose(s16, s32, atol=5e-3)
+
+
+def test_k_is_clamped_to_database():
+    db, q = _data(n_db=7, n_q=3)
+    sims, idx = search(db, q, 100)
+    assert idx.shape == (3, 7)
+    assert sorted(idx[0].tolist()) == list(range(7))
+
+
+def test_zero_vector_and_errors():
+    db, q = _data(n_db=20, n_q=2, dim=8)
+    db[3] = 0.0
+    sims, _ = search(db, q, 20)
+    assert np.isfinite(sims).all()
+    with pytest.raises(MRNetVLADError, match="dimension"):
+        search(db, q[:, :4], 5)
+    bad = q.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(MRNetVLADError, match="non-finite"):
+        search(db, bad, 5)
+    with pytest.raises(MRNetVLADError, match="2-D"):
+        search(db[0], q, 5)
+    with pytest.raises(MRNetVLADError, match="k must be"):
+        search(db, q, 0)
+
+
+def test_compressed_index_records_params():
+    db, q = _data(n_db=1200, n_q=30, dim=16)
+    sims, idx, info = search_with_info(db, q, 5, index="IVF8,PQ4x4", index_params={"nprobe": 8})
+    assert info["factory"] == "IVF8,PQ4x4" and info["nprobe"] == 8 and info["k"] == 5
+    assert info["train_size"] == 1200 and info["metric"] == "inner_product"
+    exact = search(db, q, 1)[1][:, 0]
+    assert (idx[:, :5] == exact[:, None]).any(axis=1).mean() >= 0.8
+
+
+def test_resolve_ivfpq_auto_config():
+    cfg = resolve_index_config("ivfpq", 1_000_000, 4096)
+    assert cfg["factory"] == "IVF4000,PQ64x8" and cfg["nprobe"] == 32
+    small = resolve_index_config("ivfpq", 2000, 100)
+    assert small["factory"].startswith("IVF51,") and small["factory"].endswith("x5")
+    assert resolve_index_config("flat", 10, 4)["factory"] == "Flat"
+    with pytest.raises(MRNetVLADError, match="unknown parameter"):
+        resolve_index_config("ivfpq", 100, 8, {"bogus": 1})
+    with pytest.raises(MRNetVLADError, match="must divide"):
+        resolve_index_config("ivfpq", 100, 8, {"m": 3})
