@@ -217,7 +217,7 @@ def _empty_folder(w: World, d: Path) -> list[str]:
 def _scales(spec: str) -> Callable[[World, Path], list[str]]:
     def build(w: World, d: Path) -> list[str]:
         return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(w.checkpoint),
-                "--scales", spec, "--resize", "64x48"]
+                f"--scales={spec}", "--resize", "64x48"]
 
     return build
 
@@ -231,7 +231,8 @@ def _resize(spec: str) -> Callable[[World, Path], list[str]]:
 
 
 def _nan_checkpoint(w: World, d: Path) -> list[str]:
-    ck = build_checkpoint(d / "in" / "nan.pth" if (d / "in").mkdir(parents=True) is None else d, break_with="nan")
+    (d / "in").mkdir(parents=True)
+    ck = build_checkpoint(d / "in" / "nan.pth", break_with="nan")
     return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(ck), *MODEL]
 
 
@@ -326,7 +327,7 @@ CASES: list[Case] = [
          ("ground_truth_new.npy", "ref index 7", "0..2")),
     Case("list-vs-gt", "image list and gt .npz of different datasets (3 vs 5 queries)", _list_vs_gt,
          ("q.txt", "3 query names", "5 rows")),
-    Case("empty-folder", "empty image folder", _empty_folder, ("contains no images",)),
+    Case("empty-folder", "empty image folder", _empty_folder, ("in", "no image files")),
     Case("unknown-dataset", "unknown dataset spec", lambda w, d: ["evaluate", "--dataset", "foo:bar", *w.model()],
          ("unknown dataset 'foo:bar'", "vprbench:DIR")),
     Case("scales-zero", "--scales 0", _scales("0"), ("scales", ">= 1, got 0")),
@@ -338,7 +339,7 @@ CASES: list[Case] = [
     Case("nan-checkpoint", "NaN in a checkpoint's tensors", _nan_checkpoint, ("nan.pth", "pool.centroids", "NaN or inf")),
     Case("inf-weights", "inf in a --weights VGG-16 state dict", _inf_weights, ("vgg16_inf.pth", "NaN or inf")),
     Case("nan-predictions", "NaN in predictions given to the scorer (recall)", _nan_predictions,
-         ("tokyo247_recall.json",)),
+         ("tokyo247_recall.json", "integer indices")),
     Case("k-mismatch", "checkpoint with K=8 where K=64 is asked (--weights)", _k_mismatch, ("ck.pth", "num_clusters=8", "64")),
     Case("d-mismatch", "checkpoint whose centroids are K x 256, not K x 512", _d_mismatch, ("d256.pth", "pool.centroids")),
     Case("truncated-checkpoint", "truncated checkpoint (first half of the file)", _truncated, ("trunc.pth", "cannot be loaded")),
@@ -449,13 +450,16 @@ def test_subprocess_one_line_no_traceback(world: World, tmp_path: Path) -> None:
 def test_seed_gives_identical_files(world: World, tmp_path: Path) -> None:
     """Two extract runs with the same --seed (random weights, vocabulary fitted) give identical datasets."""
     outs = []
+    images = tmp_path / "images"
+    for i in range(6):  # 6 x 14 conv5_3 features >= the 64 k-means centres
+        save_png(images / f"{i:02d}.png", 50 + i)
     for run in ("a", "b"):
         out = tmp_path / run / "feats.h5"
-        code, _, err = run_cli(["extract", str(world.images), "--out", str(out), "--weights", "random", *MODEL,
+        code, _, err = run_cli(["extract", str(images), "--out", str(out), "--weights", "random", *MODEL,
                                 "--seed", "7"])
         assert code == 0, err
         with h5py.File(out, "r") as fh:
             outs.append({n: fh[f"{n}/global_descriptor"][()] for n in fh})
-    assert outs[0].keys() == outs[1].keys() and len(outs[0]) == 4
+    assert outs[0].keys() == outs[1].keys() and len(outs[0]) == 6
     for n in outs[0]:
         assert np.array_equal(outs[0][n], outs[1][n])

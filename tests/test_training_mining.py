@@ -15,7 +15,7 @@ from mrnetvlad.training.mining import (
 )
 from mrnetvlad.training.trainer import Trainer
 
-from test_training_utils import make_tiny_set, tiny_model, tiny_train_config
+from test_training_utils import init_vocabulary, make_tiny_set, tiny_model, tiny_train_config
 
 
 def test_radii_respected_on_synthetic_positions():
@@ -97,6 +97,7 @@ def test_cache_persists_across_refreshes_and_epochs(tmp_path):
     from mrnetvlad.pipelines.train import prepare_prefix
 
     prefix = prepare_prefix(conf, model, [ds], progress=False)
+    init_vocabulary(model, prefix, ds.database)
     seen: list[dict] = []
     refreshes = []
     trainer = Trainer(conf, model, ds, tmp_path / "out", prefix=prefix, progress=False,

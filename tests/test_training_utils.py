@@ -14,7 +14,7 @@ from mrnetvlad.training.mining import MiningConfig
 from mrnetvlad.training.trainer import TrainConfig
 
 
-def make_tiny_set(root: Path, n: int = 10, size: tuple[int, int] = (64, 64), seed: int = 0) -> Dataset:
+def make_tiny_set(root: Path, n: int = 10, size: tuple[int, int] = (32, 32), seed: int = 0) -> Dataset:
     """``n`` places along a line (1 m apart); query i and database i show the same noisy scene."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
@@ -31,7 +31,7 @@ def make_tiny_set(root: Path, n: int = 10, size: tuple[int, int] = (64, 64), see
 
 
 def tiny_model_config(**kw) -> ModelConfig:
-    base = dict(num_clusters=4, scales="1,2", resize=[64, 64], trainable="conv5", weights="random")
+    base = dict(num_clusters=4, scales="1,2", resize=[32, 32], trainable="conv5", weights="random")
     base.update(kw)
     return ModelConfig(**base)
 
@@ -47,9 +47,17 @@ def tiny_model(seed: int = 0, **kw) -> MRNetVLAD:
 
 def tiny_train_config(**kw) -> TrainConfig:
     base = dict(
-        model=tiny_model_config(), mining=MiningConfig(pos_radius=0.5, neg_radius=2.5, num_neg_samples=6, num_negatives=3),
+        model=tiny_model_config(), mining=MiningConfig(pos_radius=0.5, neg_radius=1.5, num_neg_samples=6, num_negatives=3),
         lr=0.01, epochs=2, batch_queries=2, cache_refresh=4, batch_size=8, seed=7, cache_frozen_prefix=True,
         prefix_dtype="float32", test_scales=None,
     )
     base.update(kw)
     return TrainConfig(**base)
+
+
+def init_vocabulary(model: MRNetVLAD, prefix, paths) -> None:
+    """k-means vocabulary of the tiny images (from the prefix cache)."""
+    from mrnetvlad.pipelines.train import vocabulary_from_prefix
+    from mrnetvlad.training.clustering import ClusterConfig
+
+    vocabulary_from_prefix(model, prefix, list(paths), ClusterConfig(max_descriptors=1000, min_per_image=50, niter=10), False)

@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from torch.utils._python_dispatch import TorchDispatchMode
 
 DATA_ROOT = Path(os.environ.get("MRNETVLAD_DATA", "/work/shared/data"))
+WARMUP = True  # one untimed call of each function first (off in --smoke)
 
 
 # ------------------------------------------------------------------------------------------
@@ -147,8 +148,10 @@ def _sync(device: torch.device) -> None:
 
 
 def time_side_by_side(fns: dict[str, Callable[[], object]], repeats: int, device: torch.device,
-                      warmup: bool = True) -> dict[str, list[float]]:
+                      warmup: bool | None = None) -> dict[str, list[float]]:
     """Wall times of each function, interleaved ``repeats`` times (one warm-up call each)."""
+    if warmup is None:
+        warmup = WARMUP
     if warmup:
         for f in fns.values():
             f()
@@ -401,8 +404,8 @@ def bench_p2(sizes: Sizes, device: torch.device, autocast: Callable) -> list[dic
         batch = load_batch(q[: sizes.p2_images], (w, h)).to(device)
         with torch.inference_mode(), autocast():
             times = time_side_by_side(
-                {"mlr": lambda: model.describe_batch(batch, ("BR+MLR",)),
-                 "br": lambda: model.describe_batch(batch, ("BR",))},
+                {"mlr": lambda m=model, b=batch: m.describe_batch(b, ("BR+MLR",)),
+                 "br": lambda m=model, b=batch: m.describe_batch(b, ("BR",))},
                 sizes.repeats, device,
             )
         flops = [vgg_flops(*level_size(h, w, spec, i)) for i in range(spec.num_levels)]
@@ -444,7 +447,7 @@ def bench_p3(sizes: Sizes, device: torch.device, autocast: Callable) -> list[dic
         def bare() -> None:
             with torch.inference_mode(), autocast():
                 for s in range(0, len(batch), bs):
-                    model.encoder(model.normalize_input(batch[s : s + bs]))
+                    model.encode_levels(batch[s : s + bs], multires=False)
 
         times = time_side_by_side({"e2e": e2e, "bare": bare}, sizes.repeats, device)
     finally:
@@ -556,13 +559,13 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
 def cache_refresh_function(model, paths: list[Path], batch_size: int) -> tuple[Callable[[], object], str]:
     """The training feature-cache refresh if the training code has one, else ``describe_images``."""
     try:
-        from mrnetvlad.training import cache as training_cache  # written by the training engineer
-
-        refresh = getattr(training_cache, "refresh_cache", None)
-        if refresh is not None:
-            return (lambda: refresh(model, paths, batch_size=batch_size)), "mrnetvlad.training.cache.refresh_cache"
-    except ImportError:
+        from mrnetvlad.training.feature_cache import TrainEncoder, refresh_descriptors
+    except ImportError:  # the training code is not there: the cache path is describe_images
         pass
+    else:
+        enc = TrainEncoder(model, paths)
+        return (lambda: refresh_descriptors(enc, batch_size=batch_size, progress=False),
+                "mrnetvlad.training.feature_cache.refresh_descriptors")
     from mrnetvlad.pipelines.common import describe_images
 
     return (lambda: describe_images(model, paths, ["BR+MLR"], batch_size=batch_size, progress=False),
@@ -675,6 +678,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(p4_child(n_db, n_q, dim)))
         return 0
     sizes = SIZES["smoke" if args.smoke else "quick" if args.quick else "full"]
+    global WARMUP
+    WARMUP = not args.smoke
     if args.repeats:
         sizes.repeats = args.repeats
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))

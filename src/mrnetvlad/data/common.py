@@ -65,8 +65,8 @@ def read_lines(path: str | Path, what: str) -> list[str]:
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise MRNetVLADError(f"{what} {path}: cannot read ({err.strerror or err})") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise MRNetVLADError(f"{what} {path}: cannot read as UTF-8 text ({getattr(err, 'strerror', None) or err})") from err
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise MRNetVLADError(f"{what} {path}: empty list")

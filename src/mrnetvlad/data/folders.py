@@ -109,8 +109,8 @@ def read_position_csv(path: str | Path, check_images: bool = True) -> tuple[list
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise MRNetVLADError(f"CSV {path}: cannot read ({err.strerror or err})") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise MRNetVLADError(f"CSV {path}: cannot read as UTF-8 text ({getattr(err, 'strerror', None) or err})") from err
     images: list[Path] = []
     coords: list[tuple[float, float]] = []
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):

@@ -79,7 +79,15 @@ def _is_names(field: object) -> bool:
 def parse_dbstruct(path: str | Path) -> dict:
     """Fields of a NetVLAD ``dbStruct`` as a dict (keys of :data:`PITTSBURGH_FIELDS` /
     :data:`TOKYO_FIELDS`), plus ``layout`` = ``"pittsburgh"`` or ``"tokyo"``."""
-    path = Path(path)
+    try:
+        return _parse_dbstruct(Path(path))
+    except MRNetVLADError:
+        raise
+    except (ValueError, TypeError, IndexError, AttributeError, OverflowError) as err:  # fields of the wrong kind
+        raise MRNetVLADError(f"{path}: malformed dbStruct ({type(err).__name__}: {err})") from None
+
+
+def _parse_dbstruct(path: Path) -> dict:
     try:
         mat = scipy.io.loadmat(str(path))
     except FileNotFoundError as err:

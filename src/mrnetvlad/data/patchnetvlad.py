@@ -24,10 +24,14 @@ def read_patchnetvlad_npz(path: str | Path) -> tuple[np.ndarray, np.ndarray, flo
             utm_q = np.asarray(z["utmQ"], dtype=np.float64)
             utm_db = np.asarray(z["utmDb"], dtype=np.float64)
             thr = np.asarray(z["posDistThr"]).reshape(-1)
-    except OSError as err:
-        raise MRNetVLADError(f"{path}: cannot read .npz ({err})") from err
+    except (OSError, EOFError) as err:
+        raise MRNetVLADError(f"{path}: cannot read .npz ({err or type(err).__name__})") from err
     except ValueError as err:
         raise MRNetVLADError(f"{path}: not a plain .npz ground-truth file ({err})") from err
+    except MRNetVLADError:
+        raise
+    except Exception as err:  # corrupt zip members: BadZipFile, zlib.error, CRC errors, ...
+        raise MRNetVLADError(f"{path}: corrupt .npz ({type(err).__name__}: {err})") from err
     for label, arr in (("utmQ", utm_q), ("utmDb", utm_db)):
         if arr.ndim != 2 or arr.shape[1] != 2:
             raise MRNetVLADError(f"{path}: {label} has shape {arr.shape}, expected (N, 2)")

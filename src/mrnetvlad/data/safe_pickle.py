@@ -102,7 +102,7 @@ def load_object_npy(path: str | Path) -> np.ndarray:
                 shape, fortran_order, dtype = npy_format.read_array_header_1_0(fh)
             else:
                 shape, fortran_order, dtype = npy_format.read_array_header_2_0(fh)
-        except (ValueError, OSError, SyntaxError) as err:
+        except Exception as err:  # ValueError, SyntaxError, tokenize.TokenError of a garbled header
             raise MRNetVLADError(f"{path}: not a valid .npy file ({err})") from err
         if not dtype.hasobject:
             fh.seek(0)

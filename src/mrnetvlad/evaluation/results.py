@@ -170,11 +170,14 @@ def _load_paper(path: Path, doc: dict) -> RunResults:
     if preds is not None:
         if len(preds) != len(gt):
             raise MRNetVLADError(f"{path}: {len(preds)} prediction rows but {len(gt)} gt rows")
-        lengths = {len(p) for p in preds}
-        predictions = (
-            np.asarray(preds, dtype=np.int64) if len(lengths) == 1 else [np.asarray(p, dtype=np.int64) for p in preds]
-        )
-        positives = [np.asarray(g, dtype=np.int64).reshape(-1) for g in gt]
+        try:
+            lengths = {len(p) for p in preds}
+            predictions = (
+                np.asarray(preds, dtype=np.int64) if len(lengths) == 1 else [np.asarray(p, dtype=np.int64) for p in preds]
+            )
+            positives = [np.asarray(g, dtype=np.int64).reshape(-1) for g in gt]
+        except (TypeError, ValueError, OverflowError) as err:  # NaN, null, strings, ragged rows
+            raise MRNetVLADError(f"{path}: predictions and gt must be lists of integer indices ({err})") from None
         num_queries = len(preds)
     method, dataset = _paper_label(path)
     return RunResults(

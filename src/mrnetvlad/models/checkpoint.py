@@ -54,7 +54,7 @@ def read_checkpoint(path: str | Path) -> dict:
     except Exception as err:
         raise MRNetVLADError(
             f"checkpoint {path}: cannot be loaded safely ({type(err).__name__}: truncated, corrupt, "
-            "or a pickle of another project; those load only with --trust-checkpoint)"
+            "or a pickle of another project: convert one you trust with `mrnetvlad convert --trust-checkpoint`)"
         ) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MRNetVLADError(

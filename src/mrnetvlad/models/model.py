@@ -110,10 +110,19 @@ class MRNetVLAD(nn.Module):
         x = self.normalize_input(images.to(self.device, non_blocking=True))
         if not multires:
             check_image_size(h, w, PyramidSpec("stride", (1,)), source)
-            return [self.encoder(x)]
+            return [self._encode(x)]
         levels = build_pyramid(x, self.pyramid)
         keep = self.usable_levels(h, w, source)
-        return [self.encoder(levels[i]) for i in keep]
+        return [self._encode(levels[i]) for i in keep]
+
+    def _encode(self, level: torch.Tensor) -> torch.Tensor:
+        """The encoder on one level, run channels-last; the map comes back contiguous (NCHW).
+
+        The strided pyramid views are copied once into the channels-last layout the CPU (oneDNN)
+        and cuDNN convolutions use natively, instead of each conv reordering its input.
+        """
+        out = self.encoder(level.contiguous(memory_format=torch.channels_last))
+        return out.contiguous()
 
     def aggregate(self, levels: list[torch.Tensor], variant: str, base: torch.Tensor | None = None) -> torch.Tensor:
         """Descriptor of ``variant`` from encoded levels (``base``: the full-resolution map)."""

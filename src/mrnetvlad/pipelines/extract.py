@@ -84,6 +84,7 @@ def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progres
     try:
         _extract_batches(model, conf, writer, todo, batches, paths, names, dtype, bar)
     except BaseException:
+        bar.close()  # the error message then starts on its own line
         writer.discard_if_empty()
         raise
     bar.close()

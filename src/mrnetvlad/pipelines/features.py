@@ -32,7 +32,7 @@ def read_config(path: Path) -> dict | None:
     try:
         with h5py.File(path, "r") as fh:
             raw = fh.attrs.get(CONFIG_ATTR)
-    except OSError as err:
+    except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
         raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
     if raw is None:
         return None
@@ -56,7 +56,7 @@ def list_names(path: Path) -> list[str]:
     try:
         with h5py.File(path, "r") as fh:
             fh.visititems(visit)
-    except OSError as err:
+    except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
         raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
     return names
 
@@ -79,7 +79,7 @@ def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.n
                 out[i] = fh[f"{n}/{DATASET}"][()]
     except MRNetVLADError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as err:  # corrupt file, wrong shapes or types
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:  # corrupt file, wrong shapes or types
         raise MRNetVLADError(f"feature file {path}: cannot read descriptors ({type(err).__name__}: {err})") from None
     return out
 

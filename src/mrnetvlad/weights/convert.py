@@ -96,7 +96,7 @@ def torchvision_state_dict(path: Path) -> dict[str, torch.Tensor]:
     except Exception as err:
         raise MRNetVLADError(
             f"{path}: cannot be read as a weights-only torch file ({type(err).__name__}); if it is "
-            "another project's pickled checkpoint you trust, pass --trust-checkpoint"
+            "another project's pickled checkpoint you trust, convert it first with `mrnetvlad convert --trust-checkpoint`"
         ) from err
     if not isinstance(state, dict):
         raise MRNetVLADError(f"{path}: expected a state dict, got {type(state).__name__}")

@@ -1,0 +1,54 @@
+"""An interrupted run resumed from its checkpoint ends with the uninterrupted run's parameters
+(deterministic CPU; tolerance 1e-6 absolute), and checkpoints load with weights_only=True."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mrnetvlad.pipelines.train import prepare_prefix
+from mrnetvlad.training.trainer import Trainer
+
+from test_training_utils import init_vocabulary, make_tiny_set, tiny_model, tiny_train_config
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def _run(ds, out, callback=None, resume=False):
+    conf = tiny_train_config(epochs=2, cache_refresh=100, batch_queries=2)
+    model = tiny_model(seed=1)
+    prefix = prepare_prefix(conf, model, [ds], progress=False)
+    init_vocabulary(model, prefix, ds.database)
+    trainer = Trainer(conf, model, ds, out, prefix=prefix, progress=False, step_callback=callback)
+    if resume:
+        trainer.load(out / "last.pth")
+    trainer.fit()
+    return trainer
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path):
+    ds = make_tiny_set(tmp_path / "img", n=4)
+    full = _run(ds, tmp_path / "a")
+    steps_epoch1 = full.history[0]["steps"]
+
+    def interrupt(trainer, step):
+        if step == steps_epoch1 + 1:  # in the middle of epoch 2
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        _run(ds, tmp_path / "b", interrupt)
+    data = torch.load(tmp_path / "b" / "last.pth", weights_only=True)
+    assert data["train_state"]["epoch"] == 1
+    resumed = _run(ds, tmp_path / "b", resume=True)
+    assert resumed.global_step == full.global_step and resumed.epoch == 2
+    a = dict(full.model.named_parameters())
+    b = dict(resumed.model.named_parameters())
+    diffs = {k: (a[k] - b[k]).abs().max().item() for k in a}
+    assert max(diffs.values()) < 1e-6, diffs
+    moved = (a["pool.centroids"] - tiny_model(seed=1).pool.centroids).abs().max().item()
+    assert moved > 1e-5  # training did change the parameters
+    assert full.history[-1]["loss"] == pytest.approx(resumed.history[-1]["loss"], abs=1e-6)
+    for key in ("optimizer", "scheduler", "negative_cache", "rng", "train_config", "config"):
+        assert key in data
