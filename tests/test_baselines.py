@@ -149,19 +149,22 @@ def test_densevlad_dimensions(corridor) -> None:
     with pytest.raises(MRNetVLADError, match="fit"):
         method.describe(database[:1])
     db = method.fit_describe(database)
-    # 8 training images: PCA can give at most 7 directions, recorded as such.
-    assert method.dim == 7 and db.shape == (8, 7)
-    assert method.fit_info["pca_dim"] == 7 and method.fit_info["pca_dim_requested"] == 4096
+    # 8 training images (fewer than 4097): n // 4 = 2 directions are kept, recorded as such.
+    assert method.dim == 2 and db.shape == (8, 2)
+    assert method.fit_info["pca_dim"] == 2 and method.fit_info["pca_dim_requested"] == 4096
     assert "reduced from 4096" in method.note
-    vlads = method.vlads(database[:2])
-    assert vlads.shape == (2, 16 * 128)
+    vlads = method.vlads(database)
+    assert vlads.shape == (8, 16 * 128)
     np.testing.assert_allclose(np.linalg.norm(vlads, axis=1), 1.0, rtol=1e-5)
     # Intra-normalisation: every non-empty word's block has the same norm, 1/sqrt(#non-empty).
-    blocks = np.linalg.norm(vlads.reshape(2, 16, 128), axis=2)
+    blocks = np.linalg.norm(vlads.reshape(8, 16, 128), axis=2)
     filled = blocks > 1e-6
     expected = 1.0 / np.sqrt(filled.sum(axis=1, keepdims=True))
     np.testing.assert_allclose(np.where(filled, blocks, expected), np.broadcast_to(expected, blocks.shape), rtol=1e-4)
-    np.testing.assert_allclose(db, method.describe(database), atol=1e-5)
+    # PCA-whitening: the projected database has identity covariance; describe = L2 of it.
+    proj = vlads @ method.pca_proj + method.pca_bias
+    np.testing.assert_allclose(np.cov(proj.T), np.eye(2), atol=1e-3)
+    np.testing.assert_allclose(db, proj / np.linalg.norm(proj, axis=1, keepdims=True), atol=1e-5)
     small = get_method("densevlad", {"num_clusters": 16, "pca_dim": 5})
     small.fit(database)
     assert small.dim == 5 and small.describe(database[:3]).shape == (3, 5)
@@ -268,16 +271,16 @@ def test_apgem_loader(tmp_path: Path) -> None:
     torch.save({"state_dict": {"features.0.weight": torch.zeros(3)}}, wrong)
     with pytest.raises(MRNetVLADError, match="missing"):
         load_apgem(wrong)
-    trunk = ResNetTrunk()
-    state = {f"module.{k}": v for k, v in trunk.state_dict().items()}
+    torch.save({"conv1.weight": torch.zeros(64, 3, 3, 3)}, tmp_path / "bad.pt")
+    with pytest.raises(MRNetVLADError, match=r"'conv1.weight' has shape \(64, 3, 3, 3\)"):
+        load_apgem(tmp_path / "bad.pt")
+    with torch.device("meta"):
+        shapes = {k: v.shape for k, v in ResNetTrunk().state_dict().items()}
+    state = {f"module.{k}": (torch.ones if "running_var" in k else torch.zeros)(shape)
+             for k, shape in shapes.items()}
     state["module.fc.weight"] = torch.eye(2048)[:256].clone()
     state["module.fc.bias"] = torch.zeros(256)
     state["module.adpool.p"] = torch.tensor([3.5])
-    bad_shape = dict(state)
-    bad_shape["module.conv1.weight"] = torch.zeros(64, 3, 3, 3)
-    torch.save(bad_shape, tmp_path / "bad.pt")
-    with pytest.raises(MRNetVLADError, match="conv1.weight"):
-        load_apgem(tmp_path / "bad.pt")
     good = tmp_path / "apgem.pt"
     torch.save({"state_dict": state}, good)
     method = load_apgem(good)
@@ -301,6 +304,8 @@ def test_registry() -> None:
         get_method("sift-bow")
     with pytest.raises(MRNetVLADError, match="encoder"):
         get_method("gem")
+    with pytest.raises(MRNetVLADError, match="takes no argument 'encoder'"):
+        get_method("hog", encoder=TinyEncoder())
     with pytest.raises(MRNetVLADError, match="unknown field 'stride'"):
         get_method("densevlad", {"stride": 2})
     with pytest.raises(MRNetVLADError, match="step"):

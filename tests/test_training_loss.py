@@ -10,7 +10,6 @@ import torch.nn.functional as F
 from mrnetvlad.training.loss import TripletLoss
 from mrnetvlad.training.mining import Triplet
 from mrnetvlad.training.trainer import Trainer
-
 from test_training_utils import init_vocabulary, make_tiny_set, tiny_model, tiny_train_config
 
 

@@ -14,7 +14,6 @@ from mrnetvlad.training.mining import (
     radius_neighbours,
 )
 from mrnetvlad.training.trainer import Trainer
-
 from test_training_utils import init_vocabulary, make_tiny_set, tiny_model, tiny_train_config
 
 

@@ -7,7 +7,6 @@ import torch
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.training.feature_cache import PrefixCache, TrainEncoder, refresh_descriptors
-
 from test_training_utils import make_tiny_set, tiny_model
 
 

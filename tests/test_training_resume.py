@@ -8,7 +8,6 @@ import torch
 
 from mrnetvlad.pipelines.train import prepare_prefix
 from mrnetvlad.training.trainer import Trainer
-
 from test_training_utils import init_vocabulary, make_tiny_set, tiny_model, tiny_train_config
 
 

@@ -58,18 +58,23 @@ def get_method(name: str, conf: Any = None, **kwargs: Any) -> BaselineMethod:
     key = str(name).strip().lower().replace("-", "").replace("_", "")
     if key in UNAVAILABLE_METHODS:
         raise MRNetVLADError(f"method {name!r} is not available: {UNAVAILABLE_METHODS[key]}")
+    if kwargs and key != "gem":
+        raise MRNetVLADError(
+            f"method {name!r} takes no argument {sorted(kwargs)[0]!r} (only 'gem' takes encoder=, "
+            "normalize=, whitening=)"
+        )
     if key == "hog":
         from mrnetvlad.baselines.hog import HOGMethod
 
-        return HOGMethod(conf, **kwargs)
+        return HOGMethod(conf)
     if key == "cohog":
         from mrnetvlad.baselines.cohog import CoHOGMethod
 
-        return CoHOGMethod(conf, **kwargs)
+        return CoHOGMethod(conf)
     if key == "densevlad":
         from mrnetvlad.baselines.densevlad import DenseVLADMethod
 
-        return DenseVLADMethod(conf, **kwargs)
+        return DenseVLADMethod(conf)
     if key == "gem":
         from mrnetvlad.baselines.gem import GeMMethod
 

@@ -198,9 +198,11 @@ class BaselineMethod(abc.ABC):
         Returns ``(indices int64 [Nq, k'], scores float32 [Nq, k'])`` with ``k' = min(k, Ndb)``.
         """
         n_db = len(db_desc)
-        k = min(int(k), n_db)
+        k = max(0, min(int(k), n_db))
         idx = np.zeros((len(query_desc), k), dtype=np.int64)
         val = np.zeros((len(query_desc), k), dtype=np.float32)
+        if k == 0:
+            return idx, val
         for start, scores in self.iter_similarity(query_desc, db_desc, chunk_size):
             top = np.argpartition(-scores, k - 1, axis=1)[:, :k] if k < n_db else np.tile(
                 np.arange(n_db), (len(scores), 1)

@@ -22,9 +22,17 @@ The paper's pipeline, and how it is done here:
 4. **Intra-normalisation** (each word's residual sum L2-normalised) and L2 normalisation.
 5. **PCA-whitening to 4096 dimensions**, learnt on the database VLADs, then L2 normalisation.
    PCA of ``n`` training vectors has at most ``n - 1`` informative directions, so with fewer
-   than 4097 database images the output has ``min(4096, n - 1)`` dimensions; ``fit`` records
-   this in ``fit_info`` (``pca_dim``, ``pca_dim_requested``) and in ``note``. ``whiten_eps``
-   (relative to the largest eigenvalue) keeps near-zero variance directions from blowing up.
+   than 4097 database images the output has ``max(1, n // 4)`` dimensions (see the caveat);
+   ``fit`` records this in ``fit_info`` (``pca_dim``, ``pca_dim_requested``) and in ``note``.
+   ``whiten_eps`` (relative to the largest eigenvalue) keeps near-zero variance directions from
+   blowing up. The PCA itself is :func:`mrnetvlad.models.whitening.fit_pca_whitening`.
+
+   Caveat: the paper learns the whitening on a large, separate image set. Learnt on a small
+   database, whitening *all* ``n - 1`` directions makes the centred database vectors mutually
+   equidistant, which throws away much of what VLAD knew about them: on Corridor (111
+   images) R@1 drops from about 0.85 (no whitening) to about 0.52, while keeping the n // 4
+   strongest directions gives about 0.86. ``whiten=False`` or a large ``whiten_eps`` (e.g. 1.0)
+   are alternatives, recorded in ``info()`` when used.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import numpy as np
 
 from mrnetvlad.baselines.base import BaselineMethod, check_images, l2_normalize, to_gray
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.whitening import fit_pca_whitening
 
 SIFT_DIM = 128
 # OpenCV SIFT: a descriptor bin is SIFT_DESCR_SCL_FCTR (3) x (size / 2) = 1.5 x size pixels.
@@ -137,10 +146,13 @@ def vlad(desc: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     if len(desc) == 0:
         return np.zeros(k * d, dtype=np.float32)
     dist = (centroids**2).sum(axis=1)[None, :] - 2.0 * desc @ centroids.T
-    assign = np.argmin(dist, axis=1)
-    onehot = np.zeros((len(desc), k), dtype=np.float32)
-    onehot[np.arange(len(desc)), assign] = 1.0
-    residual = onehot.T @ desc - onehot.sum(axis=0)[:, None] * centroids  # (K, D)
+    assign = np.argmin(dist, axis=1)  # hard assignment to the nearest word
+    counts = np.bincount(assign, minlength=k)
+    used = np.nonzero(counts)[0]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[used]
+    sums = np.zeros((k, d), dtype=np.float32)
+    sums[used] = np.add.reduceat(desc[np.argsort(assign, kind="stable")], starts, axis=0)
+    residual = sums - counts[:, None].astype(np.float32) * centroids  # (K, D); empty words: 0
     residual = l2_normalize(residual, axis=1)  # intra-normalisation
     return l2_normalize(residual.reshape(-1))
 
@@ -155,7 +167,7 @@ class DenseVLADMethod(BaselineMethod):
     def __init__(self, conf: DenseVLADConfig | dict | None = None) -> None:
         super().__init__(conf)
         self.centroids: np.ndarray | None = None
-        self.pca_mean: np.ndarray | None = None
+        self.pca_bias: np.ndarray | None = None
         self.pca_proj: np.ndarray | None = None  # (vlad_dim, pca_dim), whitening folded in
         self.note = "DenseVLAD: call fit(database_images) to learn the vocabulary and PCA"
 
@@ -183,8 +195,8 @@ class DenseVLADMethod(BaselineMethod):
     def fit_describe(self, database_images: Sequence[np.ndarray]) -> np.ndarray:
         """:meth:`fit`, then the database descriptors from the same dense SIFT (one pass)."""
         vlads = self._fit(database_images)
-        assert self.pca_mean is not None and self.pca_proj is not None
-        return l2_normalize((vlads - self.pca_mean) @ self.pca_proj)
+        assert self.pca_bias is not None and self.pca_proj is not None
+        return l2_normalize(vlads @ self.pca_proj + self.pca_bias)
 
     def _fit(self, database_images: Sequence[np.ndarray]) -> np.ndarray:
         """Fit; return the database VLADs (before PCA)."""
@@ -217,26 +229,15 @@ class DenseVLADMethod(BaselineMethod):
 
         vlads = np.stack([vlad(d, self.centroids) for d in local])
         n = len(vlads)
-        pca_dim = min(c.pca_dim, n - 1, c.vlad_dim)
-        mean = vlads.mean(axis=0)
-        centred = (vlads - mean).astype(np.float64)
-        # Eigen-decomposition through the n x n Gram matrix when n < vlad_dim (cheaper).
-        if n <= c.vlad_dim:
-            gram = centred @ centred.T
-            evals, evecs = np.linalg.eigh(gram)
-            order = np.argsort(evals)[::-1][:pca_dim]
-            evals, evecs = np.maximum(evals[order], 0.0), evecs[:, order]
-            comps = centred.T @ evecs / np.sqrt(np.maximum(evals, 1e-12))[None, :]
-        else:  # pragma: no cover - more images than VLAD dimensions
-            evals, evecs = np.linalg.eigh(centred.T @ centred)
-            order = np.argsort(evals)[::-1][:pca_dim]
-            evals, comps = np.maximum(evals[order], 0.0), evecs[:, order]
-        variances = evals / max(n - 1, 1)
-        if c.whiten:
-            eps = float(c.whiten_eps) * float(variances.max() if variances.size else 1.0)
-            comps = comps / np.sqrt(variances + eps)[None, :]
-        self.pca_mean = mean.astype(np.float32)
-        self.pca_proj = comps.astype(np.float32)
+        # PCA of n vectors has n - 1 directions; whitening all of them makes the n database
+        # vectors mutually equidistant (R@1 0.52 instead of 0.86 on Corridor), so with fewer
+        # database images than dimensions only the n // 4 strongest are kept (documented).
+        pca_dim = min(c.pca_dim, c.vlad_dim, n - 1 if n - 1 >= c.pca_dim else max(1, n // 4))
+        weight, bias, _, pca_dim = fit_pca_whitening(
+            vlads, pca_dim, eps=float(c.whiten_eps), whiten=c.whiten, relative_eps=True
+        )
+        self.pca_proj = np.ascontiguousarray(weight.T)  # (vlad_dim, pca_dim), whitening folded in
+        self.pca_bias = bias
         self.fit_info = {
             "n_train_images": n,
             "n_train_descriptors": int(len(all_desc)),
@@ -248,7 +249,8 @@ class DenseVLADMethod(BaselineMethod):
             "whiten": bool(c.whiten),
         }
         reduced = (
-            f" (reduced from {c.pca_dim}: PCA of {n} database images has {n - 1} directions)"
+            f" (reduced from {c.pca_dim}: {n} database images give {n - 1} PCA directions;"
+            " the n // 4 strongest are kept, whitening all of them would be degenerate)"
             if pca_dim < c.pca_dim
             else ""
         )
@@ -273,5 +275,5 @@ class DenseVLADMethod(BaselineMethod):
         images = check_images(images, self.name)
         if not images:
             return self._empty()
-        assert self.pca_mean is not None and self.pca_proj is not None
-        return l2_normalize((self.vlads(images) - self.pca_mean) @ self.pca_proj)
+        assert self.pca_bias is not None and self.pca_proj is not None
+        return l2_normalize(self.vlads(images) @ self.pca_proj + self.pca_bias)

@@ -297,19 +297,20 @@ def load_apgem(
     """
     path = Path(path)
     state = _read_state_dict(path)
-    trunk = ResNetTrunk()
-    expected = trunk.state_dict()
+    with torch.device("meta"):  # shapes only; the real trunk is built once the file fits
+        expected = ResNetTrunk().state_dict()
+    for k, v in expected.items():
+        if k in state and tuple(state[k].shape) != tuple(v.shape):
+            raise MRNetVLADError(
+                f"{path}: parameter {k!r} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}"
+            )
     missing = [k for k in expected if k not in state and not k.endswith("num_batches_tracked")]
     if missing:
         raise MRNetVLADError(
             f"{path}: not a ResNet-101 AP-GeM state dict: {len(missing)} trunk parameters are "
             f"missing, the first is {missing[0]!r}"
         )
-    for k, v in expected.items():
-        if k in state and tuple(state[k].shape) != tuple(v.shape):
-            raise MRNetVLADError(
-                f"{path}: parameter {k!r} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}"
-            )
+    trunk = ResNetTrunk()
     trunk.load_state_dict({k: state[k] for k in expected if k in state}, strict=False)
 
     c: GeMConfig = build_config(GeMConfig, conf, "gem")

@@ -21,13 +21,19 @@ log = logging.getLogger(__name__)
 
 
 def fit_pca_whitening(
-    descriptors: np.ndarray, dim: int = 4096, eps: float = 1e-9
+    descriptors: np.ndarray,
+    dim: int = 4096,
+    eps: float = 1e-9,
+    whiten: bool = True,
+    relative_eps: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Fit PCA-whitening on (n, d) descriptors.
+    """Fit PCA(-whitening) on (n, d) descriptors: ``y = weight @ x + bias``.
 
     Returns ``(weight (k, d) float32, bias (k,) float32, eigenvalues (k,) float64, k)`` with
     ``k = min(dim, n - 1, d)``, the eigenvalues being those of the sample covariance (n - 1 in the
     denominator). Computed in float64 on the n x n Gram matrix (dual) when n < d.
+    ``whiten=False`` gives the plain PCA projection; ``relative_eps`` scales ``eps`` by the
+    largest eigenvalue.
     """
     x = np.asarray(descriptors)
     if x.ndim != 2 or x.shape[0] < 2:
@@ -66,7 +72,9 @@ def fit_pca_whitening(
         evals, evecs = np.linalg.eigh(cov)
         order = np.argsort(evals)[::-1][:k]
         cov_evals, u = np.maximum(evals[order], 0.0), evecs[:, order]
-    scale = 1.0 / np.sqrt(cov_evals + eps)
+    if relative_eps:
+        eps = eps * float(cov_evals.max() if cov_evals.size else 1.0)
+    scale = 1.0 / np.sqrt(cov_evals + eps) if whiten else np.ones_like(cov_evals)
     weight = (u * scale).T  # (k, d)
     bias = -weight @ mu
     return weight.astype(np.float32), bias.astype(np.float32), cov_evals, k

@@ -84,12 +84,14 @@ def select_frames(dataset: Dataset, frames: Sequence[int] | None, name: str | No
 
 
 def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None:
-    """``load_dataset(spec)`` then :func:`select_frames` (None when no spec)."""
+    """``load_dataset(spec)`` (``$VARS`` expanded) then :func:`select_frames` (None when no spec)."""
     if spec is None:
         return None
+    import os
+
     from mrnetvlad.data.registry import load_dataset
 
-    return select_frames(load_dataset(spec), frames)
+    return select_frames(load_dataset(os.path.expandvars(spec)), frames)
 
 
 # -- descriptors of whole sets ----------------------------------------------------------------
@@ -116,7 +118,6 @@ def describe_set(
         model.eval()
         keys = level_keys(model)
         rows = prefix.rows(paths)
-        base_i = model.base_level_index()
         out = {v: np.zeros((len(paths), model.descriptor_dim(v)), dtype=np.float32) for v in variants}
         for s in range(0, len(rows), batch_size):
             r = rows[s : s + batch_size]

@@ -330,6 +330,8 @@ class Trainer:
     def fit(self) -> list[dict]:
         """Train until ``epochs`` or patience; returns the per-epoch history."""
         conf = self.conf
+        if self.bad_epochs >= conf.patience:
+            return self.history
         while self.epoch < conf.epochs:
             t0 = time.perf_counter()
             stats = self.train_epoch()

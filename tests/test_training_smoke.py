@@ -1,0 +1,27 @@
+"""The nordland64-smoke preset: train -> fit-pca -> evaluate on real frames, via the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mrnetvlad.cli.main import main
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_nordland64_smoke_chain(data_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("MRNETVLAD_DATA", str(data_dir))
+    assert main(["train", "--preset", "nordland64-smoke", "--out", str(tmp_path), "--no-progress"]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert set(res["test"]) == {"BR", "BR+MLR"}
+    for v in res["test"].values():
+        assert 0.0 <= v["recalls"]["1"] <= v["recalls"]["5"] <= 1.0
+        assert set(v["intervals"]) == {"1", "5", "10"}
+    assert res["test"]["BR"]["recalls"]["5"] > 5 / 20  # well above chance (5 of 20 places)
+    from mrnetvlad.models.checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(tmp_path / "best.pth")
+    assert set(ckpt["whitening"]) == {"BR", "BR_MLR"}
+    assert len(res["history"]) == 2
