@@ -40,6 +40,7 @@ def main_cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--step", type=int, default=None, help="frame step of train/test selections (overrides preset)")
     ap.add_argument("--queries", type=int, default=None, help="queries per epoch (overrides preset)")
     ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--lr", type=float, default=None, help="learning rate (overrides preset)")
     ap.add_argument("--only", default=None, help="comma-separated run indices (0..3)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stdout)
@@ -51,6 +52,8 @@ def main_cli(argv: list[str] | None = None) -> int:
         base["queries_per_epoch"] = args.queries
     if args.epochs:
         base["epochs"] = args.epochs
+    if args.lr:
+        base["lr"] = args.lr
     args.out.mkdir(parents=True, exist_ok=True)
     base.setdefault("prefix_cache", str(args.out / "prefix_cache.pt"))
     rows = []
@@ -64,7 +67,11 @@ def main_cli(argv: list[str] | None = None) -> int:
         d["vocabulary"] = str(args.out / f"vocab_{scales.replace(',', '_')}.npz")
         conf = from_dict(TrainConfig, d)
         t0 = time.perf_counter()
-        res = main(conf, args.out / f"run{i}", progress=False)
+        try:
+            res = main(conf, args.out / f"run{i}", progress=False)
+        except Exception as err:  # keep the other runs' rows (e.g. a diverged run)
+            print(f"FAILED {label}: {type(err).__name__}: {err}", flush=True)
+            continue
         seconds = time.perf_counter() - t0
         rows.append({"label": label, "scales": scales, "train": train, "seconds": seconds, "result": res})
         (args.out / f"run{i}.json").write_text(json.dumps(rows[-1], default=str, indent=1))

@@ -14,6 +14,8 @@ def register(sub) -> None:
                        "Recall@N with bootstrap 95%% intervals; writes results JSON and per-query predictions.")
     p.add_argument("--dataset", required=True, help="vprbench:DIR, traverses:Q,DB[,tol], csv:Q.csv,DB.csv, utm:Q,DB, "
                    "mat:FILE[,ROOT], patchnetvlad:QLIST,DBLIST,GT.npz[,ROOT] or a name (corridor, nordland64, ...)")
+    p.add_argument("--method", default="mrnetvlad", help="mrnetvlad (default), netvlad (L=1; with BR+SPC: NV+SPC), "
+                   "gem, densevlad, hog, cohog")
     p.add_argument("--variant", action="append", choices=list(VARIANTS), help="BR (default), BR+MLR or BR+SPC; repeat for several")
     p.add_argument("--json", type=Path, default=None, help="results JSON to write (predictions are written beside it)")
     p.add_argument("--radius", type=float, default=None, help="localisation radius overriding the dataset's default")
@@ -30,7 +32,7 @@ def run(args) -> int:
     from mrnetvlad.pipelines.evaluate import EvaluateConfig, main
 
     conf = EvaluateConfig(
-        dataset=args.dataset, variants=args.variant or ["BR"], resize=args.resize, scales=args.scales,
+        dataset=args.dataset, method=args.method, variants=args.variant or ["BR"], resize=args.resize, scales=args.scales,
         weights=args.weights, checkpoint=args.checkpoint, vocabulary=args.vocabulary, batch_size=args.batch_size,
         top_k=args.top_k, index=args.index, radius=args.radius, seed=args.seed, bootstrap=args.bootstrap,
         skip_small_levels=args.skip_small_levels,

@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "recall",
     "compare",
     "plot",
+    "table",
     "train",
     "cluster",
     "fit_pca",

@@ -29,6 +29,7 @@ from mrnetvlad.pipelines.common import (
     make_model,
     seed_everything,
 )
+from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.retrieval.search import search_with_info
 from mrnetvlad.training.clustering import ClusterConfig
 
@@ -81,11 +82,16 @@ def score_variant(
     q_desc: np.ndarray,
     db_desc: np.ndarray,
     conf: EvaluateConfig,
+    ranked: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> VariantRun:
-    """Search and score one variant's descriptors."""
+    """Search (or take the method's own ranking) and score one variant's descriptors."""
     if not np.isfinite(q_desc).all() or not np.isfinite(db_desc).all():
         raise MRNetVLADError(f"{variant}: descriptors contain NaN or inf (check the weights)")
-    sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index)
+    if ranked is None:
+        sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index)
+    else:
+        preds, sims = ranked
+        info = {"index": "method similarity", "k": int(preds.shape[1])}
     ns = tuple(n for n in RECALL_NS if n <= max(1, preds.shape[1])) or (1,)
     recalls = recall_at_n(preds, dataset.positives, ns=ns, db_group_size=dataset.db_group_size)
     ranks = first_correct_rank(preds, dataset.positives, dataset.db_group_size)
@@ -94,8 +100,12 @@ def score_variant(
 
 
 def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> tuple[dict, dict, dict]:
-    """Query and database descriptors of every variant asked, and model information."""
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels)
+    """Query and database descriptors of every variant asked, and model information.
+
+    ``conf.method`` ``netvlad`` is the same model with one resolution (L=1).
+    """
+    scales = "1" if conf.method == "netvlad" else conf.scales
+    model = make_model(conf.weights, conf.checkpoint, scales, conf.resize, skip_small_levels=conf.skip_small_levels)
     seed_everything(conf.seed)
     kept = ensure_vocabulary(
         model, dataset.database, Path(conf.vocabulary) if conf.vocabulary else None,
@@ -104,6 +114,17 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
     db = describe_images(model, dataset.database, conf.variants, conf.batch_size, kept, progress, "database")
     q = describe_images(model, dataset.queries, conf.variants, conf.batch_size, None, progress, "queries")
     return q, db, {"model": to_dict(model.config), "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database"}
+
+
+def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:
+    """Descriptors of every variant of ``conf.method`` (one encoder pass for model methods)."""
+    check_method(conf.method, conf.variants)
+    if conf.method in BASELINE_METHODS:
+        return {"BR": run_baseline(conf.method, dataset, conf, conf.top_k, progress)}
+    t0 = time.perf_counter()
+    q, db, extra = describe_dataset(dataset, conf, progress)
+    extra["describe_seconds"] = round(time.perf_counter() - t0, 2)
+    return {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
 
 
 def write_predictions(path: Path, run: VariantRun, dataset: Dataset) -> Path:
@@ -138,23 +159,20 @@ def main(conf: EvaluateConfig, json_path: Path | None = None, progress: bool = T
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)
-    if conf.method != "mrnetvlad":
-        raise MRNetVLADError(f"method: unknown {conf.method!r}, expected mrnetvlad")
+    check_method(conf.method, conf.variants)
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
-    t0 = time.perf_counter()
     dataset = load_dataset(conf.dataset, radius=conf.radius)
-    q, db, extra = describe_dataset(dataset, conf, progress)
-    extra["describe_seconds"] = round(time.perf_counter() - t0, 2)
+    outputs = describe_with_method(dataset, conf, progress)
     results = {}
-    for v in conf.variants:
-        run = score_variant(dataset, v, q[v], db[v], conf)
+    for v, out in outputs.items():
+        run = score_variant(dataset, v, out.queries, out.database, conf, out.ranked)
         pred_file = None
         if json_path is not None:
             stem = Path(json_path).with_suffix("")
             pred_file = write_predictions(stem.with_name(f"{stem.name}.{v.replace('+', '_')}.predictions.npz"), run, dataset)
-        results[v] = variant_results(run, dataset, pred_file, conf, extra)
-    out = results[conf.variants[0]] if len(conf.variants) == 1 else {"variants": results, "config": to_dict(conf)}
+        results[v] = variant_results(run, dataset, pred_file, conf, out.info)
+    out = next(iter(results.values())) if len(results) == 1 else {"variants": results, "config": to_dict(conf)}
     if json_path is not None:
         write_json(json_path, out)
     return out

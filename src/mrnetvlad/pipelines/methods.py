@@ -1,0 +1,92 @@
+"""Descriptor methods the evaluation can run: MR-NetVLAD, NetVLAD and the baselines.
+
+* ``mrnetvlad`` — the model with its pyramid (default L=10); variants BR, BR+MLR, BR+SPC.
+* ``netvlad`` — the same model with L=1 (training-free here: ImageNet VGG-16 + k-means
+  vocabulary; trained when a checkpoint is given); ``BR+SPC`` of it is NV+SPC.
+* ``gem``, ``densevlad``, ``hog``, ``cohog`` — :mod:`mrnetvlad.baselines`; one descriptor each.
+
+Every method returns ranked predictions, so they are all scored by the same code.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mrnetvlad.config import parse_resize
+from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.data.images import load_image
+from mrnetvlad.errors import MRNetVLADError
+
+log = logging.getLogger(__name__)
+
+MODEL_METHODS = ("mrnetvlad", "netvlad")
+BASELINE_METHODS = ("gem", "densevlad", "hog", "cohog")
+METHODS = MODEL_METHODS + BASELINE_METHODS
+
+
+def check_method(method: str, variants: Sequence[str]) -> None:
+    """Refuse unknown methods and variants a method does not have."""
+    from mrnetvlad.baselines import UNAVAILABLE_METHODS
+
+    if method in UNAVAILABLE_METHODS:
+        raise MRNetVLADError(f"method {method!r} is not available: {UNAVAILABLE_METHODS[method]}")
+    if method not in METHODS:
+        raise MRNetVLADError(f"method: unknown {method!r}, expected one of {', '.join(METHODS)}")
+    if method == "netvlad" and "BR+MLR" in variants:
+        raise MRNetVLADError("variant: netvlad has one resolution (L=1); BR+MLR would equal BR")
+    if method in BASELINE_METHODS and list(variants) != ["BR"]:
+        raise MRNetVLADError(f"variant: {method} has no descriptor variants (only the default)")
+
+
+@dataclass
+class MethodOutput:
+    """Descriptors (or ranked predictions for non-inner-product methods) of one variant."""
+
+    variant: str
+    queries: np.ndarray
+    database: np.ndarray
+    info: dict = field(default_factory=dict)
+    # Set for methods matched by their own similarity (CoHOG): (indices, scores).
+    ranked: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def load_arrays(paths: Sequence[Path], resize: Sequence[int] | None, desc: str, progress: bool) -> list[np.ndarray]:
+    """uint8 RGB arrays of the images, resized to (width, height) if given."""
+    from PIL import Image
+
+    out = []
+    for p in tqdm(paths, desc=desc, unit="img", disable=not progress, leave=False):
+        img = load_image(p)
+        if resize is not None and img.size != tuple(resize):
+            img = img.resize(tuple(resize), Image.BILINEAR)
+        out.append(np.asarray(img, dtype=np.uint8))
+    return out
+
+
+def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool = True) -> MethodOutput:
+    """Describe a dataset with a baseline (fitted on its database only) and rank if needed."""
+    from mrnetvlad.baselines import get_method
+
+    size = parse_resize(conf.resize)
+    kwargs = {}
+    if method == "gem":
+        from mrnetvlad.pipelines.common import make_model
+
+        model = make_model(conf.weights, conf.checkpoint, None, conf.resize).eval()
+        kwargs = {"encoder": model.encoder, "normalize": model.normalize_input}
+    impl = get_method(method, **kwargs)
+    t0 = time.perf_counter()
+    db_imgs = load_arrays(dataset.database, size, "database images", progress)
+    db = impl.fit_describe(db_imgs)
+    del db_imgs
+    q = impl.describe(load_arrays(dataset.queries, size, "query images", progress))
+    info = {**impl.info(), "describe_seconds": round(time.perf_counter() - t0, 2)}
+    ranked = None if impl.uses_inner_product else impl.rank(q, db, top_k)
+    return MethodOutput("BR", q, db, info, ranked)

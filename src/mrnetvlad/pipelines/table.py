@@ -1,0 +1,271 @@
+"""``mrnetvlad table``: every method x variant on every dataset, in the paper's form.
+
+Writes ``OUT/table.md`` and ``OUT/table.png``: R@1/5/20 per dataset (best **bold**, second
+*italic*), the 95% bootstrap interval of R@1, descriptor size and wall time of each method. The
+paper's own numbers for the same datasets (its VPR-Bench supplementary table, R@1/5; models
+trained on Pittsburgh 30k) are printed beside ours, clearly labelled. Descriptors of each
+(dataset, method) are cached in ``OUT/cache`` and reused when the settings match.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad.config import to_dict
+from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir, write_json
+from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+from mrnetvlad.pipelines.methods import MethodOutput, check_method
+
+log = logging.getLogger(__name__)
+
+# Rows of the table: (method, variant, label).
+ROWS = [
+    ("hog", "BR", "HOG"),
+    ("cohog", "BR", "CoHOG"),
+    ("densevlad", "BR", "DenseVLAD"),
+    ("gem", "BR", "GeM (VGG-16)"),
+    ("netvlad", "BR", "NetVLAD (NV)"),
+    ("netvlad", "BR+SPC", "NV + SPC"),
+    ("mrnetvlad", "BR", "MR-NetVLAD BR"),
+    ("mrnetvlad", "BR+SPC", "MR-NetVLAD BR + SPC"),
+    ("mrnetvlad", "BR+MLR", "MR-NetVLAD BR + MLR"),
+]
+
+# The paper's supplementary VPR-Bench table (R@1 / R@5, percent), for the rows we also compute.
+# Its Nordland is VPR-Bench's Nordland, not our 64x32 nordland64 subset.
+PAPER_VPRBENCH = {
+    "corridor": {
+        "HOG": (47.7, 72.1), "CoHOG": (62.2, 89.2), "DenseVLAD": (70.3, 95.5), "AP-GeM": (53.2, 81.1),
+        "NetVLAD (NV)": (60.4, 86.5), "NV + SPC": (82.0, 97.3), "MR-NetVLAD BR": (59.5, 88.3),
+        "MR-NetVLAD BR + SPC": (82.9, 98.2), "MR-NetVLAD BR + MLR": (69.4, 94.6),
+    },
+    "nordland": {
+        "HOG": (3.4, 7.7), "CoHOG": (2.8, 5.2), "DenseVLAD": (7.4, 13.7), "AP-GeM": (4.9, 7.8),
+        "NetVLAD (NV)": (4.4, 6.9), "NV + SPC": (8.2, 12.8), "MR-NetVLAD BR": (6.5, 10.8),
+        "MR-NetVLAD BR + SPC": (14.8, 23.4), "MR-NetVLAD BR + MLR": (5.7, 9.3),
+    },
+}
+PAPER_KEY = {"corridor": "corridor", "nordland64": "nordland"}
+PAPER_LABEL = {"GeM (VGG-16)": "AP-GeM"}
+
+# Resolutions at which every level of the L=10 pyramid fits (short side >= 151 px).
+DEFAULT_RESIZE = {"corridor": "320x240", "nordland64": "320x160"}
+
+
+@dataclass
+class TableConfig:
+    """Settings of ``table``."""
+
+    datasets: list[str] = field(default_factory=lambda: ["corridor", "nordland64"])
+    methods: list[str] = field(default_factory=lambda: ["hog", "cohog", "densevlad", "gem", "netvlad", "mrnetvlad"])
+    resize: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_RESIZE))
+    # Keep every N-th query and database image (same N on both sides keeps aligned traverses aligned).
+    subsample: dict[str, int] = field(default_factory=lambda: {"nordland64": 12})
+    weights: str = "auto"
+    checkpoint: str | None = None
+    batch_size: int = 8
+    bootstrap: int = 1000
+    seed: int = 0
+
+
+def subsample_dataset(dataset: Dataset, every: int) -> Dataset:
+    """Every ``every``-th query and database image, positives re-indexed (lost ones dropped)."""
+    if every <= 1:
+        return dataset
+    q_idx = np.arange(0, dataset.num_queries, every)
+    db_idx = np.arange(0, dataset.num_database, every)
+    remap = -np.ones(dataset.num_database, dtype=np.int64)
+    remap[db_idx] = np.arange(len(db_idx))
+    positives = [np.unique(remap[p][remap[p] >= 0]) for p in (dataset.positives[i] for i in q_idx)]
+    return Dataset(
+        name=f"{dataset.name}/every{every}", queries=[dataset.queries[i] for i in q_idx],
+        database=[dataset.database[i] for i in db_idx], positives=positives,
+        radius=dataset.radius, db_group_size=dataset.db_group_size, meta={**dataset.meta, "subsample": every},
+    )
+
+
+def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
+    """Load descriptors from ``cache`` if made with ``key``, else compute and store them."""
+    text = json.dumps(key, sort_keys=True, default=str)
+    if cache.is_file():
+        with np.load(cache, allow_pickle=False) as data:
+            if str(data["key"]) == text:
+                info = json.loads(str(data["info"]))
+                outs = {}
+                for v in info["variants"]:
+                    tag = v.replace("+", "_")
+                    ranked = (data[f"{tag}_ridx"], data[f"{tag}_rsim"]) if f"{tag}_ridx" in data else None
+                    outs[v] = MethodOutput(v, data[f"{tag}_q"], data[f"{tag}_db"], info["info"][v], ranked)
+                log.info("table: reused %s", cache)
+                return outs
+    outs = compute()
+    arrays = {"key": np.array(text), "info": np.array(json.dumps({"variants": list(outs), "info": {v: o.info for v, o in outs.items()}}, default=str))}
+    for v, o in outs.items():
+        tag = v.replace("+", "_")
+        arrays[f"{tag}_q"], arrays[f"{tag}_db"] = o.queries.astype(np.float32), o.database.astype(np.float32)
+        if o.ranked is not None:
+            arrays[f"{tag}_ridx"], arrays[f"{tag}_rsim"] = o.ranked
+    with atomic_path(cache, ".npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    return outs
+
+
+def main(conf: TableConfig, out: Path, progress: bool = True) -> dict:
+    """Run the table; returns ``{dataset: {label: cell}}`` and writes ``table.md``/``table.png``."""
+    from mrnetvlad.pipelines.evaluate import describe_with_method
+
+    for m in conf.methods:
+        check_method(m, ["BR"])
+    out = Path(out)
+    check_writable_dir(out / "table.md", "table output")
+    rows = [r for r in ROWS if r[0] in conf.methods]
+    cells: dict[str, dict[str, dict]] = {}
+    for ds_name in conf.datasets:
+        dataset = load_dataset(ds_name)
+        dataset = subsample_dataset(dataset, int(conf.subsample.get(ds_name, 1)))
+        resize = conf.resize.get(ds_name, "640x480")
+        cells[ds_name] = {}
+        for method in conf.methods:
+            variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in ROWS].index)
+            ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
+                                checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
+            key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
+                   "variants": variants, "resize": resize, "weights": conf.weights, "checkpoint": conf.checkpoint, "seed": conf.seed}
+
+            def compute(ev=ev, dataset=dataset):
+                t0 = time.perf_counter()
+                outs = describe_with_method(dataset, ev, progress)
+                wall = round(time.perf_counter() - t0, 1)
+                for o in outs.values():
+                    o.info = {"method": ev.method, "describe_seconds": wall, "note": o.info.get("note", "")}
+                return outs
+
+            outs = _cached_outputs(out / "cache" / f"{dataset.name.replace('/', '_')}_{method}.npz", key, compute)
+            for m, v, label in rows:
+                if m != method:
+                    continue
+                o = outs[v]
+                t0 = time.perf_counter()
+                run = score_variant(dataset, v, o.queries, o.database, ev, o.ranked)
+                cells[ds_name][label] = {
+                    "recalls": run.recalls, "intervals": run.intervals, "dim": run.dim,
+                    "describe_seconds": o.info.get("describe_seconds"), "search_seconds": round(time.perf_counter() - t0, 2),
+                    "num_queries": dataset.num_queries, "num_database": dataset.num_database,
+                    "method": m, "variant": v, "note": o.info.get("note", ""),
+                }
+    md = format_markdown(cells, conf, [r[2] for r in rows])
+    atomic_write_text(out / "table.md", md)
+    write_json(out / "table.json", {"cells": cells, "config": to_dict(conf)})
+    draw_png(cells, [r[2] for r in rows], out / "table.png")
+    print(md)
+    return cells
+
+
+def _rank_marks(values: list[float | None]) -> list[str]:
+    """'b' for the best, 'i' for the second best (ties share the mark)."""
+    present = sorted({v for v in values if v is not None}, reverse=True)
+    best = present[0] if present else None
+    second = present[1] if len(present) > 1 else None
+    return ["b" if v is not None and v == best else "i" if v is not None and v == second else "" for v in values]
+
+
+def _fmt(v: float, mark: str) -> str:
+    text = f"{100 * v:.1f}"
+    return f"**{text}**" if mark == "b" else f"*{text}*" if mark == "i" else text
+
+
+def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
+    """The comparison as a markdown table (ours), then the paper's numbers for the same rows."""
+    ns = ("1", "5", "20")
+    lines = []
+    head = "| method | dim | " + " | ".join(
+        f"{ds} R@1 | R@5 | R@20 | R@1 95% CI | s" for ds in cells) + " |"
+    lines += [head, "|" + "---|" * (2 + 5 * len(cells))]
+    marks = {ds: {n: dict(zip(labels, _rank_marks([cells[ds].get(lb, {}).get("recalls", {}).get(n) for lb in labels])))
+                  for n in ns} for ds in cells}
+    for lb in labels:
+        dim = next((cells[ds][lb]["dim"] for ds in cells if lb in cells[ds]), "")
+        row = [lb, str(dim)]
+        for ds in cells:
+            c = cells[ds].get(lb)
+            if c is None:
+                row += ["–"] * 5
+                continue
+            row += [_fmt(c["recalls"][n], marks[ds][n][lb]) if n in c["recalls"] else "–" for n in ns]
+            ci = c["intervals"].get("1")
+            row.append(f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
+            row.append(f"{c['describe_seconds']:.0f}")
+        lines.append("| " + " | ".join(row) + " |")
+    sizes = ", ".join(f"{ds}: {next(iter(cells[ds].values()))['num_queries']} queries x "
+                      f"{next(iter(cells[ds].values()))['num_database']} database at {conf.resize.get(ds, '640x480')}"
+                      for ds in cells if cells[ds])
+    lines += ["", f"Ours: untrained (ImageNet VGG-16, k-means vocabulary on each test database); {sizes}. "
+              "s = wall seconds to describe database + queries on this machine. Best **bold**, second *italic*."]
+    paper = [ds for ds in cells if PAPER_KEY.get(ds.split("/")[0]) in PAPER_VPRBENCH]
+    if paper:
+        lines += ["", "The paper's numbers (supplementary VPR-Bench table, R@1/R@5; trained on Pittsburgh 30k — "
+                  "different training data; its Nordland is VPR-Bench's, not nordland64):", "",
+                  "| method | " + " | ".join(f"paper {PAPER_KEY[ds]} R@1/R@5" for ds in paper) + " |",
+                  "|---|" + "---|" * len(paper)]
+        for lb in labels:
+            vals = [PAPER_VPRBENCH[PAPER_KEY[ds]].get(PAPER_LABEL.get(lb, lb)) for ds in paper]
+            name = f"{lb} (paper: AP-GeM, ResNet-101)" if lb in PAPER_LABEL else lb
+            lines.append(f"| {name} | " + " | ".join(f"{v[0]:.1f} / {v[1]:.1f}" if v else "–" for v in vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def draw_png(cells: dict, labels: list[str], path: Path) -> Path:
+    """The R@1/5/20 table as a figure (best bold, second italic)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not any(cells.values()):
+        raise MRNetVLADError("table: no results to draw")
+    ns = ("1", "5", "20")
+    cols = [f"{ds}\nR@{n}" for ds in cells for n in ns]
+    text, styles = [], []
+    for lb in labels:
+        row, st = [], []
+        for ds in cells:
+            vals = [cells[ds].get(x, {}).get("recalls", {}) for x in labels]
+            for n in ns:
+                marks = dict(zip(labels, _rank_marks([v.get(n) for v in vals])))
+                c = cells[ds].get(lb)
+                row.append(f"{100 * c['recalls'][n]:.1f}" if c and n in c["recalls"] else "–")
+                st.append(marks[lb])
+        text.append(row)
+        styles.append(st)
+    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * len(cols), 0.4 * (len(labels) + 2)))
+    ax.axis("off")
+    table = ax.table(cellText=text, rowLabels=labels, colLabels=cols, loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(8)
+    for (r, _), cell in table.get_celld().items():
+        cell.set_height(cell.get_height() * (2.2 if r == 0 else 1.3))  # two-line column headers
+    for i, st in enumerate(styles):
+        for j, mark in enumerate(st):
+            cell = table[i + 1, j]
+            if mark == "b":
+                cell.get_text().set_fontweight("bold")
+            elif mark == "i":
+                cell.get_text().set_fontstyle("italic")
+    fig.tight_layout()
+    with atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=150, format="png")
+    plt.close(fig)
+    return path
+
+
+__all__ = ["TableConfig", "main", "subsample_dataset", "format_markdown", "PAPER_VPRBENCH"]

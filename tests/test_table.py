@@ -1,0 +1,75 @@
+"""``mrnetvlad table`` and ``evaluate --method`` on a tiny real set."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mrnetvlad.cli.main import main as cli
+from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.pipelines.table import TableConfig, format_markdown, main, subsample_dataset
+
+
+def test_subsample_keeps_aligned_positives(tmp_path):
+    ds = Dataset("t", [tmp_path / f"q{i}" for i in range(10)], [tmp_path / f"d{i}" for i in range(10)],
+                 [np.array([max(0, i - 1), i, min(9, i + 1)]) for i in range(10)])
+    sub = subsample_dataset(ds, 3)
+    assert sub.num_queries == 4 and sub.num_database == 4
+    assert [p.tolist() for p in sub.positives] == [[0], [1], [2], [3]]
+
+
+def test_markdown_marks_best_and_second():
+    cells = {"d": {
+        "A": {"recalls": {"1": 0.5, "5": 0.9, "20": 1.0}, "intervals": {"1": [0.4, 0.6]}, "dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
+        "B": {"recalls": {"1": 0.7, "5": 0.8, "20": 1.0}, "intervals": {"1": [0.6, 0.8]}, "dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
+        "C": {"recalls": {"1": 0.1, "5": 0.2, "20": 0.3}, "intervals": {}, "dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
+    }}
+    md = format_markdown(cells, TableConfig(datasets=["d"]), ["A", "B", "C"])
+    row_a = next(line for line in md.splitlines() if line.startswith("| A "))
+    row_b = next(line for line in md.splitlines() if line.startswith("| B "))
+    assert "*50.0*" in row_a and "**90.0**" in row_a and "**70.0**" in row_b and "*80.0*" in row_b
+    assert "**100.0**" in row_a and "**100.0**" in row_b  # ties share the mark
+
+
+@pytest.mark.realdata
+def test_table_writes_every_cell(data_dir, tmp_path, monkeypatch):
+    """HOG and random-weights NetVLAD/MR-NetVLAD on a subsampled Corridor: every cell present."""
+    monkeypatch.setenv("MRNETVLAD_DATA", str(data_dir))
+    conf = TableConfig(datasets=["corridor"], methods=["hog", "netvlad", "mrnetvlad"], weights="random",
+                       resize={"corridor": "240x180"}, subsample={"corridor": 4}, bootstrap=50)
+    cells = main(conf, tmp_path, progress=False)
+    labels = {"HOG", "NetVLAD (NV)", "NV + SPC", "MR-NetVLAD BR", "MR-NetVLAD BR + SPC", "MR-NetVLAD BR + MLR"}
+    assert set(cells["corridor"]) == labels
+    md = (tmp_path / "table.md").read_text()
+    for label in labels:
+        assert f"| {label} |" in md
+    assert "paper corridor R@1/R@5" in md and "82.9 / 98.2" in md
+    png = tmp_path / "table.png"
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 5000
+    data = json.loads((tmp_path / "table.json").read_text())
+    assert data["cells"]["corridor"]["HOG"]["num_queries"] == 28
+    # a second run reuses the cached descriptors and gives the same numbers
+    again = main(conf, tmp_path, progress=False)
+    assert again["corridor"]["HOG"]["recalls"] == cells["corridor"]["HOG"]["recalls"]
+
+
+@pytest.mark.realdata
+def test_evaluate_method_hog_beats_random(data_dir, tmp_path, capsys):
+    code = cli(["evaluate", "--dataset", f"vprbench:{data_dir / 'corridor'}", "--method", "hog",
+                "--json", str(tmp_path / "hog.json"), "--bootstrap", "50"])
+    assert code == 0
+    res = json.loads((tmp_path / "hog.json").read_text())
+    assert res["method"] == "hog" and res["recalls"]["1"] > 0.3  # random ranking: ~0.045
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--method", "alexnet"], "Caffe weights"),
+    (["--method", "netvlad", "--variant", "BR+MLR"], "L=1"),
+    (["--method", "hog", "--variant", "BR+SPC"], "no descriptor variants"),
+    (["--method", "nope"], "unknown 'nope'"),
+])
+def test_method_errors(tmp_path, capsys, argv, msg):
+    code = cli(["evaluate", "--dataset", "vprbench:" + str(tmp_path), *argv])
+    assert code == 2 and msg in capsys.readouterr().err
