@@ -50,15 +50,14 @@ class MultiResNetVLAD(nn.Module):
         return self.num_clusters * self.dim
 
     # -- vocabulary ---------------------------------------------------------------------------
-    def init_from_clusters(self, centroids: np.ndarray, descriptors: np.ndarray) -> float:
+    def init_from_clusters(self, centroids: np.ndarray, descriptors: np.ndarray | None = None, alpha: float | None = None) -> float:
         """NetVLAD's "vladv1" initialisation from k-means centres of L2-normalised features.
 
         ``alpha = -log(0.01) / mean(top1 - top2)`` of the dot products between the normalised
-        centres and the sampled descriptors; the assignment weights are ``alpha * c / |c|``.
-        Returns alpha.
+        centres and the sampled descriptors (or ``alpha`` as given, e.g. from a cache); the
+        assignment weights are ``alpha * c / |c|``. Returns alpha.
         """
         centroids = np.asarray(centroids, dtype=np.float32)
-        descriptors = np.asarray(descriptors, dtype=np.float32)
         if centroids.shape != (self.num_clusters, self.dim):
             raise MRNetVLADError(
                 f"vocabulary: centroids have shape {centroids.shape}, expected ({self.num_clusters}, {self.dim})"
@@ -66,10 +65,18 @@ class MultiResNetVLAD(nn.Module):
         if not np.isfinite(centroids).all():
             raise MRNetVLADError("vocabulary: centroids contain NaN or inf")
         unit = centroids / np.maximum(np.linalg.norm(centroids, axis=1, keepdims=True), 1e-12)
-        dots = descriptors @ unit.T  # (N, K)
-        top2 = -np.partition(-dots, 1, axis=1)[:, :2]
-        gap = float(np.mean(top2[:, 0] - top2[:, 1]))
-        alpha = -math.log(0.01) / max(gap, 1e-12)
+        if alpha is None:
+            descriptors = np.asarray(descriptors if descriptors is not None else np.zeros((0, self.dim)), dtype=np.float32)
+            if descriptors.ndim != 2 or descriptors.shape[0] == 0 or descriptors.shape[1] != self.dim:
+                raise MRNetVLADError(
+                    f"vocabulary: alpha needs sampled descriptors of shape (N, {self.dim}), got {descriptors.shape}"
+                )
+            dots = descriptors @ unit.T  # (N, K)
+            top2 = -np.partition(-dots, min(1, self.num_clusters - 1), axis=1)[:, :2]
+            gap = float(np.mean(top2[:, 0] - top2[:, -1]))
+            alpha = -math.log(0.01) / max(gap, 1e-12)
+        if not math.isfinite(alpha) or alpha <= 0:
+            raise MRNetVLADError(f"vocabulary: alpha must be a positive number, got {alpha}")
         with torch.no_grad():
             self.centroids.copy_(torch.from_numpy(centroids))
             self.conv.weight.copy_(torch.from_numpy(alpha * unit)[:, :, None, None])

@@ -22,7 +22,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.models.model import MRNetVLAD, load_model
 from mrnetvlad.pipelines.common import describe_images, seed_everything
-from mrnetvlad.training.clustering import build_vocabulary, kmeans, sample_features
+from mrnetvlad.training.clustering import build_vocabulary
 from mrnetvlad.training.feature_cache import PrefixCache, level_keys
 from mrnetvlad.training.trainer import TrainConfig, Trainer
 
@@ -163,44 +163,32 @@ def training_variant(model: MRNetVLAD) -> str:
 
 # -- vocabulary ---------------------------------------------------------------------------------
 @torch.inference_mode()
-def vocabulary_from_prefix(model: MRNetVLAD, prefix: PrefixCache, paths: Sequence[Path], conf, progress: bool = True) -> float:
-    """k-means vocabulary like :func:`build_vocabulary`, its features from the prefix cache."""
-    rng = np.random.default_rng(conf.seed)
-    n_img = min(conf.max_images, len(paths))
-    chosen = np.sort(rng.choice(len(paths), size=n_img, replace=False)) if n_img < len(paths) else np.arange(len(paths))
-    per_image = max(conf.min_per_image, -(-conf.max_descriptors // n_img))
-    gen = torch.Generator().manual_seed(conf.seed)
-    rows = prefix.rows([paths[i] for i in chosen])
-    samples = []
-    for s in range(0, len(rows), conf.batch_size):
-        samples.append(sample_features(prefix.encode(model, rows[s : s + conf.batch_size]), per_image, gen))
-    desc = torch.cat(samples).numpy()
-    if desc.shape[0] > conf.max_descriptors:
-        desc = desc[np.sort(rng.choice(desc.shape[0], size=conf.max_descriptors, replace=False))]
-    centroids = kmeans(desc, model.config.num_clusters, conf.niter, conf.seed)
-    return model.pool.init_from_clusters(centroids, desc)
+def prefix_level_batches(model: MRNetVLAD, prefix: PrefixCache, batch_size: int):
+    """A :func:`build_vocabulary` feature source reading the frozen-prefix cache."""
+
+    def batches(paths: Sequence[Path]):
+        rows = prefix.rows(paths)
+        for s in range(0, len(rows), batch_size):
+            yield list(range(s, min(len(rows), s + batch_size))), prefix.encode(model, rows[s : s + batch_size])
+
+    return batches
+
+
+def vocabulary_from_prefix(model: MRNetVLAD, prefix: PrefixCache, paths: Sequence[Path], conf, progress: bool = True,
+                           cache_file: str | Path | None = None) -> float:
+    """k-means vocabulary exactly like :func:`build_vocabulary`, its features from the prefix cache."""
+    key = f"prefix:{to_dict(conf)}:{model.config.scales}:{model.config.num_clusters}:{len(paths)}:{model.config.weights}"
+    alpha, _ = build_vocabulary(model, paths, conf, cache_file=cache_file, progress=progress,
+                                level_batches=prefix_level_batches(model, prefix, conf.batch_size), cache_key=key)
+    return alpha
 
 
 def fit_vocabulary(model: MRNetVLAD, conf: TrainConfig, train_set: Dataset, prefix: PrefixCache | None, progress: bool = True) -> None:
     """Initialise the vocabulary on the training database (cached in ``conf.vocabulary``)."""
     if prefix is None:
         build_vocabulary(model, train_set.database, conf.cluster, cache_file=conf.vocabulary, progress=progress)
-        return
-    path = Path(conf.vocabulary) if conf.vocabulary else None
-    key = f"prefix:{to_dict(conf.cluster)}:{model.config.scales}:{model.config.num_clusters}:{len(train_set.database)}"
-    if path is not None and path.is_file():
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) == key:
-                model.pool.init_from_clusters(data["centroids"], data["descriptors"])
-                return
-    vocabulary_from_prefix(model, prefix, train_set.database, conf.cluster, progress)
-    if path is not None:
-        from mrnetvlad.io import atomic_path
-
-        with atomic_path(path, ".npz") as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, key=np.array(key), centroids=model.pool.centroids.detach().cpu().numpy(),
-                     descriptors=np.zeros((0, model.config.encoder_dim), np.float32))
-        log.info("vocabulary: wrote %s", path)
+    else:
+        vocabulary_from_prefix(model, prefix, train_set.database, conf.cluster, progress, cache_file=conf.vocabulary)
 
 
 # -- the run ------------------------------------------------------------------------------------

@@ -175,6 +175,41 @@ def search_index(
     return sims, idx
 
 
+def exact_search(database: np.ndarray, queries: np.ndarray, k: int, chunk_size: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """Exact top-``k`` inner product, streaming the database in blocks.
+
+    No copy of the whole database is made: each block of ``chunk_size`` rows is converted to
+    float32 and normalised, searched with ``faiss.knn`` for all queries, and merged into a
+    running top-k heap (``faiss.ResultHeap``).
+    """
+    database = _as_2d(database, "database")
+    queries = _as_2d(queries, "query")
+    n, dim = database.shape
+    if queries.shape[1] != dim:
+        raise MRNetVLADError(f"query descriptors have dimension {queries.shape[1]} but the database has {dim}")
+    if k < 1:
+        raise MRNetVLADError(f"k must be >= 1, got {k}")
+    if chunk_size < 1:
+        raise MRNetVLADError(f"chunk_size must be >= 1, got {chunk_size}")
+    k = min(int(k), n)
+    xq = np.concatenate([normalize_chunk(queries[s : s + chunk_size], "query") for s in range(0, len(queries), chunk_size)])
+    heap = faiss.ResultHeap(len(xq), k, keep_max=True)
+    block = max(1, int(chunk_size))
+    starts = range(0, n, block)
+    for s in tqdm(starts, desc="search database", unit="block", disable=len(starts) < 8 or None):
+        xb = normalize_chunk(database[s : s + block], "database")
+        d, i = faiss.knn(xq, xb, min(k, len(xb)), metric=faiss.METRIC_INNER_PRODUCT)
+        if d.shape[1] < k:  # a last block smaller than k: pad with empty results
+            pad = k - d.shape[1]
+            d = np.pad(d, ((0, 0), (0, pad)), constant_values=-np.inf)
+            i = np.pad(i, ((0, 0), (0, pad)), constant_values=-1)
+        heap.add_result(np.ascontiguousarray(d, dtype=np.float32), np.ascontiguousarray(np.where(i >= 0, i + s, -1), dtype=np.int64))
+    heap.finalize()
+    sims, idx = heap.D, heap.I
+    sims[idx < 0] = -np.inf
+    return sims, idx
+
+
 def search_with_info(
     database: np.ndarray,
     queries: np.ndarray,
@@ -184,6 +219,12 @@ def search_with_info(
     index_params: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Like :func:`search`, also returning the index configuration used (for results)."""
+    db2 = _as_2d(database, "database")
+    cfg = resolve_index_config(index, db2.shape[0], db2.shape[1], index_params)
+    if cfg["factory"] == "Flat":  # exact: streamed, no index holding a copy of the database
+        sims, idx = exact_search(db2, queries, k, chunk_size)
+        cfg["k"] = int(idx.shape[1])
+        return sims, idx, cfg
     fidx, cfg = build_index(database, index=index, chunk_size=chunk_size, index_params=index_params)
     sims, idx = search_index(fidx, queries, k, chunk_size=chunk_size)
     cfg["k"] = int(idx.shape[1])

@@ -4,7 +4,7 @@ As in the NetVLAD reference (and the paper's code): up to ``max_descriptors`` (5
 features are sampled from database images, a fixed number per image, from the *union* of all
 pyramid levels (the same ``MRNetVLAD.encode_levels`` used everywhere), then clustered with faiss
 k-means (100 iterations). The layer is initialised with NetVLAD's "vladv1" rule
-(:meth:`MultiResNetVLAD.init_from_clusters`). Results can be cached in an ``.npz`` file.
+(:meth:`MultiResNetVLAD.init_from_clusters`). The centres and alpha can be cached in an ``.npz``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,6 +82,32 @@ def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
     return json.dumps(info, sort_keys=True, default=str)
 
 
+def image_level_batches(model, batch_size: int) -> Callable[[Sequence[Path]], Iterable[tuple[list[int], list[torch.Tensor]]]]:
+    """The default feature source: decode images and run ``model.encode_levels`` on batches."""
+
+    def batches(paths: Sequence[Path]):
+        for idx, batch in iter_batches(paths, model.config.resize, batch_size):
+            yield idx, model.encode_levels(batch, multires=True, source=f"image {paths[idx[0]]}")
+
+    return batches
+
+
+def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | None:
+    """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no)."""
+    if cache_file is None or not Path(cache_file).is_file():
+        return None
+    try:
+        with np.load(cache_file, allow_pickle=False) as data:
+            if str(data["key"]) != key:
+                return None
+            alpha = model.pool.init_from_clusters(data["centroids"], alpha=float(data["alpha"]))
+    except (OSError, KeyError, ValueError, MRNetVLADError):
+        log.warning("vocabulary: cache %s unreadable, rebuilding", cache_file)
+        return None
+    log.info("vocabulary: reused %s", cache_file)
+    return alpha
+
+
 def build_vocabulary(
     model,
     paths: Sequence[str | Path],
@@ -90,16 +116,22 @@ def build_vocabulary(
     progress: bool = True,
     keep_levels: bool = False,
     keep_budget_bytes: int = 2 * 1024**3,
+    level_batches: Callable[[Sequence[Path]], Iterable[tuple[list[int], list[torch.Tensor]]]] | None = None,
+    cache_key: str | None = None,
 ) -> tuple[float, dict[int, list[torch.Tensor]]]:
     """Fit the model's vocabulary on ``paths`` (database images) and initialise its layer.
 
     Args:
         model: a :class:`~mrnetvlad.models.model.MRNetVLAD`.
         paths: database image paths; up to ``conf.max_images`` are sampled (seeded).
-        cache_file: ``.npz`` holding centroids and the sampled descriptors; reused if it was
-            made with the same settings, written atomically otherwise.
+        cache_file: ``.npz`` holding the centroids and alpha; reused if it was made with the
+            same settings, written atomically otherwise.
         keep_levels: also return the encoded pyramid of each sampled image (float16, while
             under ``keep_budget_bytes``) so callers can aggregate them without re-encoding.
+        level_batches: where the multi-resolution features come from: a function of the chosen
+            paths yielding ``(indices, levels)`` batches (default: decode + ``encode_levels``;
+            training passes its frozen-prefix cache).
+        cache_key: identifies the settings in the cache (default: derived from model and conf).
 
     Returns:
         ``(alpha, {image index: levels})``.
@@ -108,21 +140,16 @@ def build_vocabulary(
     paths = [Path(p) for p in paths]
     if not paths:
         raise MRNetVLADError("vocabulary: no images to cluster")
-    key = _cache_key(model, paths, conf)
-    if cache_file is not None and Path(cache_file).is_file():
-        try:
-            with np.load(cache_file, allow_pickle=False) as data:
-                if str(data["key"]) == key:
-                    alpha = model.pool.init_from_clusters(data["centroids"], data["descriptors"])
-                    log.info("vocabulary: reused %s", cache_file)
-                    return alpha, {}
-        except (OSError, KeyError, ValueError):
-            log.warning("vocabulary: cache %s unreadable, rebuilding", cache_file)
+    key = cache_key or _cache_key(model, paths, conf)
+    alpha = load_cached_vocabulary(model, cache_file, key)
+    if alpha is not None:
+        return alpha, {}
     rng = np.random.default_rng(conf.seed)
     n_img = min(conf.max_images, len(paths))
     chosen = np.sort(rng.choice(len(paths), size=n_img, replace=False)) if n_img < len(paths) else np.arange(len(paths))
     per_image = max(conf.min_per_image, math.ceil(conf.max_descriptors / n_img))
     generator = torch.Generator().manual_seed(conf.seed)
+    source = level_batches or image_level_batches(model, conf.batch_size)
     kept: dict[int, list[torch.Tensor]] = {}
     kept_bytes = 0
     samples = []
@@ -130,9 +157,7 @@ def build_vocabulary(
     model.eval()
     bar = tqdm(total=n_img, desc="vocabulary features", unit="img", disable=not progress, leave=False)
     with torch.inference_mode():
-        sub = [paths[i] for i in chosen]
-        for idx, batch in iter_batches(sub, model.config.resize, conf.batch_size):
-            levels = model.encode_levels(batch, multires=True, source=f"image {sub[idx[0]]}")
+        for idx, levels in source([paths[i] for i in chosen]):
             samples.append(sample_features(levels, per_image, generator))
             if keep_levels:
                 size = sum(lv.numel() for lv in levels) * 2
@@ -154,5 +179,5 @@ def build_vocabulary(
     if cache_file is not None:
         with atomic_path(cache_file, ".npz") as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, key=np.array(key), centroids=centroids, descriptors=descriptors.astype(np.float32))
+                np.savez(fh, key=np.array(key), centroids=centroids, alpha=np.float64(alpha))
     return alpha, kept

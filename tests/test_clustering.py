@@ -1,0 +1,69 @@
+"""Vocabulary k-means: sampling from the multi-resolution union, the cache, alpha."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.models.netvlad import MultiResNetVLAD
+from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary, sample_features
+
+
+def _images(tmp_path, n=6):
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(n):
+        p = tmp_path / f"{i}.png"
+        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(p)
+        paths.append(p)
+    return paths
+
+
+def test_cached_vocabulary_gives_the_same_layer(tmp_path):
+    """Regression: a reloaded cache once lost the descriptors alpha is computed from (NaN)."""
+    paths = _images(tmp_path)
+    conf = ClusterConfig(max_descriptors=400, min_per_image=20, niter=5, batch_size=3)
+    a = MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [64, 48]})
+    alpha, _ = build_vocabulary(a, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
+    assert np.isfinite(alpha) and alpha > 0
+    b = MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [64, 48]})
+    alpha_b, _ = build_vocabulary(b, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
+    assert alpha_b == pytest.approx(alpha)
+    assert torch.equal(a.pool.centroids, b.pool.centroids)
+    assert torch.allclose(a.pool.conv.weight, b.pool.conv.weight)
+    # another setting (scales) does not reuse the cache
+    c = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 48]})
+    build_vocabulary(c, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
+    assert not torch.equal(a.pool.centroids, c.pool.centroids)
+
+
+def test_keep_levels_returns_encoded_pyramids(tmp_path):
+    paths = _images(tmp_path, 4)
+    model = MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [64, 48]})
+    _, kept = build_vocabulary(model, paths, ClusterConfig(max_descriptors=200, min_per_image=10, niter=3),
+                               keep_levels=True, progress=False)
+    assert sorted(kept) == [0, 1, 2, 3]
+    assert [tuple(lv.shape) for lv in kept[0]] == [(1, 512, 3, 4), (1, 512, 1, 2)]
+    assert kept[0][0].dtype == torch.float16
+
+
+def test_sample_features_from_union_is_normalised():
+    levels = [torch.randn(2, 8, 4, 4), torch.randn(2, 8, 2, 2)]
+    out = sample_features(levels, per_image=10, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (20, 8)
+    assert torch.allclose(out.norm(dim=1), torch.ones(20), atol=1e-5)
+    everything = sample_features(levels, per_image=1000, generator=torch.Generator().manual_seed(0))
+    assert everything.shape == (2 * 20, 8)  # all 16 + 4 positions of both levels
+
+
+def test_alpha_needs_descriptors():
+    layer = MultiResNetVLAD(4, 8)
+    with pytest.raises(MRNetVLADError, match="alpha needs sampled descriptors"):
+        layer.init_from_clusters(np.ones((4, 8), np.float32), np.zeros((0, 8), np.float32))
+    with pytest.raises(MRNetVLADError, match="positive"):
+        layer.init_from_clusters(np.ones((4, 8), np.float32), alpha=float("nan"))
+    assert layer.init_from_clusters(np.eye(4, 8, dtype=np.float32), alpha=5.0) == 5.0
