@@ -148,5 +148,6 @@ def test_fold_formula_on_random_conv():
 
 def test_random_weights_only_when_asked():
     model = load_model(weights="random")
-    assert isinstance(model, MRNetVLAD) and model.config.weights.startswith("random")
+    assert isinstance(model, MRNetVLAD) and model.config.weights == "random"
+    assert model.config.weights_resolved.startswith("random")
     assert np.isfinite(model.encoder.features[0].weight.detach().numpy()).all()

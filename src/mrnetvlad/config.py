@@ -61,7 +61,10 @@ class ModelConfig:
     preprocessing: PreprocessingConfig = field(default_factory=PreprocessingConfig)
     # Levels too small for a conv5_3 map: error (default) or skip them, logged.
     skip_small_levels: bool = False
+    # The weights asked for (a file, "auto" or "random": re-resolvable, e.g. on resume) and,
+    # for the record, which source and file they resolved to.
     weights: str = "auto"
+    weights_resolved: str | None = None
 
     def validate(self) -> None:
         from mrnetvlad.models.pyramid import parse_scales

@@ -240,7 +240,8 @@ def load_model(
         return model_from_checkpoint_dict(resolved.checkpoint, resolved.path, overrides=config).to(device)
     conf = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else config
     conf.preprocessing = resolved.preprocessing
-    conf.weights = resolved.describe()
+    conf.weights = "random" if resolved.path is None else (str(weights) if weights not in (None, "") else "auto")
+    conf.weights_resolved = resolved.describe()
     model = MRNetVLAD(conf)
     if resolved.state_dict is not None:
         model.encoder.load_features_state_dict(resolved.state_dict, str(resolved.path))

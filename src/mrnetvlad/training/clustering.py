@@ -74,7 +74,7 @@ def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
         "scales": model.config.scales,
         "resize": model.config.resize,
         "num_clusters": model.config.num_clusters,
-        "weights": model.config.weights,
+        "weights": model.config.weights_resolved or model.config.weights,
         "num_images": len(paths),
         "first": str(paths[0]) if paths else "",
         "conf": vars(conf),
