@@ -6,7 +6,7 @@ with 95% bootstrap intervals, and writes the Markdown table. All runs share one 
 cache (conv1-4 are frozen ImageNet VGG-16; conv5 + the VLAD layer train), so the prefix is
 computed once. Usage::
 
-    MRNETVLAD_DATA=/work/shared/data python scripts/nordland_ablation.py --out /tmp/nordland \
+    MRNETVLAD_DATA=../shared/data python scripts/nordland_ablation.py --out outputs/nordland \
         --md docs/nordland_ablation.md [--step 12] [--queries 64] [--epochs 2]
 """
 
@@ -110,7 +110,7 @@ def write_table(rows: list[dict], base: dict, args) -> None:
         test = row["result"]["test"]
         lines.append(f"| {row['label']} | {_cell(test['BR'], '1')} | {_cell(test['BR'], '5')} | "
                      f"{_cell(test['BR+MLR'], '1')} | {_cell(test['BR+MLR'], '5')} | {row['seconds']:.0f} |")
-    lines += ["", "Command:", "", "```", "MRNETVLAD_DATA=/work/shared/data python " + " ".join(["scripts/nordland_ablation.py", *sys.argv[1:]]), "```", ""]
+    lines += ["", "Command:", "", "```", "MRNETVLAD_DATA=../shared/data python " + " ".join(["scripts/nordland_ablation.py", *sys.argv[1:]]), "```", ""]
     lines += ["Timings per run (s): " + "; ".join(f"{r['label']}: {r['result']['timings']}" for r in rows), ""]
     args.md.parent.mkdir(parents=True, exist_ok=True)
     args.md.write_text("\n".join(lines))

@@ -12,8 +12,8 @@ from mrnetvlad import bench
 EXPECTED_IDS = {"P1-speedup", "P1-floor", "P1-memory", "P1-diff", "P2", "P3", "P4", "P5-qps", "P5-recall", "P6"}
 
 
-@pytest.mark.skipif(not (bench.DATA_ROOT / "corridor" / "query").is_dir(), reason="Corridor data not available")
-def test_bench_smoke_json_complete(tmp_path: Path) -> None:
+@pytest.mark.realdata
+def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
     out = tmp_path / "bench.json"
     assert bench.main(["--smoke", "--device", "cpu", "--weights", "random", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())

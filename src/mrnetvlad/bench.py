@@ -49,7 +49,15 @@ import torch
 import torch.nn.functional as F
 from torch.utils._python_dispatch import TorchDispatchMode
 
-DATA_ROOT = Path(os.environ.get("MRNETVLAD_DATA", "/work/shared/data"))
+
+def data_root() -> Path:
+    """The real data folder ($MRNETVLAD_DATA), with a clear error when it is not set."""
+    root = os.environ.get("MRNETVLAD_DATA")
+    if not root:
+        raise SystemExit("bench: MRNETVLAD_DATA is not set: point it at the folder holding corridor/ (real images for P2, P3, P5, P6)")
+    return Path(root)
+
+
 WARMUP = True  # one untimed call of each function first (off in --smoke)
 
 
@@ -350,7 +358,7 @@ def bench_p1(sizes: Sizes, device: torch.device) -> list[dict]:
 # ------------------------------------------------------------------------------------------
 def corridor_paths(limit: int = 0) -> tuple[list[Path], list[Path]]:
     """(queries, database) image paths of Corridor, ``limit`` of each when > 0."""
-    root = DATA_ROOT / "corridor"
+    root = data_root() / "corridor"
     q = sorted((root / "query").glob("*.jpg"))
     db = sorted((root / "ref").glob("*.jpg"))
     if not q or not db:
@@ -508,7 +516,7 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
     from mrnetvlad.retrieval.search import build_index, search_index
     from mrnetvlad.training.clustering import ClusterConfig
 
-    ds = load_dataset("corridor", data_root=DATA_ROOT)
+    ds = load_dataset("corridor", data_root=data_root())
     nq = sizes.p5_images or ds.num_queries
     nd = sizes.p5_images or ds.num_database
     queries, database = ds.queries[:nq], ds.database[:nd]
