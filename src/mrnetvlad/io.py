@@ -64,6 +64,26 @@ def write_json(path: str | Path, data: Any) -> Path:
     return atomic_write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n")
 
 
+TRUST_HINT = "a pickle of another project you trust converts with `mrnetvlad convert --trust-checkpoint`"
+
+
+def load_torch_file(path: str | Path, what: str = "checkpoint", hint: str = TRUST_HINT) -> Any:
+    """``torch.load(path, weights_only=True)`` on CPU: never runs code from the file.
+
+    Raises:
+        MRNetVLADError: naming the file, why it failed (truncated, corrupt, or needing pickle)
+            and ``hint``.
+    """
+    import torch
+
+    try:
+        return torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise MRNetVLADError(
+            f"{what} {path}: cannot be loaded safely ({type(err).__name__}: truncated, corrupt, or needs pickle; {hint})"
+        ) from None
+
+
 def _json_default(obj: Any):
     import numpy as np
 

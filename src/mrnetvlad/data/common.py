@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.errors import MRNetVLADError
 
-__all__ = ["IMAGE_SUFFIXES", "list_images", "check_exist", "positives_within_radius", "read_lines"]
+__all__ = ["IMAGE_SUFFIXES", "list_images", "check_exist", "positives_within_radius", "read_lines", "dataset_from_positions"]
 
 #: File suffixes treated as images when a reader lists a folder.
 IMAGE_SUFFIXES = IMAGE_EXTENSIONS
@@ -71,3 +71,31 @@ def read_lines(path: str | Path, what: str) -> list[str]:
     if not lines:
         raise MRNetVLADError(f"{what} {path}: empty list")
     return lines
+
+
+def dataset_from_positions(
+    name: str,
+    queries: Sequence[Path],
+    database: Sequence[Path],
+    query_positions: np.ndarray,
+    db_positions: np.ndarray,
+    radius: float,
+    meta: dict,
+    db_group_size: int = 1,
+):
+    """A :class:`~mrnetvlad.data.dataset.Dataset` whose positives are the database images within
+    ``radius`` of each query (the one way every position-based reader builds its ground truth)."""
+    from mrnetvlad.data.dataset import Dataset
+
+    return Dataset(
+        name=name,
+        queries=list(queries),
+        database=list(database),
+        positives=positives_within_radius(query_positions, db_positions, radius),
+        query_positions=query_positions,
+        db_positions=db_positions,
+        radius=float(radius),
+        db_group_size=int(db_group_size),
+        meta=meta,
+    )
+

@@ -10,8 +10,8 @@ import numpy as np
 from mrnetvlad.data.common import (
     FALLBACK_RADIUS,
     check_exist,
+    dataset_from_positions,
     list_images,
-    positives_within_radius,
 )
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
@@ -89,16 +89,8 @@ def read_utm_folders(
     database = list_images(db_dir, "UTM database folder", recursive=True)
     q_pos = np.array([parse_utm_name(p) for p in queries], dtype=np.float64)
     d_pos = np.array([parse_utm_name(p) for p in database], dtype=np.float64)
-    return Dataset(
-        name=name or Path(query_dir).parent.name or "utm",
-        queries=queries,
-        database=database,
-        positives=positives_within_radius(q_pos, d_pos, radius),
-        query_positions=q_pos,
-        db_positions=d_pos,
-        radius=radius,
-        meta={"format": "utm", "query_dir": str(query_dir), "db_dir": str(db_dir)},
-    )
+    return dataset_from_positions(name or Path(query_dir).parent.name or "utm", queries, database, q_pos, d_pos, radius,
+                                  {"format": "utm", "query_dir": str(query_dir), "db_dir": str(db_dir)})
 
 
 def read_position_csv(path: str | Path, check_images: bool = True) -> tuple[list[Path], np.ndarray]:
@@ -150,13 +142,5 @@ def read_csv_pair(
     radius = FALLBACK_RADIUS if radius is None else float(radius)
     queries, q_pos = read_position_csv(query_csv, check_images)
     database, d_pos = read_position_csv(db_csv, check_images)
-    return Dataset(
-        name=name or Path(query_csv).stem,
-        queries=queries,
-        database=database,
-        positives=positives_within_radius(q_pos, d_pos, radius),
-        query_positions=q_pos,
-        db_positions=d_pos,
-        radius=radius,
-        meta={"format": "csv", "query_csv": str(query_csv), "db_csv": str(db_csv)},
-    )
+    return dataset_from_positions(name or Path(query_csv).stem, queries, database, q_pos, d_pos, radius,
+                                  {"format": "csv", "query_csv": str(query_csv), "db_csv": str(db_csv)})

@@ -21,7 +21,11 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from mrnetvlad.data.common import DEFAULT_RADII, check_exist, positives_within_radius
+from mrnetvlad.data.common import (
+    DEFAULT_RADII,
+    check_exist,
+    dataset_from_positions,
+)
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
 
@@ -180,18 +184,9 @@ def read_netvlad_mat(
     if check_images:
         check_exist(queries, f"{path}: queries under {qroot}")
         check_exist(database, f"{path}: database under {root}")
-    return Dataset(
-        name=name or path.stem,
-        queries=queries,
-        database=database,
-        positives=positives_within_radius(s["utmQ"], s["utmDb"], radius),
-        query_positions=s["utmQ"],
-        db_positions=s["utmDb"],
-        radius=float(radius),
-        db_group_size=int(db_group_size),
-        meta={"format": "netvlad-mat", "layout": s["layout"], "whichSet": s["whichSet"],
-              "source": str(path), "image_root": str(root), "query_root": str(qroot)},
-    )
+    return dataset_from_positions(name or path.stem, queries, database, s["utmQ"], s["utmDb"], radius,
+                                  {"format": "netvlad-mat", "layout": s["layout"], "whichSet": s["whichSet"],
+              "source": str(path), "image_root": str(root), "query_root": str(qroot)}, db_group_size=int(db_group_size))
 
 
 def _check_groups(db_positions: np.ndarray, group: int, source: str) -> None:

@@ -7,7 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mrnetvlad.data.common import check_exist, positives_within_radius, read_lines
+from mrnetvlad.data.common import (
+    check_exist,
+    dataset_from_positions,
+    read_lines,
+)
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.netvlad_mat import TOKYO247_GROUP, _check_groups
 from mrnetvlad.errors import MRNetVLADError
@@ -81,15 +85,6 @@ def read_patchnetvlad(
     if db_group_size > 1:
         _check_groups(utm_db, db_group_size, str(gt_npz))
     radius = thr if radius is None else float(radius)
-    return Dataset(
-        name=name or Path(gt_npz).stem,
-        queries=queries,
-        database=database,
-        positives=positives_within_radius(utm_q, utm_db, radius),
-        query_positions=utm_q,
-        db_positions=utm_db,
-        radius=radius,
-        db_group_size=int(db_group_size),
-        meta={"format": "patchnetvlad", "query_list": str(query_list), "db_list": str(db_list),
-              "gt": str(gt_npz), "image_root": str(root)},
-    )
+    return dataset_from_positions(name or Path(gt_npz).stem, queries, database, utm_q, utm_db, radius,
+                                  {"format": "patchnetvlad", "query_list": str(query_list), "db_list": str(db_list),
+              "gt": str(gt_npz), "image_root": str(root)}, db_group_size=int(db_group_size))

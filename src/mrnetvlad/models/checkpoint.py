@@ -15,7 +15,7 @@ import torch
 
 from mrnetvlad.config import ModelConfig, from_dict, to_dict
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path
+from mrnetvlad.io import atomic_path, load_torch_file
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.preprocessing import PreprocessingConfig
 from mrnetvlad.models.whitening import PCAWhitening
@@ -49,13 +49,7 @@ def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise MRNetVLADError(f"checkpoint {path} does not exist")
-    try:
-        data = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise MRNetVLADError(
-            f"checkpoint {path}: cannot be loaded safely ({type(err).__name__}: truncated, corrupt, "
-            "or a pickle of another project: convert one you trust with `mrnetvlad convert --trust-checkpoint`)"
-        ) from None
+    data = load_torch_file(path, "checkpoint")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MRNetVLADError(
             f"checkpoint {path}: not a mrnetvlad checkpoint (no format '{FORMAT}'); convert other "
@@ -83,6 +77,18 @@ def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelC
             if fixed in over and over[fixed] != getattr(conf, fixed):
                 raise MRNetVLADError(
                     f"checkpoint {source}: has {fixed}={getattr(conf, fixed)}, but {over[fixed]} was asked"
+                )
+        asked = over.get("scale_clusters")
+        if asked is not None and list(asked) != list(conf.scale_clusters or []):
+            have = "a shared vocabulary" if conf.scale_clusters is None else f"scale_clusters={conf.scale_clusters}"
+            raise MRNetVLADError(f"checkpoint {source}: has {have}, but scale_clusters={list(asked)} was asked")
+        if conf.scale_clusters is not None and "scales" in over:
+            from mrnetvlad.models.pyramid import parse_scales
+
+            if parse_scales(over["scales"]) != parse_scales(conf.scales):
+                raise MRNetVLADError(
+                    f"checkpoint {source}: its scale-specific vocabulary is tied to scales {conf.scales!r}, "
+                    f"but scales {over['scales']!r} were asked"
                 )
         for key in ("scales", "resize", "skip_small_levels", "trainable"):
             if key in over:

@@ -28,6 +28,7 @@ import torch
 
 from mrnetvlad.config import ModelConfig
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import load_torch_file
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.whitening import PCAWhitening
@@ -40,19 +41,18 @@ def load_foreign(path: str | Path, trust: bool = False) -> dict:
     path = Path(path)
     if not path.is_file():
         raise MRNetVLADError(f"checkpoint {path} does not exist")
-    try:
-        data = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as err:
-        if not trust:
-            raise MRNetVLADError(
-                f"checkpoint {path}: cannot be loaded with weights_only=True ({type(err).__name__}); if you trust "
-                "its source, pass --trust-checkpoint (unpickling can run code from the file)"
-            ) from None
-        log.warning("checkpoint %s: loading with weights_only=False (--trust-checkpoint)", path)
+    if trust:
         try:
-            data = torch.load(str(path), map_location="cpu", weights_only=False)
-        except Exception as err2:
-            raise MRNetVLADError(f"checkpoint {path}: cannot be loaded ({type(err2).__name__})") from None
+            data = load_torch_file(path, "checkpoint")
+        except MRNetVLADError:
+            log.warning("checkpoint %s: loading with weights_only=False (--trust-checkpoint)", path)
+            try:
+                data = torch.load(str(path), map_location="cpu", weights_only=False)
+            except Exception as err2:
+                raise MRNetVLADError(f"checkpoint {path}: cannot be loaded ({type(err2).__name__})") from None
+    else:
+        data = load_torch_file(path, "checkpoint", hint="if you trust its source, pass --trust-checkpoint "
+                               "(unpickling can run code from the file)")
     state = data.get("state_dict", data) if isinstance(data, dict) else None
     if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
         raise MRNetVLADError(f"checkpoint {path}: holds no state dict")

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import load_torch_file
 from mrnetvlad.models.encoder import CONV_INDICES, CONV_NAMES
 from mrnetvlad.models.preprocessing import CAFFE, TORCHVISION, PreprocessingConfig
 
@@ -91,13 +92,7 @@ def fold_caffe_into_conv1(
 
 def torchvision_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """Load a torchvision VGG-16 ``.pth`` state dict safely (``weights_only=True``)."""
-    try:
-        state = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise MRNetVLADError(
-            f"{path}: cannot be read as a weights-only torch file ({type(err).__name__}); if it is "
-            "another project's pickled checkpoint you trust, convert it first with `mrnetvlad convert --trust-checkpoint`"
-        ) from err
+    state = load_torch_file(path, "weights file")
     if not isinstance(state, dict):
         raise MRNetVLADError(f"{path}: expected a state dict, got {type(state).__name__}")
     return state
