@@ -1,4 +1,4 @@
-"""``mrnetvlad plot recall A.json B.json ... --out FILE.png``."""
+"""``mrnetvlad plot recall|resolution|clusters ... --out FILE.png``."""
 
 from __future__ import annotations
 
@@ -19,6 +19,60 @@ def register(sub) -> None:
     r.add_argument("--title", default=None, help="figure title")
     r.add_argument("--max-n", type=int, default=None, help="largest N drawn (default: all)")
     r.set_defaults(func=run_recall)
+
+    s = kinds.add_parser(
+        "resolution", help="Recall@1 of BR and BR+MLR as the test-time base resolution is scaled (paper Fig. 3)",
+        description="Fits the vocabulary once at --resize, then describes queries and database at "
+        "--resize scaled by each factor; writes OUT (PNG) and OUT with suffix .json.",
+    )
+    s.add_argument("--dataset", default="corridor", help="dataset spec or name (default corridor)")
+    s.add_argument("--resize", default="320x240", help="base resolution WxH (default 320x240)")
+    s.add_argument("--factors", default="0.5,0.625,0.75,0.875,1,1.25", help="comma-separated scale factors")
+    s.add_argument("--weights", default="auto", help="encoder weights")
+    s.add_argument("--checkpoint", default=None, help="trained checkpoint")
+    s.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    s.set_defaults(func=run_resolution)
+
+    c = kinds.add_parser(
+        "clusters", help="hard assignment of each pyramid level's features to the VLAD centres",
+        description="Draws, over IMAGE, the centre each conv5_3 feature of each pyramid level is "
+        "assigned to, with per-centre histograms of the contributing levels.",
+    )
+    c.add_argument("image", type=Path, help="the image")
+    c.add_argument("--database", type=Path, default=None, help="image folder to fit a k-means vocabulary (no checkpoint)")
+    c.add_argument("--resize", default="320x240", help="resolution WxH (default 320x240)")
+    c.add_argument("--scales", default="1-10", help="pyramid (default 1-10)")
+    c.add_argument("--weights", default="auto", help="encoder weights")
+    c.add_argument("--checkpoint", default=None, help="trained checkpoint")
+    c.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    c.set_defaults(func=run_clusters)
+
+
+def run_resolution(args) -> int:
+    from mrnetvlad.errors import MRNetVLADError
+    from mrnetvlad.pipelines.figures import SensitivityConfig, resolution_sensitivity
+
+    try:
+        factors = [float(f) for f in args.factors.split(",") if f.strip()]
+    except ValueError:
+        raise MRNetVLADError(f"--factors: {args.factors!r} is not a comma-separated list of numbers") from None
+    conf = SensitivityConfig(dataset=args.dataset, resize=args.resize, factors=factors, weights=args.weights,
+                             checkpoint=args.checkpoint)
+    res = resolution_sensitivity(conf, args.out)
+    for v, r in res["recall_at_1"].items():
+        print(f"{v:<8} " + "  ".join(f"x{f:g}: {100 * x:.1f}" for f, x in zip(res["factors"], r)))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def run_clusters(args) -> int:
+    from mrnetvlad.data.images import list_images
+    from mrnetvlad.pipelines.figures import cluster_assignments
+
+    database = list_images(args.database) if args.database else None
+    out = cluster_assignments(args.image, database, args.out, args.resize, args.scales, args.weights, args.checkpoint)
+    print(f"wrote {out}")
+    return 0
 
 
 def run_recall(args) -> int:

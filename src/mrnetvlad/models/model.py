@@ -20,7 +20,12 @@ from mrnetvlad.config import VARIANTS, ModelConfig, check_variant, from_dict
 from mrnetvlad.data.images import iter_batches
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.encoder import VGG16Encoder
-from mrnetvlad.models.netvlad import MultiResNetVLAD, spc_num_regions
+from mrnetvlad.models.netvlad import (
+    SPC_SCALE_SPECIFIC,
+    MultiResNetVLAD,
+    ScaleSpecificNetVLAD,
+    spc_num_regions,
+)
 from mrnetvlad.models.preprocessing import Normalize, PreprocessingConfig
 from mrnetvlad.models.pyramid import (
     ENCODER_STRIDE,
@@ -42,7 +47,8 @@ def _whitening_key(variant: str) -> str:
 
 
 class MRNetVLAD(nn.Module):
-    """MultiRes-NetVLAD: a VGG-16 encoder and a shared-vocabulary multi-resolution VLAD layer."""
+    """MultiRes-NetVLAD: a VGG-16 encoder and a shared-vocabulary multi-resolution VLAD layer
+    (or, with ``config.scale_clusters``, one vocabulary per pyramid level: the ablation)."""
 
     def __init__(self, config: ModelConfig | dict | None = None) -> None:
         super().__init__()
@@ -52,8 +58,14 @@ class MRNetVLAD(nn.Module):
         self.normalize_input = Normalize(config.preprocessing)
         self.encoder = VGG16Encoder()
         self.encoder.set_trainable(config.trainable)
-        self.pool = MultiResNetVLAD(config.num_clusters, config.encoder_dim, bias=config.vlad_bias)
         self.pyramid: PyramidSpec = parse_scales(config.scales)
+        self.pool: MultiResNetVLAD | ScaleSpecificNetVLAD
+        if config.scale_clusters is not None:
+            # one vocabulary per level (supplementary ablation); BR uses the base level's block
+            self.pool = ScaleSpecificNetVLAD(config.scale_clusters, config.encoder_dim, self.pyramid.factors.index(1),
+                                             bias=config.vlad_bias)
+        else:
+            self.pool = MultiResNetVLAD(config.num_clusters, config.encoder_dim, bias=config.vlad_bias)
         self.whitening = nn.ModuleDict()
 
     # -- configuration --------------------------------------------------------------------
@@ -64,8 +76,18 @@ class MRNetVLAD(nn.Module):
 
     def set_scales(self, scales: str | PyramidSpec) -> None:
         """Change the pyramid used by BR+MLR (and by training)."""
-        self.pyramid = parse_scales(scales)
+        spec = parse_scales(scales)
+        if self.scale_specific and spec != self.pyramid:
+            raise MRNetVLADError(
+                f"scales: a scale-specific vocabulary is tied to its pyramid {self.pyramid}; cannot switch to {spec}"
+            )
+        self.pyramid = spec
         self.config.scales = str(self.pyramid) if self.pyramid.mode == "gaussian" else ",".join(map(str, self.pyramid.factors))
+
+    @property
+    def scale_specific(self) -> bool:
+        """True when each pyramid level has its own vocabulary (``config.scale_clusters``)."""
+        return isinstance(self.pool, ScaleSpecificNetVLAD)
 
     @property
     def device(self) -> torch.device:
@@ -74,6 +96,8 @@ class MRNetVLAD(nn.Module):
     def descriptor_dim(self, variant: str) -> int:
         """Length of the descriptor of ``variant`` (after PCA when fitted)."""
         check_variant(variant)
+        if variant == "BR+SPC" and self.scale_specific:
+            raise MRNetVLADError(SPC_SCALE_SPECIFIC)
         key = _whitening_key(variant)
         if key in self.whitening:
             return self.whitening[key].out_dim
@@ -146,6 +170,8 @@ class MRNetVLAD(nn.Module):
         """Every asked variant from one pass of the encoder over the pyramid."""
         for v in variants:
             check_variant(v)
+        if self.scale_specific and "BR+SPC" in variants:
+            raise MRNetVLADError(SPC_SCALE_SPECIFIC)
         multires = "BR+MLR" in variants
         levels = self.encode_levels(images, multires=multires, source=source)
         base = None

@@ -3,7 +3,8 @@
 One vocabulary of K centres is shared by every resolution. For each level l the soft-assignment
 ``S^l = softmax_k(w_k . x + b_k)`` weighs the residuals to each centre; the residuals are summed
 over every position of every level, intra-normalised per centre, then L2-normalised. The
-descriptor has K * D entries whatever the number of levels.
+descriptor has K * D entries whatever the number of levels. :class:`ScaleSpecificNetVLAD` is the
+supplementary ablation: one such layer per level, each with its own vocabulary.
 
 The residual sum is computed without a (B, K, D, N) tensor:
 ``sum_n a_kn (x_n - c_k) = (A X^T)_k - (sum_n a_kn) c_k``: one batched matrix product per level.
@@ -21,6 +22,7 @@ from torch import nn
 from mrnetvlad.errors import MRNetVLADError
 
 SPC_GRIDS = (1, 2, 4)  # whole image + 2x2 + 4x4 = 21 regions (SPE-NetVLAD's 3 levels)
+SPC_SCALE_SPECIFIC = "BR+SPC: not defined for a scale-specific vocabulary (use BR or BR+MLR)"
 
 
 class MultiResNetVLAD(nn.Module):
@@ -174,6 +176,115 @@ class MultiResNetVLAD(nn.Module):
     def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
         """BR+SPC descriptor (B, R*K*D): each region's VLAD intra-normalised, concatenated, L2."""
         return self.normalize(self.spc_region_sums(feat, grids))
+
+
+class ScaleSpecificNetVLAD(nn.Module):
+    """Scale-specific vocabularies (supplementary table "common_distrib_vocab").
+
+    Level ``l`` of the pyramid has its own :class:`MultiResNetVLAD` of ``K_l`` centres; each
+    level's residual sums (its features to its own centres) are intra-normalised per centre, the
+    blocks concatenated in pyramid order and L2-normalised once: ``sum(K_l) * D`` entries, the
+    size of the shared-vocabulary descriptor when ``sum(K_l) = K``. A level that is not given
+    (BR passes only the base level) contributes a zero block, so the size never changes.
+
+    Args:
+        level_clusters: ``K_l`` per pyramid level, in pyramid order.
+        dim: D.
+        base_index: which level is the full-resolution one (what a single map stands for).
+        normalize_input, bias: as for :class:`MultiResNetVLAD`, for every level.
+    """
+
+    def __init__(self, level_clusters: list[int] | tuple[int, ...], dim: int = 512, base_index: int = 0,
+                 normalize_input: bool = True, bias: bool = False) -> None:
+        super().__init__()
+        level_clusters = [int(k) for k in level_clusters]
+        if not level_clusters:
+            raise MRNetVLADError("netvlad: scale-specific vocabulary needs at least one level")
+        if not 0 <= base_index < len(level_clusters):
+            raise MRNetVLADError(f"netvlad: base level {base_index} is not one of the {len(level_clusters)} levels")
+        self.pools = nn.ModuleList(MultiResNetVLAD(k, dim, normalize_input, bias) for k in level_clusters)
+        self.level_clusters = level_clusters
+        self.num_clusters = sum(level_clusters)
+        self.dim = dim
+        self.base_index = base_index
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.pools)
+
+    @property
+    def output_dim(self) -> int:
+        return self.num_clusters * self.dim
+
+    @property
+    def initialised(self) -> torch.Tensor:
+        """True (a bool tensor, like :class:`MultiResNetVLAD`'s buffer) when every level is."""
+        return torch.stack([p.initialised for p in self.pools]).all()
+
+    # -- vocabulary ---------------------------------------------------------------------------
+    def init_from_level_clusters(self, centroids: list[np.ndarray], descriptors: list[np.ndarray | None] | None = None,
+                                 alphas: list[float | None] | None = None) -> list[float]:
+        """Initialise each level from its own k-means centres ("vladv1", per level).
+
+        ``descriptors[l]`` (the features level ``l``'s centres were fitted on) gives its alpha;
+        or ``alphas[l]`` as given (e.g. from a cache). Returns the alphas.
+        """
+        n = self.num_levels
+        descriptors = list(descriptors) if descriptors is not None else [None] * n
+        alphas = list(alphas) if alphas is not None else [None] * n
+        if not (len(centroids) == len(descriptors) == len(alphas) == n):
+            raise MRNetVLADError(
+                f"vocabulary: scale-specific vocabulary needs {n} levels of centres, got {len(centroids)}"
+            )
+        return [p.init_from_clusters(c, d, a) for p, c, d, a in zip(self.pools, centroids, descriptors, alphas)]
+
+    def init_from_clusters(self, centroids, descriptors=None, alpha=None) -> float:
+        raise MRNetVLADError("vocabulary: a scale-specific vocabulary is initialised per level (init_from_level_clusters)")
+
+    # -- aggregation --------------------------------------------------------------------------
+    def _by_level(self, levels, indices) -> list[torch.Tensor | None]:
+        if isinstance(levels, torch.Tensor):
+            levels, indices = [levels], [self.base_index] if indices is None else indices
+        levels = list(levels)
+        if indices is None:
+            if len(levels) != self.num_levels:
+                raise MRNetVLADError(
+                    f"netvlad: scale-specific vocabulary expects {self.num_levels} pyramid levels (or the base map), "
+                    f"got {len(levels)}"
+                )
+            indices = range(self.num_levels)
+        indices = list(indices)
+        if len(indices) != len(levels) or len(set(indices)) != len(indices) or any(
+            not 0 <= i < self.num_levels for i in indices
+        ):
+            raise MRNetVLADError(f"netvlad: level indices {indices} do not fit {len(levels)} maps of {self.num_levels} levels")
+        out: list[torch.Tensor | None] = [None] * self.num_levels
+        for i, feat in zip(indices, levels):
+            out[i] = feat
+        if all(f is None for f in out):
+            raise MRNetVLADError("netvlad: no feature levels to aggregate")
+        return out
+
+    def residual_sums(self, levels: list[torch.Tensor | None] | torch.Tensor, indices: list[int] | None = None) -> torch.Tensor:
+        """Un-normalised residual sums (B, sum K_l, D): each level to its own centres, in pyramid
+        order; zeros for a level not given (``None`` in ``levels``, or absent from ``indices``)."""
+        by_level = self._by_level(levels, indices)
+        ref = next(f for f in by_level if f is not None)
+        blocks = []
+        for pool, feat in zip(self.pools, by_level):
+            if feat is None:
+                blocks.append(ref.new_zeros(ref.shape[0], pool.num_clusters, self.dim))
+            else:
+                blocks.append(pool.residual_sums([feat]))
+        return torch.cat(blocks, dim=1)
+
+    def forward(self, levels: list[torch.Tensor | None] | torch.Tensor, indices: list[int] | None = None) -> torch.Tensor:
+        """Descriptor (B, sum K_l * D) of the pyramid levels (all, in order; or the base map alone;
+        or the maps of the levels ``indices``)."""
+        return MultiResNetVLAD.normalize(self.residual_sums(levels, indices))
+
+    def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
+        raise MRNetVLADError(SPC_SCALE_SPECIFIC)
 
 
 def spc_num_regions(grids: tuple[int, ...] = SPC_GRIDS) -> int:

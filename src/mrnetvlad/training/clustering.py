@@ -5,6 +5,12 @@ features are sampled from database images, a fixed number per image, from the *u
 pyramid levels (the same ``MRNetVLAD.encode_levels`` used everywhere), then clustered with faiss
 k-means (100 iterations). The layer is initialised with NetVLAD's "vladv1" rule
 (:meth:`MultiResNetVLAD.init_from_clusters`). The centres and alpha can be cached in an ``.npz``.
+
+Scale-specific vocabularies (``model.scale_clusters``, the supplementary ablation): one k-means
+of ``K_l`` centres per pyramid level, on features sampled from that level alone. The sampling is
+the shared one applied to each level: the same images, ``per_image`` features from each level's
+map (all of them when it has fewer positions), up to ``max_descriptors`` per level; each level's
+alpha comes from its own sample. Cached as ``centroids_l`` / ``alpha_l`` per level.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from tqdm import tqdm
 from mrnetvlad.data.images import iter_batches
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
+from mrnetvlad.models.netvlad import ScaleSpecificNetVLAD
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +86,8 @@ def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
         "first": str(paths[0]) if paths else "",
         "conf": vars(conf),
     }
+    if getattr(model.config, "scale_clusters", None) is not None:  # absent: shared keys unchanged
+        info["scale_clusters"] = list(model.config.scale_clusters)
     return json.dumps(info, sort_keys=True, default=str)
 
 
@@ -92,15 +101,31 @@ def image_level_batches(model, batch_size: int) -> Callable[[Sequence[Path]], It
     return batches
 
 
-def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | None:
-    """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no)."""
+def _scale_specific(model) -> bool:
+    return isinstance(model.pool, ScaleSpecificNetVLAD)
+
+
+def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | list[float] | None:
+    """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no).
+
+    Shared vocabulary: ``centroids``, ``alpha``. Scale-specific: ``num_levels`` and, per level
+    ``l``, ``centroids_l``, ``alpha_l`` (the alphas are returned as a list).
+    """
     if cache_file is None or not Path(cache_file).is_file():
         return None
     try:
         with np.load(cache_file, allow_pickle=False) as data:
             if str(data["key"]) != key:
                 return None
-            alpha = model.pool.init_from_clusters(data["centroids"], alpha=float(data["alpha"]))
+            if _scale_specific(model):
+                n = int(data["num_levels"])
+                if n != model.pool.num_levels:
+                    raise MRNetVLADError(f"vocabulary: cache has {n} levels, expected {model.pool.num_levels}")
+                alpha = model.pool.init_from_level_clusters(
+                    [data[f"centroids_{i}"] for i in range(n)], alphas=[float(data[f"alpha_{i}"]) for i in range(n)]
+                )
+            else:
+                alpha = model.pool.init_from_clusters(data["centroids"], alpha=float(data["alpha"]))
     except (OSError, KeyError, ValueError, MRNetVLADError):
         log.warning("vocabulary: cache %s unreadable, rebuilding", cache_file)
         return None
@@ -118,7 +143,7 @@ def build_vocabulary(
     keep_budget_bytes: int = 2 * 1024**3,
     level_batches: Callable[[Sequence[Path]], Iterable[tuple[list[int], list[torch.Tensor]]]] | None = None,
     cache_key: str | None = None,
-) -> tuple[float, dict[int, list[torch.Tensor]]]:
+) -> tuple[float | list[float], dict[int, list[torch.Tensor]]]:
     """Fit the model's vocabulary on ``paths`` (database images) and initialise its layer.
 
     Args:
@@ -134,7 +159,8 @@ def build_vocabulary(
         cache_key: identifies the settings in the cache (default: derived from model and conf).
 
     Returns:
-        ``(alpha, {image index: levels})``.
+        ``(alpha, {image index: levels})``; for a scale-specific vocabulary alpha is the list of
+        the per-level alphas.
     """
     conf = conf or ClusterConfig()
     paths = [Path(p) for p in paths]
@@ -152,13 +178,22 @@ def build_vocabulary(
     source = level_batches or image_level_batches(model, conf.batch_size)
     kept: dict[int, list[torch.Tensor]] = {}
     kept_bytes = 0
-    samples = []
+    scale_specific = _scale_specific(model)
+    # scale-specific: each level's k-means gets its own sample (the same per-image count from that
+    # level's map, up to max_descriptors per level); shared: one sample of the union
+    samples: list = [[] for _ in range(model.pool.num_levels)] if scale_specific else []
     was_training = model.training
     model.eval()
     bar = tqdm(total=n_img, desc="vocabulary features", unit="img", disable=not progress, leave=False)
     with torch.inference_mode():
         for idx, levels in source([paths[i] for i in chosen]):
-            samples.append(sample_features(levels, per_image, generator))
+            if scale_specific:
+                if len(levels) != len(samples):
+                    raise MRNetVLADError(f"vocabulary: expected {len(samples)} pyramid levels per image, got {len(levels)}")
+                for bucket, lv in zip(samples, levels):
+                    bucket.append(sample_features([lv], per_image, generator))
+            else:
+                samples.append(sample_features(levels, per_image, generator))
             if keep_levels:
                 size = sum(lv.numel() for lv in levels) * 2
                 if kept_bytes + size <= keep_budget_bytes:
@@ -168,10 +203,9 @@ def build_vocabulary(
             bar.update(len(idx))
     bar.close()
     model.train(was_training)
-    descriptors = torch.cat(samples).numpy()
-    if descriptors.shape[0] > conf.max_descriptors:
-        pick = rng.choice(descriptors.shape[0], size=conf.max_descriptors, replace=False)
-        descriptors = descriptors[np.sort(pick)]
+    if scale_specific:
+        return _fit_levels(model, samples, rng, conf, key, cache_file, n_img), kept
+    descriptors = _subsample(torch.cat(samples).numpy(), conf.max_descriptors, rng)
     centroids = kmeans(descriptors, model.config.num_clusters, conf.niter, conf.seed)
     alpha = model.pool.init_from_clusters(centroids, descriptors)
     log.info("vocabulary: %d centres from %d features of %d images, alpha %.2f",
@@ -181,3 +215,29 @@ def build_vocabulary(
             with open(tmp, "wb") as fh:
                 np.savez(fh, key=np.array(key), centroids=centroids, alpha=np.float64(alpha))
     return alpha, kept
+
+
+def _subsample(descriptors: np.ndarray, budget: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``budget`` rows of ``descriptors`` (seeded, order kept)."""
+    if descriptors.shape[0] > budget:
+        pick = rng.choice(descriptors.shape[0], size=budget, replace=False)
+        descriptors = descriptors[np.sort(pick)]
+    return descriptors
+
+
+def _fit_levels(model, samples: list[list[torch.Tensor]], rng: np.random.Generator, conf: ClusterConfig, key: str,
+                cache_file: str | Path | None, n_img: int) -> list[float]:
+    """One k-means per pyramid level (``K_l`` centres on that level's features), per-level init."""
+    pool = model.pool
+    descs = [_subsample(torch.cat(bucket).numpy(), conf.max_descriptors, rng) for bucket in samples]
+    cents = [kmeans(d, k, conf.niter, conf.seed) for d, k in zip(descs, pool.level_clusters)]
+    alphas = pool.init_from_level_clusters(cents, descs)
+    log.info("vocabulary: scale-specific %s centres from %s features of %d images, alphas %s",
+             pool.level_clusters, [d.shape[0] for d in descs], n_img, ", ".join(f"{a:.2f}" for a in alphas))
+    if cache_file is not None:
+        arrays = {f"centroids_{i}": c for i, c in enumerate(cents)}
+        arrays.update({f"alpha_{i}": np.float64(a) for i, a in enumerate(alphas)})
+        with atomic_path(cache_file, ".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, key=np.array(key), num_levels=np.int64(len(cents)), **arrays)
+    return alphas

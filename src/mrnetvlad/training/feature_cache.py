@@ -163,6 +163,8 @@ class TrainEncoder:
         self.paths = [Path(p) for p in paths]
         self.prefix = prefix
         self.random_resize = list(random_resize) if random_resize else None
+        if self.random_resize and getattr(model, "scale_specific", False):
+            raise MRNetVLADError("random_resize: cannot be combined with a scale-specific vocabulary (model.scale_clusters)")
         self.prefix_rows = prefix.rows(self.paths) if prefix is not None else None
 
     def _images(self, indices: Sequence[int]) -> torch.Tensor:

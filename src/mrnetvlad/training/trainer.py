@@ -95,6 +95,21 @@ class TrainConfig:
             raise MRNetVLADError("random_resize: cannot be combined with cache_frozen_prefix")
         if self.random_resize and any(int(f) < 1 for f in self.random_resize):
             raise MRNetVLADError("random_resize: factors must be >= 1")
+        scale_clusters = getattr(self.model, "scale_clusters", None)
+        if scale_clusters is not None:
+            if self.random_resize:
+                raise MRNetVLADError(
+                    "random_resize: cannot be combined with model.scale_clusters (a randomly resized image "
+                    "belongs to no pyramid level's vocabulary)"
+                )
+            if self.test_scales is not None:
+                from mrnetvlad.models.pyramid import parse_scales
+
+                if parse_scales(self.test_scales) != parse_scales(self.model.scales):
+                    raise MRNetVLADError(
+                        f"test_scales: {self.test_scales!r} differs from model.scales {self.model.scales!r}, but a "
+                        "scale-specific vocabulary (model.scale_clusters) is tied to its pyramid"
+                    )
 
 
 # -- RNG state (weights_only-loadable) ---------------------------------------------------------

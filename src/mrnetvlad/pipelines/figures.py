@@ -1,0 +1,113 @@
+"""Figures that need the model: base-resolution sensitivity (paper Fig. 3) and
+cluster-assignment maps (supplementary figure).
+
+* :func:`resolution_sensitivity` — Recall@N of BR and BR+MLR as the test-time base resolution is
+  scaled by a set of factors (queries and database alike). The vocabulary is fitted once, at the
+  unscaled resolution, and kept: only the test-time resolution changes.
+* :func:`cluster_assignments` — for one image, the hard assignment of every pyramid level's
+  conv5_3 features to the VLAD centres, drawn over the image, with per-centre histograms of which
+  level contributes.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mrnetvlad.config import parse_resize, to_dict
+from mrnetvlad.data.images import load_tensor
+from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.plots import plot_base_resolution_sensitivity, plot_cluster_assignments
+from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.pipelines.common import (
+    describe_images,
+    ensure_vocabulary,
+    make_model,
+    seed_everything,
+)
+from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SensitivityConfig:
+    """Settings of the base-resolution sensitivity sweep."""
+
+    dataset: str = "corridor"
+    resize: str = "320x240"
+    factors: list[float] = field(default_factory=lambda: [0.5, 0.625, 0.75, 0.875, 1.0, 1.25])
+    variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
+    scales: str | None = None
+    weights: str = "auto"
+    checkpoint: str | None = None
+    batch_size: int = 8
+    seed: int = 0
+    skip_small_levels: bool = True  # small factors drop the pyramid levels that no longer fit
+
+
+def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = True) -> dict:
+    """Run the sweep; writes ``out`` (PNG) and ``out`` with suffix ``.json``; returns the results."""
+    if not conf.factors or any(f <= 0 for f in conf.factors):
+        raise MRNetVLADError(f"factors: expected positive numbers, got {conf.factors}")
+    base = parse_resize(conf.resize)
+    if base is None:
+        raise MRNetVLADError("resize: the sensitivity sweep needs a base resolution WxH")
+    out = Path(out)
+    check_writable_dir(out, "figure")
+    seed_everything(conf.seed)
+    dataset = load_dataset(conf.dataset)
+    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels)
+    ensure_vocabulary(model, dataset.database, progress=progress)
+    ev = EvaluateConfig(dataset=conf.dataset, variants=list(conf.variants), bootstrap=0, seed=conf.seed)
+    recalls: dict[str, list[float]] = {v: [] for v in conf.variants}
+    sizes = []
+    for f in conf.factors:
+        size = [max(16, round(base[0] * f)), max(16, round(base[1] * f))]
+        model.config.resize = size
+        sizes.append(size)
+        db = describe_images(model, dataset.database, conf.variants, conf.batch_size, progress=progress, desc=f"database x{f}")
+        q = describe_images(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc=f"queries x{f}")
+        for v in conf.variants:
+            recalls[v].append(score_variant(dataset, v, q[v], db[v], ev).recalls["1"])
+        log.info("x%.3g (%dx%d): %s", f, size[0], size[1], {v: round(r[-1], 3) for v, r in recalls.items()})
+    plot_base_resolution_sensitivity(conf.factors, recalls, out, n=1, dataset=dataset.name)
+    result = {"dataset": dataset.name, "factors": list(conf.factors), "sizes": sizes, "recall_at_1": recalls,
+              "config": to_dict(conf)}
+    write_json(out.with_suffix(".json"), result)
+    return result
+
+
+@torch.inference_mode()
+def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path, resize: str = "320x240",
+                        scales: str = "1-10", weights: str = "auto", checkpoint: str | None = None,
+                        progress: bool = True) -> Path:
+    """Draw the hard centre assignment of each level's features of ``image`` (vocabulary from the
+    checkpoint, or k-means on ``database`` images)."""
+    out = Path(out)
+    check_writable_dir(out, "figure")
+    model = make_model(weights, checkpoint, scales, resize).eval()
+    if not bool(model.pool.initialised):
+        if not database:
+            raise MRNetVLADError("cluster plot: no trained vocabulary; give --checkpoint or --database DIR to fit one")
+        ensure_vocabulary(model, list(database), progress=progress)
+    x = load_tensor(image, model.config.resize).unsqueeze(0)
+    levels = model.encode_levels(x, multires=True, source=f"image {image}")
+    maps, names = [], []
+    k = model.pool.num_clusters
+    hist = np.zeros((k, len(levels)), dtype=np.int64)
+    factors = model.pyramid.factors if model.pyramid.mode == "stride" else range(len(levels))
+    for li, (feat, f) in enumerate(zip(levels, factors)):
+        h, w = feat.shape[-2:]
+        a = model.pool.soft_assign(model.pool._flatten(feat))[0]  # (K, N)
+        hard = a.argmax(0).view(h, w).cpu().numpy().astype(np.int64)
+        maps.append(hard)
+        names.append(f"l={f}" if model.pyramid.mode == "stride" else f"level {li}")
+        hist[:, li] = np.bincount(hard.ravel(), minlength=k)
+    return plot_cluster_assignments(str(image), maps, out, num_clusters=k, level_names=names, level_histograms=hist)
