@@ -83,8 +83,12 @@ def score_variant(
     db_desc: np.ndarray,
     conf: EvaluateConfig,
     ranked: tuple[np.ndarray, np.ndarray] | None = None,
+    ns: tuple[int, ...] | None = None,
 ) -> VariantRun:
-    """Search (or take the method's own ranking) and score one variant's descriptors."""
+    """Search (or take the method's own ranking) and score one variant's descriptors.
+
+    ``ns``: the Recall@N values (default: those of 1, 5, 10, 20, 50, 100 within ``top_k``).
+    """
     if not np.isfinite(q_desc).all() or not np.isfinite(db_desc).all():
         raise MRNetVLADError(f"{variant}: descriptors contain NaN or inf (check the weights)")
     if ranked is None:
@@ -92,7 +96,8 @@ def score_variant(
     else:
         preds, sims = ranked
         info = {"index": "method similarity", "k": int(preds.shape[1])}
-    ns = tuple(n for n in RECALL_NS if n <= max(1, preds.shape[1])) or (1,)
+    if ns is None:
+        ns = tuple(n for n in RECALL_NS if n <= max(1, preds.shape[1])) or (1,)
     recalls = recall_at_n(preds, dataset.positives, ns=ns, db_group_size=dataset.db_group_size)
     ranks = first_correct_rank(preds, dataset.positives, dataset.db_group_size)
     intervals = bootstrap_recall_intervals(ranks, ns, n_boot=conf.bootstrap, seed=conf.seed) if conf.bootstrap > 0 else {}

@@ -132,18 +132,15 @@ def describe_set(
 
 
 def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0) -> dict:
-    """Recall@N (and bootstrap 95% intervals) of query vs database descriptors."""
-    from mrnetvlad.evaluation.recall import first_correct_rank, recall_at_n
-    from mrnetvlad.retrieval.search import search
+    """Recall@N (and bootstrap 95% intervals) of query vs database descriptors, scored exactly as
+    ``mrnetvlad evaluate`` scores them."""
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
 
-    ns = [int(n) for n in ns if int(n) <= dataset.num_database] or [1]
-    _, preds = search(db, q, max(ns))
-    out = {"recalls": recall_at_n(preds, dataset.positives, ns=ns, db_group_size=dataset.db_group_size)}
+    ns = tuple(int(n) for n in ns if int(n) <= dataset.num_database) or (1,)
+    run = score_variant(dataset, "BR", q, db, EvaluateConfig(top_k=max(ns), bootstrap=bootstrap, seed=seed), ns=ns)
+    out = {"recalls": run.recalls}
     if bootstrap > 0:
-        from mrnetvlad.evaluation.intervals import bootstrap_recall_intervals
-
-        ranks = first_correct_rank(list(preds), dataset.positives, dataset.db_group_size)
-        out["intervals"] = bootstrap_recall_intervals(np.asarray(ranks), ns, n_boot=bootstrap, seed=seed)
+        out["intervals"] = run.intervals
     return out
 
 
