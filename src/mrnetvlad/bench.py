@@ -73,7 +73,7 @@ class Sizes:
     p1_batch: int = 4
     p1_image: tuple[int, int] = (640, 480)  # (W, H) whose L=10 pyramid gives the positions
     p2_sizes: list[tuple[int, int]] = field(default_factory=lambda: [(640, 480), (320, 240)])
-    p2_images: int = 4
+    p2_images: int = 8  # one batch of the default extraction batch size (describe_many, extract)
     p3_images: int = 32
     p3_resize: tuple[int, int] = (320, 240)
     p4_database: int = 100_000
@@ -92,7 +92,7 @@ class Sizes:
 SIZES = {
     "full": Sizes("full"),
     "quick": Sizes(
-        "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=1, p3_images=8, p4_database=20_000,
+        "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=4, p3_images=8, p4_database=20_000,
         p4_queries=2_000, p5_images=0, p5_resize=None, p5_distractors=50_000, p5_query_repeat=10, p6_images=8,
     ),
     "smoke": Sizes(

@@ -17,7 +17,7 @@ from torch import nn
 from tqdm import tqdm
 
 from mrnetvlad.config import VARIANTS, ModelConfig, check_variant, from_dict
-from mrnetvlad.data.images import iter_batches
+from mrnetvlad.data.images import iter_batches, should_prefetch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.encoder import VGG16Encoder
 from mrnetvlad.models.netvlad import (
@@ -207,7 +207,7 @@ class MRNetVLAD(nn.Module):
                 resize = self.config.resize
             result = {v: np.zeros((len(paths), self.descriptor_dim(v)), dtype=dtype) for v in variants}
             bar = tqdm(total=len(paths), desc=desc, unit="img", disable=not progress, leave=False)
-            for idx, batch in iter_batches(paths, resize, batch_size):
+            for idx, batch in iter_batches(paths, resize, batch_size, prefetch=should_prefetch(self.device)):
                 out = self.describe_batch(batch, variants, source=f"image {paths[idx[0]]}")
                 for v, t in out.items():
                     result[v][idx] = t.float().cpu().numpy()

@@ -99,7 +99,7 @@ def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[
         for b in todo:
             idx = batches[b]
             parts = []  # without --resize a batch may split into groups of equal image size
-            for sub, batch in iter_batches([paths[i] for i in idx], model.config.resize, len(idx)):
+            for sub, batch in iter_batches([paths[i] for i in idx], model.config.resize, len(idx), prefetch=False):
                 out_t = model.describe_batch(batch, (conf.variant,), source=f"image {paths[idx[sub[0]]]}")
                 parts.append(out_t[conf.variant].float().cpu().numpy().astype(dtype))
             writer.write(b, [names[i] for i in idx], np.concatenate(parts))

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from mrnetvlad.data.images import iter_batches
+from mrnetvlad.data.images import iter_batches, should_prefetch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
 from mrnetvlad.models.netvlad import ScaleSpecificNetVLAD
@@ -95,7 +95,7 @@ def image_level_batches(model, batch_size: int) -> Callable[[Sequence[Path]], It
     """The default feature source: decode images and run ``model.encode_levels`` on batches."""
 
     def batches(paths: Sequence[Path]):
-        for idx, batch in iter_batches(paths, model.config.resize, batch_size):
+        for idx, batch in iter_batches(paths, model.config.resize, batch_size, prefetch=should_prefetch(model.device)):
             yield idx, model.encode_levels(batch, multires=True, source=f"image {paths[idx[0]]}")
 
     return batches
