@@ -176,11 +176,11 @@ def search_index(
 
 
 def exact_search(database: np.ndarray, queries: np.ndarray, k: int, chunk_size: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """Exact top-``k`` inner product, streaming the database in blocks.
+    """Exact top-``k`` inner product, streaming both sides in chunks.
 
-    No copy of the whole database is made: each block of ``chunk_size`` rows is converted to
-    float32 and normalised, searched with ``faiss.knn`` for all queries, and merged into a
-    running top-k heap (``faiss.ResultHeap``).
+    No copy of the whole database (or of the queries) is made: for each chunk of ``chunk_size``
+    queries, each block of ``chunk_size`` database rows is converted to float32, normalised,
+    searched with ``faiss.knn`` and merged into the chunk's running top-k (``faiss.ResultHeap``).
     """
     database = _as_2d(database, "database")
     queries = _as_2d(queries, "query")
@@ -192,20 +192,24 @@ def exact_search(database: np.ndarray, queries: np.ndarray, k: int, chunk_size: 
     if chunk_size < 1:
         raise MRNetVLADError(f"chunk_size must be >= 1, got {chunk_size}")
     k = min(int(k), n)
-    xq = np.concatenate([normalize_chunk(queries[s : s + chunk_size], "query") for s in range(0, len(queries), chunk_size)])
-    heap = faiss.ResultHeap(len(xq), k, keep_max=True)
-    block = max(1, int(chunk_size))
-    starts = range(0, n, block)
-    for s in tqdm(starts, desc="search database", unit="block", disable=len(starts) < 8 or None):
-        xb = normalize_chunk(database[s : s + block], "database")
-        d, i = faiss.knn(xq, xb, min(k, len(xb)), metric=faiss.METRIC_INNER_PRODUCT)
-        if d.shape[1] < k:  # a last block smaller than k: pad with empty results
-            pad = k - d.shape[1]
-            d = np.pad(d, ((0, 0), (0, pad)), constant_values=-np.inf)
-            i = np.pad(i, ((0, 0), (0, pad)), constant_values=-1)
-        heap.add_result(np.ascontiguousarray(d, dtype=np.float32), np.ascontiguousarray(np.where(i >= 0, i + s, -1), dtype=np.int64))
-    heap.finalize()
-    sims, idx = heap.D, heap.I
+    nq = len(queries)
+    sims = np.empty((nq, k), dtype=np.float32)
+    idx = np.empty((nq, k), dtype=np.int64)
+    q_starts = range(0, nq, chunk_size)
+    for qs in tqdm(q_starts, desc="search", unit="chunk", disable=len(q_starts) * -(-n // chunk_size) < 64 or None):
+        xq = normalize_chunk(queries[qs : qs + chunk_size], "query")
+        heap = faiss.ResultHeap(len(xq), k, keep_max=True)
+        for s in range(0, n, chunk_size):
+            xb = normalize_chunk(database[s : s + chunk_size], "database")
+            d, i = faiss.knn(xq, xb, min(k, len(xb)), metric=faiss.METRIC_INNER_PRODUCT)
+            if d.shape[1] < k:  # a block smaller than k: pad with empty results
+                pad = k - d.shape[1]
+                d = np.pad(d, ((0, 0), (0, pad)), constant_values=-np.inf)
+                i = np.pad(i, ((0, 0), (0, pad)), constant_values=-1)
+            heap.add_result(np.ascontiguousarray(d, dtype=np.float32),
+                            np.ascontiguousarray(np.where(i >= 0, i + s, -1), dtype=np.int64))
+        heap.finalize()
+        sims[qs : qs + len(xq)], idx[qs : qs + len(xq)] = heap.D, heap.I
     sims[idx < 0] = -np.inf
     return sims, idx
 
