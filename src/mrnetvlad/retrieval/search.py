@@ -227,10 +227,9 @@ def search_with_info(
     cfg = resolve_index_config(index, db2.shape[0], db2.shape[1], index_params)
     if cfg["factory"] == "Flat":  # exact: streamed, no index holding a copy of the database
         sims, idx = exact_search(db2, queries, k, chunk_size)
-        cfg["k"] = int(idx.shape[1])
-        return sims, idx, cfg
-    fidx, cfg = build_index(database, index=index, chunk_size=chunk_size, index_params=index_params)
-    sims, idx = search_index(fidx, queries, k, chunk_size=chunk_size)
+    else:
+        fidx, cfg = build_index(database, index=index, chunk_size=chunk_size, index_params=index_params)
+        sims, idx = search_index(fidx, queries, k, chunk_size=chunk_size)
     cfg["k"] = int(idx.shape[1])
     return sims, idx, cfg
 
