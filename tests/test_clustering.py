@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
+from conftest import write_random_images
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.netvlad import MultiResNetVLAD
@@ -14,13 +14,7 @@ from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary, sampl
 
 
 def _images(tmp_path, n=6):
-    rng = np.random.default_rng(0)
-    paths = []
-    for i in range(n):
-        p = tmp_path / f"{i}.png"
-        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(p)
-        paths.append(p)
-    return paths
+    return write_random_images(tmp_path, n)
 
 
 def test_cached_vocabulary_gives_the_same_layer(tmp_path):

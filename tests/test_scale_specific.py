@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from PIL import Image
 
+from conftest import write_random_images
 from mrnetvlad.config import ModelConfig
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import load_checkpoint, save_checkpoint
@@ -114,13 +114,7 @@ def test_model_descriptor_sizes_and_norm():
 
 
 def _images(tmp_path, n=5):
-    rng = np.random.default_rng(0)
-    paths = []
-    for i in range(n):
-        p = tmp_path / f"{i}.png"
-        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(p)
-        paths.append(p)
-    return paths
+    return write_random_images(tmp_path, n)
 
 
 def test_build_vocabulary_per_level_and_cache(tmp_path):
