@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mrnetvlad.cli.common import add_model_args
+
 
 def register(sub) -> None:
     p = sub.add_parser("plot", help="figures from results files",
@@ -26,11 +28,9 @@ def register(sub) -> None:
         "--resize scaled by each factor; writes OUT (PNG) and OUT with suffix .json.",
     )
     s.add_argument("--dataset", default="corridor", help="dataset spec or name (default corridor)")
-    s.add_argument("--resize", default="320x240", help="base resolution WxH (default 320x240)")
     s.add_argument("--factors", default="0.5,0.625,0.75,0.875,1,1.25", help="comma-separated scale factors")
-    s.add_argument("--weights", default="auto", help="encoder weights")
-    s.add_argument("--checkpoint", default=None, help="trained checkpoint")
     s.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    add_model_args(s, resize_default="320x240")
     s.set_defaults(func=run_resolution)
 
     c = kinds.add_parser(
@@ -40,11 +40,8 @@ def register(sub) -> None:
     )
     c.add_argument("image", type=Path, help="the image")
     c.add_argument("--database", type=Path, default=None, help="image folder to fit a k-means vocabulary (no checkpoint)")
-    c.add_argument("--resize", default="320x240", help="resolution WxH (default 320x240)")
-    c.add_argument("--scales", default="1-10", help="pyramid (default 1-10)")
-    c.add_argument("--weights", default="auto", help="encoder weights")
-    c.add_argument("--checkpoint", default=None, help="trained checkpoint")
     c.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    add_model_args(c, resize_default="320x240")
     c.set_defaults(func=run_clusters)
 
 
@@ -56,8 +53,9 @@ def run_resolution(args) -> int:
         factors = [float(f) for f in args.factors.split(",") if f.strip()]
     except ValueError:
         raise MRNetVLADError(f"--factors: {args.factors!r} is not a comma-separated list of numbers") from None
-    conf = SensitivityConfig(dataset=args.dataset, resize=args.resize, factors=factors, weights=args.weights,
-                             checkpoint=args.checkpoint)
+    conf = SensitivityConfig(dataset=args.dataset, resize=args.resize, factors=factors, scales=args.scales,
+                             weights=args.weights, checkpoint=args.checkpoint, batch_size=args.batch_size,
+                             seed=args.seed)
     res = resolution_sensitivity(conf, args.out)
     for v, r in res["recall_at_1"].items():
         print(f"{v:<8} " + "  ".join(f"x{f:g}: {100 * x:.1f}" for f, x in zip(res["factors"], r)))

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from mrnetvlad.config import VARIANTS, ModelConfig, check_variant, from_dict
+from mrnetvlad.config import ModelConfig, check_variant, from_dict
 from mrnetvlad.data.images import iter_batches, should_prefetch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.encoder import VGG16Encoder
@@ -229,11 +229,6 @@ class MRNetVLAD(nn.Module):
 
     def whitening_shapes(self) -> dict[str, list[int]]:
         return {k: [m.in_dim, m.out_dim] for k, m in self.whitening.items()}
-
-
-def variants_or_all(variants: Sequence[str] | None) -> tuple[str, ...]:
-    """Validate a variant list (None: all three)."""
-    return tuple(check_variant(v) for v in (variants or VARIANTS))
 
 
 def load_model(

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from mrnetvlad.config import ModelConfig, parse_resize
+from mrnetvlad.data.images import load_tensor
 from mrnetvlad.models.model import MRNetVLAD, load_model
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
@@ -87,15 +88,9 @@ def describe_images(
         levels = [torch.cat([encoded[i][lv] for i in idx]).float().to(model.device) for lv in range(len(encoded[idx[0]]))]
         base = levels[base_idx] if base_idx >= 0 else None
         if base is None and any(v != "BR+MLR" for v in variants):  # pyramid without l=1
-            batch = torch.stack([load_tensor_for(model, paths[i]) for i in idx])
+            batch = torch.stack([load_tensor(paths[i], model.config.resize) for i in idx])
             base = model.encode_levels(batch, multires=False)[0]
         for v in variants:
             out[v][idx] = model.aggregate(levels, v, base).float().cpu().numpy()
     return out
 
-
-def load_tensor_for(model: MRNetVLAD, path: Path) -> torch.Tensor:
-    """One image as the model's input tensor (its configured resize)."""
-    from mrnetvlad.data.images import load_tensor
-
-    return load_tensor(path, model.config.resize)

@@ -86,7 +86,7 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
 
 @torch.inference_mode()
 def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path, resize: str = "320x240",
-                        scales: str = "1-10", weights: str = "auto", checkpoint: str | None = None,
+                        scales: str | None = None, weights: str = "auto", checkpoint: str | None = None,
                         progress: bool = True) -> Path:
     """Draw the hard centre assignment of each level's features of ``image`` (vocabulary from the
     checkpoint, or k-means on ``database`` images)."""
