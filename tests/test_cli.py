@@ -39,3 +39,16 @@ def test_malformed_resize(tmp_path, capsys, resize):
 def test_console_script_runs():
     out = subprocess.run([sys.executable, "-m", "mrnetvlad.cli.main", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.startswith("mrnetvlad ")
+
+
+def test_index_param_values_and_errors(capsys):
+    from mrnetvlad.cli.evaluate import parse_index_param
+
+    assert parse_index_param("nprobe=128") == ("nprobe", 128)
+    assert parse_index_param("k_factor=1.5") == ("k_factor", 1.5)
+    assert parse_index_param("refine=SQ8") == ("refine", "SQ8")
+    with pytest.raises(SystemExit) as exit_info:  # argparse's own one-line usage error
+        main(["evaluate", "--dataset", "corridor", "--index-param", "nprobe"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert exit_info.value.code == 2
+    assert err == "mrnetvlad evaluate: error: argument --index-param: expected KEY=VALUE (e.g. nprobe=128), got 'nprobe'"

@@ -99,3 +99,76 @@ def test_resolve_ivfpq_auto_config():
         resolve_index_config("ivfpq", 100, 8, {"bogus": 1})
     with pytest.raises(MRNetVLADError, match="must divide"):
         resolve_index_config("ivfpq", 100, 8, {"m": 3})
+
+
+def test_resolve_ivfpq_refine_config():
+    cfg = resolve_index_config("ivfpq-refine", 1_000_000, 4096)
+    assert cfg["factory"] == "PCA256,IVF4000,PQ128x4fs,Refine(SQfp16)"
+    assert cfg["nprobe"] == 64 and cfg["k_factor"] == 2.0
+    small = resolve_index_config("ivfpq-refine", 2000, 64, {"refine": "SQ8", "k_factor": 4})
+    assert small["factory"] == "IVF51,PQ32x4fs,Refine(SQ8)"  # no PCA sketch when dim <= 256
+    assert small["nprobe"] == 51 and small["k_factor"] == 4.0
+    assert resolve_index_config("ivfpq", 2000, 64)["k_factor"] is None
+    with pytest.raises(MRNetVLADError, match="refine='PQ8'"):
+        resolve_index_config("ivfpq-refine", 2000, 64, {"refine": "PQ8"})
+    with pytest.raises(MRNetVLADError, match="sketch_dim=128 must be in 1..64"):
+        resolve_index_config("ivfpq-refine", 2000, 64, {"sketch_dim": 128})
+    with pytest.raises(MRNetVLADError, match="must divide the sketch dimension 32"):
+        resolve_index_config("ivfpq-refine", 2000, 64, {"sketch_dim": 32, "m": 5})
+
+
+def _clustered(n_db=6000, n_q=200, dim=320, seed=0):
+    """Unit vectors around 300 centres (anisotropic, like PCA'd descriptors); queries near rows."""
+    rng = np.random.default_rng(seed)
+    scale = (1.0 / np.sqrt(1 + np.arange(dim))).astype(np.float32)
+    centres = rng.standard_normal((300, dim)).astype(np.float32) * scale
+    db = centres[rng.integers(0, 300, n_db)] + 0.3 * rng.standard_normal((n_db, dim)).astype(np.float32) * scale
+    q = db[rng.integers(0, n_db, n_q)] + 0.1 * rng.standard_normal((n_q, dim)).astype(np.float32) * scale
+    return db, q
+
+
+def test_ivfpq_refine_keeps_the_exact_order():
+    db, q = _clustered()
+    exact_sims, exact = search(db, q, 10)
+    sims, idx, info = search_with_info(db, q, 10, index="ivfpq-refine", index_params={"sketch_dim": 64})
+    assert info["factory"] == "PCA64,IVF153,PQ32x4fs,Refine(SQfp16)" and info["k_factor"] == 2.0
+    assert idx.shape == (len(q), 10)
+    assert (idx[:, 0] == exact[:, 0]).mean() >= 0.97
+    # re-ranked similarities are those of the float16 vectors: within 1e-2 of the exact ones
+    same = idx[:, 0] == exact[:, 0]
+    assert np.abs(sims[same, 0] - exact_sims[same, 0]).max() < 1e-2
+    # without the re-ranking stage the same PQ codes rank worse: the refine stage does the work
+    _, pq_only = search(db, q, 10, index="PCA64,IVF153,PQ32x4fs", index_params={"nprobe": 64})
+    assert (pq_only[:, 0] == exact[:, 0]).mean() < (idx[:, 0] == exact[:, 0]).mean()
+
+
+def test_k_factor_needs_a_refine_index():
+    db, q = _data(n_db=1200, n_q=5, dim=16)
+    with pytest.raises(MRNetVLADError, match="k_factor applies only"):
+        search(db, q, 5, index="IVF8,PQ4x4", index_params={"k_factor": 2})
+
+
+def test_evaluate_passes_index_params(tmp_path):
+    from mrnetvlad.data.dataset import Dataset
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+
+    db, q = _clustered(n_db=3000, n_q=40)
+    positives = [np.array([i]) for i in search(db, q, 1)[1][:, 0]]  # exact top-1 as ground truth
+    ds = Dataset("t", [tmp_path / f"q{i}" for i in range(len(q))], [tmp_path / f"d{i}" for i in range(len(db))],
+                 positives)
+    conf = EvaluateConfig(index="ivfpq-refine", index_params={"nprobe": 20, "sketch_dim": 64}, top_k=5, bootstrap=0)
+    run = score_variant(ds, "BR", q, db, conf)
+    assert run.index_info["nprobe"] == 20 and run.index_info["factory"].startswith("PCA64,IVF")
+    assert run.recalls["1"] >= 0.95
+
+
+def test_parse_index_spec():
+    from mrnetvlad.retrieval.search import parse_index_spec
+
+    assert parse_index_spec("ivfpq-refine") == ("ivfpq-refine", {})
+    assert parse_index_spec("IVF1024,SQ8@nprobe=16; k_factor=1.5;refine=SQ8") == (
+        "IVF1024,SQ8", {"nprobe": 16, "k_factor": 1.5, "refine": "SQ8"})
+    with pytest.raises(MRNetVLADError, match="expected KEY=VALUE"):
+        parse_index_spec("ivfpq@nprobe")
+    with pytest.raises(MRNetVLADError, match="no index name"):
+        parse_index_spec("@nprobe=3")

@@ -15,7 +15,8 @@ P1     MR-NetVLAD aggregation (K=64, D=512, B=4, ~1840 positions of a 640x480   
 P2     BR+MLR (L=10) / BR extraction time on real (upsampled) images               <= 1.65
 P3     bare encoder throughput / end-to-end ``extract`` throughput (as a fraction) >= 0.85
 P4     peak RSS of evaluating a 100k x 4096 float32 database with 10k queries      <= 2.5 GB
-P5     compressed faiss index vs exact on real BR+PCA descriptors + distractors    >= 20x, <= 1 pt
+P5     ``ivfpq-refine`` index vs exact search, real BR+PCA descriptors + 200k       >= 20x, <= 1 pt
+       distractors: queries/s ratio and R@1 loss
 P6     feature-cache refresh time / bare multi-res extraction of the same images   <= 1.1
 =====  ==========================================================================  ===============
 
@@ -54,7 +55,7 @@ def data_root() -> Path:
     """The real data folder ($MRNETVLAD_DATA), with a clear error when it is not set."""
     root = os.environ.get("MRNETVLAD_DATA")
     if not root:
-        raise SystemExit("bench: MRNETVLAD_DATA is not set: point it at the folder holding corridor/ (real images for P2, P3, P5, P6)")
+        raise SystemExit("bench: MRNETVLAD_DATA is not set: point it at the folder holding corridor/ and nordland64/ (real images for P2, P3, P5, P6)")
     return Path(root)
 
 
@@ -79,12 +80,16 @@ class Sizes:
     p4_database: int = 100_000
     p4_queries: int = 10_000
     p4_dim: int = 4096
-    p5_images: int = 0  # 0: every Corridor image
-    p5_resize: tuple[int, int] | None = (320, 240)
+    p5_images: int = 0  # Corridor queries / refs (0: all 111)
+    p5_nordland_step: int = 1  # every n-th Nordland frame (3576 summer refs, 3576 winter queries)
+    p5_nordland_resize: tuple[int, int] = (128, 64)
     p5_distractors: int = 200_000
-    p5_pca: int = 128
-    p5_query_repeat: int = 20  # the queries are tiled to time the search stably
+    p5_pca: int = 1024
+    p5_whiten: bool = False
+    p5_indices: list[str] = field(default_factory=lambda: ["ivfpq-refine", "ivfpq"])  # the first is P5's
+    p5_query_repeat: int = 10  # the queries are tiled to time the compressed search stably
     p6_images: int = 16
+    p6_extra_repeats: int = 4
     p6_resize: tuple[int, int] = (320, 240)
     batch_size: int = 4
 
@@ -93,12 +98,13 @@ SIZES = {
     "full": Sizes("full"),
     "quick": Sizes(
         "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=4, p3_images=8, p4_database=20_000,
-        p4_queries=2_000, p5_images=0, p5_resize=None, p5_distractors=50_000, p5_query_repeat=10, p6_images=8,
+        p4_queries=2_000, p5_nordland_step=8, p5_distractors=50_000, p5_pca=512, p5_indices=["ivfpq-refine"],
+        p5_query_repeat=10, p6_images=8, p6_extra_repeats=2,
     ),
     "smoke": Sizes(
         "smoke", repeats=1, p1_batch=1, p1_image=(320, 240), p2_sizes=[(160, 160)], p2_images=1, p3_images=2,
-        p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_resize=None,
-        p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2, p6_resize=(160, 160), batch_size=2,
+        p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
+        p5_nordland_resize=(64, 32), p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2, p6_extra_repeats=0, p6_resize=(160, 160), batch_size=2,
     ),
 }
 
@@ -157,7 +163,11 @@ def _sync(device: torch.device) -> None:
 
 def time_side_by_side(fns: dict[str, Callable[[], object]], repeats: int, device: torch.device,
                       warmup: bool | None = None) -> dict[str, list[float]]:
-    """Wall times of each function, interleaved ``repeats`` times (one warm-up call each)."""
+    """Wall times of each function, interleaved ``repeats`` times (one warm-up call each).
+
+    The order alternates between repeats (A B, B A, ...) so that neither function always runs
+    right after the other (warm caches, a neighbour's burst) on a shared machine.
+    """
     if warmup is None:
         warmup = WARMUP
     if warmup:
@@ -165,8 +175,9 @@ def time_side_by_side(fns: dict[str, Callable[[], object]], repeats: int, device
             f()
         _sync(device)
     times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, f in fns.items():
+    for r in range(repeats):
+        order = list(fns.items())
+        for k, f in order if r % 2 == 0 else order[::-1]:
             _sync(device)
             start = time.perf_counter()
             f()
@@ -331,8 +342,11 @@ def bench_p1(sizes: Sizes, device: torch.device) -> list[dict]:
             {"optimised": optimised, "floor": floor, "aggregate": aggregate_step, "layer_floor": assign_floor},
             max(5, 2 * sizes.repeats), device,
         )
-        # the oracle is slow: fewer repeats, each interleaved with the optimised path
-        slow = time_side_by_side({"oracle": oracle, "optimised": optimised}, max(2, sizes.repeats // 2), device,
+        # each repeat interleaved with the optimised path. The oracle's time varies 3x between
+        # repeats (0.12-0.45 s at full size: its 64 x 15 MB temporaries page-fault or not,
+        # depending on the allocator's state), so it gets as many repeats as the rest: its
+        # minimum is the loop at its best, the honest reference
+        slow = time_side_by_side({"oracle": oracle, "optimised": optimised}, sizes.repeats + 2, device,
                                  warmup=False)
         times["oracle"] = slow["oracle"]
         times["optimised"] += slow["optimised"]
@@ -506,58 +520,136 @@ def bench_p4(sizes: Sizes) -> list[dict]:
 # ------------------------------------------------------------------------------------------
 # P5: compressed index
 # ------------------------------------------------------------------------------------------
+def gaussian_like(real: np.ndarray, count: int, seed: int = 0, chunk: int = 16384) -> np.ndarray:
+    """``count`` unit vectors drawn from a Gaussian with the mean and covariance of ``real`` rows."""
+    mean = real.mean(0, dtype=np.float64)
+    cov = np.cov(real, rowvar=False, dtype=np.float64)
+    evals, evecs = np.linalg.eigh(cov)
+    root = (evecs * np.sqrt(np.clip(evals, 0, None))).T.astype(np.float32)  # z @ root has covariance cov
+    rng = np.random.default_rng(seed)
+    out = np.empty((count, real.shape[1]), dtype=np.float32)
+    for s in range(0, count, chunk):
+        block = rng.standard_normal((min(chunk, count - s), real.shape[1]), dtype=np.float32) @ root
+        block += mean.astype(np.float32)
+        out[s : s + len(block)] = block / np.linalg.norm(block, axis=1, keepdims=True)
+    return out
+
+
 def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
-    """P5: IVF-PQ vs exact on real Corridor BR+PCA descriptors padded with distractors."""
+    """P5: ``ivfpq-refine`` vs exact search on real BR+PCA descriptors padded with distractors.
+
+    Real database: Corridor refs (native 160x120) and Nordland summer frames (upsampled to
+    ``p5_nordland_resize``); queries: Corridor queries and Nordland winter frames. One ImageNet
+    VGG-16 + k-means vocabulary (Corridor database) describes both; PCA (``p5_pca`` dims) is fitted
+    on the real database; distractors are drawn from a Gaussian with the real descriptors' mean
+    and covariance. The exact baseline is the faster of the library's streamed exact search and a
+    faiss ``IndexFlatIP`` holding the database. The R@1 loss reported is the worse of the two
+    query sets.
+    """
+    import faiss
+
     from mrnetvlad.data.registry import load_dataset
     from mrnetvlad.evaluation.recall import recall_at_n
     from mrnetvlad.models.model import load_model
-    from mrnetvlad.models.whitening import PCAWhitening
+    from mrnetvlad.models.whitening import fit_pca_whitening
     from mrnetvlad.pipelines.common import describe_images, ensure_vocabulary
-    from mrnetvlad.retrieval.search import build_index, search_index
+    from mrnetvlad.pipelines.table import subsample_dataset
+    from mrnetvlad.retrieval.search import (
+        build_index,
+        parse_index_spec,
+        search_index,
+        search_with_info,
+    )
     from mrnetvlad.training.clustering import ClusterConfig
 
-    ds = load_dataset("corridor", data_root=data_root())
-    nq = sizes.p5_images or ds.num_queries
-    nd = sizes.p5_images or ds.num_database
-    queries, database = ds.queries[:nq], ds.database[:nd]
-    positives = [p[p < nd] for p in ds.positives[:nq]]
-    model = load_model(weights=weights, config={"resize": list(sizes.p5_resize) if sizes.p5_resize else None,
-                                                 "scales": "1"}, device=device)
-    kept = ensure_vocabulary(model, database, conf=ClusterConfig(), keep_levels=True, progress=False)
-    db_desc = describe_images(model, database, ["BR"], encoded=kept, progress=False)["BR"]
-    q_desc = describe_images(model, queries, ["BR"], progress=False)["BR"]
-    pca = PCAWhitening.fit(db_desc, sizes.p5_pca)
+    k = 100
+    corridor = load_dataset("corridor", data_root=data_root())
+    nordland = load_dataset("nordland64", data_root=data_root())
+    nc = sizes.p5_images or corridor.num_queries
+    c_q, c_db = corridor.queries[:nc], corridor.database[:nc]
+    c_pos = [p[p < nc] for p in corridor.positives[:nc]]
+    nordland = subsample_dataset(nordland, sizes.p5_nordland_step)
+    model = load_model(weights=weights, config={"resize": None, "scales": "1"}, device=device)
+    t0 = time.perf_counter()
+    kept = ensure_vocabulary(model, c_db, conf=ClusterConfig(), keep_levels=True, progress=False)
+    described = {
+        "corridor_db": describe_images(model, c_db, ["BR"], encoded=kept, progress=False)["BR"],
+        "corridor_q": describe_images(model, c_q, ["BR"], progress=False)["BR"],
+    }
     with torch.inference_mode():
-        db_p = pca(torch.from_numpy(db_desc)).numpy()
-        q_p = pca(torch.from_numpy(q_desc)).numpy()
-    # distractors: random combinations of the centred real descriptors (same mean/covariance)
-    rng = np.random.default_rng(0)
-    mean = db_p.mean(0)
-    centred = (db_p - mean) / np.sqrt(max(len(db_p) - 1, 1))
-    distract = mean + rng.standard_normal((sizes.p5_distractors, len(db_p)), dtype=np.float32) @ centred
-    distract /= np.linalg.norm(distract, axis=1, keepdims=True)
-    full_db = np.concatenate([db_p, distract.astype(np.float32)])
+        for name, ds_paths in (("nordland_db", nordland.database), ("nordland_q", nordland.queries)):
+            described[name] = model.describe_many(ds_paths, ["BR"], batch_size=sizes.batch_size * 2, progress=False,
+                                                  resize=sizes.p5_nordland_resize)["BR"]
+    describe_s = time.perf_counter() - t0
+    real_db = np.concatenate([described["corridor_db"], described["nordland_db"]])
+    queries_raw = np.concatenate([described["corridor_q"], described["nordland_q"]])
+    sets = {"corridor": (slice(0, nc), c_pos), "nordland": (slice(nc, len(queries_raw)), [p + nc for p in nordland.positives])}
+    weight, bias, _, dim = fit_pca_whitening(real_db, min(sizes.p5_pca, len(real_db) - 1), whiten=sizes.p5_whiten)
+
+    def project(x: np.ndarray) -> np.ndarray:
+        y = x @ weight.T + bias
+        return (y / np.linalg.norm(y, axis=1, keepdims=True)).astype(np.float32)
+
+    db_p, q_p = project(real_db), project(queries_raw)
+    full_db = np.empty((len(db_p) + sizes.p5_distractors, dim), dtype=np.float32)
+    full_db[: len(db_p)] = db_p
+    full_db[len(db_p):] = gaussian_like(db_p, sizes.p5_distractors, seed=0)
+
+    def score(idx: np.ndarray) -> dict[str, float]:
+        return {name: 100 * recall_at_n(idx[sl], pos, ns=(1,))["1"] for name, (sl, pos) in sets.items()}
+
+    def timed(fn: Callable[[], object], repeat: int) -> float:
+        best = float("inf")
+        for _ in range(repeat):
+            t = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t)
+        return best
+
+    # exact: the library's streamed search and a faiss flat index; the faster is the baseline
+    exact_repeats = max(1, min(2, sizes.repeats))
+    _, exact_idx, _ = search_with_info(full_db, q_p, k, index="flat")
+    streamed_s = timed(lambda: search_with_info(full_db, q_p, k, index="flat"), exact_repeats)
+    flat_index = faiss.IndexFlatIP(dim)
+    flat_index.add(full_db)
+    flat_s = timed(lambda index=flat_index: index.search(q_p, k), exact_repeats)
+    del flat_index
+    exact_qps = len(q_p) / min(streamed_s, flat_s)
+    exact_r1 = score(exact_idx)
     tiled = np.tile(q_p, (sizes.p5_query_repeat, 1))
-    results = {}
-    for name in ("flat", "ivfpq"):
-        t0 = time.perf_counter()
-        fidx, cfg = build_index(full_db, index=name)
-        build_s = time.perf_counter() - t0
-        _, idx = search_index(fidx, q_p, 100)
-        times = time_side_by_side({"search": lambda fidx=fidx: search_index(fidx, tiled, 100)}, sizes.repeats,
-                                  torch.device("cpu"), warmup=False)
-        results[name] = {"qps": len(tiled) / min(times["search"]), "build_s": build_s,
-                         "r1": 100 * recall_at_n(idx, positives, ns=(1,))["1"], "factory": cfg["factory"],
-                         "nprobe": cfg["nprobe"], "bytes": int(fidx.ntotal) * (fidx.sa_code_size()
-                                                                                if name != "flat" else 4 * fidx.d)}
-    common = {"database": len(full_db), "real_database": nd, "queries": nq, "dim": int(full_db.shape[1]),
-              "resize": "native 160x120" if sizes.p5_resize is None else "{}x{}".format(*sizes.p5_resize),
-              "weights": weights, "flat": results["flat"], "compressed": results["ivfpq"]}
+    compressed: dict[str, dict] = {}
+    for spec in sizes.p5_indices:
+        name, params = parse_index_spec(spec)
+        t = time.perf_counter()
+        fidx, cfg = build_index(full_db, index=name, index_params=params)
+        build_s = time.perf_counter() - t
+        _, idx = search_index(fidx, q_p, k)
+        search_s = timed(lambda fidx=fidx: search_index(fidx, tiled, k), sizes.repeats)
+        r1 = score(idx)
+        compressed[spec] = {
+            "qps": len(tiled) / search_s, "speedup": len(tiled) / search_s / exact_qps, "build_s": build_s,
+            "r1": r1, "r1_loss": {s_: exact_r1[s_] - r1[s_] for s_ in sets},
+            "top1_agreement": {s_: float(np.mean(idx[sl, 0] == exact_idx[sl, 0])) for s_, (sl, _) in sets.items()},
+            "bytes_per_vector": fidx.sa_code_size() if not isinstance(fidx, faiss.IndexRefine)
+            else faiss.downcast_index(fidx.base_index).sa_code_size() + faiss.downcast_index(fidx.refine_index).sa_code_size(),
+            **{key: cfg[key] for key in ("factory", "nprobe", "k_factor")},
+        }
+        del fidx
+    best = compressed[sizes.p5_indices[0]]
+    common = {
+        "database": len(full_db), "real_database": len(db_p), "queries": {s_: len(p) for s_, (_, p) in sets.items()},
+        "dim": dim, "pca": "whitening" if sizes.p5_whiten else "projection", "k": k, "weights": weights,
+        "resize": {"corridor": "native 160x120", "nordland": "{}x{}".format(*sizes.p5_nordland_resize)},
+        "nordland_step": sizes.p5_nordland_step, "describe_s": describe_s,
+        "exact": {"qps": exact_qps, "streamed_s": streamed_s, "faiss_flat_s": flat_s, "r1": exact_r1,
+                  "bytes_per_vector": 4 * dim},
+        "compressed": compressed,
+    }
     return [
-        entry("P5-qps", "compressed / exact queries per second", results["ivfpq"]["qps"] / results["flat"]["qps"],
-              "x", **common),
-        entry("P5-recall", "R@1 loss (exact - compressed), points", results["flat"]["r1"] - results["ivfpq"]["r1"],
-              "pt", **common),
+        entry("P5-qps", f"{best['factory'].split(',Refine')[0]}+refine / exact queries per second",
+              best["speedup"], "x", **common),
+        entry("P5-recall", "R@1 loss (exact - compressed), worse of Corridor / Nordland queries, points",
+              max(best["r1_loss"].values()), "pt", **common),
     ]
 
 
@@ -598,7 +690,9 @@ def bench_p6(sizes: Sizes, device: torch.device, autocast: Callable) -> list[dic
         with autocast():
             refresh()
 
-    times = time_side_by_side({"refresh": cached, "bare": bare}, sizes.repeats, device)
+    # the two sides differ by a few per cent and each run varies by ~7% on a shared 2-core
+    # machine: more repeats than elsewhere, so both minima are reached
+    times = time_side_by_side({"refresh": cached, "bare": bare}, sizes.repeats + sizes.p6_extra_repeats, device)
     r = ratio(times, "refresh", "bare")
     return [entry("P6", "feature-cache refresh / bare multi-res extraction", r["min_ratio"], "x", path=what,
                   images=len(paths), resize="{}x{}".format(*sizes.p6_resize), **r)]
@@ -679,6 +773,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default=None, help="comma-separated subset, e.g. P1,P2")
     parser.add_argument("--repeats", type=int, default=None, help="override the number of timed repeats")
     parser.add_argument("--weights", default="auto", help="encoder weights for P5 (auto or random)")
+    parser.add_argument("--p5-whiten", action="store_true", help="P5 on PCA-whitened descriptors (default: plain PCA)")
+    parser.add_argument("--p5-index", action="append", default=None, metavar="NAME[@KEY=VALUE;...]",
+                        help="P5 index to time against exact search, repeatable; the first is scored "
+                        "(default: ivfpq-refine, then ivfpq), e.g. 'ivfpq-refine@nprobe=48;refine=SQ8'")
     parser.add_argument("--p4-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.p4_child:
@@ -690,6 +788,13 @@ def main(argv: list[str] | None = None) -> int:
     WARMUP = not args.smoke
     if args.repeats:
         sizes.repeats = args.repeats
+    sizes.p5_whiten = args.p5_whiten
+    if args.p5_index:
+        from mrnetvlad.retrieval.search import parse_index_spec
+
+        for spec in args.p5_index:
+            parse_index_spec(spec)  # a malformed spec fails here, before any work
+        sizes.p5_indices = args.p5_index
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     only = [s.strip().upper() for s in args.only.split(",")] if args.only else None
     doc = run(sizes, device, bf16=args.bf16, only=only, weights=args.weights)

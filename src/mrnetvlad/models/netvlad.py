@@ -23,6 +23,9 @@ from mrnetvlad.errors import MRNetVLADError
 
 SPC_GRIDS = (1, 2, 4)  # whole image + 2x2 + 4x4 = 21 regions (SPE-NetVLAD's 3 levels)
 SPC_SCALE_SPECIFIC = "BR+SPC: not defined for a scale-specific vocabulary (use BR or BR+MLR)"
+#: Pyramid levels with at most this many positions are aggregated together (one concatenated
+#: block): below it a level costs per-op overhead, not FLOPs (640x480 L=10: levels l >= 3).
+SMALL_LEVEL_POSITIONS = 256
 
 
 class MultiResNetVLAD(nn.Module):
@@ -88,23 +91,44 @@ class MultiResNetVLAD(nn.Module):
         return alpha
 
     # -- aggregation --------------------------------------------------------------------------
-    def _flatten(self, feat: torch.Tensor) -> torch.Tensor:
+    def _features(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Raw (B, D, N) features and the inverse L2 norm (B, N) of each position (None when
+        the input is not normalised).
+
+        The aggregation never divides the (B, D, N) features: ``W x/|x| = (W x)/|x|`` and
+        ``sum_n a_n x_n/|x_n| = sum_n (a_n/|x_n|) x_n``, so the norms scale the (B, K, N)
+        logits and assignments instead (8x fewer elements at K=64, D=512). The norms come from
+        a sum of squares over D: torch's ``vector_norm`` over a non-innermost dim is ~6x slower.
+        """
         if feat.dim() != 4 or feat.shape[1] != self.dim:
             raise MRNetVLADError(f"netvlad: features must be (B, {self.dim}, H, W), got {tuple(feat.shape)}")
-        x = feat.flatten(2)  # (B, D, N)
-        if self.normalize_input:
-            x = F.normalize(x, p=2, dim=1)
-        return x
+        return self._position_norms(feat.flatten(2))
 
-    def soft_assign(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, D, N) normalised features -> (B, K, N) soft-assignment."""
+    def _position_norms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if not self.normalize_input:
+            return x, None
+        inv = torch.linalg.vecdot(x, x, dim=1).sqrt().clamp_min(1e-12).reciprocal()  # F.normalize's eps
+        return x, inv
+
+    def _flatten(self, feat: torch.Tensor) -> torch.Tensor:
+        """(B, D, N) features, L2-normalised per position when ``normalize_input``."""
+        x, inv = self._features(feat)
+        return x if inv is None else x * inv.unsqueeze(1)
+
+    def _assign(self, x: torch.Tensor, inv: torch.Tensor | None) -> torch.Tensor:
         # one batched matrix product (K, D) x (B, D, N): the same as the 1x1 conv, without
         # mkldnn's per-call cost or matmul's copy of x to fold the batch
         weight = self.conv.weight.flatten(1).unsqueeze(0).expand(x.shape[0], -1, -1)
         logits = torch.bmm(weight.to(x.dtype), x)
+        if inv is not None:
+            logits = logits * inv.unsqueeze(1)
         if self.conv.bias is not None:
             logits = logits + self.conv.bias.view(1, -1, 1)
         return torch.softmax(logits, dim=1)
+
+    def soft_assign(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, D, N) normalised features -> (B, K, N) soft-assignment."""
+        return self._assign(x, None)
 
     def aggregate_assigned(self, a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Residual sums (B, K, D) from the assignment ``a`` (B, K, N) and features ``x`` (B, D, N).
@@ -123,12 +147,30 @@ class MultiResNetVLAD(nn.Module):
         if not levels:
             raise MRNetVLADError("netvlad: no feature levels to aggregate")
         sums = mass = None
-        for feat in levels:
-            x = self._flatten(feat)
-            a = self.soft_assign(x)
-            part, m = torch.bmm(a, x.transpose(1, 2)), a.sum(-1)
+        for feat in self._grouped(levels):
+            x, inv = self._position_norms(feat)
+            a = self._assign(x, inv)
+            weighted = a if inv is None else a * inv.unsqueeze(1)  # a_n / |x_n|
+            part, m = torch.bmm(weighted, x.transpose(1, 2)), a.sum(-1)
             sums, mass = (part, m) if sums is None else (sums + part, mass + m)
         return sums - mass.unsqueeze(-1) * self.centroids.unsqueeze(0)
+
+    def _grouped(self, levels: list[torch.Tensor]) -> list[torch.Tensor]:
+        """(B, D, N) blocks to aggregate: each large level alone, the small ones concatenated.
+
+        The sums run over positions, so any grouping gives the same result. Small levels
+        (l >= 3 of a pyramid) cost per-op overhead rather than FLOPs; one copy of their few
+        positions replaces 8 rounds of small ops. Large levels are not copied (a 15 MB copy of
+        the base level costs more than it saves).
+        """
+        for feat in levels:
+            if feat.dim() != 4 or feat.shape[1] != self.dim:
+                raise MRNetVLADError(f"netvlad: features must be (B, {self.dim}, H, W), got {tuple(feat.shape)}")
+        large = [f.flatten(2) for f in levels if f.shape[-1] * f.shape[-2] > SMALL_LEVEL_POSITIONS]
+        small = [f.flatten(2) for f in levels if f.shape[-1] * f.shape[-2] <= SMALL_LEVEL_POSITIONS]
+        if len(small) > 1:
+            small = [torch.cat(small, dim=2)]
+        return large + small
 
     @staticmethod
     def normalize(vlad: torch.Tensor) -> torch.Tensor:
@@ -153,18 +195,19 @@ class MultiResNetVLAD(nn.Module):
         if any(finest % g for g in grids):
             raise MRNetVLADError(f"spc: every grid must divide the finest one, got {grids}")
         b, _, h, w = feat.shape
-        x = self._flatten(feat)
-        a = self.soft_assign(x)  # (B, K, N)
+        x, inv = self._features(feat)
+        a = self._assign(x, inv)  # (B, K, N)
+        weighted = a if inv is None else a * inv.unsqueeze(1)  # a_n / |x_n| (see _features)
         rows = (torch.arange(h, device=feat.device) * finest) // h
         cols = (torch.arange(w, device=feat.device) * finest) // w
         region = (rows[:, None] * finest + cols[None, :]).flatten()  # (N,)
         onehot = F.one_hot(region, finest * finest).to(a.dtype)  # (N, R)
         k = self.num_clusters
         # (B, K, R, N) weights of each position for each region and centre
-        ar = a.unsqueeze(2) * onehot.t().unsqueeze(0).unsqueeze(0)
+        ar = weighted.unsqueeze(2) * onehot.t().unsqueeze(0).unsqueeze(0)
         ar = ar.reshape(b, k * finest * finest, -1)
         sums = torch.bmm(ar, x.transpose(1, 2)).view(b, k, finest * finest, self.dim)
-        mass = ar.sum(-1).view(b, k, finest * finest, 1)
+        mass = torch.matmul(a, onehot).view(b, k, finest * finest, 1)  # sum_n a_kn per region
         fine = (sums - mass * self.centroids.view(1, k, 1, self.dim)).permute(0, 2, 1, 3)
         fine = fine.reshape(b, finest, finest, k, self.dim)
         out = []

@@ -53,6 +53,7 @@ class EvaluateConfig:
     batch_size: int = 8
     top_k: int = 100
     index: str = "flat"
+    index_params: dict = field(default_factory=dict)  # e.g. {"nprobe": 128} (retrieval.search)
     radius: float | None = None
     seed: int = 0
     bootstrap: int = 1000
@@ -92,7 +93,8 @@ def score_variant(
     if not np.isfinite(q_desc).all() or not np.isfinite(db_desc).all():
         raise MRNetVLADError(f"{variant}: descriptors contain NaN or inf (check the weights)")
     if ranked is None:
-        sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index)
+        sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index,
+                                             index_params=conf.index_params)
     else:
         preds, sims = ranked
         info = {"index": "method similarity", "k": int(preds.shape[1])}

@@ -6,10 +6,20 @@ added and the queries searched in chunks of ``chunk_size`` rows, each chunk conv
 and normalised on its own: a float16 descriptor file is never expanded whole, and no float64
 matrix of the database is ever made.
 
-For databases too large for float32 in memory, ``index`` may name a compressed faiss index:
-``"ivfpq"`` picks IVF-PQ parameters from the database size and dimension, or any faiss factory
-string (``"IVF1024,PQ64"``, ``"IVF4096,PQ32x8"``, ``"HNSW32"``, ...) is used as given, always
-with the inner-product metric, trained on (a seeded sample of) the database. The parameters
+For databases too large for float32 in memory, or to search many times faster, ``index`` may
+name a compressed faiss index, always with the inner-product metric, trained on (a seeded sample
+of) the database:
+
+* ``"ivfpq-refine"`` (the fast, accurate choice): an inverted file over a PCA sketch of the
+  descriptors (256 dims by default) holding 4-bit fast-scan PQ codes finds ``k_factor * k``
+  candidates in ``nprobe`` lists; these are re-ranked on float16 copies of the full vectors
+  (``refine="SQ8"``: 8-bit, half the memory, slightly coarser order). About 2.1 kB per 1024-D
+  vector (4 kB as float32); on real descriptors padded to 200k distractors it is ~30x faster
+  than exact search without losing Recall@1 (benchmark P5, ``docs/performance.md``).
+* ``"ivfpq"``: plain IVF-PQ with parameters picked from the database size and dimension (one
+  stage, 8-bit PQ codes: smaller, but its ranking drifts from the exact one).
+* any faiss factory string (``"IVF1024,PQ64"``, ``"IVF4096,PQ32x8"``, ``"HNSW32"``, ...), used
+  as given. The parameters
 actually used are returned by :func:`search_with_info` / :func:`resolve_index_config` so they can
 be recorded in the results.
 
@@ -30,6 +40,9 @@ from mrnetvlad.errors import MRNetVLADError
 
 #: Largest number of database vectors used to train a compressed index (seeded sample).
 DEFAULT_MAX_TRAIN = 100_000
+
+#: Codes ``ivfpq-refine`` may re-rank with (faiss factory names): 8-bit, 16-bit float, exact.
+REFINE_CODES = ("SQ8", "SQfp16", "Flat")
 
 
 def _as_2d(x: np.ndarray, label: str) -> np.ndarray:
@@ -61,6 +74,32 @@ def _divisor_at_most(n: int, limit: int) -> int:
     return 1
 
 
+def parse_index_setting(text: str) -> tuple[str, int | float | str]:
+    """``"KEY=VALUE"`` as ``(key, value)``, VALUE read as an int, else a float, else text."""
+    key, sep, value = text.partition("=")
+    key, value = key.strip(), value.strip()
+    if not sep or not key or not value:
+        raise MRNetVLADError(f"expected KEY=VALUE (e.g. nprobe=128), got '{text}'")
+    for convert in (int, float):
+        try:
+            return key, convert(value)
+        except ValueError:
+            pass
+    return key, value
+
+
+def parse_index_spec(spec: str) -> tuple[str, dict]:
+    """``"NAME[@KEY=VALUE;KEY=VALUE...]"`` as ``(name, index_params)``.
+
+    E.g. ``"ivfpq-refine@nprobe=48;refine=SQ8"``; ``;`` separates settings because faiss factory
+    strings contain commas.
+    """
+    name, _, settings = spec.partition("@")
+    if not name.strip():
+        raise MRNetVLADError(f"index spec '{spec}': no index name before '@'")
+    return name.strip(), dict(parse_index_setting(s) for s in settings.split(";") if s.strip())
+
+
 def resolve_index_config(
     index: str, num_database: int, dim: int, index_params: dict | None = None
 ) -> dict:
@@ -74,6 +113,7 @@ def resolve_index_config(
     seed = int(params.pop("seed", 0))
     max_train = int(params.pop("max_train", DEFAULT_MAX_TRAIN))
     nprobe = params.pop("nprobe", None)
+    k_factor = params.pop("k_factor", None)
     if name.lower() in ("flat", "exact", "flatip"):
         factory = "Flat"
     elif name.lower() == "ivfpq":
@@ -91,6 +131,27 @@ def resolve_index_config(
         factory = f"IVF{nlist},PQ{m}x{nbits}"
         if nprobe is None:
             nprobe = max(1, min(nlist, 32))
+    elif name.lower() == "ivfpq-refine":
+        # Two stages (see the module doc): candidates from 4-bit fast-scan PQ codes of a PCA
+        # sketch, re-ranked on scalar-quantised (float16 by default) full vectors. The sketch keeps the scan
+        # cheap and the re-ranking keeps the order of the exact search.
+        nlist_default = max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
+        nlist = max(1, min(int(params.pop("nlist", nlist_default)), num_database))
+        sketch = int(params.pop("sketch_dim", min(256, dim)))
+        if not 1 <= sketch <= dim:
+            raise MRNetVLADError(f"index ivfpq-refine: sketch_dim={sketch} must be in 1..{dim}")
+        m = int(params.pop("m", max(1, sketch // 2)))
+        if m < 1 or sketch % m:
+            raise MRNetVLADError(f"index ivfpq-refine: m={m} must divide the sketch dimension {sketch}")
+        refine = str(params.pop("refine", "SQfp16"))
+        if refine not in REFINE_CODES:
+            raise MRNetVLADError(f"index ivfpq-refine: refine='{refine}', expected one of {', '.join(REFINE_CODES)}")
+        pca = f"PCA{sketch}," if sketch < dim else ""
+        factory = f"{pca}IVF{nlist},PQ{m}x4fs,Refine({refine})"
+        if nprobe is None:
+            nprobe = max(1, min(nlist, 64))
+        if k_factor is None:
+            k_factor = 2.0
     else:
         factory = name
     if params:
@@ -102,6 +163,7 @@ def resolve_index_config(
         "factory": factory,
         "metric": "inner_product",
         "nprobe": None if nprobe is None else int(nprobe),
+        "k_factor": None if k_factor is None else float(k_factor),
         "train_size": 0 if factory == "Flat" else int(min(num_database, max_train)),
         "seed": seed,
         "num_database": int(num_database),
@@ -145,6 +207,10 @@ def build_index(
             faiss.extract_index_ivf(fidx).nprobe = cfg["nprobe"]
         except RuntimeError:
             pass
+    if cfg["k_factor"] is not None:
+        if not isinstance(fidx, faiss.IndexRefine):
+            raise MRNetVLADError(f"index '{cfg['factory']}': k_factor applies only to a re-ranking (Refine) index")
+        fidx.k_factor = cfg["k_factor"]
     starts = range(0, n, chunk_size)
     for s in tqdm(starts, desc="index database", unit="chunk", disable=len(starts) < 8 or None):
         fidx.add(normalize_chunk(database[s : s + chunk_size], "database"))
