@@ -230,10 +230,13 @@ def _resize(spec: str) -> Callable[[World, Path], list[str]]:
     return build
 
 
-def _nan_checkpoint(w: World, d: Path) -> list[str]:
-    (d / "in").mkdir(parents=True)
-    ck = build_checkpoint(d / "in" / "nan.pth", break_with="nan")
-    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(ck), *MODEL]
+def _broken_checkpoint(name: str, break_with: str) -> Callable[[World, Path], list[str]]:
+    def build(w: World, d: Path) -> list[str]:
+        (d / "in").mkdir(parents=True)
+        ck = build_checkpoint(d / "in" / name, break_with=break_with)
+        return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(ck), *MODEL]
+
+    return build
 
 
 def _inf_weights(w: World, d: Path) -> list[str]:
@@ -257,12 +260,6 @@ def _nan_predictions(w: World, d: Path) -> list[str]:
 def _k_mismatch(w: World, d: Path) -> list[str]:
     # a K=8 checkpoint given as --weights: the run asks for the default K=64
     return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--weights", str(w.checkpoint), *MODEL]
-
-
-def _d_mismatch(w: World, d: Path) -> list[str]:
-    (d / "in").mkdir(parents=True)
-    ck = build_checkpoint(d / "in" / "d256.pth", break_with="dim")
-    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(ck), *MODEL]
 
 
 def _truncated(w: World, d: Path) -> list[str]:
@@ -336,12 +333,13 @@ CASES: list[Case] = [
     Case("scales-non-integer", "--scales 1,1.5", _scales("1,1.5"), ("scales", "'1.5' is not an integer")),
     Case("resize-malformed", "--resize 64by48", _resize("64by48"), ("resize", "WIDTHxHEIGHT")),
     Case("resize-zero", "--resize 0x48", _resize("0x48"), ("resize", "0x48", "out of range")),
-    Case("nan-checkpoint", "NaN in a checkpoint's tensors", _nan_checkpoint, ("nan.pth", "pool.centroids", "NaN or inf")),
+    Case("nan-checkpoint", "NaN in a checkpoint's tensors", _broken_checkpoint("nan.pth", "nan"), ("nan.pth", "pool.centroids", "NaN or inf")),
     Case("inf-weights", "inf in a --weights VGG-16 state dict", _inf_weights, ("vgg16_inf.pth", "NaN or inf")),
     Case("nan-predictions", "NaN in predictions given to the scorer (recall)", _nan_predictions,
          ("tokyo247_recall.json", "integer indices")),
     Case("k-mismatch", "checkpoint with K=8 where K=64 is asked (--weights)", _k_mismatch, ("ck.pth", "num_clusters=8", "64")),
-    Case("d-mismatch", "checkpoint whose centroids are K x 256, not K x 512", _d_mismatch, ("d256.pth", "pool.centroids")),
+    Case("d-mismatch", "checkpoint whose centroids are K x 256, not K x 512",
+         _broken_checkpoint("d256.pth", "dim"), ("d256.pth", "pool.centroids")),
     Case("truncated-checkpoint", "truncated checkpoint (first half of the file)", _truncated, ("trunc.pth", "cannot be loaded")),
     Case("append-other-config", "appending to an h5 made with other scales", _append_other,
          ("feats.h5", "another configuration"), keep=("feats.h5",)),

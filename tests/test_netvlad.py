@@ -139,3 +139,21 @@ def test_gradients_flow_through_aggregation():
     layer([feat, feat[..., ::2, ::2]]).sum().backward()
     assert feat.grad is not None and feat.grad.abs().sum() > 0
     assert layer.centroids.grad is not None and layer.conv.weight.grad is not None
+
+
+def test_unnormalised_input_path_and_level_grouping(monkeypatch):
+    import mrnetvlad.models.netvlad as netvlad
+
+    on = make_layer(k=8, d=16)
+    off = MultiResNetVLAD(8, 16, normalize_input=False)
+    off.load_state_dict(on.state_dict())
+    levels = [torch.randn(2, 16, 20, 16), torch.randn(2, 16, 10, 8), torch.randn(2, 16, 3, 4), torch.randn(2, 16, 2, 2)]
+    unit = [F.normalize(lv, dim=1) for lv in levels]
+    # normalize_input=False skips only the per-position normalisation
+    assert torch.allclose(off(unit), on(unit), atol=1e-6)
+    assert not torch.allclose(off(levels), on(levels), atol=1e-3)
+    # grouping the small levels into one block (320 > 256 positions stays alone) changes nothing
+    grouped = on(levels)
+    monkeypatch.setattr(netvlad, "SMALL_LEVEL_POSITIONS", 0)
+    assert torch.allclose(on(levels), grouped, atol=1e-6)
+    assert torch.allclose(grouped.double(), loop_oracle(on, levels), atol=1e-5)

@@ -91,6 +91,10 @@ class MultiResNetVLAD(nn.Module):
         return alpha
 
     # -- aggregation --------------------------------------------------------------------------
+    def _check_map(self, feat: torch.Tensor) -> None:
+        if feat.dim() != 4 or feat.shape[1] != self.dim:
+            raise MRNetVLADError(f"netvlad: features must be (B, {self.dim}, H, W), got {tuple(feat.shape)}")
+
     def _features(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Raw (B, D, N) features and the inverse L2 norm (B, N) of each position (None when
         the input is not normalised).
@@ -100,8 +104,7 @@ class MultiResNetVLAD(nn.Module):
         logits and assignments instead (8x fewer elements at K=64, D=512). The norms come from
         a sum of squares over D: torch's ``vector_norm`` over a non-innermost dim is ~6x slower.
         """
-        if feat.dim() != 4 or feat.shape[1] != self.dim:
-            raise MRNetVLADError(f"netvlad: features must be (B, {self.dim}, H, W), got {tuple(feat.shape)}")
+        self._check_map(feat)
         return self._position_norms(feat.flatten(2))
 
     def _position_norms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -140,7 +143,8 @@ class MultiResNetVLAD(nn.Module):
     def residual_sums(self, levels: list[torch.Tensor]) -> torch.Tensor:
         """Un-normalised residual sums (B, K, D) over every position of every level (eq. 5-6).
 
-        Per level one assignment product and one aggregation product ``a x^T``; the assignment
+        Per block (a large level, or the small levels together: see ``_grouped``) one assignment
+        product and one aggregation product ``a x^T``; the assignment
         masses are summed and the centres subtracted once, at the end:
         ``sum_l (A_l X_l^T) - (sum_l sum_n a_kn) c_k``.
         """
@@ -164,8 +168,7 @@ class MultiResNetVLAD(nn.Module):
         the base level costs more than it saves).
         """
         for feat in levels:
-            if feat.dim() != 4 or feat.shape[1] != self.dim:
-                raise MRNetVLADError(f"netvlad: features must be (B, {self.dim}, H, W), got {tuple(feat.shape)}")
+            self._check_map(feat)
         large = [f.flatten(2) for f in levels if f.shape[-1] * f.shape[-2] > SMALL_LEVEL_POSITIONS]
         small = [f.flatten(2) for f in levels if f.shape[-1] * f.shape[-2] <= SMALL_LEVEL_POSITIONS]
         if len(small) > 1:
