@@ -551,7 +551,7 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
     from mrnetvlad.data.registry import load_dataset
     from mrnetvlad.evaluation.recall import recall_at_n
     from mrnetvlad.models.model import load_model
-    from mrnetvlad.models.whitening import fit_pca_whitening
+    from mrnetvlad.models.whitening import PCAWhitening
     from mrnetvlad.pipelines.common import describe_images, ensure_vocabulary
     from mrnetvlad.pipelines.table import subsample_dataset
     from mrnetvlad.retrieval.search import (
@@ -584,13 +584,10 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
     real_db = np.concatenate([described["corridor_db"], described["nordland_db"]])
     queries_raw = np.concatenate([described["corridor_q"], described["nordland_q"]])
     sets = {"corridor": (slice(0, nc), c_pos), "nordland": (slice(nc, len(queries_raw)), [p + nc for p in nordland.positives])}
-    weight, bias, _, dim = fit_pca_whitening(real_db, min(sizes.p5_pca, len(real_db) - 1), whiten=sizes.p5_whiten)
-
-    def project(x: np.ndarray) -> np.ndarray:
-        y = x @ weight.T + bias
-        return (y / np.linalg.norm(y, axis=1, keepdims=True)).astype(np.float32)
-
-    db_p, q_p = project(real_db), project(queries_raw)
+    pca = PCAWhitening.fit(real_db, min(sizes.p5_pca, len(real_db) - 1), whiten=sizes.p5_whiten)
+    with torch.inference_mode():
+        db_p, q_p = (pca(torch.from_numpy(x)).numpy() for x in (real_db, queries_raw))
+    dim = db_p.shape[1]
     full_db = np.empty((len(db_p) + sizes.p5_distractors, dim), dtype=np.float32)
     full_db[: len(db_p)] = db_p
     full_db[len(db_p):] = gaussian_like(db_p, sizes.p5_distractors, seed=0)
@@ -598,22 +595,18 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
     def score(idx: np.ndarray) -> dict[str, float]:
         return {name: 100 * recall_at_n(idx[sl], pos, ns=(1,))["1"] for name, (sl, pos) in sets.items()}
 
-    def timed(fn: Callable[[], object], repeat: int) -> float:
-        best = float("inf")
-        for _ in range(repeat):
-            t = time.perf_counter()
-            fn()
-            best = min(best, time.perf_counter() - t)
-        return best
-
     # exact: the library's streamed search and a faiss flat index; the faster is the baseline
-    exact_repeats = max(1, min(2, sizes.repeats))
+    cpu = torch.device("cpu")
     _, exact_idx, _ = search_with_info(full_db, q_p, k, index="flat")
-    streamed_s = timed(lambda: search_with_info(full_db, q_p, k, index="flat"), exact_repeats)
     flat_index = faiss.IndexFlatIP(dim)
     flat_index.add(full_db)
-    flat_s = timed(lambda index=flat_index: index.search(q_p, k), exact_repeats)
+    exact_times = time_side_by_side(
+        {"streamed": lambda: search_with_info(full_db, q_p, k, index="flat"),
+         "faiss_flat": lambda index=flat_index: index.search(q_p, k)},
+        max(1, min(2, sizes.repeats)), cpu, warmup=False,
+    )
     del flat_index
+    streamed_s, flat_s = min(exact_times["streamed"]), min(exact_times["faiss_flat"])
     exact_qps = len(q_p) / min(streamed_s, flat_s)
     exact_r1 = score(exact_idx)
     tiled = np.tile(q_p, (sizes.p5_query_repeat, 1))
@@ -624,14 +617,14 @@ def bench_p5(sizes: Sizes, device: torch.device, weights: str) -> list[dict]:
         fidx, cfg = build_index(full_db, index=name, index_params=params)
         build_s = time.perf_counter() - t
         _, idx = search_index(fidx, q_p, k)
-        search_s = timed(lambda fidx=fidx: search_index(fidx, tiled, k), sizes.repeats)
+        search_s = min(time_side_by_side({"search": lambda fidx=fidx: search_index(fidx, tiled, k)}, sizes.repeats,
+                                         cpu, warmup=False)["search"])
         r1 = score(idx)
         compressed[spec] = {
             "qps": len(tiled) / search_s, "speedup": len(tiled) / search_s / exact_qps, "build_s": build_s,
             "r1": r1, "r1_loss": {s_: exact_r1[s_] - r1[s_] for s_ in sets},
             "top1_agreement": {s_: float(np.mean(idx[sl, 0] == exact_idx[sl, 0])) for s_, (sl, _) in sets.items()},
-            "bytes_per_vector": fidx.sa_code_size() if not isinstance(fidx, faiss.IndexRefine)
-            else faiss.downcast_index(fidx.base_index).sa_code_size() + faiss.downcast_index(fidx.refine_index).sa_code_size(),
+            "bytes_per_vector": fidx.sa_code_size(),  # a Refine index: both stages' codes
             **{key: cfg[key] for key in ("factory", "nprobe", "k_factor")},
         }
         del fidx

@@ -89,9 +89,12 @@ class PCAWhitening(nn.Module):
         self.proj = nn.Linear(in_dim, out_dim)
 
     @classmethod
-    def fit(cls, descriptors: np.ndarray, dim: int = 4096, eps: float = 1e-9) -> PCAWhitening:
-        """Fit on (n, d) training descriptors; the output dim is min(dim, n - 1, d)."""
-        weight, bias, _, k = fit_pca_whitening(descriptors, dim, eps)
+    def fit(cls, descriptors: np.ndarray, dim: int = 4096, eps: float = 1e-9, whiten: bool = True) -> PCAWhitening:
+        """Fit on (n, d) training descriptors; the output dim is min(dim, n - 1, d).
+
+        ``whiten=False``: the plain PCA projection (then L2 normalisation).
+        """
+        weight, bias, _, k = fit_pca_whitening(descriptors, dim, eps, whiten=whiten)
         layer = cls(weight.shape[1], k)
         with torch.no_grad():
             layer.proj.weight.copy_(torch.from_numpy(weight))
