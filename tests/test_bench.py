@@ -26,6 +26,8 @@ def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
             assert key in r, (r["id"], key)
         assert isinstance(r["pass"], bool)
         assert isinstance(r["measured"], float)
+    speed = next(r for r in doc["results"] if r["id"] == "P1-speedup")
+    assert speed["details"]["vs_loop_reusing_buffer"]["max_abs_diff_to_oracle"] < 1e-5
 
 
 def test_gaussian_like_matches_mean_and_covariance() -> None:
@@ -42,3 +44,42 @@ def test_gaussian_like_matches_mean_and_covariance() -> None:
     # the spread across it is ordered like the real one (a shuffled covariance would fail this)
     assert np.abs(fake.mean(0) - real.mean(0)).max() < 0.05
     assert np.argsort(fake[:, 1:].std(0)).tolist() == np.argsort(real[:, 1:].std(0)).tolist() == [4, 3, 2, 1, 0]
+
+
+def test_p1_loop_oracles_agree_with_the_layer() -> None:
+    import torch
+
+    from mrnetvlad.models.netvlad import MultiResNetVLAD
+
+    gen = torch.Generator().manual_seed(0)
+    pool = MultiResNetVLAD(8, 16, bias=True)
+    with torch.no_grad():
+        pool.conv.weight.normal_(generator=gen)
+        pool.conv.bias.normal_(generator=gen)
+        pool.centroids.normal_(generator=gen)
+    levels = [torch.randn(2, 16, h, w, generator=gen) for h, w in ((20, 15), (10, 8), (3, 4))]
+    w, b, c = pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids
+    with torch.inference_mode():
+        simple = bench.loop_oracle(levels, w, b, c)
+        buffered = bench.loop_oracle_reusing_buffer(levels, w, b, c)
+        layer = pool(levels)
+    assert simple.shape == (2, 8 * 16)
+    assert torch.allclose(buffered, simple, atol=1e-6)
+    assert torch.allclose(layer, simple, atol=1e-5)
+
+
+def test_peak_rss_is_the_processes_own(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    # a parent holding 1 GB starts a child that only imports the package (~0.25 GB): ru_maxrss
+    # (carried across fork + exec on Linux) would report >= 1 GB for the child
+    held = np.ones(1_000_000_000 // 8)
+    code = "from mrnetvlad import bench; print(bench.peak_rss_bytes())"
+    child = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert held.sum() > 0
+    assert 10_000_000 < child < 700_000_000
+    # and it does see this process's own allocation
+    assert bench.peak_rss_bytes() >= held.nbytes

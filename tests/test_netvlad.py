@@ -141,6 +141,35 @@ def test_gradients_flow_through_aggregation():
     assert layer.centroids.grad is not None and layer.conv.weight.grad is not None
 
 
+def test_gradients_equal_the_loop_oracle_and_in_place_inference_path(monkeypatch):
+    import mrnetvlad.models.netvlad as netvlad
+
+    # two large levels (> 256 positions: separate blocks, accumulated) and two small ones; norm
+    # blocks of 5 channels, not a divisor of 16, so the blocked sum of squares has a remainder
+    monkeypatch.setattr(netvlad, "NORM_CHANNELS", 5)
+    layer = make_layer(k=8, d=16, bias=True)
+    shapes = [(20, 16), (18, 15), (3, 4), (2, 2)]
+    levels = [torch.randn(2, 16, h, w, dtype=torch.float64) for h, w in shapes]
+    layer = layer.double()
+    probe = torch.randn(2, 8 * 16, dtype=torch.float64)
+
+    def grads(fn):
+        inputs = [lv.clone().requires_grad_(True) for lv in levels]
+        layer.zero_grad()
+        (fn(inputs) * probe).sum().backward()
+        return [i.grad for i in inputs] + [layer.conv.weight.grad.clone(), layer.conv.bias.grad.clone(),
+                                           layer.centroids.grad.clone()]
+
+    for fast, slow in zip(grads(layer), grads(lambda lv: loop_oracle(layer, lv))):
+        assert torch.allclose(fast, slow, atol=1e-9), (fast - slow).abs().max()
+    # without a graph the assignments are scaled and the sums accumulated in place: same values
+    recorded = layer(levels)
+    with torch.inference_mode():
+        in_place = layer(levels)
+    assert torch.allclose(in_place, recorded.detach(), atol=1e-12)
+    assert torch.allclose(in_place, loop_oracle(layer, levels), atol=1e-12)
+
+
 def test_unnormalised_input_path_and_level_grouping(monkeypatch):
     import mrnetvlad.models.netvlad as netvlad
 

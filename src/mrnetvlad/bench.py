@@ -23,7 +23,7 @@ P6     feature-cache refresh time / bare multi-res extraction of the same images
 Peak memory (P1) is measured by counting tensor bytes: a ``TorchDispatchMode`` sees every
 tensor an operator returns, adds its storage's bytes the first time that storage is seen and
 subtracts them when the last tensor on it is freed (``tracemalloc`` does not see torch's
-allocator). P4 runs in a subprocess and reads ``ru_maxrss``.
+allocator). P4 runs in a subprocess and reads its own peak RSS (``VmHWM``, see ``peak_rss_bytes``).
 """
 
 from __future__ import annotations
@@ -296,6 +296,29 @@ def loop_oracle(levels: list[torch.Tensor], weight: torch.Tensor, bias: torch.Te
     return F.normalize(vlad.flatten(1), p=2, dim=1)
 
 
+def loop_oracle_reusing_buffer(levels: list[torch.Tensor], weight: torch.Tensor, bias: torch.Tensor | None,
+                               centroids: torch.Tensor) -> torch.Tensor:
+    """:func:`loop_oracle` with one (B, N, D) residual buffer reused by every centre.
+
+    The same per-centre loop with the same memory traffic, minus the allocation (and page
+    faults) of 64 fresh residual tensors: the fastest the loop gets, the strictest reference.
+    """
+    x = torch.cat([F.normalize(lv.flatten(2), p=2, dim=1) for lv in levels], dim=2)  # (B, D, N)
+    logits = torch.einsum("kd,bdn->bkn", weight, x)
+    if bias is not None:
+        logits = logits + bias.view(1, -1, 1)
+    a = torch.softmax(logits, dim=1)
+    xt = x.transpose(1, 2)  # (B, N, D)
+    vlad = x.new_empty(x.shape[0], centroids.shape[0], x.shape[1])
+    residual = torch.empty_like(xt)
+    for k in range(centroids.shape[0]):
+        torch.sub(xt, centroids[k], out=residual)
+        residual.mul_(a[:, k, :].unsqueeze(-1))
+        torch.sum(residual, dim=1, out=vlad[:, k])
+    vlad = F.normalize(vlad, p=2, dim=-1)
+    return F.normalize(vlad.flatten(1), p=2, dim=1)
+
+
 def make_p1_inputs(sizes: Sizes, device: torch.device, seed: int = 0):
     """A vocabulary-initialised MR-NetVLAD layer and ReLU-like conv5_3 levels."""
     from mrnetvlad.models.netvlad import MultiResNetVLAD
@@ -329,6 +352,9 @@ def bench_p1(sizes: Sizes, device: torch.device) -> list[dict]:
         def oracle() -> torch.Tensor:
             return loop_oracle(levels, weight, bias, c)
 
+        def oracle_buffered() -> torch.Tensor:
+            return loop_oracle_reusing_buffer(levels, weight, bias, c)
+
         def floor() -> torch.Tensor:  # the one matrix product the aggregation cannot avoid
             return torch.bmm(a, xt)
 
@@ -340,25 +366,30 @@ def bench_p1(sizes: Sizes, device: torch.device) -> list[dict]:
 
         times = time_side_by_side(
             {"optimised": optimised, "floor": floor, "aggregate": aggregate_step, "layer_floor": assign_floor},
-            max(5, 2 * sizes.repeats), device,
+            max(5, 4 * sizes.repeats), device,
         )
         # each repeat interleaved with the optimised path. The oracle's time varies 3x between
-        # repeats (0.12-0.45 s at full size: its 64 x 15 MB temporaries page-fault or not,
-        # depending on the allocator's state), so it gets as many repeats as the rest: its
-        # minimum is the loop at its best, the honest reference
-        slow = time_side_by_side({"oracle": oracle, "optimised": optimised}, sizes.repeats + 2, device,
-                                 warmup=False)
-        times["oracle"] = slow["oracle"]
+        # repeats (0.12-0.5 s at full size: its 64 x 15 MB temporaries page-fault or not,
+        # depending on the allocator's state), so it gets 2 * repeats + 2 repeats: its minimum
+        # is the loop at its best, the reference. The buffered loop (no allocations) is the
+        # stricter reference the JSON also reports.
+        slow = time_side_by_side({"oracle": oracle, "optimised": optimised, "oracle_buffered": oracle_buffered},
+                                 2 * sizes.repeats + 2, device, warmup=False)
+        for key in ("oracle", "oracle_buffered"):
+            times[key] = slow[key]
         times["optimised"] += slow["optimised"]
         diff = float((optimised() - oracle()).abs().max())
+        buffered_diff = float((oracle_buffered() - oracle()).abs().max())
     mem_opt = peak_tensor_bytes(lambda: torch.inference_mode()(optimised)())
     mem_loop = peak_tensor_bytes(lambda: torch.inference_mode()(oracle)())
     common = {"positions": n, "batch": sizes.p1_batch, "K": 64, "D": 512, "image": list(sizes.p1_image)}
     speed = ratio(times, "oracle", "optimised")
+    strict = ratio(times, "oracle_buffered", "optimised")
     fl = ratio(times, "aggregate", "floor")
     whole = ratio(times, "optimised", "layer_floor")
     return [
-        entry("P1-speedup", "loop oracle time / optimised MR-NetVLAD forward", speed["min_ratio"], "x", **speed, **common),
+        entry("P1-speedup", "loop oracle time / optimised MR-NetVLAD forward", speed["min_ratio"], "x", **speed,
+              vs_loop_reusing_buffer={**strict, "max_abs_diff_to_oracle": buffered_diff}, **common),
         entry("P1-floor", "optimised residual-sum step / one bmm (B,K,N)x(B,N,D)", fl["min_ratio"], "x", **fl,
               whole_layer_vs_two_products=whole, **common),
         entry("P1-memory", "peak tensor bytes optimised / loop oracle", mem_opt / mem_loop, "x",
@@ -421,19 +452,24 @@ def bench_p2(sizes: Sizes, device: torch.device, autocast: Callable) -> list[dic
     q, _ = corridor_paths()
     out = []
     spec = parse_scales("1-10")
+    largest = max(w * h for w, h in sizes.p2_sizes)
     for w, h in sizes.p2_sizes:
         model = timing_model((w, h), device)
         batch = load_batch(q[: sizes.p2_images], (w, h)).to(device)
+        # a smaller size gets more repeats (up to 3x, ~ its share of the pixels): each size is
+        # then timed over a similar stretch of wall time, so one slow phase of a shared
+        # machine weighs on it no more than on the largest size
+        repeats = sizes.repeats * min(3, max(1, round(largest / (w * h))))
         with torch.inference_mode(), autocast():
             times = time_side_by_side(
                 {"mlr": lambda m=model, b=batch: m.describe_batch(b, ("BR+MLR",)),
                  "br": lambda m=model, b=batch: m.describe_batch(b, ("BR",))},
-                sizes.repeats, device,
+                repeats, device,
             )
         flops = [vgg_flops(*level_size(h, w, spec, i)) for i in range(spec.num_levels)]
         r = ratio(times, "mlr", "br")
         out.append(entry("P2", f"BR+MLR(L=10) / BR extraction time at {w}x{h}", r["min_ratio"], "x", size=f"{w}x{h}",
-                         images=sizes.p2_images, flop_floor=sum(flops) / flops[0], **r))
+                         images=sizes.p2_images, repeats=repeats, flop_floor=sum(flops) / flops[0], **r))
     return out
 
 
@@ -482,24 +518,44 @@ def bench_p3(sizes: Sizes, device: torch.device, autocast: Callable) -> list[dic
 # ------------------------------------------------------------------------------------------
 # P4: evaluation memory (subprocess)
 # ------------------------------------------------------------------------------------------
+def peak_rss_bytes() -> int:
+    """This process's peak resident memory: ``VmHWM`` of ``/proc/self/status`` on Linux.
+
+    Not ``ru_maxrss``: Linux carries it across ``fork`` + ``exec``, so a child started from a
+    2.5 GB benchmark process reports at least 2.5 GB whatever it allocates itself. ``VmHWM``
+    belongs to the process's own address space. Elsewhere ``ru_maxrss`` (bytes on macOS).
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024  # kB
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024
+
+
 def p4_child(n_db: int, n_q: int, dim: int) -> dict:
     """Evaluate synthetic unit vectors the way ``evaluate`` does; report peak RSS."""
     from mrnetvlad.evaluation.recall import recall_at_n
     from mrnetvlad.retrieval.search import search_with_info
 
     rng = np.random.default_rng(0)
-    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base_rss = peak_rss_bytes()
     database = np.empty((n_db, dim), dtype=np.float32)
     for s in range(0, n_db, 8192):
         chunk = rng.standard_normal((min(8192, n_db - s), dim), dtype=np.float32)
         database[s : s + len(chunk)] = chunk / np.linalg.norm(chunk, axis=1, keepdims=True)
     truth = rng.integers(0, n_db, n_q)
-    queries = database[truth] + 0.05 * rng.standard_normal((n_q, dim), dtype=np.float32)
+    queries = database[truth]  # a copy; perturbed in place, block by block (no full-size temporaries)
+    for s in range(0, n_q, 8192):
+        queries[s : s + 8192] += 0.05 * rng.standard_normal((min(8192, n_q - s), dim), dtype=np.float32)
     start = time.perf_counter()
     _, idx, info = search_with_info(database, queries, k=100)
     rec = recall_at_n(idx, [np.array([t]) for t in truth], ns=(1, 5, 10))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
-    return {"peak_rss_bytes": peak, "rss_after_imports_bytes": base_rss * 1024,
+    peak = peak_rss_bytes()
+    return {"peak_rss_bytes": peak, "rss_after_imports_bytes": base_rss, "method": "VmHWM",
             "matrix_bytes": database.nbytes + queries.nbytes, "search_s": time.perf_counter() - start,
             "recall": rec, "index": info["factory"]}
 

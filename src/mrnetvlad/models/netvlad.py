@@ -26,6 +26,19 @@ SPC_SCALE_SPECIFIC = "BR+SPC: not defined for a scale-specific vocabulary (use B
 #: Pyramid levels with at most this many positions are aggregated together (one concatenated
 #: block): below it a level costs per-op overhead, not FLOPs (640x480 L=10: levels l >= 3).
 SMALL_LEVEL_POSITIONS = 256
+#: Channels per block of the sum of squares behind the input norms (see ``_position_norms``).
+NORM_CHANNELS = 64
+
+
+def _recording(*tensors: torch.Tensor) -> bool:
+    """Whether autograd records ops on these tensors (then nothing may be updated in place)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _scaled(t: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """``t * scale``, written into ``t`` when no graph is recorded (saves a (B, K, N) tensor);
+    out of place under autograd, where softmax's backward still needs its output."""
+    return t * scale if _recording(t, scale) else t.mul_(scale)
 
 
 class MultiResNetVLAD(nn.Module):
@@ -110,8 +123,13 @@ class MultiResNetVLAD(nn.Module):
     def _position_norms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if not self.normalize_input:
             return x, None
-        inv = torch.linalg.vecdot(x, x, dim=1).sqrt().clamp_min(1e-12).reciprocal()  # F.normalize's eps
-        return x, inv
+        # the sum of squares runs over blocks of NORM_CHANNELS channels: each block's squares
+        # stay in the core's cache instead of one (B, D, N) temporary going out to memory
+        blocks = x.split(NORM_CHANNELS, dim=1)
+        sumsq = torch.linalg.vecdot(blocks[0], blocks[0], dim=1)
+        for block in blocks[1:]:
+            sumsq = sumsq + torch.linalg.vecdot(block, block, dim=1)
+        return x, sumsq.sqrt().clamp_min(1e-12).reciprocal()  # F.normalize's eps
 
     def _flatten(self, feat: torch.Tensor) -> torch.Tensor:
         """(B, D, N) features, L2-normalised per position when ``normalize_input``."""
@@ -124,7 +142,7 @@ class MultiResNetVLAD(nn.Module):
         weight = self.conv.weight.flatten(1).unsqueeze(0).expand(x.shape[0], -1, -1)
         logits = torch.bmm(weight.to(x.dtype), x)
         if inv is not None:
-            logits = logits * inv.unsqueeze(1)
+            logits = _scaled(logits, inv.unsqueeze(1))
         if self.conv.bias is not None:
             logits = logits + self.conv.bias.view(1, -1, 1)
         return torch.softmax(logits, dim=1)
@@ -136,28 +154,39 @@ class MultiResNetVLAD(nn.Module):
     def aggregate_assigned(self, a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Residual sums (B, K, D) from the assignment ``a`` (B, K, N) and features ``x`` (B, D, N).
 
-        ``sum_n a_kn (x_n - c_k) = (a x^T)_k - (sum_n a_kn) c_k``: one matrix product.
+        ``sum_n a_kn (x_n - c_k) = (a x^T)_k - (sum_n a_kn) c_k``: one matrix product, taken
+        transposed as in :meth:`residual_sums`.
         """
-        return torch.bmm(a, x.transpose(1, 2)) - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
+        sums = torch.bmm(x, a.transpose(1, 2)).transpose(1, 2)
+        return sums - a.sum(-1).unsqueeze(-1) * self.centroids.unsqueeze(0)
 
     def residual_sums(self, levels: list[torch.Tensor]) -> torch.Tensor:
         """Un-normalised residual sums (B, K, D) over every position of every level (eq. 5-6).
 
         Per block (a large level, or the small levels together: see ``_grouped``) one assignment
-        product and one aggregation product ``a x^T``; the assignment
+        product and one aggregation product, accumulated into one (B, D, K) sum; the assignment
         masses are summed and the centres subtracted once, at the end:
-        ``sum_l (A_l X_l^T) - (sum_l sum_n a_kn) c_k``.
+        ``sum_l (A_l X_l^T) - (sum_l sum_n a_kn) c_k``. The aggregation is computed transposed,
+        ``X A^T`` (B, D, K), which reads the (B, D, N) features in their own order (~15% faster
+        than ``A X^T`` at P1 sizes).
         """
         if not levels:
             raise MRNetVLADError("netvlad: no feature levels to aggregate")
-        sums = mass = None
+        sums_dk = mass = None
         for feat in self._grouped(levels):
             x, inv = self._position_norms(feat)
             a = self._assign(x, inv)
-            weighted = a if inv is None else a * inv.unsqueeze(1)  # a_n / |x_n|
-            part, m = torch.bmm(weighted, x.transpose(1, 2)), a.sum(-1)
-            sums, mass = (part, m) if sums is None else (sums + part, mass + m)
-        return sums - mass.unsqueeze(-1) * self.centroids.unsqueeze(0)
+            m = a.sum(-1)
+            weighted = a if inv is None else _scaled(a, inv.unsqueeze(1))  # a_n / |x_n|
+            if sums_dk is None:
+                sums_dk, mass = torch.bmm(x, weighted.transpose(1, 2)), m
+            elif _recording(sums_dk, x, weighted):
+                sums_dk, mass = torch.baddbmm(sums_dk, x, weighted.transpose(1, 2)), mass + m
+            else:
+                sums_dk.baddbmm_(x, weighted.transpose(1, 2))
+                mass += m
+        centred = sums_dk.transpose(1, 2) - mass.unsqueeze(-1) * self.centroids.unsqueeze(0)
+        return centred.contiguous()  # (B, K, D) rows: normalize reduces over D, the inner dim
 
     def _grouped(self, levels: list[torch.Tensor]) -> list[torch.Tensor]:
         """(B, D, N) blocks to aggregate: each large level alone, the small ones concatenated.
