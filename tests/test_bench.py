@@ -61,7 +61,7 @@ def test_p1_loop_oracles_agree_with_the_layer() -> None:
     w, b, c = pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids
     with torch.inference_mode():
         simple = bench.loop_oracle(levels, w, b, c)
-        buffered = bench.loop_oracle_reusing_buffer(levels, w, b, c)
+        buffered = bench.loop_oracle(levels, w, b, c, reuse_buffer=True)
         layer = pool(levels)
     assert simple.shape == (2, 8 * 16)
     assert torch.allclose(buffered, simple, atol=1e-6)

@@ -162,7 +162,7 @@ def test_gradients_equal_the_loop_oracle_and_in_place_inference_path(monkeypatch
 
     for fast, slow in zip(grads(layer), grads(lambda lv: loop_oracle(layer, lv))):
         assert torch.allclose(fast, slow, atol=1e-9), (fast - slow).abs().max()
-    # without a graph the assignments are scaled and the sums accumulated in place: same values
+    # without a graph the logits and assignments are scaled in place: same values
     recorded = layer(levels)
     with torch.inference_mode():
         in_place = layer(levels)

@@ -276,10 +276,13 @@ def pyramid_map_sizes(width: int, height: int, scales: str = "1-10") -> list[tup
 
 
 def loop_oracle(levels: list[torch.Tensor], weight: torch.Tensor, bias: torch.Tensor | None,
-                centroids: torch.Tensor) -> torch.Tensor:
+                centroids: torch.Tensor, reuse_buffer: bool = False) -> torch.Tensor:
     """MR-NetVLAD the simple way: union of normalised features, softmax, one loop per centre.
 
-    ``weight`` (K, D), ``centroids`` (K, D). Returns the normalised (B, K*D) descriptor.
+    ``weight`` (K, D), ``centroids`` (K, D). Returns the normalised (B, K*D) descriptor. Each
+    centre forms its (B, N, D) residual tensor; ``reuse_buffer`` writes every centre's residual
+    into one buffer instead: the same loop and memory traffic without the allocation (and page
+    faults) of K fresh tensors, the fastest the loop gets and the strictest reference.
     """
     x = torch.cat([F.normalize(lv.flatten(2), p=2, dim=1) for lv in levels], dim=2)  # (B, D, N)
     logits = torch.einsum("kd,bdn->bkn", weight, x)
@@ -287,34 +290,15 @@ def loop_oracle(levels: list[torch.Tensor], weight: torch.Tensor, bias: torch.Te
         logits = logits + bias.view(1, -1, 1)
     a = torch.softmax(logits, dim=1)
     xt = x.transpose(1, 2)  # (B, N, D)
-    out = []
+    vlad = x.new_empty(x.shape[0], centroids.shape[0], x.shape[1])  # (B, K, D)
+    residual = torch.empty_like(xt) if reuse_buffer else None
     for k in range(centroids.shape[0]):
-        residual = xt - centroids[k].view(1, 1, -1)  # (B, N, D)
-        out.append((residual * a[:, k, :].unsqueeze(-1)).sum(dim=1))
-    vlad = torch.stack(out, dim=1)  # (B, K, D)
-    vlad = F.normalize(vlad, p=2, dim=-1)
-    return F.normalize(vlad.flatten(1), p=2, dim=1)
-
-
-def loop_oracle_reusing_buffer(levels: list[torch.Tensor], weight: torch.Tensor, bias: torch.Tensor | None,
-                               centroids: torch.Tensor) -> torch.Tensor:
-    """:func:`loop_oracle` with one (B, N, D) residual buffer reused by every centre.
-
-    The same per-centre loop with the same memory traffic, minus the allocation (and page
-    faults) of 64 fresh residual tensors: the fastest the loop gets, the strictest reference.
-    """
-    x = torch.cat([F.normalize(lv.flatten(2), p=2, dim=1) for lv in levels], dim=2)  # (B, D, N)
-    logits = torch.einsum("kd,bdn->bkn", weight, x)
-    if bias is not None:
-        logits = logits + bias.view(1, -1, 1)
-    a = torch.softmax(logits, dim=1)
-    xt = x.transpose(1, 2)  # (B, N, D)
-    vlad = x.new_empty(x.shape[0], centroids.shape[0], x.shape[1])
-    residual = torch.empty_like(xt)
-    for k in range(centroids.shape[0]):
-        torch.sub(xt, centroids[k], out=residual)
-        residual.mul_(a[:, k, :].unsqueeze(-1))
-        torch.sum(residual, dim=1, out=vlad[:, k])
+        if residual is None:
+            vlad[:, k] = ((xt - centroids[k].view(1, 1, -1)) * a[:, k, :].unsqueeze(-1)).sum(dim=1)
+        else:
+            torch.sub(xt, centroids[k], out=residual)
+            residual.mul_(a[:, k, :].unsqueeze(-1))
+            torch.sum(residual, dim=1, out=vlad[:, k])
     vlad = F.normalize(vlad, p=2, dim=-1)
     return F.normalize(vlad.flatten(1), p=2, dim=1)
 
@@ -353,7 +337,7 @@ def bench_p1(sizes: Sizes, device: torch.device) -> list[dict]:
             return loop_oracle(levels, weight, bias, c)
 
         def oracle_buffered() -> torch.Tensor:
-            return loop_oracle_reusing_buffer(levels, weight, bias, c)
+            return loop_oracle(levels, weight, bias, c, reuse_buffer=True)
 
         def floor() -> torch.Tensor:  # the one matrix product the aggregation cannot avoid
             return torch.bmm(a, xt)

@@ -180,11 +180,8 @@ class MultiResNetVLAD(nn.Module):
             weighted = a if inv is None else _scaled(a, inv.unsqueeze(1))  # a_n / |x_n|
             if sums_dk is None:
                 sums_dk, mass = torch.bmm(x, weighted.transpose(1, 2)), m
-            elif _recording(sums_dk, x, weighted):
-                sums_dk, mass = torch.baddbmm(sums_dk, x, weighted.transpose(1, 2)), mass + m
             else:
-                sums_dk.baddbmm_(x, weighted.transpose(1, 2))
-                mass += m
+                sums_dk, mass = torch.baddbmm(sums_dk, x, weighted.transpose(1, 2)), mass + m
         centred = sums_dk.transpose(1, 2) - mass.unsqueeze(-1) * self.centroids.unsqueeze(0)
         return centred.contiguous()  # (B, K, D) rows: normalize reduces over D, the inner dim
 
