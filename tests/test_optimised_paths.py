@@ -8,6 +8,7 @@ Tolerances (float32):
 * ``encode_levels`` with contiguous level copies vs the strided views: <= 1e-4 absolute on
   conv5_3 maps whose values are O(1-10) (the convolution algorithm may change with the layout).
 * ``describe_batch`` of BR+MLR vs aggregating the simple per-level encoder outputs: <= 1e-5.
+* the encoder with channels-last kernels vs the same kernels contiguous: <= 1e-4 (as above).
 """
 
 from __future__ import annotations
@@ -101,6 +102,27 @@ def test_encode_levels_matches_simple_path() -> None:
         desc = model.describe_batch(images, ("BR+MLR", "BR"))
         assert (desc["BR+MLR"] - model.pool(want)).abs().max().item() <= DESC_TOL
         assert (desc["BR"] - model.pool(want[0])).abs().max().item() <= DESC_TOL
+
+
+def test_encoder_kernels_channels_last_same_values_and_outputs() -> None:
+    import copy
+
+    from mrnetvlad.models.encoder import VGG16Encoder
+
+    enc = VGG16Encoder()
+    gen = torch.Generator().manual_seed(0)
+    state = {f"features.{k}": torch.randn(v.shape, generator=gen) * 0.05 for k, v in enc.features.state_dict().items()}
+    enc.load_features_state_dict(state, "test")
+    for key, value in enc.features.state_dict().items():
+        if value.dim() == 4:  # the layout is kept through load_state_dict, the values are the given ones
+            assert value.is_contiguous(memory_format=torch.channels_last) and not value.is_contiguous()
+        assert torch.equal(value, state[f"features.{key}"])
+    plain = copy.deepcopy(enc)
+    for p in plain.parameters():
+        p.data = p.data.contiguous()
+    x = torch.rand(2, 3, 40, 56).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        assert (enc(x) - plain(x)).abs().max().item() <= 1e-4
 
 
 def test_peak_tensor_bytes_counts_allocations() -> None:

@@ -57,6 +57,11 @@ class VGG16Encoder(nn.Module):
                 layers += [nn.Conv2d(in_ch, item, kernel_size=3, padding=1), nn.ReLU(inplace=True)]
                 in_ch = item
         self.features = nn.Sequential(*layers[: LAST_INDEX + 1])
+        # the model runs the convs on channels-last input (MRNetVLADModel._encode); kernels in
+        # the same layout spare each conv call a reordered copy of its weights (59 MB per pass
+        # over the encoder, paid once per pyramid level: ~3% of a 320x240 L=10 extraction).
+        # load_state_dict copies values into these tensors and keeps the layout.
+        self.to(memory_format=torch.channels_last)
 
     @property
     def out_dim(self) -> int:
