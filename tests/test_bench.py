@@ -46,28 +46,6 @@ def test_gaussian_like_matches_mean_and_covariance() -> None:
     assert np.argsort(fake[:, 1:].std(0)).tolist() == np.argsort(real[:, 1:].std(0)).tolist() == [4, 3, 2, 1, 0]
 
 
-def test_p1_loop_oracles_agree_with_the_layer() -> None:
-    import torch
-
-    from mrnetvlad.models.netvlad import MultiResNetVLAD
-
-    gen = torch.Generator().manual_seed(0)
-    pool = MultiResNetVLAD(8, 16, bias=True)
-    with torch.no_grad():
-        pool.conv.weight.normal_(generator=gen)
-        pool.conv.bias.normal_(generator=gen)
-        pool.centroids.normal_(generator=gen)
-    levels = [torch.randn(2, 16, h, w, generator=gen) for h, w in ((20, 15), (10, 8), (3, 4))]
-    w, b, c = pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids
-    with torch.inference_mode():
-        simple = bench.loop_oracle(levels, w, b, c)
-        buffered = bench.loop_oracle(levels, w, b, c, reuse_buffer=True)
-        layer = pool(levels)
-    assert simple.shape == (2, 8 * 16)
-    assert torch.allclose(buffered, simple, atol=1e-6)
-    assert torch.allclose(layer, simple, atol=1e-5)
-
-
 def test_peak_rss_is_the_processes_own(tmp_path: Path) -> None:
     import subprocess
     import sys

@@ -53,6 +53,12 @@ def test_mrnetvlad_matches_loop_oracle() -> None:
         got = pool(levels)
         want = loop_oracle(levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids)
         assert (got - want).abs().max().item() <= DESC_TOL
+        # the benchmark's strict reference: the same loop with one reused residual buffer (out=
+        # ops: timed without autograd, as the benchmark does)
+        with torch.no_grad():
+            buffered = loop_oracle(levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids,
+                                   reuse_buffer=True)
+        assert (buffered - want).abs().max().item() <= 1e-6
         assert (got - _per_level_conv1d(pool, levels)).abs().max().item() <= DESC_TOL
 
 

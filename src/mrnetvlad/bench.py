@@ -282,7 +282,8 @@ def loop_oracle(levels: list[torch.Tensor], weight: torch.Tensor, bias: torch.Te
     ``weight`` (K, D), ``centroids`` (K, D). Returns the normalised (B, K*D) descriptor. Each
     centre forms its (B, N, D) residual tensor; ``reuse_buffer`` writes every centre's residual
     into one buffer instead: the same loop and memory traffic without the allocation (and page
-    faults) of K fresh tensors, the fastest the loop gets and the strictest reference.
+    faults) of K fresh tensors, the fastest the loop gets and the strictest reference (its
+    ``out=`` ops need autograd off: the benchmark times it under ``inference_mode``).
     """
     x = torch.cat([F.normalize(lv.flatten(2), p=2, dim=1) for lv in levels], dim=2)  # (B, D, N)
     logits = torch.einsum("kd,bdn->bkn", weight, x)
