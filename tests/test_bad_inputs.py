@@ -240,10 +240,10 @@ def _broken_checkpoint(name: str, break_with: str) -> Callable[[World, Path], li
 
 
 def _inf_weights(w: World, d: Path) -> list[str]:
-    from mrnetvlad.models.encoder import VGG16Encoder
+    from mrnetvlad.models.backbones.vgg16 import VGG16
 
     (d / "in").mkdir(parents=True)
-    state = {f"features.{k}": v.clone() for k, v in VGG16Encoder().features.state_dict().items()}
+    state = {f"features.{k}": v.clone() for k, v in VGG16().features.state_dict().items()}
     state["features.0.weight"][0, 0, 0, 0] = float("inf")
     torch.save(state, d / "in" / "vgg16_inf.pth")
     return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--weights", str(d / "in" / "vgg16_inf.pth"),

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from mrnetvlad.baselines import UNAVAILABLE_METHODS, available_methods, get_method
+from mrnetvlad.baselines.apgem import load_apgem
 from mrnetvlad.baselines.cohog import CoHOGMethod, decode
 from mrnetvlad.baselines.densevlad import (
     DenseVLADConfig,
@@ -23,9 +24,10 @@ from mrnetvlad.baselines.densevlad import (
     grid_keypoints,
     root_sift,
 )
-from mrnetvlad.baselines.gem import GeM, GeMMethod, ResNetTrunk, load_apgem
+from mrnetvlad.baselines.gem import GeM, GeMMethod
 from mrnetvlad.baselines.hog import HOGMethod, hog_dim
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.backbones.resnet import ResNetTrunk
 
 DATA = os.environ.get("MRNETVLAD_DATA")
 needs_data = pytest.mark.skipif(not DATA, reason="MRNETVLAD_DATA is not set")

@@ -122,8 +122,8 @@ def test_stale_parts_of_a_changed_folder_are_redone(tmp_path: Path) -> None:
 
 def test_checkpoint_write_interrupted_keeps_previous(tmp_path: Path, monkeypatch) -> None:
     """torch.save failing halfway (disk full, kill) never replaces the good checkpoint."""
-    from mrnetvlad.config import ModelConfig
     from mrnetvlad.models import checkpoint as ckmod
+    from mrnetvlad.models.config import ModelConfig
     from mrnetvlad.models.model import MRNetVLAD
 
     model = MRNetVLAD(ModelConfig(num_clusters=4, scales="1", resize=[64, 48]))
@@ -151,8 +151,8 @@ def test_checkpoint_write_interrupted_keeps_previous(tmp_path: Path, monkeypatch
 
 def test_checkpoint_write_killed_keeps_previous(tmp_path: Path) -> None:
     """A process killed (SIGKILL) while writing a checkpoint leaves the old one intact."""
-    from mrnetvlad.config import ModelConfig
     from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
+    from mrnetvlad.models.config import ModelConfig
     from mrnetvlad.models.model import MRNetVLAD
 
     path = tmp_path / "last.pth"
@@ -160,7 +160,7 @@ def test_checkpoint_write_killed_keeps_previous(tmp_path: Path) -> None:
     good = path.read_bytes()
     code = (
         "import os, signal, torch\n"
-        "from mrnetvlad.config import ModelConfig\n"
+        "from mrnetvlad.models.config import ModelConfig\n"
         "from mrnetvlad.models import checkpoint as ck\n"
         "from mrnetvlad.models.model import MRNetVLAD\n"
         "real = torch.save\n"

@@ -8,8 +8,9 @@ import torch
 from PIL import Image
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from mrnetvlad.models.model import MRNetVLAD, load_model
+from mrnetvlad.factory import load_checkpoint, load_model
+from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
+from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.whitening import PCAWhitening
 
 
@@ -47,14 +48,17 @@ def test_describe_paths_matches_tensor_batch(tiny_model, tmp_path):
     from mrnetvlad.data.images import load_tensor
 
     batch = torch.stack([load_tensor(p) for p in paths])
-    a = tiny_model.describe(paths, "BR+MLR", batch_size=2, progress=False)
-    b = tiny_model.describe(batch, "BR+MLR")
+    from mrnetvlad.describe import describe_paths
+
+    a = describe_paths(tiny_model, paths, ["BR+MLR"], batch_size=2, progress=False)["BR+MLR"]
+    with torch.inference_mode():
+        b = tiny_model.eval()(batch, "BR+MLR").numpy()
     assert a.dtype == np.float32 and np.allclose(a, b, atol=1e-5)
 
 
 def test_unknown_variant(tiny_model):
     with pytest.raises(MRNetVLADError, match="variant"):
-        tiny_model.describe(torch.rand(1, 3, 48, 64), "MLR")
+        tiny_model(torch.rand(1, 3, 48, 64), "MLR")
 
 
 def test_checkpoint_round_trip_weights_only(tiny_model, tmp_path):
@@ -91,7 +95,7 @@ def test_checkpoint_errors(tiny_model, tmp_path):
 def test_small_image_for_scales_is_a_clear_error(tiny_model):
     model = MRNetVLAD({"num_clusters": 4, "scales": "1-10", "resize": None, "weights": "random"})
     with pytest.raises(MRNetVLADError, match="too small"):
-        model.describe(torch.rand(1, 3, 48, 64), "BR+MLR")
+        model(torch.rand(1, 3, 48, 64), "BR+MLR")
     skipping = MRNetVLAD({"num_clusters": 4, "scales": "1-10", "resize": None, "skip_small_levels": True})
     with torch.inference_mode():
         levels = skipping.encode_levels(torch.rand(1, 3, 48, 64))

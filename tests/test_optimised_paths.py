@@ -113,9 +113,9 @@ def test_encode_levels_matches_simple_path() -> None:
 def test_encoder_kernels_channels_last_same_values_and_outputs() -> None:
     import copy
 
-    from mrnetvlad.models.encoder import VGG16Encoder
+    from mrnetvlad.models.backbones.vgg16 import VGG16
 
-    enc = VGG16Encoder()
+    enc = VGG16()
     gen = torch.Generator().manual_seed(0)
     state = {f"features.{k}": torch.randn(v.shape, generator=gen) * 0.05 for k, v in enc.features.state_dict().items()}
     enc.load_features_state_dict(state, "test")

@@ -62,9 +62,9 @@ def test_effective_sigma_recursion():
 
 def test_too_small_image_error_names_size_and_largest_factor():
     with pytest.raises(MRNetVLADError) as err:
-        check_image_size(120, 160, parse_scales("1-10"), source="image a.jpg")
+        check_image_size(120, 160, parse_scales("1-10"), 16, source="image a.jpg")
     msg = str(err.value)
     assert "a.jpg" in msg and "160x120" in msg and "largest usable stride factor at this size is 7" in msg
-    check_image_size(240, 320, parse_scales("1-10"))  # fits
-    assert largest_usable_factor(120, 160) == 7 and largest_usable_factor(240, 320) == 15
-    assert largest_usable_factor(10, 10) == 0
+    check_image_size(240, 320, parse_scales("1-10"), 16)  # fits
+    assert largest_usable_factor(120, 160, 16) == 7 and largest_usable_factor(240, 320, 16) == 15
+    assert largest_usable_factor(10, 10, 16) == 0

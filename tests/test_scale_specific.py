@@ -9,9 +9,10 @@ import torch
 import torch.nn.functional as F
 
 from conftest import write_random_images
-from mrnetvlad.config import ModelConfig
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.models.checkpoint import load_checkpoint, save_checkpoint
+from mrnetvlad.factory import load_checkpoint
+from mrnetvlad.models.checkpoint import save_checkpoint
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.netvlad import ScaleSpecificNetVLAD
 from mrnetvlad.pipelines.train import prepare_prefix

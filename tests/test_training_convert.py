@@ -11,8 +11,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.models.checkpoint import load_checkpoint
-from mrnetvlad.models.encoder import VGG16Encoder
+from mrnetvlad.factory import load_checkpoint
+from mrnetvlad.models.backbones.vgg16 import VGG16
 from mrnetvlad.training.released import convert, scales_from_flags
 
 K, D = 4, 512
@@ -22,7 +22,7 @@ STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
 def _random_release(bias=False, seed=0):
     g = torch.Generator().manual_seed(seed)
-    enc = VGG16Encoder()
+    enc = VGG16()
     state = {}
     for k, v in enc.features.state_dict().items():
         state[f"encoder.{k}"] = torch.randn(v.shape, generator=g) * (0.05 if v.dim() > 1 else 0.01)
@@ -94,9 +94,9 @@ def test_converted_descriptors_equal_originals(tmp_path, layout):
     with torch.no_grad():
         levels = model.encode_levels(images, multires=variant == "BR+MLR")
         ours_raw = model.pool(levels)
-        ours_pca = model.describe(images, variant)
+        ours_pca = model.eval()(images, variant)
     assert torch.allclose(ours_raw, raw, atol=1e-5)
-    assert torch.allclose(torch.from_numpy(ours_pca), pca, atol=1e-5)
+    assert torch.allclose(ours_pca, pca, atol=1e-5)
 
 
 class _Evil:

@@ -11,6 +11,7 @@ from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.whitening import fit_pca_whitening
 from mrnetvlad.pipelines import fit_pca as fit_pca_pipeline
 from mrnetvlad.pipelines import train as train_pipeline
+from mrnetvlad.training import pca as pca_module
 from test_training_utils import make_tiny_set, tiny_model
 
 
@@ -28,14 +29,14 @@ def test_pca_fitted_on_training_database_only(tmp_path, monkeypatch):
         return {"TRAINSPEC": train, "TESTSPEC": test}[spec]
 
     described = []
-    real_describe = train_pipeline.describe_set
+    real_describe = pca_module.describe_paths
 
     def spy(model, paths, *a, **k):
         described.extend(map(str, paths))
         return real_describe(model, paths, *a, **k)
 
     monkeypatch.setattr(train_pipeline, "load_split", fake_load_split)
-    monkeypatch.setattr(train_pipeline, "describe_set", spy)
+    monkeypatch.setattr(pca_module, "describe_paths", spy)
     res = fit_pca_pipeline.main(ckpt, dim=3, variants=("BR", "BR+MLR"), progress=False)
     assert asked == ["TRAINSPEC"]
     assert set(described) == {str(p) for p in train.database}

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from mrnetvlad.config import ModelConfig
 from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.training.mining import MiningConfig
 from mrnetvlad.training.trainer import TrainConfig

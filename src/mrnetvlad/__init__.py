@@ -2,9 +2,9 @@
 
 The public API in one import::
 
-    from mrnetvlad import load_model
+    from mrnetvlad import describe_paths, load_model
     model = load_model(weights="auto")          # ImageNet VGG-16, k-means vocabulary to fit
-    descs = model.describe(paths, variant="BR+MLR")
+    descs = describe_paths(model, paths, ["BR+MLR"])["BR+MLR"]
 """
 
 from __future__ import annotations
@@ -13,12 +13,15 @@ __version__ = "0.1.0"
 
 from mrnetvlad.errors import MRNetVLADError
 
-__all__ = ["MRNetVLADError", "__version__", "load_model", "MRNetVLAD"]
+__all__ = ["MRNetVLADError", "__version__", "load_model", "MRNetVLAD", "describe_paths"]
+
+# lazy: `import mrnetvlad` must not pay for torch
+_LAZY = {"load_model": "mrnetvlad.factory", "MRNetVLAD": "mrnetvlad.models.model", "describe_paths": "mrnetvlad.describe"}
 
 
-def __getattr__(name: str):  # lazy: `import mrnetvlad` must not pay for torch
-    if name in ("load_model", "MRNetVLAD"):
-        from mrnetvlad.models import model as _model
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
 
-        return getattr(_model, name)
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(name)

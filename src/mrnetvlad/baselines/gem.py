@@ -10,22 +10,21 @@ In this project the ``gem`` method pools the same VGG-16 conv5_3 features as MR-
 encoder is given by the caller: any ``nn.Module`` mapping normalised ``(B, 3, H, W)`` tensors to
 ``(B, D, h, w)``). **AP-GeM's own ResNet-101 weights are not reachable here**, so by default the
 row is "GeM pooling of ImageNet VGG-16", not AP-GeM; :func:`load_apgem` builds the real AP-GeM
-network (ResNet-101, GeM, learnt whitening FC) when its weights file is given.
+network (ResNet-101, GeM, learnt whitening FC) when its weights file is given
+(:mod:`mrnetvlad.baselines.apgem`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mrnetvlad.baselines.base import BaselineMethod, build_config, check_images
+from mrnetvlad.baselines.base import BaselineMethod, check_images
 from mrnetvlad.errors import MRNetVLADError
 
 APGEM_NOTE = (
@@ -116,7 +115,7 @@ class GeMMethod(BaselineMethod):
 
     Args:
         encoder: ``nn.Module`` mapping normalised ``(B, 3, H, W)`` to ``(B, feature_dim, h, w)``
-            (the lead's VGG-16 conv5_3 encoder in the pipeline).
+            (the model's VGG-16 conv5_3 encoder in the pipeline).
         conf: :class:`GeMConfig` or a dict of overrides.
         normalize: optional callable applied to RGB ``(B, 3, H, W)`` tensors in [0, 1] instead of
             ``(x - mean) / std`` (e.g. the model's own ``Normalize`` for Caffe weights).
@@ -199,140 +198,3 @@ class GeMMethod(BaselineMethod):
         finally:
             self.net.train(was_training)
         return out
-
-
-# --- AP-GeM weights ---------------------------------------------------------------------------
-
-
-class _Bottleneck(nn.Module):
-    """ResNet bottleneck block (1x1, 3x3 with the stride, 1x1), torchvision's parameter names."""
-
-    expansion = 4
-
-    def __init__(self, in_ch: int, width: int, stride: int) -> None:
-        super().__init__()
-        out_ch = width * self.expansion
-        self.conv1 = nn.Conv2d(in_ch, width, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(width)
-        self.conv2 = nn.Conv2d(width, width, 3, stride=stride, padding=1, bias=False)
-        self.bn2 = nn.BatchNorm2d(width)
-        self.conv3 = nn.Conv2d(width, out_ch, 1, bias=False)
-        self.bn3 = nn.BatchNorm2d(out_ch)
-        self.relu = nn.ReLU(inplace=True)
-        self.downsample: nn.Module | None = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(
-                nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False), nn.BatchNorm2d(out_ch)
-            )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
-        y = self.relu(self.bn1(self.conv1(x)))
-        y = self.relu(self.bn2(self.conv2(y)))
-        return self.relu(self.bn3(self.conv3(y)) + identity)
-
-
-class ResNetTrunk(nn.Module):
-    """ResNet convolutional trunk (no pooling / FC): ``(B, 3, H, W)`` -> ``(B, 2048, H/32, W/32)``.
-
-    Parameter names follow torchvision (``conv1``, ``bn1``, ``layer1.0.conv1`` ...), the names
-    AP-GeM checkpoints use. ``blocks=(3, 4, 23, 3)`` is ResNet-101.
-    """
-
-    def __init__(self, blocks: Sequence[int] = (3, 4, 23, 3)) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
-        self.relu = nn.ReLU(inplace=True)
-        self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
-        in_ch = 64
-        for i, (n, width) in enumerate(zip(blocks, (64, 128, 256, 512), strict=True)):
-            layer = []
-            for j in range(n):
-                layer.append(_Bottleneck(in_ch, width, stride=2 if (j == 0 and i > 0) else 1))
-                in_ch = width * _Bottleneck.expansion
-            setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
-        self.out_dim = in_ch
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        return self.layer4(self.layer3(self.layer2(self.layer1(x))))
-
-
-def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise MRNetVLADError(f"{path}: AP-GeM weights file not found")
-    try:
-        obj: Any = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # any unreadable file is the user's to fix
-        raise MRNetVLADError(
-            f"{path}: not a readable PyTorch state dict ({type(exc).__name__}: {exc})"
-        ) from None
-    if isinstance(obj, dict):
-        for key in ("state_dict", "model_state_dict", "net", "model"):
-            if isinstance(obj.get(key), dict):
-                obj = obj[key]
-                break
-    if not isinstance(obj, dict) or not obj or not all(
-        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items()
-    ):
-        raise MRNetVLADError(
-            f"{path}: expected a state dict (parameter name -> tensor), or a checkpoint with one "
-            "under 'state_dict'"
-        )
-    prefix = "module."
-    return {(k[len(prefix):] if k.startswith(prefix) else k): v for k, v in obj.items()}
-
-
-def load_apgem(
-    path: str | Path, conf: GeMConfig | dict | None = None
-) -> GeMMethod:
-    """The AP-GeM network (ResNet-101 -> GeM -> L2 -> whitening FC -> L2) from a state dict file.
-
-    The file must hold a ResNet-101 trunk under torchvision's parameter names (an optional
-    ``module.`` prefix is removed; a checkpoint dict with the weights under ``state_dict`` is
-    accepted). A learnt whitening ``fc.weight`` / ``fc.bias`` and a GeM exponent (a scalar whose
-    name ends in ``.p``) are used when present. Anything that does not fit raises
-    :class:`MRNetVLADError` naming the file and the first offending parameter.
-    """
-    path = Path(path)
-    state = _read_state_dict(path)
-    with torch.device("meta"):  # shapes only; the real trunk is built once the file fits
-        expected = ResNetTrunk().state_dict()
-    for k, v in expected.items():
-        if k in state and tuple(state[k].shape) != tuple(v.shape):
-            raise MRNetVLADError(
-                f"{path}: parameter {k!r} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}"
-            )
-    missing = [k for k in expected if k not in state and not k.endswith("num_batches_tracked")]
-    if missing:
-        raise MRNetVLADError(
-            f"{path}: not a ResNet-101 AP-GeM state dict: {len(missing)} trunk parameters are "
-            f"missing, the first is {missing[0]!r}"
-        )
-    trunk = ResNetTrunk()
-    trunk.load_state_dict({k: state[k] for k in expected if k in state}, strict=False)
-
-    c: GeMConfig = build_config(GeMConfig, conf, "gem")
-    p_keys = [k for k, v in state.items() if k.split(".")[-1] == "p" and v.numel() == 1]
-    overrides: dict[str, Any] = {"feature_dim": trunk.out_dim}
-    if p_keys:
-        overrides["p"] = float(state[p_keys[0]].reshape(()))
-    whitening = None
-    if "fc.weight" in state:
-        w = state["fc.weight"]
-        if w.dim() != 2 or w.shape[1] != trunk.out_dim:
-            raise MRNetVLADError(
-                f"{path}: parameter 'fc.weight' has shape {tuple(w.shape)}, expected (D, {trunk.out_dim})"
-            )
-        whitening = nn.Linear(trunk.out_dim, w.shape[0], bias="fc.bias" in state)
-        whitening.weight.data.copy_(w)
-        if "fc.bias" in state:
-            whitening.bias.data.copy_(state["fc.bias"].reshape(-1))
-    conf_dict = {**{k: getattr(c, k) for k in GeMConfig.__dataclass_fields__}, **overrides}
-    method = GeMMethod(trunk, conf_dict, whitening=whitening)
-    method.note = f"AP-GeM (ResNet-101 + GeM p={overrides.get('p', c.p):.3g}" + (
-        f" + whitening to {whitening.out_features}" if whitening is not None else ""
-    ) + f") loaded from {path}"
-    method.fit_info = {"weights": str(path), "whitening": whitening is not None}
-    return method

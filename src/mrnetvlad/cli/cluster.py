@@ -23,7 +23,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from mrnetvlad.config import ModelConfig, parse_resize
+    from mrnetvlad.config import parse_resize
+    from mrnetvlad.models.config import ModelConfig
     from mrnetvlad.pipelines.cluster import main
     from mrnetvlad.training.clustering import ClusterConfig
 

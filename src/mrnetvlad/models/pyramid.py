@@ -23,9 +23,6 @@ import torch.nn.functional as F
 
 from mrnetvlad.errors import MRNetVLADError
 
-# VGG-16 applies four 2x2/stride-2 max-pools before conv5_3: its map is floor(size / 16).
-ENCODER_STRIDE = 16
-
 _GAUSSIAN_FACTORS = {"2": 2.0, "sqrt2": math.sqrt(2.0), "1.414": math.sqrt(2.0)}
 
 
@@ -125,27 +122,30 @@ def level_size(height: int, width: int, spec: PyramidSpec, level: int) -> tuple[
     return max(1, round(height * s)), max(1, round(width * s))
 
 
-def check_image_size(height: int, width: int, spec: PyramidSpec, source: str = "image") -> None:
-    """Refuse an image whose coarsest pyramid level would give an empty conv5_3 map."""
+def check_image_size(height: int, width: int, spec: PyramidSpec, stride: int, source: str = "image") -> None:
+    """Refuse an image whose coarsest pyramid level would give an empty feature map.
+
+    ``stride``: the backbone's total downsampling (16 for VGG-16 conv5_3 and ResNet-50 layer3).
+    """
     for level in range(spec.num_levels):
         h, w = level_size(height, width, spec, level)
-        if h < ENCODER_STRIDE or w < ENCODER_STRIDE:
-            usable = largest_usable_factor(height, width)
+        if h < stride or w < stride:
+            usable = largest_usable_factor(height, width, stride)
             name = spec.factors[level] if spec.mode == "stride" else f"1/{1 / spec.relative_scales()[level]:.3g}"
             raise MRNetVLADError(
-                f"{source}: {width}x{height} is too small for pyramid level {name} (its conv5_3 map "
-                f"would be empty: levels need >= {ENCODER_STRIDE} px per side); the largest usable "
+                f"{source}: {width}x{height} is too small for pyramid level {name} (its feature map "
+                f"would be empty: levels need >= {stride} px per side); the largest usable "
                 f"stride factor at this size is {usable}; use --resize to enlarge or fewer --scales"
             )
 
 
-def largest_usable_factor(height: int, width: int) -> int:
-    """The largest stride factor l for which ceil(min(H, W) / l) >= 16 (0 if none)."""
+def largest_usable_factor(height: int, width: int, stride: int) -> int:
+    """The largest stride factor l for which ceil(min(H, W) / l) >= ``stride`` (0 if none)."""
     short = min(height, width)
-    if short < ENCODER_STRIDE:
+    if short < stride:
         return 0
-    # ceil(short / l) >= 16  <=>  short > 15 * l  <=>  l <= (short - 1) // 15
-    return (short - 1) // (ENCODER_STRIDE - 1)
+    # ceil(short / l) >= s  <=>  short > (s - 1) * l  <=>  l <= (short - 1) // (s - 1)
+    return (short - 1) // (stride - 1) if stride > 1 else short
 
 
 def _gaussian_kernel(sigma: float = 1.0, size: int = 5) -> torch.Tensor:

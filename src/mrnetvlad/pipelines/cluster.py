@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.config import ModelConfig
+from mrnetvlad.factory import load_model
 from mrnetvlad.models.checkpoint import save_checkpoint
-from mrnetvlad.models.model import load_model
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
 

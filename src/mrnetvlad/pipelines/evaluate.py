@@ -18,17 +18,13 @@ import numpy as np
 from mrnetvlad.config import check_variant, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation import results as results_io
 from mrnetvlad.evaluation.intervals import bootstrap_recall_intervals
 from mrnetvlad.evaluation.recall import first_correct_rank, recall_at_n
 from mrnetvlad.io import check_writable_dir, write_json
-from mrnetvlad.pipelines.common import (
-    describe_images,
-    ensure_vocabulary,
-    make_model,
-    seed_everything,
-)
+from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.retrieval.search import search_with_info
 from mrnetvlad.training.clustering import ClusterConfig
@@ -58,6 +54,7 @@ class EvaluateConfig:
     seed: int = 0
     bootstrap: int = 1000
     skip_small_levels: bool = False
+    backbone: str | None = None
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
@@ -112,14 +109,15 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
     ``conf.method`` ``netvlad`` is the same model with one resolution (L=1).
     """
     scales = "1" if conf.method == "netvlad" else conf.scales
-    model = make_model(conf.weights, conf.checkpoint, scales, conf.resize, skip_small_levels=conf.skip_small_levels)
+    model = make_model(conf.weights, conf.checkpoint, scales, conf.resize, skip_small_levels=conf.skip_small_levels,
+                       backbone=conf.backbone)
     seed_everything(conf.seed)
     kept = ensure_vocabulary(
         model, dataset.database, Path(conf.vocabulary) if conf.vocabulary else None,
         conf.cluster, keep_levels=True, progress=progress,
     )
-    db = describe_images(model, dataset.database, conf.variants, conf.batch_size, kept, progress, "database")
-    q = describe_images(model, dataset.queries, conf.variants, conf.batch_size, None, progress, "queries")
+    db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")
+    q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc="queries")
     return q, db, {"model": to_dict(model.config), "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database"}
 
 

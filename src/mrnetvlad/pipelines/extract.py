@@ -11,11 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from mrnetvlad.config import check_variant, parse_resize, to_dict
-from mrnetvlad.data.images import iter_batches, list_images
+from mrnetvlad.data.images import list_images
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
@@ -38,6 +38,7 @@ class ExtractConfig:
     dtype: str = "float32"
     seed: int = 0
     skip_small_levels: bool = False
+    backbone: str | None = None
 
 
 default_conf = to_dict(ExtractConfig())
@@ -56,7 +57,8 @@ def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progres
     paths = list_images(images_dir, recursive=True)
     check_writable_dir(out, "feature file")
     seed_everything(conf.seed)
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels)
+    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
+                       backbone=conf.backbone)
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     if conf.checkpoint is None:
         ensure_vocabulary(model, paths, cache_file=vocab_file, progress=progress)
@@ -95,12 +97,8 @@ def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progres
 
 def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],
                      paths: list[Path], names: list[str], dtype, bar) -> None:
-    with torch.inference_mode():
-        for b in todo:
-            idx = batches[b]
-            parts = []  # without --resize a batch may split into groups of equal image size
-            for sub, batch in iter_batches([paths[i] for i in idx], model.config.resize, len(idx), prefetch=False):
-                out_t = model.describe_batch(batch, (conf.variant,), source=f"image {paths[idx[sub[0]]]}")
-                parts.append(out_t[conf.variant].float().cpu().numpy().astype(dtype))
-            writer.write(b, [names[i] for i in idx], np.concatenate(parts))
-            bar.update(len(idx))
+    for b in todo:
+        idx = batches[b]
+        desc = describe_paths(model, [paths[i] for i in idx], (conf.variant,), len(idx), dtype=dtype, progress=False)
+        writer.write(b, [names[i] for i in idx], desc[conf.variant])
+        bar.update(len(idx))

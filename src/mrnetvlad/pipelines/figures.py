@@ -22,11 +22,11 @@ import torch
 from mrnetvlad.config import parse_resize, to_dict
 from mrnetvlad.data.images import load_tensor
 from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.plots import plot_base_resolution_sensitivity, plot_cluster_assignments
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.pipelines.common import (
-    describe_images,
     ensure_vocabulary,
     make_model,
     seed_everything,
@@ -72,8 +72,8 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
         size = [max(16, round(base[0] * f)), max(16, round(base[1] * f))]
         model.config.resize = size
         sizes.append(size)
-        db = describe_images(model, dataset.database, conf.variants, conf.batch_size, progress=progress, desc=f"database x{f}")
-        q = describe_images(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc=f"queries x{f}")
+        db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, progress=progress, desc=f"database x{f}")
+        q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc=f"queries x{f}")
         for v in conf.variants:
             recalls[v].append(score_variant(dataset, v, q[v], db[v], ev).recalls["1"])
         log.info("x%.3g (%dx%d): %s", f, size[0], size[1], {v: round(r[-1], 3) for v, r in recalls.items()})

@@ -10,7 +10,8 @@ import json
 from pathlib import Path
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.models.checkpoint import load_checkpoint, read_checkpoint
+from mrnetvlad.factory import load_checkpoint
+from mrnetvlad.models.checkpoint import read_checkpoint
 from mrnetvlad.training.pca import append_pca, fit_pca
 
 

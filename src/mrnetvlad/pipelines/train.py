@@ -16,14 +16,17 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from mrnetvlad.config import ModelConfig, from_dict, load_preset, load_yaml, to_dict
+from mrnetvlad.config import from_dict, load_preset, load_yaml, to_dict
 from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.factory import load_model
 from mrnetvlad.io import check_writable_dir, write_json
-from mrnetvlad.models.model import MRNetVLAD, load_model
-from mrnetvlad.pipelines.common import describe_images, seed_everything
+from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.pipelines.common import seed_everything
 from mrnetvlad.training.clustering import build_vocabulary
-from mrnetvlad.training.feature_cache import PrefixCache, level_keys
+from mrnetvlad.training.feature_cache import PrefixCache
 from mrnetvlad.training.trainer import TrainConfig, Trainer
 
 log = logging.getLogger(__name__)
@@ -94,43 +97,6 @@ def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None
     return select_frames(load_dataset(os.path.expandvars(spec)), frames)
 
 
-# -- descriptors of whole sets ----------------------------------------------------------------
-@torch.inference_mode()
-def describe_set(
-    model: MRNetVLAD,
-    paths: Sequence[Path],
-    variants: Sequence[str],
-    scales: str | None = None,
-    prefix: PrefixCache | None = None,
-    batch_size: int = 8,
-    progress: bool = True,
-    desc: str = "describe",
-) -> dict[str, np.ndarray]:
-    """Descriptors of ``paths`` for ``variants`` with the pyramid ``scales`` (default: the
-    model's); through the prefix cache when given (identical to the full forward, up to its
-    storage dtype)."""
-    old = model.config.scales
-    if scales is not None:
-        model.set_scales(scales)
-    try:
-        if prefix is None:
-            return describe_images(model, list(paths), variants, batch_size, None, progress, desc)
-        model.eval()
-        keys = level_keys(model)
-        rows = prefix.rows(paths)
-        out = {v: np.zeros((len(paths), model.descriptor_dim(v)), dtype=np.float32) for v in variants}
-        for s in range(0, len(rows), batch_size):
-            r = rows[s : s + batch_size]
-            need = keys if "BR+MLR" in variants else ["1"]
-            levels = prefix.encode(model, r, need)
-            base = levels[need.index("1")] if "1" in need else None
-            for v in variants:
-                out[v][s : s + len(r)] = model.aggregate(levels, v, base).float().cpu().numpy()
-        return out
-    finally:
-        model.set_scales(old)
-
-
 def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0) -> dict:
     """Recall@N (and bootstrap 95% intervals) of query vs database descriptors, scored exactly as
     ``mrnetvlad evaluate`` scores them."""
@@ -148,8 +114,10 @@ def evaluate(model: MRNetVLAD, dataset: Dataset, variants: Sequence[str], scales
              prefix: PrefixCache | None = None, batch_size: int = 8, bootstrap: int = 0, seed: int = 0,
              progress: bool = True) -> dict:
     """Recall@N of each variant on ``dataset`` (database and queries described by ``model``)."""
-    db = describe_set(model, dataset.database, variants, scales, prefix, batch_size, progress, "database")
-    q = describe_set(model, dataset.queries, variants, scales, prefix, batch_size, progress, "queries")
+    with model.scales_set_to(scales):
+        db, q = (describe_paths(model, paths, variants, batch_size, prefix.view(model, paths) if prefix else None,
+                                progress=progress, desc=desc)
+                 for paths, desc in ((dataset.database, "database"), (dataset.queries, "queries")))
     return {v: score(dataset, q[v], db[v], ns, bootstrap, seed) for v in variants}
 
 

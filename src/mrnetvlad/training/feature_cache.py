@@ -6,13 +6,14 @@ the optional frozen-prefix cache.
   model's pyramid; L=1 is vanilla NetVLAD), or with ``random_resize`` each image subsampled by
   a factor drawn per image and iteration (the paper's resize-augmentation baseline).
 * :func:`refresh_descriptors` rebuilds the mining cache of every training image (float16,
-  batched, progress bar), via ``model.describe_many`` (or the prefix cache), shardable across
-  DDP ranks.
-* :class:`PrefixCache` (``cache_frozen_prefix: true``): when conv1-conv4 are frozen
-  (``trainable: conv5``), the output of ``encoder.features[:24]`` (after the 4th max-pool) of
-  each pyramid level of each image never changes, so it is computed once, stored (float16 by
-  default) and training runs only ``features[24:]`` (conv5) + pooling. In float32 this is exactly
-  the full forward (same operations in the same order); float16 storage rounds the cached maps.
+  batched, progress bar) through :func:`~mrnetvlad.describe.describe_paths` (the prefix cache
+  feeding it when there is one), shardable across DDP ranks.
+* :class:`PrefixCache` (``cache_frozen_prefix: true``): when the backbone's prefix is frozen
+  (VGG-16: conv1-conv4, ``trainable: conv5``), its output (``model.encode_levels(...,
+  part="prefix")``: for VGG-16 after the 4th max-pool) of each pyramid level of each image never
+  changes, so it is computed once, stored (float16 by default) and training runs only the
+  backbone's suffix (conv5) + pooling. In float32 this is exactly the full forward (same
+  operations in the same order); float16 storage rounds the cached maps.
 """
 
 from __future__ import annotations
@@ -28,14 +29,12 @@ import torch
 from tqdm import tqdm
 
 from mrnetvlad.data.images import iter_batches, load_tensor
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
-from mrnetvlad.models.pyramid import ENCODER_STRIDE, build_pyramid, level_size
+from mrnetvlad.models.pyramid import PyramidSpec
 
 log = logging.getLogger(__name__)
-
-#: ``encoder.features`` index where conv5 starts (conv5_1); ``features[:24]`` ends with pool4.
-PREFIX_SPLIT = 24
 
 _DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -49,16 +48,18 @@ def level_keys(model) -> list[str]:
 
 
 class PrefixCache:
-    """Frozen ``encoder.features[:split]`` outputs of every pyramid level of a set of images.
+    """Frozen backbone-prefix outputs of every pyramid level of a set of images.
 
     Args:
         paths: the images (all must be resized to one size, ``resize``).
         resize: (width, height) the model uses.
-        split: first encoder index *not* cached (24: conv5 trains).
         dtype: storage dtype name (``float16``, ``float32``).
+
+    The prefix is the backbone's ``features[:prefix_split]`` (VGG-16: up to pool4, so conv5
+    trains).
     """
 
-    def __init__(self, paths: Sequence[str | Path], resize: Sequence[int], split: int = PREFIX_SPLIT, dtype: str = "float16") -> None:
+    def __init__(self, paths: Sequence[str | Path], resize: Sequence[int], dtype: str = "float16") -> None:
         if resize is None:
             raise MRNetVLADError("cache_frozen_prefix: needs a fixed resize (all images one size)")
         if dtype not in _DTYPES:
@@ -66,24 +67,30 @@ class PrefixCache:
         self.paths = [str(Path(p)) for p in paths]
         self.row = {p: i for i, p in enumerate(self.paths)}
         self.resize = [int(resize[0]), int(resize[1])]
-        self.split = split
         self.dtype = dtype
         self.levels: dict[str, torch.Tensor] = {}
 
     def key(self, model) -> str:
         digest = hashlib.sha1("\n".join(self.paths).encode()).hexdigest()
         enc = hashlib.sha1()
-        for p in model.encoder.features[: self.split].parameters():
+        split = model.encoder.prefix_split
+        for p in model.encoder.features[:split].parameters():
             enc.update(p.detach().cpu().float().numpy().tobytes()[:4096])
-        return json.dumps({"paths": digest, "resize": self.resize, "split": self.split, "dtype": self.dtype,
-                           "weights": enc.hexdigest(), "prep": str(model.config.preprocessing)}, sort_keys=True)
+        return json.dumps({"paths": digest, "resize": self.resize, "split": split, "dtype": self.dtype,
+                           "backbone": model.config.backbone, "weights": enc.hexdigest(),
+                           "prep": str(model.config.preprocessing)}, sort_keys=True)
 
     def check_frozen(self, model) -> None:
         first = model.encoder.first_trainable_index()
-        if first is not None and first < self.split:
+        split = model.encoder.prefix_split
+        if first is not None and first < split:
+            position = {name: i for i, (name, _) in enumerate(model.encoder.features.named_children())}
+            frozen_suffix = [k for k, v in model.encoder.trainable_groups.items()
+                             if v and all(position[n] >= split for n in v)]
+            hint = f"; use trainable: {frozen_suffix[0]}" if frozen_suffix else ""
             raise MRNetVLADError(
                 f"cache_frozen_prefix: encoder layer {first} trains but is inside the cached prefix "
-                f"(features[:{self.split}]); use trainable: conv5"
+                f"(features[:{split}]){hint}"
             )
 
     def rows(self, paths: Sequence[str | Path]) -> list[int]:
@@ -105,22 +112,20 @@ class PrefixCache:
                 self.levels = dict(data["levels"])
                 log.info("prefix cache: reused %s", file)
                 return
-        h, w = self.resize[1], self.resize[0]
-        spec = model.pyramid
-        todo = [i for i, k in enumerate(level_keys(model)) if k in wanted]
-        for i in todo:
-            lh, lw = level_size(h, w, spec, i)
-            if min(lh, lw) < ENCODER_STRIDE:
-                raise MRNetVLADError(f"prefix cache: pyramid level {level_keys(model)[i]} is empty at {w}x{h}")
+        all_keys = level_keys(model)
+        todo = [i for i, k in enumerate(all_keys) if k in wanted]
+        # a stride pyramid computes only the wanted levels; Gaussian levels build on each other
+        spec = PyramidSpec("stride", tuple(model.pyramid.factors[i] for i in todo)) if model.pyramid.mode == "stride" else None
+        picks = list(range(len(todo))) if spec is not None else todo
         store: dict[str, torch.Tensor] = {}
-        prefix = model.encoder.features[: self.split]
         bar = tqdm(total=len(self.paths), desc="prefix cache", unit="img", disable=not progress, leave=False)
         for idx, batch in iter_batches(self.paths, self.resize, batch_size):
-            x = model.normalize_input(batch.to(model.device))
-            pyr = build_pyramid(x, spec)
-            for i in todo:
-                out = prefix(pyr[i]).to(_DTYPES[self.dtype]).cpu()
-                k = level_keys(model)[i]
+            maps = model.encode_levels(batch, spec=spec, part="prefix", source=f"image {self.paths[idx[0]]}")
+            if len(maps) < (len(todo) if spec is not None else len(all_keys)):
+                raise MRNetVLADError(f"prefix cache: a pyramid level of {model.pyramid} is empty at {self.resize[0]}x{self.resize[1]}")
+            for i, j in zip(todo, picks):
+                out = maps[j].to(_DTYPES[self.dtype]).cpu()
+                k = all_keys[i]
                 if k not in store:
                     store[k] = torch.zeros((len(self.paths), *out.shape[1:]), dtype=out.dtype)
                 store[k][idx] = out
@@ -135,16 +140,36 @@ class PrefixCache:
         """conv5_3 maps of the given levels of the given rows (grad through conv5 if enabled)."""
         keys = list(keys or level_keys(model))
         idx = torch.as_tensor(list(rows), dtype=torch.long)
-        suffix = model.encoder.features[self.split :]
         out = []
         for k in keys:
             if k not in self.levels:
                 raise MRNetVLADError(f"prefix cache: level {k} was not cached")
-            out.append(suffix(self.levels[k][idx].to(model.device).float()))
+            out.append(model.encoder.suffix(self.levels[k][idx].to(model.device).float()))
         return out
+
+    def view(self, model, paths: Sequence[str | Path]) -> PrefixLevels:
+        """These images' maps as :func:`~mrnetvlad.describe.describe_paths` takes them."""
+        return PrefixLevels(self, model, self.rows(paths))
 
     def memory_bytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self.levels.values())
+
+
+class PrefixLevels:
+    """A :class:`PrefixCache` seen as the ``encoded`` maps of :func:`describe_paths`: every
+    image is cached; the backbone's suffix runs on the cached prefix maps."""
+
+    def __init__(self, cache: PrefixCache, model, rows: Sequence[int]) -> None:
+        self.cache, self.model, self.rows = cache, model, list(rows)
+
+    def __contains__(self, index: object) -> bool:
+        return isinstance(index, int) and 0 <= index < len(self.rows)
+
+    def levels(self, indices: Sequence[int], multires: bool) -> list[torch.Tensor]:
+        keys = level_keys(self.model) if multires else ["1"]
+        if not multires and "1" not in self.cache.levels:
+            return []
+        return self.cache.encode(self.model, [self.rows[i] for i in indices], keys)
 
 
 class TrainEncoder:
@@ -182,12 +207,12 @@ class TrainEncoder:
             return self.model.pool(self.levels(indices))
         factors = torch.tensor(self.random_resize)
         pick = factors[torch.randint(len(factors), (len(indices),), generator=generator)].tolist()
+        if self.prefix is not None:
+            raise MRNetVLADError("random_resize: not supported with cache_frozen_prefix")
         out = []
         for i, f in zip(indices, pick):
-            if self.prefix is not None:
-                raise MRNetVLADError("random_resize: not supported with cache_frozen_prefix")
-            x = self.model.normalize_input(self._images([i]).to(self.model.device))[..., :: int(f), :: int(f)]
-            out.append(self.model.pool(self.model.encoder(x)))
+            spec = PyramidSpec("stride", (int(f),))
+            out.append(self.model.pool(self.model.encode_levels(self._images([i]), spec=spec, source=f"image {self.paths[i]}")))
         return torch.cat(out)
 
 
@@ -212,24 +237,12 @@ def refresh_descriptors(
     was = model.training
     model.eval()
     try:
-        if encoder.prefix is None:
-            # The training descriptor without augmentation: BR+MLR of the model's pyramid (== BR
-            # for L=1), through the model's own batched describe.
-            saved = dict(model.whitening)
-            model.whitening.clear()
-            try:
-                part = model.describe_many([encoder.paths[i] for i in mine], ("BR+MLR",), batch_size=batch_size,
-                                           progress=progress, desc=desc, dtype=np.float16)["BR+MLR"]
-            finally:
-                model.whitening.update(saved)
-        else:
-            part = np.zeros((len(mine), model.pool.output_dim), dtype=np.float16)
-            bar = tqdm(total=len(mine), desc=desc, unit="img", disable=not progress, leave=False)
-            for s in range(0, len(mine), batch_size):
-                chunk = mine[s : s + batch_size]
-                part[s : s + len(chunk)] = model.pool(encoder.levels(chunk)).float().cpu().numpy()
-                bar.update(len(chunk))
-            bar.close()
+        # The training descriptor without augmentation: BR+MLR of the model's pyramid (== BR for
+        # L=1) before any PCA, through the one describe path (fed by the prefix cache if any).
+        paths = [encoder.paths[i] for i in mine]
+        encoded = encoder.prefix.view(model, paths) if encoder.prefix is not None else None
+        part = describe_paths(model, paths, ("BR+MLR",), batch_size, encoded=encoded, whiten=False,
+                              dtype=np.float16, progress=progress, desc=desc)["BR+MLR"]
     finally:
         model.train(was)
     if world_size == 1:

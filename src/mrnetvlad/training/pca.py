@@ -8,10 +8,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mrnetvlad.config import check_variant
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
-from mrnetvlad.models.model import MRNetVLAD, _whitening_key
+from mrnetvlad.models.model import MRNetVLAD, whitening_key
 from mrnetvlad.models.whitening import PCAWhitening
+from mrnetvlad.training.feature_cache import PrefixCache
 
 log = logging.getLogger(__name__)
 
@@ -22,7 +24,7 @@ def fit_pca(
     variants: Sequence[str] = ("BR", "BR+MLR"),
     dim: int = 4096,
     scales: str | None = None,
-    prefix=None,
+    prefix: PrefixCache | None = None,
     batch_size: int = 8,
     progress: bool = True,
 ) -> dict[str, int]:
@@ -31,15 +33,16 @@ def fit_pca(
     Any PCA already attached to those variants is removed first (fitted on raw descriptors).
     Returns ``{variant: output dim}``.
     """
-    from mrnetvlad.pipelines.train import describe_set
-
     if len(train_database) < 2:
         raise MRNetVLADError("fit-pca: need at least 2 training database images")
     for v in variants:
         check_variant(v)
-        if _whitening_key(v) in model.whitening:
-            del model.whitening[_whitening_key(v)]
-    desc = describe_set(model, list(train_database), variants, scales, prefix, batch_size, progress, "pca descriptors")
+        if whitening_key(v) in model.whitening:
+            del model.whitening[whitening_key(v)]
+    paths = list(train_database)
+    with model.scales_set_to(scales):
+        encoded = prefix.view(model, paths) if prefix is not None else None
+        desc = describe_paths(model, paths, variants, batch_size, encoded=encoded, progress=progress, desc="pca descriptors")
     dims = {}
     for v in variants:
         layer = PCAWhitening.fit(desc[v], dim)

@@ -26,10 +26,10 @@ from pathlib import Path
 
 import torch
 
-from mrnetvlad.config import ModelConfig
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import load_torch_file
 from mrnetvlad.models.checkpoint import save_checkpoint
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.whitening import PCAWhitening
 

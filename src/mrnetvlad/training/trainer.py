@@ -25,10 +25,11 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from mrnetvlad.config import ModelConfig, to_dict
+from mrnetvlad.config import to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.training.clustering import ClusterConfig
 from mrnetvlad.training.feature_cache import PrefixCache, TrainEncoder, refresh_descriptors
 from mrnetvlad.training.loss import TripletLoss

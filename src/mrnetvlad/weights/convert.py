@@ -24,7 +24,7 @@ import torch
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import load_torch_file
-from mrnetvlad.models.encoder import CONV_INDICES, CONV_NAMES
+from mrnetvlad.models.backbones.vgg16 import CONV_INDICES, CONV_NAMES
 from mrnetvlad.models.preprocessing import CAFFE, TORCHVISION, PreprocessingConfig
 
 _KERAS_NAME = re.compile(r"block(\d)_conv(\d)")

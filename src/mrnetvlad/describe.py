@@ -1,0 +1,108 @@
+"""The one way image files become descriptors: :func:`describe_paths`.
+
+Extraction, evaluation, the demo, the comparison table, PCA fitting, training's feature-cache
+refresh and the figures all call it. It decodes and batches the files (``data.images``), runs
+the model's one batched describe (every variant from one encoder pass per image) and gathers
+the rows. Images whose feature maps already exist, kept from vocabulary fitting or held by a
+frozen-prefix cache, come in through ``encoded`` and are aggregated without the encoder.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mrnetvlad.data.images import iter_batches, should_prefetch
+from mrnetvlad.models.model import MRNetVLAD
+
+
+class EncodedLevels(Protocol):
+    """Feature maps that exist already, by image index (row of the ``paths`` described)."""
+
+    def __contains__(self, index: object) -> bool: ...
+
+    def levels(self, indices: Sequence[int], multires: bool) -> list[torch.Tensor]:
+        """The batch's maps: every pyramid level (``multires``) or the base level alone."""
+        ...
+
+
+class KeptLevels:
+    """Per-image maps kept from vocabulary fitting: ``{index: [level maps (1, D, h, w)]}``."""
+
+    def __init__(self, maps: dict[int, list[torch.Tensor]], model: MRNetVLAD) -> None:
+        self.maps = maps
+        self.model = model
+
+    def __contains__(self, index: object) -> bool:
+        return index in self.maps
+
+    def levels(self, indices: Sequence[int], multires: bool) -> list[torch.Tensor]:
+        num = len(self.maps[indices[0]])
+        out = [torch.cat([self.maps[i][lv] for i in indices]).float().to(self.model.device) for lv in range(num)]
+        if not multires:
+            base = self.model.base_level_index()
+            return [out[base]] if base >= 0 else []
+        return out
+
+
+@torch.inference_mode()
+def describe_paths(
+    model: MRNetVLAD,
+    paths: Sequence[str | Path],
+    variants: Sequence[str] = ("BR",),
+    batch_size: int = 8,
+    encoded: EncodedLevels | None = None,
+    whiten: bool = True,
+    dtype: type = np.float32,
+    progress: bool = True,
+    desc: str = "describe",
+) -> dict[str, np.ndarray]:
+    """Descriptors of image files for several variants: ``{variant: (N, dim) array}``.
+
+    Rows follow ``paths``. Images are resized to ``model.config.resize`` (without a resize, a
+    batch holds images of one size). ``whiten=False`` leaves out a fitted PCA (the raw
+    descriptor training mines on); ``dtype`` is the returned arrays' type.
+    """
+    paths = [Path(p) for p in paths]
+    was_training = model.training
+    model.eval()
+    try:
+        out = {v: np.zeros((len(paths), model.descriptor_dim(v, whiten)), dtype=dtype)
+               for v in variants}
+        have = [i for i in range(len(paths)) if encoded is not None and i in encoded]
+        have_set = set(have)
+        todo = [i for i in range(len(paths)) if i not in have_set]
+        bar = tqdm(total=len(paths), desc=desc, unit="img", disable=not progress, leave=False)
+        multires = "BR+MLR" in variants
+        for s in range(0, len(have), batch_size):
+            idx = have[s : s + batch_size]
+            levels = encoded.levels(idx, multires)
+            base = None
+            if not levels or (multires and model.base_level_index() < 0 and any(v != "BR+MLR" for v in variants)):
+                base = _encode_base(model, [paths[i] for i in idx])  # a pyramid without l=1
+            _store(out, idx, model.aggregate_variants(levels or [base], variants, multires, base, whiten))
+            bar.update(len(idx))
+        todo_paths = [paths[i] for i in todo]
+        for sub, batch in iter_batches(todo_paths, model.config.resize, batch_size, prefetch=should_prefetch(model.device)):
+            idx = [todo[j] for j in sub]
+            _store(out, idx, model.describe_batch(batch, variants, source=f"image {paths[idx[0]]}", whiten=whiten))
+            bar.update(len(idx))
+        bar.close()
+        return out
+    finally:
+        model.train(was_training)
+
+
+def _encode_base(model: MRNetVLAD, paths: Sequence[Path]) -> torch.Tensor:
+    batch = torch.cat([b for _, b in iter_batches(paths, model.config.resize, len(paths), prefetch=False)])
+    return model.encode_levels(batch, multires=False, source=f"image {paths[0]}")[0]
+
+
+def _store(out: dict[str, np.ndarray], idx: Sequence[int], descs: dict[str, torch.Tensor]) -> None:
+    for v, t in descs.items():
+        out[v][idx] = t.float().cpu().numpy()

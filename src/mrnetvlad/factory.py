@@ -1,0 +1,110 @@
+"""Building a model: from encoder weights (vocabulary still to fit) or from a checkpoint.
+
+The one place that knows both the model (``models``) and where weights come from
+(``weights``); everything above asks it for a model.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+
+from mrnetvlad.config import from_dict, to_dict
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.checkpoint import read_checkpoint
+from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.models.pyramid import parse_scales
+from mrnetvlad.models.whitening import PCAWhitening
+from mrnetvlad.weights.resolve import resolve_weights
+
+log = logging.getLogger(__name__)
+
+# What a checkpoint fixes (a different value asked is an error) and what a run may change.
+FIXED_BY_CHECKPOINT = ("num_clusters", "encoder_dim", "vlad_bias", "backbone")
+RUNTIME_SETTINGS = ("scales", "resize", "skip_small_levels", "trainable")
+
+
+def _check_overrides(conf: ModelConfig, over: dict, source: str | Path) -> None:
+    for fixed in FIXED_BY_CHECKPOINT:
+        if over.get(fixed) is not None and over[fixed] != getattr(conf, fixed):
+            raise MRNetVLADError(f"checkpoint {source}: has {fixed}={getattr(conf, fixed)}, but {over[fixed]} was asked")
+    asked = over.get("scale_clusters")
+    if asked is not None and list(asked) != list(conf.scale_clusters or []):
+        have = "a shared vocabulary" if conf.scale_clusters is None else f"scale_clusters={conf.scale_clusters}"
+        raise MRNetVLADError(f"checkpoint {source}: has {have}, but scale_clusters={list(asked)} was asked")
+    if conf.scale_clusters is not None and "scales" in over and parse_scales(over["scales"]) != parse_scales(conf.scales):
+        raise MRNetVLADError(
+            f"checkpoint {source}: its scale-specific vocabulary is tied to scales {conf.scales!r}, "
+            f"but scales {over['scales']!r} were asked"
+        )
+
+
+def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelConfig | dict | None = None) -> MRNetVLAD:
+    """Rebuild a model from checkpoint content; ``overrides`` may change run-time settings only."""
+    conf = from_dict(ModelConfig, data.get("config"), prefix="config.")
+    if overrides is not None:
+        over = to_dict(overrides) if isinstance(overrides, ModelConfig) else dict(overrides)
+        _check_overrides(conf, over, source)
+        for key in RUNTIME_SETTINGS:
+            if key in over and (over[key] is not None or key == "resize"):
+                setattr(conf, key, over[key])
+    model = MRNetVLAD(conf)
+    for key, (in_dim, out_dim) in (data.get("whitening") or {}).items():
+        model.whitening[key] = PCAWhitening(int(in_dim), int(out_dim))
+    state = data.get("state_dict")
+    if not isinstance(state, dict):
+        raise MRNetVLADError(f"checkpoint {source}: has no state_dict")
+    for k, v in state.items():
+        if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all():
+            raise MRNetVLADError(f"checkpoint {source}: '{k}' contains NaN or inf")
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as err:  # shape mismatch: K or D differ from the config
+        first = str(err).split("size mismatch for ")[-1].splitlines()[0].strip()
+        raise MRNetVLADError(f"checkpoint {source}: tensors do not fit its config ({first})") from None
+    if missing or unexpected:
+        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
+        raise MRNetVLADError(f"checkpoint {source}: does not fit the model ({what})")
+    return model
+
+
+def load_checkpoint(path: str | Path, overrides: ModelConfig | dict | None = None) -> MRNetVLAD:
+    """Load a model from a mrnetvlad checkpoint file."""
+    return model_from_checkpoint_dict(read_checkpoint(path), path, overrides)
+
+
+def load_model(
+    weights: str | Path | None = "auto",
+    checkpoint: str | Path | None = None,
+    config: ModelConfig | dict | None = None,
+    fold_preprocessing: bool = False,
+    device: str | torch.device = "cpu",
+) -> MRNetVLAD:
+    """Build a model from a mrnetvlad checkpoint, or from encoder weights (vocabulary to fit).
+
+    Args:
+        weights: encoder weights (see :func:`mrnetvlad.weights.resolve.resolve_weights`):
+            a file, ``"auto"`` (search order) or ``"random"``.
+        checkpoint: a mrnetvlad checkpoint (config, encoder, vocabulary, PCA); wins over weights.
+        config: model settings, ``backbone`` among them (for a checkpoint only the run-time
+            ones: scales, resize, skip_small_levels, trainable).
+        fold_preprocessing: fold Caffe-style preprocessing of Keras weights into conv1_1.
+        device: torch device.
+    """
+    if checkpoint is not None:
+        return load_checkpoint(checkpoint, overrides=config).to(device)
+    conf = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else config
+    resolved = resolve_weights(weights, fold=fold_preprocessing, backbone=conf.backbone)
+    if resolved.checkpoint is not None:
+        return model_from_checkpoint_dict(resolved.checkpoint, resolved.path, overrides=config).to(device)
+    conf.preprocessing = resolved.preprocessing
+    conf.weights = "random" if resolved.path is None else (str(weights) if weights not in (None, "") else "auto")
+    conf.weights_resolved = resolved.describe()
+    model = MRNetVLAD(conf)
+    if resolved.state_dict is not None:
+        model.encoder.load_features_state_dict(resolved.state_dict, str(resolved.path))
+    log.info("encoder weights: %s", resolved.describe())
+    return model.to(device)

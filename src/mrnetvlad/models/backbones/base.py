@@ -1,0 +1,170 @@
+"""The encoder interface every backbone implements, and the registry that names them.
+
+A backbone maps a normalised ``(B, 3, H, W)`` image batch to a ``(B, out_dim, H/stride,
+W/stride)`` feature map. The model reads ``out_dim`` (D of the VLAD layer) and ``stride`` (the
+smallest level a pyramid may hold) from it, the trainer its ``trainable_groups``, and the
+frozen-prefix cache its ``prefix_split``. Adding one is one file in this package with one
+``@register_backbone("name")`` line (recipe: ``docs/extend/backbone.md``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from collections.abc import Callable
+from typing import ClassVar
+
+import torch
+from torch import nn
+
+from mrnetvlad.errors import MRNetVLADError
+
+_REGISTRY: dict[str, type[Backbone]] = {}
+
+
+class Backbone(nn.Module):
+    """Base class: subclasses fill ``features`` (an ``nn.Sequential``) and the class facts.
+
+    Class attributes (checked when a subclass is registered):
+        out_dim: channels of the output map (D).
+        stride: total downsampling of the output map (a level needs >= stride px per side).
+        trainable_groups: setting name -> names of ``features`` children that train; must
+            include ``"none"`` and ``"all"``.
+        default_trainable: the setting used when the configuration names none.
+        prefix_split: index into ``features`` where the frozen prefix ends (``features[:split]``
+            is cached by ``cache_frozen_prefix`` when nothing before it trains).
+        weights_file / weights_url: torchvision's ImageNet weights (torch hub cache name, URL).
+    """
+
+    name: ClassVar[str] = ""
+    out_dim: ClassVar[int]
+    stride: ClassVar[int]
+    trainable_groups: ClassVar[dict[str, tuple[str, ...]]]
+    default_trainable: ClassVar[str]
+    prefix_split: ClassVar[int]
+    weights_file: ClassVar[str | None] = None
+    weights_url: ClassVar[str | None] = None
+
+    features: nn.Sequential
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.features(x)
+        if out.dim() != 4 or out.shape[1] != self.out_dim:
+            raise MRNetVLADError(
+                f"backbone {self.name}: returned shape {tuple(out.shape)}, expected (B, {self.out_dim}, h, w)"
+            )
+        return out
+
+    def prefix(self, x: torch.Tensor) -> torch.Tensor:
+        """``features[:prefix_split]``: the part a frozen-prefix cache stores."""
+        return self.features[: self.prefix_split](x)
+
+    def suffix(self, x: torch.Tensor) -> torch.Tensor:
+        """``features[prefix_split:]``: the rest, run on cached prefix maps."""
+        return self.features[self.prefix_split :](x)
+
+    # -- training ---------------------------------------------------------------------------
+    def set_trainable(self, setting: str | None) -> None:
+        """Freeze every parameter except those of the groups named by ``setting``."""
+        setting = setting or self.default_trainable
+        if setting not in self.trainable_groups:
+            raise MRNetVLADError(
+                f"trainable: unknown setting {setting!r} for backbone {self.name}, expected one of "
+                f"{sorted(self.trainable_groups)}"
+            )
+        names = set(self.trainable_groups[setting])
+        for child, module in self.features.named_children():
+            for p in module.parameters():
+                p.requires_grad_(child in names)
+
+    def first_trainable_index(self) -> int | None:
+        """Index in ``features`` of the first child with trainable parameters (None if frozen)."""
+        for idx, module in enumerate(self.features):
+            if any(p.requires_grad for p in module.parameters()):
+                return idx
+        return None
+
+    # -- weights ----------------------------------------------------------------------------
+    @classmethod
+    def source_key(cls, key: str) -> str:
+        """The name of our ``features`` parameter ``key`` in a torchvision state dict."""
+        return f"features.{key}"
+
+    def load_features_state_dict(self, state: dict[str, torch.Tensor], source: str) -> None:
+        """Load torchvision-named tensors (extra keys, e.g. a classifier, are ignored)."""
+        wanted = self.features.state_dict()
+        picked = {}
+        for key, have in wanted.items():
+            full = self.source_key(key)
+            if full not in state:
+                if key.endswith("num_batches_tracked"):
+                    picked[key] = have
+                    continue
+                raise MRNetVLADError(f"{source}: missing weight '{full}' of the {self.name} backbone")
+            tensor = state[full]
+            if tuple(tensor.shape) != tuple(have.shape):
+                raise MRNetVLADError(f"{source}: '{full}' has shape {tuple(tensor.shape)}, expected {tuple(have.shape)}")
+            if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+                raise MRNetVLADError(f"{source}: '{full}' contains NaN or inf")
+            picked[key] = tensor.to(have.dtype)
+        self.features.load_state_dict(picked)
+
+    def finish(self) -> None:
+        """Store the weights channels-last, the layout the model feeds them.
+
+        Each conv call would otherwise reorder its NCHW kernel into its input's layout (59 MB per
+        pass over VGG-16, paid once per pyramid level); ``load_state_dict`` keeps the layout.
+        """
+        self.to(memory_format=torch.channels_last)
+
+
+def _check_class(cls: type[Backbone]) -> None:
+    for attr in ("out_dim", "stride", "trainable_groups", "default_trainable", "prefix_split"):
+        if not hasattr(cls, attr):
+            raise TypeError(f"backbone {cls.__name__}: class attribute {attr!r} is missing")
+    if not {"none", "all", cls.default_trainable} <= set(cls.trainable_groups):
+        raise TypeError(f"backbone {cls.__name__}: trainable_groups needs 'none', 'all' and its default_trainable")
+    if int(cls.out_dim) < 1 or int(cls.stride) < 1:
+        raise TypeError(f"backbone {cls.__name__}: out_dim and stride must be positive")
+
+
+def register_backbone(name: str) -> Callable[[type[Backbone]], type[Backbone]]:
+    """Class decorator: make a :class:`Backbone` subclass available as ``--backbone name``."""
+
+    def wrap(cls: type[Backbone]) -> type[Backbone]:
+        if not (isinstance(cls, type) and issubclass(cls, Backbone)):
+            raise TypeError(f"register_backbone({name!r}): {cls!r} is not a Backbone subclass")
+        _check_class(cls)
+        cls.name = name
+        _REGISTRY[name] = cls
+        return cls
+
+    return wrap
+
+
+def _load_package_modules() -> None:
+    # One file per backbone: importing this package's modules runs their registration lines.
+    package = importlib.import_module(__package__)
+    for info in pkgutil.iter_modules(package.__path__):
+        if info.name != "base":
+            importlib.import_module(f"{__package__}.{info.name}")
+
+
+def backbone_names() -> list[str]:
+    """Every registered backbone name (the built-in ones are found in this package)."""
+    _load_package_modules()
+    return sorted(_REGISTRY)
+
+
+def backbone_class(name: str) -> type[Backbone]:
+    """The class registered as ``name``; an error listing the choices otherwise."""
+    if name not in _REGISTRY:
+        _load_package_modules()
+    if name not in _REGISTRY:
+        raise MRNetVLADError(f"backbone: unknown {name!r}, expected one of {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
+
+
+def build_backbone(name: str) -> Backbone:
+    """A freshly initialised (untrained) backbone."""
+    return backbone_class(name)()
