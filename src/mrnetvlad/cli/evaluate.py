@@ -49,7 +49,7 @@ def run(args) -> int:
 
     conf = EvaluateConfig(
         dataset=args.dataset, method=args.method, variants=args.variant or ["BR"], resize=args.resize, scales=args.scales,
-        weights=args.weights, checkpoint=args.checkpoint, vocabulary=args.vocabulary, batch_size=args.batch_size,
+        weights=args.weights, backbone=args.backbone, checkpoint=args.checkpoint, vocabulary=args.vocabulary, batch_size=args.batch_size,
         top_k=args.top_k, index=args.index, index_params=dict(args.index_param), radius=args.radius, seed=args.seed, bootstrap=args.bootstrap,
         skip_small_levels=args.skip_small_levels,
     )

@@ -26,7 +26,7 @@ def run(args) -> int:
 
     conf = ExtractConfig(
         variant=args.variant, scales=args.scales, resize=args.resize, batch_size=args.batch_size,
-        weights=args.weights, checkpoint=args.checkpoint, vocabulary=args.vocabulary,
+        weights=args.weights, backbone=args.backbone, checkpoint=args.checkpoint, vocabulary=args.vocabulary,
         dtype="float16" if args.float16 else "float32", seed=args.seed, skip_small_levels=args.skip_small_levels,
     )
     out = main(args.images_dir, args.out, conf)
