@@ -1,21 +1,30 @@
-"""Smoke test of the benchmark suite: smallest sizes, complete JSON. Never asserts timings."""
+"""The benchmark suite (``python -m benchmarks``): its helpers, and a smoke run at the smallest
+sizes that checks the JSON is complete. Never asserts timings."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+import torch.nn.functional as F
+from benchmarks import p1_aggregation, p4_memory, p5_index, suite
 
-from mrnetvlad import bench
+from mrnetvlad.models.netvlad import MultiResNetVLAD
+from mrnetvlad.models.reference import reference_mrnetvlad
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
 EXPECTED_IDS = {"P1-speedup", "P1-floor", "P1-memory", "P1-diff", "P2", "P3", "P4", "P5-qps", "P5-recall", "P6"}
 
 
 @pytest.mark.realdata
 def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
     out = tmp_path / "bench.json"
-    assert bench.main(["--smoke", "--device", "cpu", "--weights", "random", "--json", str(out)]) == 0
+    assert suite.main(["--smoke", "--device", "cpu", "--weights", "random", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     for key in ("cpu", "cores", "torch", "device"):
         assert key in doc["machine"]
@@ -30,14 +39,64 @@ def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
     assert speed["details"]["vs_loop_reusing_buffer"]["max_abs_diff_to_oracle"] < 1e-5
 
 
-def test_gaussian_like_matches_mean_and_covariance() -> None:
-    import numpy as np
+def test_bad_only_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert suite.main(["--only", "P1,P9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("python -m benchmarks: error: --only 'P1,P9'") and "\n" not in err
+    assert suite.parse_only("p1, P3") == ["P1", "P3"]
 
+
+def test_help_runs_from_the_repository_root() -> None:
+    res = subprocess.run([sys.executable, "-m", "benchmarks", "--help"], capture_output=True, text=True,
+                         cwd=REPO_ROOT, check=False)
+    assert res.returncode == 0, res.stderr
+    for flag in ("--quick", "--only", "--json", "--p5-index", "--p5-whiten"):
+        assert flag in res.stdout
+
+
+def test_loop_reusing_buffer_matches_reference() -> None:
+    # the benchmark's strict reference: the same loop with one reused residual buffer (out= ops:
+    # timed without autograd, as the benchmark does)
+    gen = torch.Generator().manual_seed(0)
+    for bias in (False, True):
+        pool = MultiResNetVLAD(8, 32, bias=bias)
+        with torch.no_grad():
+            pool.conv.weight.copy_(torch.randn(8, 32, 1, 1, generator=gen) * 5)
+            pool.centroids.copy_(F.normalize(torch.randn(8, 32, generator=gen), dim=1))
+            if bias:
+                pool.conv.bias.copy_(torch.randn(8, generator=gen))
+        levels = [torch.randn(2, 32, h, w, generator=gen).clamp_min(0) for h, w in [(6, 8), (3, 4), (2, 2), (1, 1)]]
+        args = (levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids)
+        with torch.no_grad():
+            buffered = p1_aggregation.loop_reusing_buffer(*args)
+            want = reference_mrnetvlad(*args)
+        assert (buffered - want).abs().max().item() <= 1e-6
+
+
+def test_peak_tensor_bytes_counts_allocations() -> None:
+    n = 1000
+
+    def alloc() -> torch.Tensor:
+        a = torch.ones(n)  # 4000 bytes
+        b = torch.ones(2 * n)  # 8000 bytes
+        del a
+        return b
+
+    assert p1_aggregation.peak_tensor_bytes(alloc) == 12000
+
+
+def test_pyramid_positions_of_640x480() -> None:
+    sizes = p1_aggregation.pyramid_map_sizes(640, 480)
+    assert len(sizes) == 10
+    assert sum(h * w for h, w in sizes) == 1837
+
+
+def test_gaussian_like_matches_mean_and_covariance() -> None:
     rng = np.random.default_rng(1)
     real = rng.standard_normal((500, 6)).astype(np.float32) @ np.diag([3, 2, 1, 0.5, 0.2, 0.1]).astype(np.float32)
     real += np.array([4, 0, 0, 0, 0, 0], dtype=np.float32)
     real /= np.linalg.norm(real, axis=1, keepdims=True)
-    fake = bench.gaussian_like(real, 40_000, seed=0, chunk=7000)
+    fake = p5_index.gaussian_like(real, 40_000, seed=0, chunk=7000)
     assert fake.shape == (40_000, 6) and fake.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(fake, axis=1), 1.0, atol=1e-5)
     # the draws follow N(mean, cov) before they are normalised: the mean direction survives and
@@ -46,18 +105,14 @@ def test_gaussian_like_matches_mean_and_covariance() -> None:
     assert np.argsort(fake[:, 1:].std(0)).tolist() == np.argsort(real[:, 1:].std(0)).tolist() == [4, 3, 2, 1, 0]
 
 
-def test_peak_rss_is_the_processes_own(tmp_path: Path) -> None:
-    import subprocess
-    import sys
-
-    import numpy as np
-
-    # a parent holding 1 GB starts a child that only imports the package (~0.25 GB): ru_maxrss
+def test_peak_rss_is_the_processes_own() -> None:
+    # a parent holding 1 GB starts a child that only imports the P4 module (~0.25 GB): ru_maxrss
     # (carried across fork + exec on Linux) would report >= 1 GB for the child
     held = np.ones(1_000_000_000 // 8)
-    code = "from mrnetvlad import bench; print(bench.peak_rss_bytes())"
-    child = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    code = "from benchmarks import p4_memory; print(p4_memory.peak_rss_bytes())"
+    child = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                               cwd=REPO_ROOT).stdout)
     assert held.sum() > 0
     assert 10_000_000 < child < 700_000_000
     # and it does see this process's own allocation
-    assert bench.peak_rss_bytes() >= held.nbytes
+    assert p4_memory.peak_rss_bytes() >= held.nbytes

@@ -2,8 +2,8 @@
 
 Tolerances (float32):
 * MR-NetVLAD descriptors (unit vectors of length K*D): max abs difference <= 1e-5 against the
-  per-centre loop oracle and against the original per-level conv1d formulation (reordered float
-  sums only; typically ~1e-8).
+  per-centre loop of ``mrnetvlad.models.reference`` and against the original per-level conv1d
+  formulation (reordered float sums only; typically ~1e-8).
 * soft-assignment via a batched matrix product vs the 1x1 conv: max abs diff <= 1e-6.
 * ``encode_levels`` with contiguous level copies vs the strided views: <= 1e-4 absolute on
   conv5_3 maps whose values are O(1-10) (the convolution algorithm may change with the layout).
@@ -16,10 +16,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from mrnetvlad.bench import loop_oracle, peak_tensor_bytes, pyramid_map_sizes
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.netvlad import MultiResNetVLAD
 from mrnetvlad.models.pyramid import build_pyramid
+from mrnetvlad.models.reference import reference_mrnetvlad
 
 DESC_TOL = 1e-5
 
@@ -47,18 +47,12 @@ def _per_level_conv1d(pool: MultiResNetVLAD, levels: list[torch.Tensor]) -> torc
     return pool.normalize(total)
 
 
-def test_mrnetvlad_matches_loop_oracle() -> None:
+def test_mrnetvlad_matches_reference() -> None:
     for bias in (False, True):
         pool, levels = _pool_and_levels(bias)
         got = pool(levels)
-        want = loop_oracle(levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids)
+        want = reference_mrnetvlad(levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids)
         assert (got - want).abs().max().item() <= DESC_TOL
-        # the benchmark's strict reference: the same loop with one reused residual buffer (out=
-        # ops: timed without autograd, as the benchmark does)
-        with torch.no_grad():
-            buffered = loop_oracle(levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids,
-                                   reuse_buffer=True)
-        assert (buffered - want).abs().max().item() <= 1e-6
         assert (got - _per_level_conv1d(pool, levels)).abs().max().item() <= DESC_TOL
 
 
@@ -110,6 +104,19 @@ def test_encode_levels_matches_simple_path() -> None:
         assert (desc["BR"] - model.pool(want[0])).abs().max().item() <= DESC_TOL
 
 
+def test_describe_batch_matches_reference_on_the_pyramid() -> None:
+    # the whole idea, unoptimised: pyramid -> encoder per level -> one vocabulary -> summed residuals
+    model = _tiny_model()
+    images = torch.rand(2, 3, 50, 66)
+    with torch.inference_mode():
+        levels = [model.encoder(lv) for lv in build_pyramid(model.normalize_input(images), model.pyramid)]
+        pool = model.pool
+        want = reference_mrnetvlad(levels, pool.conv.weight.flatten(1), pool.conv.bias, pool.centroids)
+        got = model.describe_batch(images, ("BR+MLR",))["BR+MLR"]
+    assert len(levels) == 3 and got.shape == want.shape == (2, pool.output_dim)
+    assert (got - want).abs().max().item() <= DESC_TOL
+
+
 def test_encoder_kernels_channels_last_same_values_and_outputs() -> None:
     import copy
 
@@ -129,21 +136,3 @@ def test_encoder_kernels_channels_last_same_values_and_outputs() -> None:
     x = torch.rand(2, 3, 40, 56).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         assert (enc(x) - plain(x)).abs().max().item() <= 1e-4
-
-
-def test_peak_tensor_bytes_counts_allocations() -> None:
-    n = 1000
-
-    def alloc() -> torch.Tensor:
-        a = torch.ones(n)  # 4000 bytes
-        b = torch.ones(2 * n)  # 8000 bytes
-        del a
-        return b
-
-    assert peak_tensor_bytes(alloc) == 12000
-
-
-def test_pyramid_positions_of_640x480() -> None:
-    sizes = pyramid_map_sizes(640, 480)
-    assert len(sizes) == 10
-    assert sum(h * w for h, w in sizes) == 1837

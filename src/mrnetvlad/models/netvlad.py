@@ -8,6 +8,9 @@ supplementary ablation: one such layer per level, each with its own vocabulary.
 
 The residual sum is computed without a (B, K, D, N) tensor:
 ``sum_n a_kn (x_n - c_k) = (A X^T)_k - (sum_n a_kn) c_k``: one batched matrix product per level.
+The same descriptor written the simple way (concatenate the levels, assign, one residual tensor
+per centre) is :func:`mrnetvlad.models.reference.reference_mrnetvlad`: read it first; the tests
+check that this layer gives the same descriptors.
 """
 
 from __future__ import annotations
@@ -43,6 +46,10 @@ def _scaled(t: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
 
 class MultiResNetVLAD(nn.Module):
     """NetVLAD pooling over the union of the features of several pyramid levels.
+
+    With ``normalize_input`` (the default) equal, to float rounding, to
+    :func:`mrnetvlad.models.reference.reference_mrnetvlad` given ``conv.weight.flatten(1)``,
+    ``conv.bias`` and ``centroids``.
 
     Args:
         num_clusters: K, the vocabulary size (64 in the paper).

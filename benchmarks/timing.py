@@ -1,0 +1,187 @@
+"""What every target shares: sizes, interleaved timing, result entries, the table, the JSON.
+
+Every figure is a ratio of two things timed *interleaved in one run* (each repeat runs the
+candidate and its reference, the order alternating), and the ratio of the minima counts: on a
+shared machine noise only ever adds time. The median ratio is recorded beside it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from mrnetvlad.io import write_json
+
+Target = tuple[str, float]  # (">=" or "<=", value)
+
+
+@dataclass
+class Sizes:
+    """Problem sizes of one benchmark mode (``full``, ``quick`` or ``smoke``)."""
+
+    mode: str
+    repeats: int = 5
+    p1_batch: int = 4
+    p1_image: tuple[int, int] = (640, 480)  # (W, H) whose L=10 pyramid gives the positions
+    p2_sizes: list[tuple[int, int]] = field(default_factory=lambda: [(640, 480), (320, 240)])
+    p2_images: int = 8  # one batch of the default extraction batch size (describe_many, extract)
+    p3_images: int = 32
+    p3_resize: tuple[int, int] = (320, 240)
+    p4_database: int = 100_000
+    p4_queries: int = 10_000
+    p4_dim: int = 4096
+    p5_images: int = 0  # Corridor queries / refs (0: all 111)
+    p5_nordland_step: int = 1  # every n-th Nordland frame (3576 summer refs, 3576 winter queries)
+    p5_nordland_resize: tuple[int, int] = (128, 64)
+    p5_distractors: int = 200_000
+    p5_pca: int = 1024
+    p5_whiten: bool = False
+    p5_indices: list[str] = field(default_factory=lambda: ["ivfpq-refine", "ivfpq"])  # the first is P5's
+    p5_query_repeat: int = 10  # the queries are tiled to time the compressed search stably
+    p6_images: int = 16
+    p6_extra_repeats: int = 4
+    p6_resize: tuple[int, int] = (320, 240)
+    batch_size: int = 4
+
+
+SIZES = {
+    "full": Sizes("full"),
+    "quick": Sizes(
+        "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=4, p3_images=8, p4_database=20_000,
+        p4_queries=2_000, p5_nordland_step=8, p5_distractors=50_000, p5_pca=512, p5_indices=["ivfpq-refine"],
+        p5_query_repeat=10, p6_images=8, p6_extra_repeats=2,
+    ),
+    "smoke": Sizes(
+        "smoke", repeats=1, p1_batch=1, p1_image=(320, 240), p2_sizes=[(160, 160)], p2_images=1, p3_images=2,
+        p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
+        p5_nordland_resize=(64, 32), p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2,
+        p6_extra_repeats=0, p6_resize=(160, 160), batch_size=2,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Context:
+    """How the targets run: the device, bf16 autocast, P5's weights, the untimed warm-up call."""
+
+    device: torch.device
+    bf16: bool = False
+    weights: str = "auto"
+    warmup: bool = True  # one untimed call of each timed function first (off in smoke mode)
+
+    def autocast(self) -> AbstractContextManager:
+        """bf16 autocast on the device when asked, else nothing."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+
+
+def machine_info(device: torch.device) -> dict:
+    """CPU model, cores, torch/faiss versions, threads and the device used."""
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    info = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "device": str(device),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    try:
+        import faiss
+
+        info["faiss"] = faiss.__version__
+    except ImportError:  # pragma: no cover - faiss is a dependency
+        pass
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_side_by_side(fns: dict[str, Callable[[], object]], repeats: int, device: torch.device,
+                      warmup: bool = True) -> dict[str, list[float]]:
+    """Wall times of each function, interleaved ``repeats`` times (after one warm-up call each).
+
+    The order alternates between repeats (A B, B A, ...) so that neither function always runs
+    right after the other (warm caches, a neighbour's burst) on a shared machine.
+    """
+    if warmup:
+        for f in fns.values():
+            f()
+        _sync(device)
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(repeats):
+        order = list(fns.items())
+        for k, f in order if r % 2 == 0 else order[::-1]:
+            _sync(device)
+            start = time.perf_counter()
+            f()
+            _sync(device)
+            times[k].append(time.perf_counter() - start)
+    return times
+
+
+def ratio(times: dict[str, list[float]], num: str, den: str) -> dict[str, float]:
+    """``num / den`` of the minima (primary) and of the medians."""
+    return {
+        "min_ratio": min(times[num]) / min(times[den]),
+        "median_ratio": statistics.median(times[num]) / statistics.median(times[den]),
+        f"{num}_min_s": min(times[num]),
+        f"{den}_min_s": min(times[den]),
+    }
+
+
+def entry(tid: str, target: Target, measure: str, measured: float, unit: str = "", **details) -> dict:
+    """One JSON result: measured figure, target, pass/fail and details."""
+    op, value = target
+    ok = measured >= value if op == ">=" else measured <= value
+    return {"id": tid, "measure": measure, "measured": float(measured), "unit": unit,
+            "target": f"{op} {value:g}", "target_value": value, "pass": bool(ok), "details": details}
+
+
+def format_table(results: list[dict]) -> str:
+    """A Markdown table of the results."""
+    lines = ["| id | measure | measured | target | pass |", "|---|---|---|---|---|"]
+    for r in results:
+        val = f"{r['measured']:.3g}" if abs(r["measured"]) >= 1e-3 or r["measured"] == 0 else f"{r['measured']:.2e}"
+        lines.append(f"| {r['id']} | {r['measure']} | {val} {r['unit']} | {r['target']} | "
+                     f"{'yes' if r['pass'] else 'NO'} |")
+    return "\n".join(lines)
+
+
+def write_results(path: Path, doc: dict) -> Path:
+    """Write the suite's JSON document (atomically, like every JSON file of the project)."""
+    return write_json(path, doc)
+
+
+@contextmanager
+def quiet() -> Iterator[None]:
+    """The package's progress messages off (warnings stay) while the targets run."""
+    logger = logging.getLogger("mrnetvlad")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
