@@ -13,7 +13,8 @@ import torch
 
 from mrnetvlad.data.images import load_tensor
 from mrnetvlad.data.registry import load_dataset
-from mrnetvlad.models.model import MRNetVLAD, load_model
+from mrnetvlad.factory import load_model
+from mrnetvlad.models.model import MRNetVLAD
 
 
 def corridor_paths(limit: int = 0) -> tuple[list[Path], list[Path]]:

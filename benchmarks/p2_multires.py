@@ -10,7 +10,7 @@ import torch
 
 from benchmarks.inputs import corridor_paths, load_batch, timing_model
 from benchmarks.timing import Context, Sizes, entry, ratio, time_side_by_side
-from mrnetvlad.models.encoder import VGG16_LAYOUT
+from mrnetvlad.models.backbones.vgg16 import VGG16_LAYOUT
 from mrnetvlad.models.pyramid import level_size, parse_scales
 
 ID = "P2"

@@ -15,10 +15,11 @@ import torch
 
 from benchmarks.timing import Context, Sizes, entry, time_side_by_side
 from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.describe import describe_paths
 from mrnetvlad.evaluation.recall import recall_at_n
-from mrnetvlad.models.model import load_model
+from mrnetvlad.factory import load_model
 from mrnetvlad.models.whitening import PCAWhitening
-from mrnetvlad.pipelines.common import describe_images, ensure_vocabulary
+from mrnetvlad.pipelines.common import ensure_vocabulary
 from mrnetvlad.pipelines.table import subsample_dataset
 from mrnetvlad.retrieval.search import build_index, parse_index_spec, search_index, search_with_info
 from mrnetvlad.training.clustering import ClusterConfig
@@ -68,13 +69,12 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     t0 = time.perf_counter()
     kept = ensure_vocabulary(model, c_db, conf=ClusterConfig(), keep_levels=True, progress=False)
     described = {
-        "corridor_db": describe_images(model, c_db, ["BR"], encoded=kept, progress=False)["BR"],
-        "corridor_q": describe_images(model, c_q, ["BR"], progress=False)["BR"],
+        "corridor_db": describe_paths(model, c_db, ["BR"], encoded=kept, progress=False)["BR"],
+        "corridor_q": describe_paths(model, c_q, ["BR"], progress=False)["BR"],
     }
-    with torch.inference_mode():
-        for name, ds_paths in (("nordland_db", nordland.database), ("nordland_q", nordland.queries)):
-            described[name] = model.describe_many(ds_paths, ["BR"], batch_size=sizes.batch_size * 2, progress=False,
-                                                  resize=sizes.p5_nordland_resize)["BR"]
+    model.config.resize = list(sizes.p5_nordland_resize) if sizes.p5_nordland_resize else None
+    for name, ds_paths in (("nordland_db", nordland.database), ("nordland_q", nordland.queries)):
+        described[name] = describe_paths(model, ds_paths, ["BR"], batch_size=sizes.batch_size * 2, progress=False)["BR"]
     describe_s = time.perf_counter() - t0
     real_db = np.concatenate([described["corridor_db"], described["nordland_db"]])
     queries_raw = np.concatenate([described["corridor_q"], described["nordland_q"]])

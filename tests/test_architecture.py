@@ -130,4 +130,12 @@ def test_layers_contract_covers_every_top_level_part():
 
 def test_no_benchmark_in_the_package():
     assert not (PACKAGE / "bench.py").exists()
-    assert not [p for p in PACKAGE.rglob("*.py") if "bench" in p.stem]
+    assert [str(p) for p in PACKAGE.rglob("*.py") if "benchmarks" in imported_top_levels(p)] == []
+    assert (PACKAGE.parents[1] / "benchmarks" / "__main__.py").is_file()
+
+
+def imported_top_levels(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    names += [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level]
+    return {name.split(".")[0] for name in names}

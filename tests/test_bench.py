@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from benchmarks import p1_aggregation, p4_memory, p5_index, suite
 
+from benchmarks import p1_aggregation, p4_memory, p5_index, suite
 from mrnetvlad.models.netvlad import MultiResNetVLAD
 from mrnetvlad.models.reference import reference_mrnetvlad
 
