@@ -1,4 +1,5 @@
-"""Results files and the recall / compare / plot commands, on fixtures and the paper's files."""
+"""Results files and the recall / compare / plot commands, on files ``evaluate`` writes and on
+the paper's files."""
 
 from __future__ import annotations
 
@@ -10,10 +11,19 @@ import pytest
 from mrnetvlad.cli.main import main
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.evaluation.intervals import mcnemar_exact
+from mrnetvlad.evaluation.intervals import bootstrap_recall_intervals, mcnemar_exact
+from mrnetvlad.evaluation.reader import load_all_results, load_results
 from mrnetvlad.evaluation.recall import correct_at_n, first_correct_rank
-from mrnetvlad.evaluation.results import atomic_path, load_results, write_predictions, write_results
-from mrnetvlad.pipelines.score import compare_runs, save_run
+from mrnetvlad.evaluation.writer import (
+    RESULTS_FORMAT,
+    RESULTS_VERSION,
+    write_predictions,
+    write_results,
+)
+from mrnetvlad.io import atomic_path
+from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_and_write
+from mrnetvlad.pipelines.methods import MethodOutput
+from mrnetvlad.pipelines.score import compare_runs, dataset_ground_truth
 
 
 def _dataset(nq=40, ndb=60, seed=0):
@@ -35,42 +45,102 @@ def _predictions(ds, p_hit, seed):
     return preds
 
 
-def test_save_run_and_reload(tmp_path):
+def _evaluate(path, ds, rankings, sims=None, n_boot=0, seed=0):
+    """Write ``path`` the way ``mrnetvlad evaluate`` does, from given rankings (``{variant: preds}``
+    or one array for BR): the method's own ranking stands in for the search."""
+    if not isinstance(rankings, dict):
+        rankings = {"BR": rankings}
+    outputs = {v: MethodOutput(v, np.zeros((ds.num_queries, 4), np.float32), np.zeros((ds.num_database, 4), np.float32),
+                               {"note": "test ranking"}, (p, np.ones(p.shape, np.float32) if sims is None else sims))
+               for v, p in rankings.items()}
+    conf = EvaluateConfig(dataset=ds.name, variants=list(rankings), method="hog", bootstrap=n_boot, seed=seed)
+    score_and_write(ds, outputs, conf, path)
+    return path
+
+
+def test_evaluate_file_reloads(tmp_path):
     ds = _dataset()
     preds = _predictions(ds, 0.6, 1)
     sims = np.sort(np.random.default_rng(0).random(preds.shape).astype(np.float32), axis=1)[:, ::-1]
-    out = save_run(tmp_path / "run.json", preds, sims, ds, config={"variant": "BR"}, ns=(1, 5, 10, 20), n_boot=300)
+    out = _evaluate(tmp_path / "run.json", ds, preds, sims, n_boot=300)
     doc = json.loads(out.read_text())
+    assert list(doc)[:2] == ["format", "version"]
+    assert (doc["format"], doc["version"]) == (RESULTS_FORMAT, RESULTS_VERSION) == ("mrnetvlad-results", 1)
     assert set(doc["recalls"]) == {"1", "5", "10"}  # 20 > k dropped
-    assert doc["num_queries"] == 40 and doc["predictions_file"] == "run.predictions.npz"
-    assert doc["intervals"]["n_boot"] == 300 and doc["config"]["dataset"] == "toy"
+    assert doc["num_queries"] == 40 and doc["predictions_file"] == "run.BR.predictions.npz"
+    assert doc["config"]["bootstrap"] == 300 and doc["config"]["dataset"] == "toy"
+    assert set(doc) == {"format", "version", "dataset", "variant", "method", "recalls", "intervals", "num_queries",
+                        "num_database", "descriptor_dim", "index", "predictions_file", "config"}
     run = load_results(out)
-    assert run.source == "mrnetvlad" and run.has_predictions
+    assert run.source == "mrnetvlad" and run.has_predictions and run.version == 1
     np.testing.assert_array_equal(run.predictions, preds)
+    np.testing.assert_array_equal(run.similarities, sims)
     assert all(np.array_equal(a, b) for a, b in zip(run.positives, ds.positives, strict=True))
-    expected = np.mean(first_correct_rank(preds, ds.positives) == 0)
-    assert doc["recalls"]["1"] == expected
+    ranks = first_correct_rank(preds, ds.positives)
+    assert doc["recalls"]["1"] == np.mean(ranks == 0)
+    # the stored intervals are the scorer's: same resamples, same seed, same bounds
+    assert doc["intervals"] == bootstrap_recall_intervals(ranks, (1, 5, 10), 300, seed=0)
     assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_recall_rescores_an_evaluate_file_to_its_own_numbers(tmp_path):
+    ds = _dataset()
+    out = _evaluate(tmp_path / "run.json", ds, _predictions(ds, 0.6, 2), n_boot=400, seed=3)
+    stored = json.loads(out.read_text())
+    rc = main(["recall", str(out), "--ns", "1,5,10", "--bootstrap", "400", "--seed", "3",
+               "--json", str(tmp_path / "s.json")])
+    doc = json.loads((tmp_path / "s.json").read_text())
+    assert rc == 0 and doc["recalls"] == stored["recalls"] and doc["matches_stored"] is True
+    assert doc["intervals"]["recalls"] == stored["intervals"]
+
+
+def test_multi_variant_file_has_the_version_at_the_top(tmp_path):
+    ds = _dataset()
+    out = _evaluate(tmp_path / "run.json", ds, {"BR": _predictions(ds, 0.5, 1), "BR+MLR": _predictions(ds, 0.8, 2)})
+    doc = json.loads(out.read_text())
+    assert list(doc) == ["format", "version", "variants", "config"]
+    assert all("version" not in e for e in doc["variants"].values())
+    assert (tmp_path / "run.BR_MLR.predictions.npz").is_file()
+    runs = load_all_results(out)
+    assert [r.label for r in runs] == ["run BR", "run BR+MLR"] and all(r.version == 1 for r in runs)
+    assert load_results(f"{out}#BR+MLR").recalls == doc["variants"]["BR+MLR"]["recalls"]
+
+
+@pytest.mark.parametrize("fields,msg", [
+    ({"version": 2}, "results version 2 is newer than this mrnetvlad reads (up to 1)"),
+    ({"version": "1"}, "'version' must be an integer >= 1"),
+    ({"format": "other-results", "version": 1}, "'format' is 'other-results'"),
+])
+def test_reader_refuses_unknown_versions(tmp_path, capsys, fields, msg):
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps({**fields, "recalls": {"1": 0.5}, "num_queries": 2}))
+    with pytest.raises(MRNetVLADError, match="r.json: " + msg.replace("(", r"\(").replace(")", r"\)")):
+        load_results(f)
+    assert main(["recall", str(f)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert msg in err and "\n" not in err
 
 
 def test_results_writer_is_atomic_and_validates(tmp_path):
     target = tmp_path / "r.json"
-    write_results(target, {"1": 0.5}, 2)
+    write_results(target, {"recalls": {"1": 0.5}, "num_queries": 2})
     before = target.read_text()
     with pytest.raises(RuntimeError), atomic_path(target) as tmp:
         tmp.write_text("half written")
         raise RuntimeError("crash mid-write")
     assert target.read_text() == before  # failed write left the old file untouched
     assert not list(tmp_path.glob(".r.json.*"))  # and no temp file behind
-    write_results(target, {"1": 0.75}, 4)
-    assert json.loads(target.read_text())["recalls"] == {"1": 0.75}
+    doc = write_results(target, {"recalls": {"1": 0.75}, "num_queries": 4})
+    assert json.loads(target.read_text()) == doc and doc["recalls"] == {"1": 0.75} and doc["version"] == 1
+    with pytest.raises(MRNetVLADError, match="'version' is reserved"):
+        write_results(target, {"version": 3, "recalls": {}})
     with pytest.raises(MRNetVLADError, match="3 ground-truth rows for 2 queries"):
         write_predictions(tmp_path / "p.npz", np.zeros((2, 3), dtype=np.int64),
                           positives=[np.array([0])] * 3)
 
 
-def test_reader_accepts_lead_style_files(tmp_path):
-    """Results with a bare intervals dict and an npz with 'predictions'/'queries' keys."""
+def test_reader_accepts_unversioned_files(tmp_path):
+    """Older results: no version fields, an npz with 'predictions'/'queries' keys; read as version 1."""
     preds = np.array([[0, 1], [1, 0]])
     np.savez(tmp_path / "x.predictions.npz", predictions=preds, similarities=np.ones((2, 2), np.float32),
              queries=np.array(["a", "b"]), db_group_size=np.int64(1),
@@ -79,6 +149,7 @@ def test_reader_accepts_lead_style_files(tmp_path):
                                "predictions_file": "x.predictions.npz", "config": {}}}}
     (tmp_path / "x.json").write_text(json.dumps(doc))
     run = load_results(tmp_path / "x.json")
+    assert run.version is None and run.recalls == {"1": 0.5}
     assert run.query_names == ["a", "b"] and run.intervals["recalls"]["1"] == [0.1, 0.9]
     assert list(first_correct_rank(run.predictions, run.positives)) == [0, 1]
     with pytest.raises(MRNetVLADError, match="choose one"):
@@ -104,7 +175,8 @@ def test_reader_rebuilds_missing_ground_truth_from_dataset_spec(tmp_path):
                         "BR+MLR": {"recalls": {"1": 1 / 3}, "num_queries": 3, "predictions_file": "p.npz",
                                    "config": {"dataset": f"vprbench:{root}"}}}}
     (tmp_path / "r.json").write_text(json.dumps(doc))
-    run = load_results(f"{tmp_path / 'r.json'}#BR")
+    assert load_results(f"{tmp_path / 'r.json'}#BR").positives is None  # the reader loads no dataset
+    run = load_results(f"{tmp_path / 'r.json'}#BR", ground_truth=dataset_ground_truth)
     assert [list(p) for p in run.positives] == [[0], [1], [2]]
     assert list(first_correct_rank(run.predictions, run.positives)) == [0, 1, 1]
     rc = main(["recall", str(tmp_path / "r.json"), "--ns", "1,2", "--bootstrap", "0",
@@ -116,9 +188,9 @@ def test_reader_rebuilds_missing_ground_truth_from_dataset_spec(tmp_path):
 
 def test_compare_refuses_different_queries(tmp_path):
     ds = _dataset()
-    a = save_run(tmp_path / "a.json", _predictions(ds, 0.5, 1), None, ds, n_boot=0, ns=(1, 5))
+    a = _evaluate(tmp_path / "a.json", ds, _predictions(ds, 0.5, 1))
     ds2 = _dataset(seed=5)
-    b = save_run(tmp_path / "b.json", _predictions(ds2, 0.5, 2), None, ds2, n_boot=0, ns=(1, 5))
+    b = _evaluate(tmp_path / "b.json", ds2, _predictions(ds2, 0.5, 2))
     with pytest.raises(MRNetVLADError, match="positives of query"):
         compare_runs(load_results(a), load_results(b), ns=(1,), n_boot=10)
     rc = main(["compare", str(a), str(b), "--bootstrap", "10"])
@@ -128,12 +200,42 @@ def test_compare_refuses_different_queries(tmp_path):
 def test_cli_recall_on_our_file(tmp_path, capsys):
     ds = _dataset()
     preds = _predictions(ds, 0.7, 3)
-    run = save_run(tmp_path / "run.json", preds, None, ds, n_boot=100, ns=(1, 5, 10))
+    run = _evaluate(tmp_path / "run.json", ds, preds, n_boot=100)
     rc = main(["recall", str(run), "--json", str(tmp_path / "score.json"), "--ns", "1,5", "--bootstrap", "200"])
     assert rc == 0
     doc = json.loads((tmp_path / "score.json").read_text())
     assert doc["matches_stored"] is True and set(doc["recalls"]) == {"1", "5"}
     assert "matches the file's recalls exactly" in capsys.readouterr().out
+
+
+def test_cli_evaluate_then_recall_and_compare(tmp_path, capsys):
+    """The commands end to end on a tiny VPR-Bench folder: evaluate writes, recall and compare read."""
+    from PIL import Image
+
+    root = tmp_path / "vpr"
+    rng = np.random.default_rng(0)
+    scenes = rng.integers(0, 256, (6, 48, 64, 3), dtype=np.uint8)
+    for i, scene in enumerate(scenes):
+        for sub, noise in (("ref", 0), ("query", 12)):
+            (root / sub).mkdir(parents=True, exist_ok=True)
+            img = np.clip(scene.astype(int) + rng.integers(-noise, noise + 1, scene.shape), 0, 255).astype(np.uint8)
+            Image.fromarray(img).save(root / sub / f"{i:02d}.png")
+    gt = np.empty((6, 2), dtype=object)
+    for i in range(6):
+        gt[i, 0], gt[i, 1] = i, [i]
+    np.save(root / "ground_truth_new.npy", gt, allow_pickle=True)
+    run = tmp_path / "run.json"
+    assert main(["evaluate", "--dataset", f"vprbench:{root}", "--method", "hog", "--resize", "64x48",
+                 "--bootstrap", "50", "--json", str(run)]) == 0
+    doc = json.loads(run.read_text())
+    assert (doc["format"], doc["version"], doc["num_queries"], doc["method"]) == ("mrnetvlad-results", 1, 6, "hog")
+    assert main(["recall", str(run), "--ns", "1,5", "--bootstrap", "50", "--json", str(tmp_path / "s.json")]) == 0
+    scored = json.loads((tmp_path / "s.json").read_text())
+    assert scored["matches_stored"] is True and scored["intervals"]["recalls"] == doc["intervals"]
+    assert main(["compare", str(run), str(run), "--bootstrap", "20", "--json", str(tmp_path / "c.json")]) == 0
+    cmp = json.loads((tmp_path / "c.json").read_text())
+    assert cmp["num_queries"] == 6 and cmp["difference"]["1"]["difference"] == 0.0
+    assert "McNemar" in capsys.readouterr().out
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
@@ -178,7 +280,7 @@ def test_cli_compare_paper_files(reference_dir, tmp_path, capsys):
 @pytest.mark.realdata
 def test_cli_plot_recall_mixes_ours_and_paper(reference_dir, tmp_path):
     ds = _dataset()
-    ours = save_run(tmp_path / "ours.json", _predictions(ds, 0.6, 4), None, ds, n_boot=100, ns=(1, 5, 10))
+    ours = _evaluate(tmp_path / "ours.json", ds, _predictions(ds, 0.6, 4), n_boot=100)
     paper = reference_dir / "paper-results" / "DenseVLAD" / "pittsburgh30k-test_recall.json"  # recalls only
     out = tmp_path / "curves.png"
     rc = main(["plot", "recall", str(ours), str(paper), "--out", str(out), "--title", "test"])

@@ -10,13 +10,13 @@ import pytest
 from mrnetvlad.data.common import positives_within_radius
 from mrnetvlad.data.patchnetvlad import read_patchnetvlad_npz
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.reader import load_results
 from mrnetvlad.evaluation.recall import (
     dedup_predictions,
     first_correct_rank,
     recall_at_n,
     recall_from_ranks,
 )
-from mrnetvlad.evaluation.results import load_results
 
 
 def _paper_files(reference_dir):

@@ -150,7 +150,8 @@ def test_k_factor_needs_a_refine_index():
 
 def test_evaluate_passes_index_params(tmp_path):
     from mrnetvlad.data.dataset import Dataset
-    from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig
+    from mrnetvlad.pipelines.score import score_variant
 
     db, q = _clustered(n_db=3000, n_q=40)
     positives = [np.array([i]) for i in search(db, q, 1)[1][:, 0]]  # exact top-1 as ground truth

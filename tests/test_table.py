@@ -9,6 +9,7 @@ import pytest
 
 from mrnetvlad.cli.main import main as cli
 from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.evaluation.reader import load_all_results
 from mrnetvlad.pipelines.table import TableConfig, format_markdown, main, subsample_dataset
 
 
@@ -22,9 +23,9 @@ def test_subsample_keeps_aligned_positives(tmp_path):
 
 def test_markdown_marks_best_and_second():
     cells = {"d": {
-        "A": {"recalls": {"1": 0.5, "5": 0.9, "20": 1.0}, "intervals": {"1": [0.4, 0.6]}, "dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
-        "B": {"recalls": {"1": 0.7, "5": 0.8, "20": 1.0}, "intervals": {"1": [0.6, 0.8]}, "dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
-        "C": {"recalls": {"1": 0.1, "5": 0.2, "20": 0.3}, "intervals": {}, "dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
+        "A": {"recalls": {"1": 0.5, "5": 0.9, "20": 1.0}, "intervals": {"1": [0.4, 0.6]}, "descriptor_dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
+        "B": {"recalls": {"1": 0.7, "5": 0.8, "20": 1.0}, "intervals": {"1": [0.6, 0.8]}, "descriptor_dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
+        "C": {"recalls": {"1": 0.1, "5": 0.2, "20": 0.3}, "intervals": {}, "descriptor_dim": 8, "describe_seconds": 1.0, "num_queries": 4, "num_database": 4},
     }}
     md = format_markdown(cells, TableConfig(datasets=["d"]), ["A", "B", "C"])
     row_a = next(line for line in md.splitlines() if line.startswith("| A "))
@@ -50,6 +51,9 @@ def test_table_writes_every_cell(data_dir, tmp_path, monkeypatch):
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 5000
     data = json.loads((tmp_path / "table.json").read_text())
     assert data["cells"]["corridor"]["HOG"]["num_queries"] == 28
+    assert (data["format"], data["version"]) == ("mrnetvlad-results", 1)
+    runs = {r.label: r for r in load_all_results(tmp_path / "table.json")}
+    assert runs["table corridor/HOG"].recalls == cells["corridor"]["HOG"]["recalls"]
     # a second run reuses the cached descriptors and gives the same numbers
     again = main(conf, tmp_path, progress=False)
     assert again["corridor"]["HOG"]["recalls"] == cells["corridor"]["HOG"]["recalls"]
@@ -62,6 +66,7 @@ def test_evaluate_method_hog_beats_random(data_dir, tmp_path, capsys):
     assert code == 0
     res = json.loads((tmp_path / "hog.json").read_text())
     assert res["method"] == "hog" and res["recalls"]["1"] > 0.3  # random ranking: ~0.045
+    assert (res["format"], res["version"]) == ("mrnetvlad-results", 1)
 
 
 @pytest.mark.parametrize("argv,msg", [

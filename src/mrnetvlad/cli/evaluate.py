@@ -44,7 +44,7 @@ def parse_index_param(text: str) -> tuple[str, int | float | str]:
 
 
 def run(args) -> int:
-    from mrnetvlad.pipelines.demo import format_table
+    from mrnetvlad.evaluation.report import format_table
     from mrnetvlad.pipelines.evaluate import EvaluateConfig, main
 
     conf = EvaluateConfig(

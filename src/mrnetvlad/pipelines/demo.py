@@ -18,14 +18,11 @@ from pathlib import Path
 
 from mrnetvlad.config import VARIANTS, to_dict
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import check_writable_dir, write_json
-from mrnetvlad.pipelines.evaluate import (
-    EvaluateConfig,
-    describe_dataset,
-    score_variant,
-    variant_results,
-    write_predictions,
-)
+from mrnetvlad.evaluation.report import format_table
+from mrnetvlad.evaluation.writer import write_results
+from mrnetvlad.io import check_writable_dir
+from mrnetvlad.pipelines.evaluate import EvaluateConfig, describe_dataset, score_outputs
+from mrnetvlad.pipelines.methods import MethodOutput
 
 log = logging.getLogger(__name__)
 
@@ -84,40 +81,22 @@ def main(conf: DemoConfig | None = None, data: Path | None = None, out: Path = P
     print(f"demo: settings: resize {conf.resize} (images upsampled so all L=10 levels fit), scales {conf.scales}, "
           "untrained: ImageNet VGG-16 + k-means vocabulary on the database")
     q, db, extra = describe_dataset(dataset, ev, progress)
-    variants = {}
-    runs = {}
-    for v in conf.variants:
-        run = score_variant(dataset, v, q[v], db[v], ev)
-        runs[v] = run
-        pred = write_predictions(out / f"predictions.{v.replace('+', '_')}.npz", run, dataset)
-        variants[v] = variant_results(run, dataset, pred, ev, extra)
+    outputs = {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
+    variants, runs = score_outputs(dataset, outputs, ev, lambda v: out / f"predictions.{v.replace('+', '_')}.npz")
     elapsed = time.perf_counter() - t0
     grid = out / "matches.png"
     _draw_grid(dataset, runs[conf.variants[-1]], grid, conf.grid_queries)
-    results = {
+    results = write_results(out / "results.json", {
         "dataset": "corridor",
         "variants": variants,
         "wall_seconds": round(elapsed, 1),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
         "config": to_dict(conf),
         "matches_png": grid.name,
-    }
-    write_json(out / "results.json", results)
+    })
     print(format_table(variants))
     print(f"demo: {elapsed:.0f} s; wrote {out / 'results.json'} and {grid}")
     return results
-
-
-def format_table(variants: dict) -> str:
-    """A Recall@N table (percent, with 95% bootstrap intervals for R@1)."""
-    ns = [n for n in ("1", "5", "10", "20") if all(n in r["recalls"] for r in variants.values())]
-    head = f"{'variant':<8} " + " ".join(f"R@{n:<5}" for n in ns) + "  R@1 95% CI"
-    lines = [head, "-" * len(head)]
-    for v, r in variants.items():
-        ci = r.get("intervals", {}).get("1")
-        ci_txt = f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else ""
-        lines.append(f"{v:<8} " + " ".join(f"{100 * r['recalls'][n]:<7.1f}" for n in ns) + f" {ci_txt}")
-    return "\n".join(lines)
 
 
 def _draw_grid(dataset, run, path: Path, num_queries: int) -> None:

@@ -2,7 +2,8 @@
 
 Describes the database and the queries, searches with faiss, scores Recall@N with bootstrap
 95% intervals, and writes (atomically) a results JSON plus the per-query predictions (top-k
-database indices and similarities) so any run can be re-scored and compared later.
+database indices and similarities) so any run can be re-scored and compared later; the
+files are described in ``docs/results.md``, the scoring is ``pipelines.score.score_variant``.
 Without a trained checkpoint the vocabulary comes from k-means on the database images.
 """
 
@@ -10,19 +11,15 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from mrnetvlad.config import check_variant, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
-from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.evaluation import results as results_io
-from mrnetvlad.evaluation.intervals import bootstrap_recall_intervals
-from mrnetvlad.evaluation.recall import first_correct_rank, recall_at_n
-from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.evaluation import writer
+from mrnetvlad.io import check_writable_dir
 from mrnetvlad.pipelines.common import (
     describe_images,
     ensure_vocabulary,
@@ -30,12 +27,10 @@ from mrnetvlad.pipelines.common import (
     seed_everything,
 )
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
-from mrnetvlad.retrieval.search import search_with_info
+from mrnetvlad.pipelines.score import VariantRun, score_variant
 from mrnetvlad.training.clustering import ClusterConfig
 
 log = logging.getLogger(__name__)
-
-RECALL_NS = (1, 5, 10, 20, 50, 100)
 
 
 @dataclass
@@ -62,48 +57,6 @@ class EvaluateConfig:
 
 
 default_conf = to_dict(EvaluateConfig())
-
-
-@dataclass
-class VariantRun:
-    """Everything one variant's evaluation produced."""
-
-    variant: str
-    recalls: dict[str, float]
-    intervals: dict[str, list[float]]
-    predictions: np.ndarray
-    similarities: np.ndarray
-    index_info: dict
-    dim: int
-
-
-def score_variant(
-    dataset: Dataset,
-    variant: str,
-    q_desc: np.ndarray,
-    db_desc: np.ndarray,
-    conf: EvaluateConfig,
-    ranked: tuple[np.ndarray, np.ndarray] | None = None,
-    ns: tuple[int, ...] | None = None,
-) -> VariantRun:
-    """Search (or take the method's own ranking) and score one variant's descriptors.
-
-    ``ns``: the Recall@N values (default: those of 1, 5, 10, 20, 50, 100 within ``top_k``).
-    """
-    if not np.isfinite(q_desc).all() or not np.isfinite(db_desc).all():
-        raise MRNetVLADError(f"{variant}: descriptors contain NaN or inf (check the weights)")
-    if ranked is None:
-        sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index,
-                                             index_params=conf.index_params)
-    else:
-        preds, sims = ranked
-        info = {"index": "method similarity", "k": int(preds.shape[1])}
-    if ns is None:
-        ns = tuple(n for n in RECALL_NS if n <= max(1, preds.shape[1])) or (1,)
-    recalls = recall_at_n(preds, dataset.positives, ns=ns, db_group_size=dataset.db_group_size)
-    ranks = first_correct_rank(preds, dataset.positives, dataset.db_group_size)
-    intervals = bootstrap_recall_intervals(ranks, ns, n_boot=conf.bootstrap, seed=conf.seed) if conf.bootstrap > 0 else {}
-    return VariantRun(variant, recalls, intervals, preds, sims, info, int(q_desc.shape[1]))
 
 
 def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> tuple[dict, dict, dict]:
@@ -136,7 +89,7 @@ def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool 
 
 def write_predictions(path: Path, run: VariantRun, dataset: Dataset) -> Path:
     """Per-query top-k indices, similarities and the ground truth used (``.npz``, atomic)."""
-    return results_io.write_predictions(
+    return writer.write_predictions(
         path, run.predictions, run.similarities, positives=dataset.positives,
         db_group_size=dataset.db_group_size,
         query_names=[str(p) for p in dataset.queries], database_names=[str(p) for p in dataset.database],
@@ -144,25 +97,46 @@ def write_predictions(path: Path, run: VariantRun, dataset: Dataset) -> Path:
 
 
 def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | None, conf: EvaluateConfig, extra: dict) -> dict:
-    """The results-JSON entry of one variant."""
-    return {
-        "dataset": dataset.name,
-        "variant": run.variant,
-        "method": conf.method,
-        "recalls": run.recalls,
-        "intervals": run.intervals,
-        "num_queries": dataset.num_queries,
-        "num_database": dataset.num_database,
-        "descriptor_dim": run.dim,
-        "index": run.index_info,
-        "predictions_file": predictions_file.name if predictions_file else None,
-        "config": {**to_dict(conf), **extra},
-    }
+    """The results entry of one variant (``predictions_file`` lies beside the results JSON)."""
+    return writer.variant_entry(
+        dataset=dataset.name, variant=run.variant, method=conf.method, recalls=run.recalls,
+        intervals=run.intervals, num_queries=dataset.num_queries, num_database=dataset.num_database,
+        descriptor_dim=run.dim, index=run.index_info,
+        predictions_file=predictions_file.name if predictions_file else None, config={**to_dict(conf), **extra},
+    )
+
+
+def score_outputs(dataset: Dataset, outputs: dict[str, MethodOutput], conf: EvaluateConfig,
+                  predictions_path: Callable[[str], Path] | None = None) -> tuple[dict[str, dict], dict[str, VariantRun]]:
+    """Score each variant's descriptors (or ranking) and write its predictions to
+    ``predictions_path(variant)`` when given. Returns the results entries and the runs."""
+    entries, runs = {}, {}
+    for v, out in outputs.items():
+        runs[v] = run = score_variant(dataset, v, out.queries, out.database, conf, out.ranked)
+        pred_file = None if predictions_path is None else write_predictions(predictions_path(v), run, dataset)
+        entries[v] = variant_results(run, dataset, pred_file, conf, out.info)
+    return entries, runs
+
+
+def predictions_beside(json_path: Path) -> Callable[[str], Path]:
+    """``r.json`` -> ``r.<VARIANT>.predictions.npz`` next to it (``+`` written ``_``)."""
+    stem = Path(json_path).with_suffix("")
+    return lambda v: stem.with_name(f"{stem.name}.{v.replace('+', '_')}.predictions.npz")
+
+
+def score_and_write(dataset: Dataset, outputs: dict[str, MethodOutput], conf: EvaluateConfig,
+                    json_path: Path | None = None) -> dict:
+    """The results document of described ``outputs``; written to ``json_path`` (with the
+    predictions beside it) when given. One variant: its entry at the top level; several:
+    ``{"variants": {...}, "config": ...}`` (``docs/results.md``)."""
+    entries, _ = score_outputs(dataset, outputs, conf, None if json_path is None else predictions_beside(json_path))
+    body = next(iter(entries.values())) if len(entries) == 1 else {"variants": entries, "config": to_dict(conf)}
+    return writer.results_document(body) if json_path is None else writer.write_results(json_path, body)
 
 
 def main(conf: EvaluateConfig, json_path: Path | None = None, progress: bool = True) -> dict:
-    """Evaluate every variant of ``conf``; writes ``json_path`` (one variant: its results at the
-    top level; several: ``{"variants": {...}}``). Returns the results dict."""
+    """Evaluate every variant of ``conf``; writes ``json_path`` (see :func:`score_and_write`).
+    Returns the results document."""
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)
@@ -170,16 +144,4 @@ def main(conf: EvaluateConfig, json_path: Path | None = None, progress: bool = T
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
     dataset = load_dataset(conf.dataset, radius=conf.radius)
-    outputs = describe_with_method(dataset, conf, progress)
-    results = {}
-    for v, out in outputs.items():
-        run = score_variant(dataset, v, out.queries, out.database, conf, out.ranked)
-        pred_file = None
-        if json_path is not None:
-            stem = Path(json_path).with_suffix("")
-            pred_file = write_predictions(stem.with_name(f"{stem.name}.{v.replace('+', '_')}.predictions.npz"), run, dataset)
-        results[v] = variant_results(run, dataset, pred_file, conf, out.info)
-    out = next(iter(results.values())) if len(results) == 1 else {"variants": results, "config": to_dict(conf)}
-    if json_path is not None:
-        write_json(json_path, out)
-    return out
+    return score_and_write(dataset, describe_with_method(dataset, conf, progress), conf, json_path)

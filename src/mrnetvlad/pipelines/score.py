@@ -1,131 +1,106 @@
-"""Scoring pipelines: Recall@N with intervals, saving a run, re-scoring, comparing, plotting.
+"""The scoring path: search + Recall@N of a variant, re-scoring, comparing and plotting runs.
 
-The ``recall``, ``compare`` and ``plot`` CLI commands are thin wrappers over these functions;
-the ``evaluate`` pipeline uses :func:`score_predictions` and :func:`save_run`.
+:func:`score_variant` scores the descriptors of ``evaluate``, ``demo``, ``table``, the
+resolution figure and training's validation and test; :func:`rescore` scores a saved file for
+``recall``. Both go through :func:`mrnetvlad.evaluation.scoring.score_ranking`, so a saved run
+re-scores to the numbers it was written with. The ``recall``, ``compare`` and ``plot recall``
+commands are thin wrappers over this module; the files they read are described in
+``docs/results.md``.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.intervals import (
     DEFAULT_CONFIDENCE,
     DEFAULT_N_BOOT,
-    bootstrap_recall_intervals,
     mcnemar_exact,
     paired_bootstrap_difference,
 )
 from mrnetvlad.evaluation.plots import plot_recall_curves
+from mrnetvlad.evaluation.reader import RunResults, load_all_results, load_results
 from mrnetvlad.evaluation.recall import (
     DEFAULT_NS,
     correct_at_n,
     first_correct_rank,
     recall_from_ranks,
 )
-from mrnetvlad.evaluation.results import (
-    RunResults,
-    atomic_write_text,
-    load_all_results,
-    load_results,
-    write_predictions,
-    write_results,
+from mrnetvlad.evaluation.report import format_compare_table, format_recall_table
+from mrnetvlad.evaluation.scoring import (
+    INTERVAL_METHOD,
+    interval_settings,
+    ns_within,
+    score_ranking,
 )
-
-INTERVAL_METHOD = "percentile bootstrap over queries"
-
-
-def score_predictions(
-    predictions: np.ndarray | Sequence[Sequence[int]],
-    positives: Sequence[np.ndarray],
-    ns: Sequence[int] = DEFAULT_NS,
-    db_group_size: int = 1,
-    n_boot: int = DEFAULT_N_BOOT,
-    confidence: float = DEFAULT_CONFIDENCE,
-    seed: int = 0,
-) -> dict:
-    """Recall@N and bootstrap intervals from ranked predictions.
-
-    Returns ``{"recalls": {...}, "intervals": {...record...}, "ranks": int64 array,
-    "num_queries": int}``. ``n_boot=0`` skips the intervals (``"intervals": None``).
-    Every N must be <= the prediction list length.
-    """
-    width = (
-        predictions.shape[1] if isinstance(predictions, np.ndarray) and predictions.ndim == 2
-        else max((len(p) for p in predictions), default=0)
-    )
-    ns = [int(n) for n in ns]
-    if any(n > width for n in ns):
-        raise MRNetVLADError(
-            f"predictions hold {width} candidates per query; cannot compute Recall@{max(ns)}"
-        )
-    ranks = first_correct_rank(predictions, positives, db_group_size)
-    recalls = recall_from_ranks(ranks, ns)
-    intervals = None
-    if n_boot > 0:
-        intervals = {
-            "method": INTERVAL_METHOD,
-            "confidence": confidence,
-            "n_boot": int(n_boot),
-            "seed": int(seed),
-            "recalls": bootstrap_recall_intervals(ranks, ns, n_boot, confidence, seed),
-        }
-    return {"recalls": recalls, "intervals": intervals, "ranks": ranks, "num_queries": len(ranks)}
+from mrnetvlad.io import atomic_write_text
+from mrnetvlad.retrieval.search import search_with_info
 
 
-def save_run(
-    out_json: str | Path,
-    indices: np.ndarray,
-    similarities: np.ndarray | None,
+class SearchSettings(Protocol):
+    """What :func:`score_variant` reads of a configuration (``EvaluateConfig`` has it all)."""
+
+    top_k: int
+    index: str
+    index_params: dict
+    bootstrap: int
+    seed: int
+
+
+@dataclass
+class VariantRun:
+    """Everything one variant's scoring produced."""
+
+    variant: str
+    recalls: dict[str, float]
+    intervals: dict[str, list[float]]
+    predictions: np.ndarray
+    similarities: np.ndarray
+    index_info: dict
+    dim: int
+
+
+def score_variant(
     dataset: Dataset,
-    config: dict | None = None,
-    ns: Sequence[int] = DEFAULT_NS,
-    n_boot: int = DEFAULT_N_BOOT,
-    seed: int = 0,
-    label: str | None = None,
-) -> Path:
-    """Score a retrieval and write ``out_json`` plus ``<stem>.predictions.npz`` next to it.
+    variant: str,
+    q_desc: np.ndarray,
+    db_desc: np.ndarray,
+    conf: SearchSettings,
+    ranked: tuple[np.ndarray, np.ndarray] | None = None,
+    ns: Sequence[int] | None = None,
+) -> VariantRun:
+    """Search (or take the method's own ranking) and score one variant's descriptors.
 
-    ``ns`` larger than the number of retrieved candidates are dropped (with the rest kept).
+    ``ns``: the Recall@N values (default: those of 1, 5, 10, 20, 50, 100 within the ranking's
+    length). Intervals: ``conf.bootstrap`` resamples (0: none) with ``conf.seed``.
     """
-    out_json = Path(out_json)
-    indices = np.asarray(indices, dtype=np.int64)
-    if len(indices) != dataset.num_queries:
-        raise MRNetVLADError(
-            f"{len(indices)} prediction rows for dataset '{dataset.name}' with "
-            f"{dataset.num_queries} queries"
-        )
-    k = indices.shape[1]
-    ns_ok = [int(n) for n in ns if int(n) <= k] or [k]
-    scored = score_predictions(indices, dataset.positives, ns_ok, dataset.db_group_size, n_boot, seed=seed)
-    pred_path = out_json.with_name(out_json.stem + ".predictions.npz")
-    write_predictions(
-        pred_path,
-        indices,
-        similarities,
-        positives=dataset.positives,
-        db_group_size=dataset.db_group_size,
-        query_names=[str(p) for p in dataset.queries],
-    )
-    conf = dict(config or {})
-    conf.setdefault("dataset", dataset.name)
-    conf.setdefault("db_group_size", dataset.db_group_size)
-    if dataset.radius is not None:
-        conf.setdefault("radius", dataset.radius)
-    conf.setdefault("num_database", dataset.num_database)
-    return write_results(
-        out_json,
-        scored["recalls"],
-        scored["num_queries"],
-        config=conf,
-        intervals=scored["intervals"],
-        predictions_file=pred_path,
-        extra={"label": label} if label else None,
-    )
+    if not np.isfinite(q_desc).all() or not np.isfinite(db_desc).all():
+        raise MRNetVLADError(f"{variant}: descriptors contain NaN or inf (check the weights)")
+    if ranked is None:
+        sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index,
+                                             index_params=conf.index_params)
+    else:
+        preds, sims = ranked
+        info = {"index": "method similarity", "k": int(preds.shape[1])}
+    ns = ns_within(preds.shape[1]) if ns is None else tuple(int(n) for n in ns)
+    scores = score_ranking(preds, dataset.positives, ns, dataset.db_group_size, n_boot=conf.bootstrap, seed=conf.seed)
+    return VariantRun(variant, scores.recalls, scores.intervals, preds, sims, info, int(q_desc.shape[1]))
+
+
+def dataset_ground_truth(spec: str, radius: float | None) -> tuple[list[np.ndarray], list[str], int]:
+    """Positives, query names and ``db_group_size`` of a dataset spec as loaded now (for
+    predictions files written without their ground truth)."""
+    ds = load_dataset(spec, radius=radius, check_images=False)
+    return ds.positives, [str(q) for q in ds.queries], ds.db_group_size
 
 
 def rescore(
@@ -149,27 +124,17 @@ def rescore(
             "matches_stored": None,
             "from_predictions": False,
         }
-    scored = score_predictions(run.predictions, run.positives, ns, run.db_group_size, n_boot, seed=seed)
+    scores = score_ranking(run.predictions, run.positives, ns, run.db_group_size, n_boot, seed=seed)
     stored = {str(n): run.recalls[str(n)] for n in ns if str(n) in run.recalls}
-    scored["stored_recalls"] = stored
-    scored["matches_stored"] = all(scored["recalls"][k] == v for k, v in stored.items()) if stored else None
-    scored["from_predictions"] = True
-    return scored
-
-
-def format_recall_table(label: str, scored: dict) -> str:
-    """A plain-text table of Recall@N (percent) with intervals when present."""
-    lines = [f"{label}  ({scored['num_queries'] if scored['num_queries'] is not None else '?'} queries)"]
-    lines.append(f"{'N':>5}  {'Recall@N':>9}  95% interval")
-    ivs = (scored.get("intervals") or {}).get("recalls", {})
-    for n, r in scored["recalls"].items():
-        iv = ivs.get(n)
-        iv_s = f"[{100 * iv[0]:5.1f}, {100 * iv[1]:5.1f}]" if iv else "-"
-        lines.append(f"{n:>5}  {100 * r:8.2f}%  {iv_s}")
-    m = scored.get("matches_stored")
-    if m is not None:
-        lines.append("recomputed from predictions: " + ("matches the file's recalls exactly" if m else "DIFFERS from the file's recalls"))
-    return "\n".join(lines)
+    return {
+        "recalls": scores.recalls,
+        "intervals": {**interval_settings(n_boot, seed=seed), "recalls": scores.intervals} if n_boot > 0 else None,
+        "ranks": scores.ranks,
+        "num_queries": scores.num_queries,
+        "stored_recalls": stored,
+        "matches_stored": all(scores.recalls[k] == v for k, v in stored.items()) if stored else None,
+        "from_predictions": True,
+    }
 
 
 def _doc_for_json(run: RunResults, scored: dict) -> dict:
@@ -197,9 +162,7 @@ def recall_file(
     A multi-variant results file is scored variant by variant (``FILE#VARIANT`` picks one);
     the document is then ``{"runs": [...]}``. Returns ``(table_text, document)``.
     """
-    import json
-
-    runs = load_all_results(path)
+    runs = load_all_results(path, dataset_ground_truth)
     tables, docs = [], []
     for run in runs:
         scored = rescore(run, ns, n_boot, seed)
@@ -258,32 +221,9 @@ def compare_runs(
         "b": {"source": str(b.path), "label": b.label, "recalls": recall_b},
         "num_queries": len(ra),
         "difference": diff,
-        "interval": {"method": "paired " + INTERVAL_METHOD, "confidence": confidence,
-                     "n_boot": int(n_boot), "seed": int(seed)},
+        "interval": {**interval_settings(n_boot, confidence, seed), "method": "paired " + INTERVAL_METHOD},
         "mcnemar_r1": mc,
     }
-
-
-def format_compare_table(cmp: dict) -> str:
-    """Plain-text table of a :func:`compare_runs` result."""
-    conf = int(round(100 * cmp["interval"]["confidence"]))
-    lines = [
-        f"A: {cmp['a']['label']}  ({cmp['a']['source']})",
-        f"B: {cmp['b']['label']}  ({cmp['b']['source']})",
-        f"{cmp['num_queries']} paired queries",
-        f"{'N':>5}  {'A':>7}  {'B':>7}  {'A-B':>7}  {conf}% paired bootstrap",
-    ]
-    for n, d in cmp["difference"].items():
-        lines.append(
-            f"{n:>5}  {100 * cmp['a']['recalls'][n]:6.2f}%  {100 * cmp['b']['recalls'][n]:6.2f}%  "
-            f"{100 * d['difference']:+6.2f}  [{100 * d['low']:+6.2f}, {100 * d['high']:+6.2f}]"
-        )
-    mc = cmp["mcnemar_r1"]
-    lines.append(
-        f"McNemar exact test on R@1: A-only correct {mc['a_only']}, B-only correct "
-        f"{mc['b_only']}, p = {mc['p_value']:.4g}"
-    )
-    return "\n".join(lines)
 
 
 def compare_files(
@@ -295,9 +235,8 @@ def compare_files(
     seed: int = 0,
 ) -> tuple[str, dict]:
     """Load two results files, compare them, optionally write the comparison JSON."""
-    import json
-
-    cmp = compare_runs(load_results(path_a), load_results(path_b), ns, n_boot, seed=seed)
+    cmp = compare_runs(load_results(path_a, ground_truth=dataset_ground_truth),
+                       load_results(path_b, ground_truth=dataset_ground_truth), ns, n_boot, seed=seed)
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(cmp, indent=2) + "\n")
     return format_compare_table(cmp), cmp
@@ -311,7 +250,7 @@ def plot_recall_files(
         raise MRNetVLADError("plot recall: give at least one results file")
     runs: dict[str, dict[str, float]] = {}
     bands: dict[str, dict] = {}
-    for run in (r for p in paths for r in load_all_results(p)):
+    for run in (r for p in paths for r in load_all_results(p, dataset_ground_truth)):
         label = run.label
         if run.dataset and run.dataset not in label:
             label = f"{label} [{run.dataset}]"

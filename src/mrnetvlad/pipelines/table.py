@@ -1,6 +1,7 @@
 """``mrnetvlad table``: every method x variant on every dataset, in the paper's form.
 
-Writes ``OUT/table.md`` and ``OUT/table.png``: R@1/5/20 per dataset (best **bold**, second
+Writes ``OUT/table.md``, ``OUT/table.png`` and ``OUT/table.json`` (every cell a results entry,
+``docs/results.md``): R@1/5/20 per dataset (best **bold**, second
 *italic*), the 95% bootstrap interval of R@1, descriptor size and wall time of each method. The
 paper's own numbers for the same datasets (its VPR-Bench supplementary table, R@1/5; models
 trained on Pittsburgh 30k) are printed beside ours, clearly labelled. Descriptors of each
@@ -21,9 +22,11 @@ from mrnetvlad.config import to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir, write_json
-from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+from mrnetvlad.evaluation.writer import write_results
+from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir
+from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
 from mrnetvlad.pipelines.methods import MethodOutput, check_method
+from mrnetvlad.pipelines.score import score_variant
 
 log = logging.getLogger(__name__)
 
@@ -158,14 +161,13 @@ def main(conf: TableConfig, out: Path, progress: bool = True) -> dict:
                 t0 = time.perf_counter()
                 run = score_variant(dataset, v, o.queries, o.database, ev, o.ranked)
                 cells[ds_name][label] = {
-                    "recalls": run.recalls, "intervals": run.intervals, "dim": run.dim,
+                    **variant_results(run, dataset, None, ev, o.info),
                     "describe_seconds": o.info.get("describe_seconds"), "search_seconds": round(time.perf_counter() - t0, 2),
-                    "num_queries": dataset.num_queries, "num_database": dataset.num_database,
-                    "method": m, "variant": v, "note": o.info.get("note", ""),
+                    "note": o.info.get("note", ""),
                 }
     md = format_markdown(cells, conf, [r[2] for r in rows])
     atomic_write_text(out / "table.md", md)
-    write_json(out / "table.json", {"cells": cells, "config": to_dict(conf)})
+    write_results(out / "table.json", {"cells": cells, "config": to_dict(conf)})
     draw_png(cells, [r[2] for r in rows], out / "table.png")
     print(md)
     return cells
@@ -194,7 +196,7 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
     marks = {ds: {n: dict(zip(labels, _rank_marks([cells[ds].get(lb, {}).get("recalls", {}).get(n) for lb in labels])))
                   for n in ns} for ds in cells}
     for lb in labels:
-        dim = next((cells[ds][lb]["dim"] for ds in cells if lb in cells[ds]), "")
+        dim = next((cells[ds][lb]["descriptor_dim"] for ds in cells if lb in cells[ds]), "")
         row = [lb, str(dim)]
         for ds in cells:
             c = cells[ds].get(lb)
@@ -202,7 +204,7 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
                 row += ["–"] * 5
                 continue
             row += [_fmt(c["recalls"][n], marks[ds][n][lb]) if n in c["recalls"] else "–" for n in ns]
-            ci = c["intervals"].get("1")
+            ci = (c.get("intervals") or {}).get("1")
             row.append(f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
             row.append(f"{c['describe_seconds']:.0f}")
         lines.append("| " + " | ".join(row) + " |")

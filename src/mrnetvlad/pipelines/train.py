@@ -131,26 +131,31 @@ def describe_set(
         model.set_scales(old)
 
 
-def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0) -> dict:
-    """Recall@N (and bootstrap 95% intervals) of query vs database descriptors, scored exactly as
-    ``mrnetvlad evaluate`` scores them."""
-    from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0,
+          variant: str = "BR") -> dict:
+    """The results entry (``docs/results.md``) of query vs database descriptors, scored exactly
+    as ``mrnetvlad evaluate`` scores them (exact search, Recall@N of ``ns`` within the database)."""
+    from mrnetvlad.evaluation.writer import variant_entry
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig
+    from mrnetvlad.pipelines.score import score_variant
 
     ns = tuple(int(n) for n in ns if int(n) <= dataset.num_database) or (1,)
-    run = score_variant(dataset, "BR", q, db, EvaluateConfig(top_k=max(ns), bootstrap=bootstrap, seed=seed), ns=ns)
-    out = {"recalls": run.recalls}
-    if bootstrap > 0:
-        out["intervals"] = run.intervals
-    return out
+    run = score_variant(dataset, variant, q, db, EvaluateConfig(top_k=max(ns), bootstrap=bootstrap, seed=seed), ns=ns)
+    return variant_entry(
+        dataset=dataset.name, variant=variant, method="mrnetvlad", recalls=run.recalls, intervals=run.intervals,
+        num_queries=dataset.num_queries, num_database=dataset.num_database, descriptor_dim=run.dim,
+        index=run.index_info, predictions_file=None, config={"bootstrap": bootstrap, "seed": seed, "recall_ns": list(ns)},
+    )
 
 
 def evaluate(model: MRNetVLAD, dataset: Dataset, variants: Sequence[str], scales: str | None, ns: Sequence[int],
              prefix: PrefixCache | None = None, batch_size: int = 8, bootstrap: int = 0, seed: int = 0,
              progress: bool = True) -> dict:
-    """Recall@N of each variant on ``dataset`` (database and queries described by ``model``)."""
+    """Results entries ``{variant: entry}`` of each variant on ``dataset`` (database and queries
+    described by ``model``)."""
     db = describe_set(model, dataset.database, variants, scales, prefix, batch_size, progress, "database")
     q = describe_set(model, dataset.queries, variants, scales, prefix, batch_size, progress, "queries")
-    return {v: score(dataset, q[v], db[v], ns, bootstrap, seed) for v in variants}
+    return {v: score(dataset, q[v], db[v], ns, bootstrap, seed, v) for v in variants}
 
 
 def training_variant(model: MRNetVLAD) -> str:

@@ -1,121 +1,33 @@
-"""Results files: writing ours atomically, reading ours and the paper's released files.
+"""Reading results files: ours (any version) and the paper's released ``*_recall.json``.
 
-Our results JSON::
-
-    {
-      "format": "mrnetvlad-results", "version": 1,
-      "recalls": {"1": 0.71, "5": 0.83, ...},          # fractions
-      "num_queries": 315,
-      "intervals": {"method": ..., "confidence": 0.95, "n_boot": ..., "seed": ...,
-                    "recalls": {"1": [low, high], ...}},
-      "config": {...},                                 # model, dataset, index, ... as given
-      "predictions_file": "run.predictions.npz"        # relative to the JSON's folder
-    }
-
-The predictions ``.npz`` holds ``indices`` (Nq, k) int64 database indices best first,
-``similarities`` (Nq, k) float32, the ground truth as ``positives_flat`` + ``positives_offsets``
-(query ``i`` owns ``flat[offsets[i]:offsets[i+1]]``), ``db_group_size``, and optionally
-``query_names`` / ``database_names``. It is read with ``allow_pickle=False``.
+Ours are described in ``docs/results.md`` and written by :mod:`mrnetvlad.evaluation.writer`.
+A file without ``"version"`` was written before the format was versioned; it has the same keys
+and is read the same way. A file of a later version than :data:`RESULTS_VERSION` is refused.
 
 The paper's released files (``<dataset>_recall.json``) are a JSON-encoded *string* holding an
 object with ``recalls`` (a list: R@1 ... R@100), and for some datasets ``predictions`` and
-``gt``; :func:`load_results` reads both kinds into one :class:`RunResults`.
+``gt`` (ranked database indices and positives per query).
+
+Ground truth: our predictions files carry it. For an older predictions file without it, the
+caller may pass ``ground_truth``, a function of the run's ``config["dataset"]`` spec and
+``config["radius"]`` returning ``(positives, query_names, db_group_size)``; this module loads
+no dataset itself.
 """
 
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path, atomic_write_text
+from mrnetvlad.evaluation.writer import RESULTS_FORMAT, RESULTS_VERSION
 
-RESULTS_FORMAT = "mrnetvlad-results"
-RESULTS_VERSION = 1
-
-
-def _flatten_positives(positives: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    arrays = [np.asarray(p, dtype=np.int64).reshape(-1) for p in positives]
-    offsets = np.zeros(len(arrays) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([a.size for a in arrays])
-    flat = np.concatenate(arrays) if arrays else np.zeros(0, dtype=np.int64)
-    return flat, offsets
-
-
-def write_predictions(
-    path: str | Path,
-    indices: np.ndarray,
-    similarities: np.ndarray | None = None,
-    positives: Sequence[np.ndarray] | None = None,
-    db_group_size: int = 1,
-    query_names: Sequence[str] | None = None,
-    database_names: Sequence[str] | None = None,
-) -> Path:
-    """Write per-query predictions (and the ground truth used) to an ``.npz`` atomically."""
-    indices = np.asarray(indices, dtype=np.int64)
-    if indices.ndim != 2:
-        raise MRNetVLADError(f"predictions must be (num_queries, k), got shape {indices.shape}")
-    arrays: dict[str, np.ndarray] = {"indices": indices, "db_group_size": np.int64(db_group_size)}
-    if similarities is not None:
-        sims = np.asarray(similarities, dtype=np.float32)
-        if sims.shape != indices.shape:
-            raise MRNetVLADError(f"similarities {sims.shape} do not match indices {indices.shape}")
-        arrays["similarities"] = sims
-    if positives is not None:
-        if len(positives) != len(indices):
-            raise MRNetVLADError(
-                f"{len(positives)} ground-truth rows for {len(indices)} queries of predictions"
-            )
-        arrays["positives_flat"], arrays["positives_offsets"] = _flatten_positives(positives)
-    if query_names is not None:
-        if len(query_names) != len(indices):
-            raise MRNetVLADError(f"{len(query_names)} query names for {len(indices)} queries")
-        arrays["query_names"] = np.asarray([str(n) for n in query_names], dtype=str)
-    if database_names is not None:
-        arrays["database_names"] = np.asarray([str(n) for n in database_names], dtype=str)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-    return Path(path)
-
-
-def write_results(
-    path: str | Path,
-    recalls: dict[str, float],
-    num_queries: int,
-    config: dict | None = None,
-    intervals: dict | None = None,
-    predictions_file: str | Path | None = None,
-    extra: dict | None = None,
-) -> Path:
-    """Write a results JSON atomically; ``predictions_file`` is stored relative to it."""
-    path = Path(path)
-    pred_ref = None
-    if predictions_file is not None:
-        pf = Path(predictions_file)
-        try:
-            pred_ref = os.path.relpath(pf.resolve(), path.resolve().parent)
-        except ValueError:  # different drives on Windows
-            pred_ref = str(pf.resolve())
-    doc = {
-        "format": RESULTS_FORMAT,
-        "version": RESULTS_VERSION,
-        "recalls": {str(k): float(v) for k, v in recalls.items()},
-        "num_queries": int(num_queries),
-        "intervals": intervals,
-        "config": config or {},
-        "predictions_file": pred_ref,
-    }
-    for k, v in (extra or {}).items():
-        if k in doc:
-            raise MRNetVLADError(f"results: extra key '{k}' would overwrite a standard key")
-        doc[k] = v
-    return atomic_write_text(path, json.dumps(doc, indent=2, sort_keys=False, allow_nan=False) + "\n")
+# (dataset spec, radius or None) -> (positives, query names, db_group_size)
+GroundTruthSource = Callable[[str, float | None], tuple[list[np.ndarray], list[str], int]]
 
 
 @dataclass
@@ -139,6 +51,7 @@ class RunResults:
     config: dict = field(default_factory=dict)
     intervals: dict | None = None
     dataset: str | None = None
+    version: int | None = None  # None: the paper's file or an unversioned one of ours
 
     @property
     def has_predictions(self) -> bool:
@@ -195,7 +108,10 @@ def _load_paper(path: Path, doc: dict) -> RunResults:
 
 
 def load_predictions(path: str | Path) -> dict:
-    """Arrays of a predictions ``.npz`` (``positives`` rebuilt as a list), no pickle allowed."""
+    """Arrays of a predictions ``.npz`` (``positives`` rebuilt as a list), no pickle allowed.
+
+    Older files name ``indices`` ``predictions`` and ``query_names`` ``queries``; both are read.
+    """
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -208,6 +124,8 @@ def load_predictions(path: str | Path) -> dict:
         data["indices"] = data.pop("predictions")
     if "indices" not in data:
         raise MRNetVLADError(f"predictions file {path}: no 'indices' (or 'predictions') array")
+    if "query_names" not in data and "queries" in data:
+        data["query_names"] = data.pop("queries")
     if "positives_flat" in data:
         flat, off = data.pop("positives_flat"), data.pop("positives_offsets")
         if off.ndim != 1 or off.size != len(data["indices"]) + 1 or off[-1] != flat.size:
@@ -217,7 +135,8 @@ def load_predictions(path: str | Path) -> dict:
 
 
 def _normalise_intervals(iv: object) -> dict | None:
-    """Accept ``{"method":..., "recalls": {"1": [lo, hi]}}`` or a bare ``{"1": [lo, hi]}``."""
+    """``{"1": [lo, hi]}`` (what we write) or ``{"method":..., "recalls": {"1": [lo, hi]}}``
+    -> the latter form."""
     if not isinstance(iv, dict) or not iv:
         return None
     if isinstance(iv.get("recalls"), dict):
@@ -226,15 +145,9 @@ def _normalise_intervals(iv: object) -> dict | None:
     return {"method": "bootstrap", "recalls": bounds} if bounds else None
 
 
-def _positives_from_dataset(spec: str, radius: object, path: Path) -> tuple[list[np.ndarray], list[str], int]:
-    from mrnetvlad.data.registry import load_dataset
-
-    ds = load_dataset(spec, radius=None if radius is None else float(radius), check_images=False)
-    return ds.positives, [str(q) for q in ds.queries], ds.db_group_size
-
-
-def _load_ours(path: Path, doc: dict, label: str | None = None) -> RunResults:
-    if not isinstance(doc["recalls"], dict):
+def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
+               ground_truth: GroundTruthSource | None) -> RunResults:
+    if not isinstance(doc.get("recalls"), dict):
         raise MRNetVLADError(f"{path}: 'recalls' must map N to a fraction")
     config = doc.get("config") or {}
     dataset = doc.get("dataset") or config.get("dataset")
@@ -251,6 +164,7 @@ def _load_ours(path: Path, doc: dict, label: str | None = None) -> RunResults:
         config=config,
         intervals=_normalise_intervals(doc.get("intervals")),
         dataset=None if dataset is None else str(dataset),
+        version=version,
     )
     ref = doc.get("predictions_file")
     if not ref:
@@ -261,14 +175,13 @@ def _load_ours(path: Path, doc: dict, label: str | None = None) -> RunResults:
     run.predictions = data["indices"]
     run.similarities = data.get("similarities")
     run.db_group_size = int(data.get("db_group_size", 1))
-    names = data.get("query_names", data.get("queries"))
-    if names is not None:
-        run.query_names = [str(s) for s in names]
+    if data.get("query_names") is not None:
+        run.query_names = [str(s) for s in data["query_names"]]
     run.positives = data.get("positives")
-    if run.positives is None and isinstance(config.get("dataset"), str):
-        # Predictions written without the ground truth: rebuild it from the dataset spec.
-        run.positives, names_ds, run.db_group_size = _positives_from_dataset(
-            config["dataset"], config.get("radius"), path
+    if run.positives is None and ground_truth is not None and isinstance(config.get("dataset"), str):
+        radius = config.get("radius")
+        run.positives, names_ds, run.db_group_size = ground_truth(
+            config["dataset"], None if radius is None else float(radius)
         )
         if run.query_names is not None and run.query_names != names_ds:
             raise MRNetVLADError(
@@ -298,9 +211,37 @@ def _read_doc(path: Path) -> dict:
             doc = json.loads(doc)
     except json.JSONDecodeError as err:
         raise MRNetVLADError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from err
-    if not isinstance(doc, dict) or ("recalls" not in doc and "variants" not in doc):
+    if not isinstance(doc, dict) or not {"recalls", "variants", "cells"} & set(doc):
         raise MRNetVLADError(f"{path}: expected a results object with 'recalls'")
     return doc
+
+
+def _version(path: Path, doc: dict) -> int | None:
+    """The file's format version; ``None`` for an unversioned (older) file."""
+    fmt = doc.get("format", RESULTS_FORMAT)
+    if fmt != RESULTS_FORMAT:
+        raise MRNetVLADError(f"{path}: 'format' is {fmt!r}, expected {RESULTS_FORMAT!r}")
+    version = doc.get("version")
+    if version is None:
+        return None
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise MRNetVLADError(f"{path}: 'version' must be an integer >= 1, got {version!r}")
+    if version > RESULTS_VERSION:
+        raise MRNetVLADError(
+            f"{path}: results version {version} is newer than this mrnetvlad reads (up to {RESULTS_VERSION})"
+        )
+    return version
+
+
+def _entries(doc: dict) -> dict[str, dict] | None:
+    """Named entries of a multi-run file (``variants``, or ``cells`` flattened to
+    ``DATASET/LABEL``); ``None`` for a one-run file."""
+    if isinstance(doc.get("variants"), dict):
+        return doc["variants"]
+    if isinstance(doc.get("cells"), dict):
+        return {f"{ds}/{label}": entry for ds, row in doc["cells"].items() if isinstance(row, dict)
+                for label, entry in row.items()}
+    return None
 
 
 def split_variant(spec: str | Path) -> tuple[Path, str | None]:
@@ -312,35 +253,39 @@ def split_variant(spec: str | Path) -> tuple[Path, str | None]:
     return Path(text), None
 
 
-def load_results(path: str | Path, variant: str | None = None) -> RunResults:
+def load_results(path: str | Path, variant: str | None = None,
+                 ground_truth: GroundTruthSource | None = None) -> RunResults:
     """Read one run: our results JSON (with its predictions file) or a paper ``*_recall.json``.
 
     A file holding several variants (``{"variants": {"BR": {...}, ...}}``) needs ``variant``
-    (or ``FILE#VARIANT``) unless it holds only one.
+    (or ``FILE#VARIANT``) unless it holds only one; a table's cells are named ``DATASET/LABEL``.
+    ``ground_truth``: see the module docstring.
     """
     path, v2 = split_variant(path)
     variant = variant or v2
     doc = _read_doc(path)
-    if "variants" in doc and isinstance(doc["variants"], dict):
-        names = list(doc["variants"])
+    if isinstance(doc.get("recalls"), list):
+        return _load_paper(path, doc)
+    version = _version(path, doc)
+    entries = _entries(doc)
+    if entries is not None:
+        names = list(entries)
         if variant is None and len(names) == 1:
             variant = names[0]
-        if variant not in doc["variants"]:
+        if variant not in entries:
             raise MRNetVLADError(
                 f"{path}: holds variants {', '.join(names)}; choose one as {path}#VARIANT"
             )
-        return _load_ours(path, doc["variants"][variant], label=f"{path.stem} {variant}")
-    if isinstance(doc.get("recalls"), list):
-        return _load_paper(path, doc)
-    return _load_ours(path, doc)
+        return _load_ours(path, entries[variant], f"{path.stem} {variant}", version, ground_truth)
+    return _load_ours(path, doc, None, version, ground_truth)
 
 
-def load_all_results(path: str | Path) -> list[RunResults]:
-    """Every run in a file: each variant of a multi-variant file, else the one run."""
+def load_all_results(path: str | Path, ground_truth: GroundTruthSource | None = None) -> list[RunResults]:
+    """Every run in a file: each variant (or cell) of a multi-run file, else the one run."""
     path, variant = split_variant(path)
     if variant is not None:
-        return [load_results(path, variant)]
-    doc = _read_doc(path)
-    if "variants" in doc and isinstance(doc["variants"], dict):
-        return [load_results(path, v) for v in doc["variants"]]
-    return [load_results(path)]
+        return [load_results(path, variant, ground_truth)]
+    entries = _entries(_read_doc(path))
+    if entries is not None:
+        return [load_results(path, v, ground_truth) for v in entries]
+    return [load_results(path, None, ground_truth)]

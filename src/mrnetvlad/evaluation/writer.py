@@ -1,0 +1,120 @@
+"""Writing results files: the versioned results JSON and the per-query predictions ``.npz``.
+
+Every results JSON starts with ``"format": "mrnetvlad-results", "version": 1``; the keys are
+documented in ``docs/results.md``. One variant's scores are one *entry*
+(:func:`variant_entry`); a file holds one entry at its top level, several under
+``"variants"`` (``evaluate`` with several variants, ``demo``), or a table of them under
+``"cells"`` (``table``). Files are written atomically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path, write_json
+
+RESULTS_FORMAT = "mrnetvlad-results"
+RESULTS_VERSION = 1
+
+
+def _flatten_positives(positives: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    arrays = [np.asarray(p, dtype=np.int64).reshape(-1) for p in positives]
+    offsets = np.zeros(len(arrays) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([a.size for a in arrays])
+    flat = np.concatenate(arrays) if arrays else np.zeros(0, dtype=np.int64)
+    return flat, offsets
+
+
+def write_predictions(
+    path: str | Path,
+    indices: np.ndarray,
+    similarities: np.ndarray | None = None,
+    positives: Sequence[np.ndarray] | None = None,
+    db_group_size: int = 1,
+    query_names: Sequence[str] | None = None,
+    database_names: Sequence[str] | None = None,
+) -> Path:
+    """Write per-query predictions (and the ground truth used) to an ``.npz`` atomically.
+
+    Arrays: ``indices`` (Nq, k) int64, ``similarities`` (Nq, k) float32, ``positives_flat`` +
+    ``positives_offsets`` (query ``i`` owns ``flat[offsets[i]:offsets[i+1]]``),
+    ``db_group_size``, ``query_names``, ``database_names`` (the optional ones when given).
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    if indices.ndim != 2:
+        raise MRNetVLADError(f"predictions must be (num_queries, k), got shape {indices.shape}")
+    arrays: dict[str, np.ndarray] = {"indices": indices, "db_group_size": np.int64(db_group_size)}
+    if similarities is not None:
+        sims = np.asarray(similarities, dtype=np.float32)
+        if sims.shape != indices.shape:
+            raise MRNetVLADError(f"similarities {sims.shape} do not match indices {indices.shape}")
+        arrays["similarities"] = sims
+    if positives is not None:
+        if len(positives) != len(indices):
+            raise MRNetVLADError(
+                f"{len(positives)} ground-truth rows for {len(indices)} queries of predictions"
+            )
+        arrays["positives_flat"], arrays["positives_offsets"] = _flatten_positives(positives)
+    if query_names is not None:
+        if len(query_names) != len(indices):
+            raise MRNetVLADError(f"{len(query_names)} query names for {len(indices)} queries")
+        arrays["query_names"] = np.asarray([str(n) for n in query_names], dtype=str)
+    if database_names is not None:
+        arrays["database_names"] = np.asarray([str(n) for n in database_names], dtype=str)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    return Path(path)
+
+
+def variant_entry(
+    *,
+    dataset: str,
+    variant: str,
+    method: str,
+    recalls: dict[str, float],
+    intervals: dict[str, list[float]],
+    num_queries: int,
+    num_database: int,
+    descriptor_dim: int,
+    index: dict,
+    predictions_file: str | None,
+    config: dict,
+) -> dict:
+    """The results entry of one variant (the keys of ``docs/results.md``, in that order).
+
+    ``intervals`` maps N to ``[low, high]`` (empty without bootstrap); ``predictions_file`` is
+    the ``.npz``'s path relative to the JSON's folder (``None``: not written).
+    """
+    return {
+        "dataset": str(dataset),
+        "variant": str(variant),
+        "method": str(method),
+        "recalls": {str(n): float(r) for n, r in recalls.items()},
+        "intervals": {str(n): [float(b) for b in iv] for n, iv in intervals.items()},
+        "num_queries": int(num_queries),
+        "num_database": int(num_database),
+        "descriptor_dim": int(descriptor_dim),
+        "index": index,
+        "predictions_file": predictions_file,
+        "config": config,
+    }
+
+
+def results_document(body: dict) -> dict:
+    """``body`` with the format and version fields first (they overwrite none of its keys)."""
+    clash = {"format", "version"} & set(body)
+    if clash:
+        raise MRNetVLADError(f"results: key '{sorted(clash)[0]}' is reserved for the format fields")
+    return {"format": RESULTS_FORMAT, "version": RESULTS_VERSION, **body}
+
+
+def write_results(path: str | Path, body: dict) -> dict:
+    """Write ``results_document(body)`` as JSON atomically; returns that document."""
+    doc = results_document(body)
+    write_json(path, doc)
+    return doc
