@@ -31,7 +31,8 @@ from mrnetvlad.pipelines.common import (
     make_model,
     seed_everything,
 )
-from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+from mrnetvlad.pipelines.evaluate import EvaluateConfig
+from mrnetvlad.pipelines.score import score_variant
 
 log = logging.getLogger(__name__)
 

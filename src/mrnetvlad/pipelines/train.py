@@ -97,28 +97,34 @@ def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None
     return select_frames(load_dataset(os.path.expandvars(spec)), frames)
 
 
-def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0) -> dict:
-    """Recall@N (and bootstrap 95% intervals) of query vs database descriptors, scored exactly as
-    ``mrnetvlad evaluate`` scores them."""
-    from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
+def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0,
+          variant: str = "BR") -> dict:
+    """The results entry (``docs/results.md``) of query vs database descriptors, scored exactly
+    as ``mrnetvlad evaluate`` scores them (exact search, Recall@N of ``ns`` within the database)."""
+    from mrnetvlad.evaluation.writer import variant_entry
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig
+    from mrnetvlad.pipelines.score import score_variant
 
     ns = tuple(int(n) for n in ns if int(n) <= dataset.num_database) or (1,)
-    run = score_variant(dataset, "BR", q, db, EvaluateConfig(top_k=max(ns), bootstrap=bootstrap, seed=seed), ns=ns)
-    out = {"recalls": run.recalls}
-    if bootstrap > 0:
-        out["intervals"] = run.intervals
-    return out
+    run = score_variant(dataset, variant, q, db, EvaluateConfig(top_k=max(ns), bootstrap=bootstrap, seed=seed), ns=ns)
+    return variant_entry(
+        dataset=dataset.name, variant=variant, method="mrnetvlad", recalls=run.recalls, intervals=run.intervals,
+        num_queries=dataset.num_queries, num_database=dataset.num_database, descriptor_dim=run.dim,
+        index=run.index_info, predictions_file=None, config={"bootstrap": bootstrap, "seed": seed, "recall_ns": list(ns)},
+    )
 
 
 def evaluate(model: MRNetVLAD, dataset: Dataset, variants: Sequence[str], scales: str | None, ns: Sequence[int],
              prefix: PrefixCache | None = None, batch_size: int = 8, bootstrap: int = 0, seed: int = 0,
              progress: bool = True) -> dict:
-    """Recall@N of each variant on ``dataset`` (database and queries described by ``model``)."""
+    """Results entries ``{variant: entry}`` of each variant on ``dataset`` (database and queries
+    described by ``model``)."""
     with model.scales_set_to(scales):
-        db, q = (describe_paths(model, paths, variants, batch_size, prefix.view(model, paths) if prefix else None,
-                                progress=progress, desc=desc)
-                 for paths, desc in ((dataset.database, "database"), (dataset.queries, "queries")))
-    return {v: score(dataset, q[v], db[v], ns, bootstrap, seed) for v in variants}
+        db = describe_paths(model, dataset.database, variants, batch_size,
+                            prefix.view(model, dataset.database) if prefix else None, progress=progress, desc="database")
+        q = describe_paths(model, dataset.queries, variants, batch_size,
+                           prefix.view(model, dataset.queries) if prefix else None, progress=progress, desc="queries")
+    return {v: score(dataset, q[v], db[v], ns, bootstrap, seed, v) for v in variants}
 
 
 def training_variant(model: MRNetVLAD) -> str:
