@@ -32,7 +32,7 @@ def conf(**kw):
 
 def test_layout_and_resume(image_dir, tmp_path):
     out = tmp_path / "feats.h5"
-    main(image_dir, out, conf(), progress=False)
+    main(conf(), image_dir, out, progress=False)
     names = sorted(list_names(out))
     assert names == ["im0.png", "im1.png", "im2.png", "sub/im3.png", "sub/im4.png"]
     with h5py.File(out) as fh:
@@ -44,7 +44,7 @@ def test_layout_and_resume(image_dir, tmp_path):
     assert not (tmp_path / "feats.h5.parts").exists()
     # add an image and re-run: only it is computed, the others are kept byte for byte
     Image.fromarray(np.full((40, 56, 3), 90, dtype=np.uint8)).save(image_dir / "im9.png")
-    main(image_dir, out, conf(), progress=False)
+    main(conf(), image_dir, out, progress=False)
     again = sorted(list_names(out))
     assert again == sorted([*names, "im9.png"])
     assert np.array_equal(read_descriptors(out, names), first)
@@ -52,24 +52,24 @@ def test_layout_and_resume(image_dir, tmp_path):
 
 def test_refuses_other_configuration(image_dir, tmp_path):
     out = tmp_path / "feats.h5"
-    main(image_dir, out, conf(), progress=False)
+    main(conf(), image_dir, out, progress=False)
     before = out.read_bytes()
     with pytest.raises(MRNetVLADError, match="another configuration"):
-        main(image_dir, out, conf(variant="BR"), progress=False)
+        main(conf(variant="BR"), image_dir, out, progress=False)
     assert out.read_bytes() == before
 
 
 def test_float16_and_bad_inputs(image_dir, tmp_path):
     out = tmp_path / "f16.h5"
-    main(image_dir, out, conf(dtype="float16", variant="BR"), progress=False)
+    main(conf(dtype="float16", variant="BR"), image_dir, out, progress=False)
     with h5py.File(out) as fh:
         assert fh["im0.png/global_descriptor"].dtype == np.float16
     with pytest.raises(MRNetVLADError, match="resize"):
-        main(image_dir, tmp_path / "x.h5", conf(resize="64by48"), progress=False)
+        main(conf(resize="64by48"), image_dir, tmp_path / "x.h5", progress=False)
     with pytest.raises(MRNetVLADError, match="no image files"):
         (tmp_path / "empty").mkdir()
-        main(tmp_path / "empty", tmp_path / "y.h5", conf(), progress=False)
+        main(conf(), tmp_path / "empty", tmp_path / "y.h5", progress=False)
     (image_dir / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
     with pytest.raises(MRNetVLADError, match="broken.jpg"):
-        main(image_dir, tmp_path / "z.h5", conf(), progress=False)
+        main(conf(), image_dir, tmp_path / "z.h5", progress=False)
     assert not (tmp_path / "z.h5").exists()

@@ -36,7 +36,7 @@ def test_pca_fitted_on_training_database_only(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_pipeline, "load_split", fake_load_split)
     monkeypatch.setattr(train_pipeline, "describe_set", spy)
-    res = fit_pca_pipeline.main(ckpt, dim=3, variants=("BR", "BR+MLR"), progress=False)
+    res = fit_pca_pipeline.main({"dim": 3, "variants": ["BR", "BR+MLR"]}, ckpt, progress=False)
     assert asked == ["TRAINSPEC"]
     assert set(described) == {str(p) for p in train.database}
     data = read_checkpoint(ckpt)  # weights_only

@@ -485,7 +485,7 @@ def bench_p3(sizes: Sizes, device: torch.device, autocast: Callable) -> list[dic
         def e2e() -> None:
             run_no[0] += 1
             with autocast():
-                extract.main(img_dir, tmp / f"out{run_no[0]}.h5", conf, progress=False)
+                extract.main(conf, img_dir, tmp / f"out{run_no[0]}.h5", progress=False)
 
         def bare() -> None:
             with torch.inference_mode(), autocast():

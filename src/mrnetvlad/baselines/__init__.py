@@ -1,6 +1,7 @@
 """Training-free baselines of the paper's comparison: HOG, CoHOG, DenseVLAD and GeM.
 
-Registry::
+Each method is registered once with :func:`register_method` (below; the recipe for adding one is
+``docs/extend/baseline.md``). Registry::
 
     from mrnetvlad.baselines import get_method, available_methods
     method = get_method("cohog")                      # or get_method("densevlad", {"step": 2})
@@ -19,6 +20,9 @@ rather than approximating them under their names (see :data:`UNAVAILABLE_METHODS
 
 from __future__ import annotations
 
+import importlib
+import inspect
+from dataclasses import dataclass
 from typing import Any
 
 from mrnetvlad.baselines.base import BaselineMethod
@@ -34,12 +38,77 @@ UNAVAILABLE_METHODS: dict[str, str] = {
     "regionvlad": f"RegionVLAD (Khaliq et al. 2019) {_CAFFE} (its AlexNet-365 backbone)",
 }
 
-_METHODS = ("hog", "cohog", "densevlad", "gem")
+@dataclass(frozen=True)
+class MethodEntry:
+    """A registered baseline: where its class is, its table label and a one-line help."""
+
+    name: str
+    target: str | type[BaselineMethod]  # "module:Class" (imported on first use) or the class
+    label: str
+    help: str
+
+
+#: Every registered baseline by name, in registration order (filled by :func:`register_method`).
+BASELINES: dict[str, MethodEntry] = {}
+
+
+def _key(name: str) -> str:
+    return str(name).strip().lower().replace("-", "").replace("_", "")
+
+
+def register_method(
+    name: str, target: str | type[BaselineMethod], label: str | None = None, help: str = ""
+) -> MethodEntry:
+    """Register a baseline under ``name`` (looked up case- and ``-``/``_``-insensitively).
+
+    ``target`` is a :class:`BaselineMethod` subclass or its ``"module:Class"`` path (imported when
+    the method is first asked for, so optional dependencies load only then). Constructor
+    arguments other than ``conf`` become the ``**kwargs`` of :func:`get_method`; those without
+    a default are required (the pipeline passes ``encoder=`` and ``normalize=`` to a method whose
+    constructor names ``encoder``).
+    """
+    if not isinstance(target, str) and not (isinstance(target, type) and issubclass(target, BaselineMethod)):
+        raise MRNetVLADError(f"method {name!r}: expected a BaselineMethod subclass or 'module:Class', got {target!r}")
+    for old in [n for n in BASELINES if _key(n) == _key(name)]:
+        del BASELINES[old]  # re-registering replaces
+    entry = MethodEntry(name, target, label or name, help)
+    BASELINES[name] = entry
+    return entry
+
+
+register_method("hog", "mrnetvlad.baselines.hog:HOGMethod", "HOG", "HOG of the whole image")
+register_method("cohog", "mrnetvlad.baselines.cohog:CoHOGMethod", "CoHOG", "region HOG, region-to-region matching")
+register_method("densevlad", "mrnetvlad.baselines.densevlad:DenseVLADMethod", "DenseVLAD", "dense RootSIFT VLAD")
+register_method("gem", "mrnetvlad.baselines.gem:GeMMethod", "GeM (VGG-16)", "GeM pooling of the encoder's map")
 
 
 def available_methods() -> list[str]:
-    """Names :func:`get_method` accepts."""
-    return list(_METHODS)
+    """Names :func:`get_method` accepts, in registration order."""
+    return list(BASELINES)
+
+
+def method_class(name: str) -> type[BaselineMethod]:
+    """The class registered as ``name`` (imported now if registered by path)."""
+    key = _key(name)
+    if key in UNAVAILABLE_METHODS:
+        raise MRNetVLADError(f"method {name!r} is not available: {UNAVAILABLE_METHODS[key]}")
+    entry = next((e for n, e in BASELINES.items() if _key(n) == key), None)
+    if entry is None:
+        raise MRNetVLADError(
+            f"method {name!r}: unknown, expected one of {available_methods()} "
+            f"(not available here: {sorted(UNAVAILABLE_METHODS)})"
+        )
+    if isinstance(entry.target, str):
+        module, _, attr = entry.target.partition(":")
+        return getattr(importlib.import_module(module), attr)
+    return entry.target
+
+
+def method_arguments(name: str) -> dict[str, bool]:
+    """Constructor arguments of method ``name`` besides ``conf``: ``{argument: required}``."""
+    params = list(inspect.signature(method_class(name).__init__).parameters.values())[1:]
+    return {p.name: p.default is inspect.Parameter.empty for p in params
+            if p.name != "conf" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
 
 
 def get_method(name: str, conf: Any = None, **kwargs: Any) -> BaselineMethod:
@@ -53,42 +122,24 @@ def get_method(name: str, conf: Any = None, **kwargs: Any) -> BaselineMethod:
 
     Raises:
         MRNetVLADError: for an unavailable method (Caffe weights), an unknown name, a bad
-            config field, or ``gem`` without an encoder.
+            config field, or a missing / unknown constructor argument.
     """
-    key = str(name).strip().lower().replace("-", "").replace("_", "")
-    if key in UNAVAILABLE_METHODS:
-        raise MRNetVLADError(f"method {name!r} is not available: {UNAVAILABLE_METHODS[key]}")
-    if kwargs and key != "gem":
+    cls = method_class(name)
+    args = method_arguments(name)
+    unknown = sorted(set(kwargs) - set(args))
+    if unknown:
+        takes = ", ".join(f"{a}=" for a in args) or "no argument but conf"
+        raise MRNetVLADError(f"method {name!r} takes no argument {unknown[0]!r} (it takes {takes})")
+    missing = [a for a, required in args.items() if required and a not in kwargs]
+    if missing:
         raise MRNetVLADError(
-            f"method {name!r} takes no argument {sorted(kwargs)[0]!r} (only 'gem' takes encoder=, "
-            "normalize=, whitening=)"
+            f"method {name!r} needs {', '.join(f'{a}=' for a in missing)}: get_method({name!r}, "
+            f"{missing[0]}=...) (for 'encoder': the module whose feature map it pools)"
         )
-    if key == "hog":
-        from mrnetvlad.baselines.hog import HOGMethod
-
-        return HOGMethod(conf)
-    if key == "cohog":
-        from mrnetvlad.baselines.cohog import CoHOGMethod
-
-        return CoHOGMethod(conf)
-    if key == "densevlad":
-        from mrnetvlad.baselines.densevlad import DenseVLADMethod
-
-        return DenseVLADMethod(conf)
-    if key == "gem":
-        from mrnetvlad.baselines.gem import GeMMethod
-
-        encoder = kwargs.pop("encoder", None)
-        if encoder is None:
-            raise MRNetVLADError(
-                "method 'gem' needs the encoder it pools: get_method('gem', encoder=...) "
-                "(the VGG-16 conv5_3 module)"
-            )
-        return GeMMethod(encoder, conf, **kwargs)
-    raise MRNetVLADError(
-        f"method {name!r}: unknown, expected one of {available_methods()} "
-        f"(not available here: {sorted(UNAVAILABLE_METHODS)})"
-    )
+    return cls(conf=conf, **kwargs)
 
 
-__all__ = ["BaselineMethod", "UNAVAILABLE_METHODS", "available_methods", "get_method"]
+__all__ = [
+    "BASELINES", "BaselineMethod", "MethodEntry", "UNAVAILABLE_METHODS", "available_methods",
+    "get_method", "method_arguments", "method_class", "register_method",
+]

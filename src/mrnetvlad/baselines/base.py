@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 from collections.abc import Iterator, Sequence
 from typing import Any, ClassVar
 
@@ -97,12 +98,39 @@ def l2_normalize(x: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarra
     return x / np.maximum(norm, eps)
 
 
+def check_descriptors(desc: Any, num_images: int, dim: int, method: str) -> np.ndarray:
+    """Check that a describe returned float32 ``[num_images, dim]`` finite descriptors."""
+    if not isinstance(desc, np.ndarray):
+        raise MRNetVLADError(f"{method}: describe returned {type(desc).__name__}, expected a numpy array")
+    if desc.dtype != np.float32:
+        raise MRNetVLADError(f"{method}: describe returned dtype {desc.dtype}, expected float32")
+    if desc.shape != (num_images, dim):
+        raise MRNetVLADError(
+            f"{method}: describe returned shape {desc.shape}, expected ({num_images}, {dim}) (images, dim)"
+        )
+    if not np.isfinite(desc).all():
+        raise MRNetVLADError(f"{method}: describe returned NaN or inf values")
+    return desc
+
+
+def _checked(describe):
+    @functools.wraps(describe)
+    def wrapper(self: BaselineMethod, images: Sequence[np.ndarray]) -> np.ndarray:
+        out = describe(self, images)
+        return check_descriptors(out, len(images), self.dim, self.name or type(self).__name__)
+
+    wrapper._checks_output = True
+    return wrapper
+
+
 class BaselineMethod(abc.ABC):
     """A descriptor method the pipeline can evaluate next to MR-NetVLAD.
 
     Subclasses set ``name``, ``config_class`` (a dataclass whose defaults are the method's
     settings) and implement :meth:`describe` and :attr:`dim`; methods that learn something
-    from the database (a vocabulary, a PCA) implement :meth:`fit`.
+    from the database (a vocabulary, a PCA) implement :meth:`fit`. What a subclass's
+    ``describe`` / ``fit_describe`` returns is checked (:func:`check_descriptors`): float32
+    ``[len(images), dim]``, finite; anything else raises :class:`MRNetVLADError` naming the method.
 
     Attributes:
         name: registry name (``"hog"``, ``"cohog"``, ...).
@@ -125,6 +153,12 @@ class BaselineMethod(abc.ABC):
         super().__init_subclass__(**kwargs)
         if "config_class" in cls.__dict__:
             cls.default_conf = dataclasses.asdict(cls.config_class())
+        # Every describe a subclass writes is checked on the way out, so a new method that
+        # returns the wrong shape, dtype or NaNs fails here, naming itself, not in the search.
+        for attr in ("describe", "fit_describe"):
+            fn = cls.__dict__.get(attr)
+            if fn is not None and not getattr(fn, "_checks_output", False):
+                setattr(cls, attr, _checked(fn))
 
     def __init__(self, conf: Any = None) -> None:
         self.conf = build_config(self.config_class, conf, self.name)

@@ -10,7 +10,7 @@ from mrnetvlad.cli.recall import add_scoring_args, parse_ns
 def register(sub) -> None:
     p = sub.add_parser(
         "compare", help="difference of two runs on the same queries, with paired intervals",
-        description="Per-N Recall difference A - B with a paired bootstrap 95%% interval and an "
+        description="Per-N Recall difference A - B with a paired bootstrap 95% interval and an "
         "exact McNemar test on R@1. Both files need per-query predictions (ours, or the paper's "
         "Tokyo 24/7 / Berlin Kudamm files); runs on different queries are refused.",
     )

@@ -15,7 +15,7 @@ def register(sub) -> None:
     p.add_argument("--wpca", type=Path, default=None, help="PCA file (e.g. checkpoint_WPCA_4096.pth.tar)")
     p.add_argument("--flags", type=Path, default=None, help="the release's flags.json (density_L gives the scales)")
     p.add_argument("--scales", default=None, help="pyramid, overriding flags.json")
-    p.add_argument("--resize", default="640x480", help="input size stored in the checkpoint (default 640x480)")
+    p.add_argument("--resize", default="640x480", help="input size stored in the checkpoint")
     p.add_argument("--trust-checkpoint", action="store_true",
                    help="allow torch.load(weights_only=False) when the safe load fails: this can run code from the "
                    "file; only for files from a source you trust")

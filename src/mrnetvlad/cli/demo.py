@@ -4,20 +4,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mrnetvlad.cli.common import add_config_args, conf_from_args
+from mrnetvlad.pipelines.demo import DemoConfig
+
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="evaluate BR, BR+MLR, BR+SPC on Corridor and draw matches (~3 min on 2 cores)",
                        description="Builds a k-means vocabulary on Corridor's database with ImageNet VGG-16 weights, "
                        "evaluates BR, BR+MLR and BR+SPC, prints Recall@N, writes OUT/results.json and OUT/matches.png.")
-    p.add_argument("--data", type=Path, default=None, help="Corridor folder (default $MRNETVLAD_DATA/corridor)")
-    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default outputs/demo)")
-    p.add_argument("--weights", default="auto", help="encoder weights (see `mrnetvlad extract --help`)")
-    p.add_argument("--resize", default="320x240", help="demo resolution (default 320x240)")
+    p.add_argument("--data", type=Path, default=None, help="Corridor folder (default: $MRNETVLAD_DATA/corridor)")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    p.add_argument("--weights", help="encoder weights (see `mrnetvlad extract --help`)")
+    p.add_argument("--resize", help="demo resolution")
+    add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from mrnetvlad.pipelines.demo import DemoConfig, main
+    from mrnetvlad.pipelines.demo import main
 
-    main(DemoConfig(weights=args.weights, resize=args.resize), data=args.data, out=args.out)
+    main(conf_from_args(DemoConfig, args), data=args.data, out=args.out)
     return 0

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_model_args, add_variant_arg
+from mrnetvlad.cli.common import add_config_args, add_model_args, add_variant_arg, conf_from_args
+from mrnetvlad.pipelines.extract import ExtractConfig
 
 
 def register(sub) -> None:
@@ -17,18 +18,15 @@ def register(sub) -> None:
     add_model_args(p)
     p.add_argument("--vocabulary", default=None, help="k-means vocabulary cache (.npz) when no checkpoint is given "
                    "(default OUT.vocabulary.npz, built from these images)")
-    p.add_argument("--float16", action="store_true", help="store descriptors as float16")
+    p.add_argument("--float16", dest="dtype", action="store_const", const="float16", default="float32",
+                   help="store descriptors as float16")
+    add_config_args(p, ExtractConfig, "extract")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from mrnetvlad.pipelines.extract import ExtractConfig, main
+    from mrnetvlad.pipelines.extract import main
 
-    conf = ExtractConfig(
-        variant=args.variant, scales=args.scales, resize=args.resize, batch_size=args.batch_size,
-        weights=args.weights, checkpoint=args.checkpoint, vocabulary=args.vocabulary,
-        dtype="float16" if args.float16 else "float32", seed=args.seed, skip_small_levels=args.skip_small_levels,
-    )
-    out = main(args.images_dir, args.out, conf)
+    out = main(conf_from_args(ExtractConfig, args), args.images_dir, args.out)
     print(f"wrote {out}")
     return 0

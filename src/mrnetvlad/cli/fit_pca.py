@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mrnetvlad.cli.common import add_config_args, conf_from_args, parse_frames
 from mrnetvlad.config import VARIANTS
+from mrnetvlad.pipelines.fit_pca import FitPCAConfig
 
 
 def register(sub) -> None:
@@ -14,19 +16,19 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", type=Path, required=True, help="trained mrnetvlad checkpoint")
     p.add_argument("--out", type=Path, default=None, help="output checkpoint (default: replace --checkpoint atomically)")
     p.add_argument("--dataset", default=None, help="training dataset spec (default: the checkpoint's training set)")
-    p.add_argument("--frames", default=None, help="START:STOP[:STEP] of the training set")
-    p.add_argument("--dim", type=int, default=4096, help="output dimension (default 4096)")
-    p.add_argument("--variant", action="append", choices=list(VARIANTS), help="variants to fit (default BR and BR+MLR)")
+    p.add_argument("--frames", type=parse_frames, default=None, help="START:STOP[:STEP] of the training set")
+    p.add_argument("--dim", type=int, help="output dimension")
+    p.add_argument("--variant", dest="variants", action="append", choices=list(VARIANTS),
+                   help="variants to fit, repeatable (default: BR and BR+MLR)")
     p.add_argument("--scales", default=None, help="pyramid for BR+MLR (default: the checkpoint's test scales)")
-    p.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    p.add_argument("--batch-size", type=int, help="images per forward pass")
+    add_config_args(p, FitPCAConfig, "fit-pca")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from mrnetvlad.pipelines.fit_pca import main
 
-    frames = [int(x) for x in args.frames.split(":")] if args.frames else None
-    res = main(args.checkpoint, args.out, args.dataset, frames, args.dim, tuple(args.variant or ("BR", "BR+MLR")),
-               args.scales, args.batch_size)
+    res = main(conf_from_args(FitPCAConfig, args), args.checkpoint, args.out)
     print(f"wrote {res['checkpoint']} (PCA {res['dims']} on {res['train_database']} training database images)")
     return 0

@@ -3,16 +3,18 @@
 Each subcommand lives in its own module under :mod:`mrnetvlad.cli` and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` to a function taking the parsed
 arguments. Subcommands only parse and call library pipelines; they hold no logic of their own.
+Settings reach a pipeline's config through :func:`mrnetvlad.cli.common.conf_from_args`; every
+``--help`` shows the defaults.
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import logging
 import sys
 
 from mrnetvlad import __version__
+from mrnetvlad.cli.common import EXPLICIT, Parser, explicit_dests
 from mrnetvlad.errors import MRNetVLADError
 
 # Module names under mrnetvlad.cli, in the order they are listed in --help.
@@ -31,9 +33,9 @@ COMMAND_MODULES = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> Parser:
     """The full argument parser with every subcommand registered."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="mrnetvlad",
         description="MultiRes-NetVLAD visual place recognition: extract descriptors, "
         "evaluate Recall@N, train.",
@@ -48,15 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class _ArgumentParserError(MRNetVLADError):
-    pass
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (also used as ``sys.exit`` status)."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else argv
     args = parser.parse_args(argv)
+    setattr(args, EXPLICIT, explicit_dests(parser, argv))  # so --config YAML yields to given flags
     # Our own progress messages at INFO; third-party libraries (faiss, PIL) stay at WARNING.
     logging.basicConfig(level=logging.WARNING, format="%(message)s", stream=sys.stderr)
     logging.getLogger("mrnetvlad").setLevel(logging.DEBUG if args.debug else logging.INFO)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_model_args
+from mrnetvlad.cli.common import add_config_args, add_model_args, conf_from_args
+from mrnetvlad.pipelines.figures import SensitivityConfig
 
 
 def register(sub) -> None:
@@ -27,10 +28,12 @@ def register(sub) -> None:
         description="Fits the vocabulary once at --resize, then describes queries and database at "
         "--resize scaled by each factor; writes OUT (PNG) and OUT with suffix .json.",
     )
-    s.add_argument("--dataset", default="corridor", help="dataset spec or name (default corridor)")
-    s.add_argument("--factors", default="0.5,0.625,0.75,0.875,1,1.25", help="comma-separated scale factors")
+    s.add_argument("--dataset", help="dataset spec or name")
+    s.add_argument("--factors", default=",".join(f"{f:g}" for f in SensitivityConfig().factors),
+                   help="comma-separated scale factors")
     s.add_argument("--out", type=Path, required=True, help="PNG file to write")
     add_model_args(s, resize_default="320x240")
+    add_config_args(s, SensitivityConfig, "plot-resolution")
     s.set_defaults(func=run_resolution)
 
     c = kinds.add_parser(
@@ -47,15 +50,14 @@ def register(sub) -> None:
 
 def run_resolution(args) -> int:
     from mrnetvlad.errors import MRNetVLADError
-    from mrnetvlad.pipelines.figures import SensitivityConfig, resolution_sensitivity
+    from mrnetvlad.pipelines.figures import resolution_sensitivity
 
     try:
-        factors = [float(f) for f in args.factors.split(",") if f.strip()]
+        args.factors = [float(f) for f in args.factors.split(",") if f.strip()]
     except ValueError:
         raise MRNetVLADError(f"--factors: {args.factors!r} is not a comma-separated list of numbers") from None
-    conf = SensitivityConfig(dataset=args.dataset, resize=args.resize, factors=factors, scales=args.scales,
-                             weights=args.weights, checkpoint=args.checkpoint, batch_size=args.batch_size,
-                             seed=args.seed)
+    vars(args).pop("skip_small_levels")  # the sweep always skips levels that no longer fit
+    conf = conf_from_args(SensitivityConfig, args, command="plot-resolution")
     res = resolution_sensitivity(conf, args.out)
     for v, r in res["recall_at_1"].items():
         print(f"{v:<8} " + "  ".join(f"x{f:g}: {100 * x:.1f}" for f, x in zip(res["factors"], r)))

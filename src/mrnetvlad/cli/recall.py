@@ -30,16 +30,16 @@ def parse_ns(text: str) -> list[int]:
 def add_scoring_args(p: argparse.ArgumentParser) -> None:
     """--ns, --bootstrap, --seed."""
     p.add_argument("--ns", default=",".join(str(n) for n in DEFAULT_NS),
-                   help="N values, e.g. 1,5,10 or 1-100 (default 1,5,10,20,50,100)")
+                   help="N values, e.g. 1,5,10 or 1-100")
     p.add_argument("--bootstrap", type=int, default=10000,
-                   help="bootstrap resamples for the 95%% intervals (default 10000; 0: none)")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+                   help="bootstrap resamples for the 95%% intervals (0: none)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "recall", help="Recall@N of saved predictions or of a paper result file",
-        description="Recompute Recall@N (with bootstrap 95%% intervals) from a results JSON and "
+        description="Recompute Recall@N (with bootstrap 95% intervals) from a results JSON and "
         "its predictions, or from one of the paper's released *_recall.json files. "
         "FILE#VARIANT picks one variant of a multi-variant results file.",
     )

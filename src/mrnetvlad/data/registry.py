@@ -1,6 +1,6 @@
 """One entry point for every dataset: ``load_dataset(spec)``.
 
-Spec forms (paths may be relative to the working directory)::
+Spec forms (paths may be relative to the working directory), one per registered format::
 
     vprbench:DIR                               VPR-Bench folder (query/, ref/, ground_truth_new.npy)
     traverses:QUERY_DIR,DB_DIR[,TOLERANCE]     aligned traverses, +-TOLERANCE frames (default 1)
@@ -10,12 +10,16 @@ Spec forms (paths may be relative to the working directory)::
     patchnetvlad:QUERY_LIST,DB_LIST,GT.npz[,IMAGE_ROOT]
     NAME                                       a named dataset (see list_datasets())
 
-Named datasets are looked up under ``data_root`` or ``$MRNETVLAD_DATA``; when their files are
-missing the error says where they are expected and how to obtain them.
+A format is a reader function registered once with :func:`register_format` (the recipe is
+``docs/extend/dataset.md``); a named dataset is a :class:`NamedDataset` registered with
+:func:`register_dataset`. Named datasets are looked up under ``data_root`` or
+``$MRNETVLAD_DATA``; when their files are missing the error says where they are expected and how
+to obtain them.
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,140 +35,210 @@ from mrnetvlad.errors import MRNetVLADError
 
 DATA_ENV = "MRNETVLAD_DATA"
 
-SPEC_FORMS = (
-    "vprbench:DIR",
-    "traverses:QUERY_DIR,DB_DIR[,TOLERANCE]",
-    "csv:QUERY_CSV,DB_CSV",
-    "utm:QUERY_DIR,DB_DIR",
-    "mat:FILE.mat[,IMAGE_ROOT]",
-    "patchnetvlad:QUERY_LIST,DB_LIST,GT.npz[,IMAGE_ROOT]",
-)
+#: A reader: the spec's comma-separated parts as positional arguments; ``radius=`` and
+#: ``check_images=`` are passed when its signature names them. It returns a :class:`Dataset`.
+Reader = Callable[..., Dataset]
 
 
 @dataclass(frozen=True)
+class DatasetFormat:
+    """A registered spec kind: ``form`` (e.g. ``"csv:QUERY_CSV,DB_CSV"``) and its reader."""
+
+    kind: str
+    form: str
+    reader: Reader
+    min_parts: int
+    max_parts: int
+
+
+_FORMATS: dict[str, DatasetFormat] = {}
+
+
+def _arity(form: str) -> tuple[int, int]:
+    """Required and total part counts of a form: ``"mat:FILE[,ROOT]"`` -> (1, 2)."""
+    body = form.partition(":")[2]
+    required, _, optional = body.partition("[")
+    n_req = len([p for p in required.split(",") if p.strip()])
+    return n_req, n_req + optional.count(",")
+
+
+def register_format(kind: str, form: str, reader: Reader) -> DatasetFormat:
+    """Make ``KIND:ARGS`` specs load with ``reader``; returns the entry.
+
+    ``form`` documents the arguments, ``[,OPTIONAL]`` parts in brackets (the part counts are read
+    from it). Re-registering a kind replaces it.
+    """
+    if not kind.isidentifier() or len(kind) < 2 or form.partition(":")[0] != kind:
+        raise MRNetVLADError(f"dataset format {kind!r}: form {form!r} must start with '{kind}:'")
+    lo, hi = _arity(form)
+    entry = DatasetFormat(kind, form, reader, lo, hi)
+    _FORMATS[kind] = entry
+    return entry
+
+
+def dataset_formats() -> dict[str, str]:
+    """Registered spec kinds and their forms, in registration order."""
+    return {k: f.form for k, f in _FORMATS.items()}
+
+
+def spec_forms() -> tuple[str, ...]:
+    """Every spec form, e.g. for help texts and error messages."""
+    return tuple(f.form for f in _FORMATS.values())
+
+
+def _read_traverses_spec(query_dir: str, db_dir: str, tolerance: str | None = None,
+                         radius: float | None = None) -> Dataset:
+    """``traverses:`` parts; the tolerance (frames) comes from the spec, else ``radius``, else 1."""
+    if tolerance is not None:
+        try:
+            tol = int(tolerance)
+        except ValueError as err:
+            raise MRNetVLADError(
+                f"dataset spec 'traverses:{query_dir},{db_dir},{tolerance}': tolerance '{tolerance}' is not an integer"
+            ) from err
+    else:
+        tol = 1 if radius is None else int(radius)
+    return read_traverses(query_dir, db_dir, tolerance=tol)
+
+
+register_format("vprbench", "vprbench:DIR", read_vprbench)
+register_format("traverses", "traverses:QUERY_DIR,DB_DIR[,TOLERANCE]", _read_traverses_spec)
+register_format("csv", "csv:QUERY_CSV,DB_CSV", read_csv_pair)
+register_format("utm", "utm:QUERY_DIR,DB_DIR", read_utm_folders)
+register_format("mat", "mat:FILE.mat[,IMAGE_ROOT]", read_netvlad_mat)
+register_format("patchnetvlad", "patchnetvlad:QUERY_LIST,DB_LIST,GT.npz[,IMAGE_ROOT]", read_patchnetvlad)
+
+#: The spec forms of the built-in formats (kept for callers that list them).
+SPEC_FORMS = spec_forms()
+
+
+def read_spec(kind: str, rest: str, radius: float | None = None, check_images: bool = True) -> Dataset:
+    """Load ``KIND:REST`` with the registered reader and check that it returned a valid Dataset."""
+    entry = _FORMATS[kind]
+    parts = [p.strip() for p in rest.split(",")]
+    if not (entry.min_parts <= len(parts) <= entry.max_parts) or any(not p for p in parts):
+        raise MRNetVLADError(f"dataset spec '{kind}:{rest}': expected {entry.form}")
+    accepted = inspect.signature(entry.reader).parameters
+    options = {k: v for k, v in (("radius", radius), ("check_images", check_images)) if k in accepted}
+    dataset = entry.reader(*parts, **options)
+    if not isinstance(dataset, Dataset):
+        raise MRNetVLADError(
+            f"dataset format '{kind}': its reader returned {type(dataset).__name__}, expected a Dataset"
+        )
+    dataset.validate()  # positives within the database, one row per query
+    return dataset
+
+
+# -- named datasets ------------------------------------------------------------------------------
+@dataclass(frozen=True)
 class NamedDataset:
-    """A registry entry: where its files live under the data root and how to get them."""
+    """A named dataset: its folder under the data root, the files it needs, how to get them.
+
+    ``loader(folder, radius, check_images)`` reads it from ``DATA_ROOT/folder``; ``expected``
+    are paths relative to that folder.
+    """
 
     name: str
     description: str
-    expected: tuple[str, ...]  # paths relative to the data root that must exist
+    folder: str
+    expected: tuple[str, ...]
     obtain: str
     loader: Callable[[Path, float | None, bool], Dataset]
 
+    def missing(self, folder: Path) -> list[Path]:
+        """The expected files absent from ``folder``."""
+        return [folder / e for e in self.expected if not (folder / e).exists()]
 
-def _vprbench_entry(name: str, folder: str, description: str) -> NamedDataset:
-    return NamedDataset(
-        name=name,
-        description=description,
-        expected=(f"{folder}/query/", f"{folder}/ref/", f"{folder}/ground_truth_new.npy"),
-        obtain="download the VPR-Bench dataset archive (https://github.com/MubarizZaffar/VPR-Bench) "
-        f"and unpack it as {folder}/",
-        loader=lambda root, radius, check: read_vprbench(root / folder, name=name),
-    )
+
+_NAMED: dict[str, NamedDataset] = {}
+
+
+def register_dataset(entry: NamedDataset) -> NamedDataset:
+    """Make ``entry.name`` a dataset spec of its own."""
+    _NAMED[entry.name] = entry
+    return entry
+
+
+_VPRBENCH_FILES = ("query/", "ref/", "ground_truth_new.npy")
+_VPRBENCH_OBTAIN = ("download the VPR-Bench dataset archive (https://github.com/MubarizZaffar/VPR-Bench) "
+                    "and unpack it as {folder}/")
+
+
+def _vprbench_entry(name: str, folder: str, description: str, obtain: str = _VPRBENCH_OBTAIN) -> NamedDataset:
+    return NamedDataset(name, description, folder, _VPRBENCH_FILES, obtain.format(folder=folder),
+                        lambda path, radius, check: read_vprbench(path, name=name))
 
 
 def _pitts_entry(name: str, mat: str) -> NamedDataset:
     return NamedDataset(
         name=name,
         description=f"Pittsburgh {name.split('-')[0][5:]} ({name.split('-')[1]}), NetVLAD dbStruct, 25 m",
-        expected=(f"pittsburgh/datasets/{mat}", "pittsburgh/000/", "pittsburgh/queries_real/"),
+        folder="pittsburgh",
+        expected=(f"datasets/{mat}", "000/", "queries_real/"),
         obtain="request Pittsburgh 250k from the NetVLAD authors "
         "(https://www.di.ens.fr/willow/research/netvlad/); unpack images to pittsburgh/ and the "
         "dbStruct specs (netvlad_v100_datasets.tar.gz) to pittsburgh/datasets/",
-        loader=lambda root, radius, check: read_netvlad_mat(
-            root / "pittsburgh" / "datasets" / mat,
-            image_root=root / "pittsburgh",
-            radius=DEFAULT_RADII["pittsburgh"] if radius is None else radius,
-            check_images=check,
-            name=name,
+        loader=lambda path, radius, check: read_netvlad_mat(
+            path / "datasets" / mat, image_root=path,
+            radius=DEFAULT_RADII["pittsburgh"] if radius is None else radius, check_images=check, name=name,
         ),
     )
 
 
 def _csv_entry(name: str, folder: str, radius_key: str, description: str, obtain: str) -> NamedDataset:
     return NamedDataset(
-        name=name,
-        description=description,
-        expected=(f"{folder}/query.csv", f"{folder}/database.csv"),
-        obtain=obtain,
-        loader=lambda root, radius, check: read_csv_pair(
-            root / folder / "query.csv",
-            root / folder / "database.csv",
-            radius=DEFAULT_RADII[radius_key] if radius is None else radius,
-            check_images=check,
-            name=name,
+        name, description, folder, ("query.csv", "database.csv"), obtain,
+        lambda path, radius, check: read_csv_pair(
+            path / "query.csv", path / "database.csv",
+            radius=DEFAULT_RADII[radius_key] if radius is None else radius, check_images=check, name=name,
         ),
     )
 
 
-_REGISTRY: dict[str, NamedDataset] = {}
-
-
-def _register(entry: NamedDataset) -> None:
-    _REGISTRY[entry.name] = entry
-
-
-_register(
-    NamedDataset(
-        name="corridor",
-        description="VPR-Bench Corridor: 111 queries / 111 refs, +-2 frames",
-        expected=("corridor/query/", "corridor/ref/", "corridor/ground_truth_new.npy"),
-        obtain="shipped in the project's shared data folder (set MRNETVLAD_DATA), or VPR-Bench",
-        loader=lambda root, radius, check: read_vprbench(root / "corridor", name="corridor"),
-    )
-)
-_register(
-    NamedDataset(
-        name="nordland64",
-        description="Nordland 64x32, winter queries vs summer database, 3576 frames, +-1 frame",
-        expected=("nordland64/winter/", "nordland64/summer/"),
-        obtain="shipped in the project's shared data folder (set MRNETVLAD_DATA)",
-        loader=lambda root, radius, check: read_traverses(
-            root / "nordland64" / "winter",
-            root / "nordland64" / "summer",
-            tolerance=1 if radius is None else int(radius),
-            name="nordland64",
-        ),
-    )
-)
+register_dataset(_vprbench_entry(
+    "corridor", "corridor", "VPR-Bench Corridor: 111 queries / 111 refs, +-2 frames",
+    "shipped in the project's shared data folder (set MRNETVLAD_DATA to the folder holding {folder}/), "
+    "or part of the VPR-Bench datasets (Zaffar et al., IJCV 2021, https://github.com/MubarizZaffar/VPR-Bench), "
+    "downloaded by hand on an offline machine",
+))
+register_dataset(NamedDataset(
+    name="nordland64",
+    description="Nordland 64x32, winter queries vs summer database, 3576 frames, +-1 frame",
+    folder="nordland64",
+    expected=("winter/", "summer/"),
+    obtain="shipped in the project's shared data folder (set MRNETVLAD_DATA)",
+    loader=lambda path, radius, check: read_traverses(
+        path / "winter", path / "summer", tolerance=1 if radius is None else int(radius), name="nordland64"),
+))
 for _n, _m in (
     ("pitts30k-test", "pitts30k_test.mat"),
     ("pitts30k-val", "pitts30k_val.mat"),
     ("pitts250k-test", "pitts250k_test.mat"),
     ("pitts250k-val", "pitts250k_val.mat"),
 ):
-    _register(_pitts_entry(_n, _m))
-_register(
-    NamedDataset(
-        name="tokyo247",
-        description="Tokyo 24/7: 315 queries vs 75984 database crops (6332 panoramas x 12), 25 m",
-        expected=("tokyo247/datasets/tokyo247.mat", "tokyo247/247query_v3/"),
-        obtain="request Tokyo 24/7 from its authors (http://www.ok.ctrl.titech.ac.jp/~torii/project/247/); "
-        "unpack database crops to tokyo247/, queries to tokyo247/247query_v3/ and the NetVLAD "
-        "dbStruct tokyo247.mat to tokyo247/datasets/",
-        loader=lambda root, radius, check: read_netvlad_mat(
-            root / "tokyo247" / "datasets" / "tokyo247.mat",
-            image_root=root / "tokyo247",
-            radius=DEFAULT_RADII["tokyo"] if radius is None else radius,
-            check_images=check,
-            name="tokyo247",
-        ),
-    )
-)
-_register(
-    _csv_entry(
-        "berlin-kudamm", "berlin_kudamm", "kudamm", "Mapillary Berlin Kudamm, 50 m",
-        "get the Berlin Kudamm set (Warburg et al., Mapillary SLS / Patch-NetVLAD supplementary) "
-        "and write berlin_kudamm/query.csv and database.csv as path,easting,northing",
-    )
-)
-_register(
-    _csv_entry(
-        "oxford", "oxford", "oxford", "Oxford RobotCar (3-in-1 protocol), 40 m",
-        "download Oxford RobotCar traverses (https://robotcar-dataset.robots.ox.ac.uk/) and write "
-        "oxford/query.csv and database.csv as path,easting,northing",
-    )
-)
+    register_dataset(_pitts_entry(_n, _m))
+register_dataset(NamedDataset(
+    name="tokyo247",
+    description="Tokyo 24/7: 315 queries vs 75984 database crops (6332 panoramas x 12), 25 m",
+    folder="tokyo247",
+    expected=("datasets/tokyo247.mat", "247query_v3/"),
+    obtain="request Tokyo 24/7 from its authors (http://www.ok.ctrl.titech.ac.jp/~torii/project/247/); "
+    "unpack database crops to tokyo247/, queries to tokyo247/247query_v3/ and the NetVLAD "
+    "dbStruct tokyo247.mat to tokyo247/datasets/",
+    loader=lambda path, radius, check: read_netvlad_mat(
+        path / "datasets" / "tokyo247.mat", image_root=path,
+        radius=DEFAULT_RADII["tokyo"] if radius is None else radius, check_images=check, name="tokyo247"),
+))
+register_dataset(_csv_entry(
+    "berlin-kudamm", "berlin_kudamm", "kudamm", "Mapillary Berlin Kudamm, 50 m",
+    "get the Berlin Kudamm set (Warburg et al., Mapillary SLS / Patch-NetVLAD supplementary) "
+    "and write berlin_kudamm/query.csv and database.csv as path,easting,northing",
+))
+register_dataset(_csv_entry(
+    "oxford", "oxford", "oxford", "Oxford RobotCar (3-in-1 protocol), 40 m",
+    "download Oxford RobotCar traverses (https://robotcar-dataset.robots.ox.ac.uk/) and write "
+    "oxford/query.csv and database.csv as path,easting,northing",
+))
 for _n, _f, _d in (
     ("17places", "17places", "VPR-Bench 17 Places"),
     ("crossseason", "CrossSeason_CoHOG_Dataset", "VPR-Bench Cross-Season"),
@@ -178,12 +252,12 @@ for _n, _f, _d in (
     ("tokyo247-vprbench", "Tokyo247", "VPR-Bench Tokyo 24/7 (315 queries)"),
     ("inria-holidays", "inria_holidays", "VPR-Bench INRIA Holidays"),
 ):
-    _register(_vprbench_entry(_n, _f, _d))
+    register_dataset(_vprbench_entry(_n, _f, _d))
 
 
 def list_datasets() -> dict[str, str]:
     """Named datasets and a one-line description of each."""
-    return {name: entry.description for name, entry in _REGISTRY.items()}
+    return {name: entry.description for name, entry in _NAMED.items()}
 
 
 def _data_root(data_root: Path | None) -> Path | None:
@@ -193,12 +267,40 @@ def _data_root(data_root: Path | None) -> Path | None:
     return Path(env) if env else None
 
 
-def _split(spec: str, kind: str, min_parts: int, max_parts: int) -> list[str]:
-    parts = [p.strip() for p in spec.split(",")]
-    if not (min_parts <= len(parts) <= max_parts) or any(not p for p in parts):
-        form = next(f for f in SPEC_FORMS if f.startswith(kind + ":"))
-        raise MRNetVLADError(f"dataset spec '{kind}:{spec}': expected {form}")
-    return parts
+def _named(name: str) -> NamedDataset:
+    entry = _NAMED.get(name.strip().lower())
+    if entry is None:
+        raise MRNetVLADError(
+            f"unknown dataset '{name}': expected one of the forms {'; '.join(spec_forms())}; "
+            f"or a named dataset: {', '.join(_NAMED)}"
+        )
+    return entry
+
+
+def locate_dataset(name: str, data_root: Path | None = None, folder: Path | None = None) -> Path:
+    """The folder of named dataset ``name``, checked to hold its files.
+
+    ``folder``: the dataset's own folder, or a data root holding it (tried in that order);
+    otherwise ``data_root``, then ``$MRNETVLAD_DATA``, is the data root.
+    """
+    entry = _named(name)
+    if folder is not None:
+        candidates = [Path(folder), Path(folder) / entry.folder]
+    else:
+        root = _data_root(data_root)
+        if root is None:
+            raise MRNetVLADError(
+                f"dataset '{entry.name}': no data root; set {DATA_ENV} to the "
+                f"folder holding {', '.join(f'{entry.folder}/{e}' for e in entry.expected)}"
+            )
+        candidates = [root / entry.folder]
+    for c in candidates:
+        if not entry.missing(c):
+            return c
+    raise MRNetVLADError(
+        f"dataset '{entry.name}': missing {', '.join(str(m) for m in entry.missing(candidates[-1]))}; "
+        f"to obtain it: {entry.obtain}"
+    )
 
 
 def load_dataset(
@@ -222,49 +324,7 @@ def load_dataset(
     spec = spec.strip()
     kind, sep, rest = spec.partition(":")
     # A Windows drive letter ("C:\...") is not a format prefix.
-    if sep and len(kind) > 1:
-        if kind == "vprbench":
-            return read_vprbench(_split(rest, kind, 1, 1)[0])
-        if kind == "traverses":
-            p = _split(rest, kind, 2, 3)
-            if len(p) == 3:
-                try:
-                    tol = int(p[2])
-                except ValueError as err:
-                    raise MRNetVLADError(f"dataset spec '{spec}': tolerance '{p[2]}' is not an integer") from err
-            else:
-                tol = 1 if radius is None else int(radius)
-            return read_traverses(p[0], p[1], tolerance=tol)
-        if kind == "csv":
-            p = _split(rest, kind, 2, 2)
-            return read_csv_pair(p[0], p[1], radius=radius, check_images=check_images)
-        if kind == "utm":
-            p = _split(rest, kind, 2, 2)
-            return read_utm_folders(p[0], p[1], radius=radius)
-        if kind == "mat":
-            p = _split(rest, kind, 1, 2)
-            return read_netvlad_mat(p[0], image_root=p[1] if len(p) > 1 else None,
-                                    radius=radius, check_images=check_images)
-        if kind == "patchnetvlad":
-            p = _split(rest, kind, 3, 4)
-            return read_patchnetvlad(p[0], p[1], p[2], image_root=p[3] if len(p) > 3 else None,
-                                     radius=radius, check_images=check_images)
-    entry = _REGISTRY.get(spec.lower())
-    if entry is None:
-        raise MRNetVLADError(
-            f"unknown dataset '{spec}': expected one of the forms {'; '.join(SPEC_FORMS)}; "
-            f"or a named dataset: {', '.join(_REGISTRY)}"
-        )
-    root = _data_root(data_root)
-    if root is None:
-        raise MRNetVLADError(
-            f"dataset '{entry.name}': no data root; set {DATA_ENV} (or pass --data-root) to the "
-            f"folder holding {', '.join(entry.expected)}"
-        )
-    missing = [e for e in entry.expected if not (root / e).exists()]
-    if missing:
-        raise MRNetVLADError(
-            f"dataset '{entry.name}': missing {', '.join(str(root / m) for m in missing)}; "
-            f"to obtain it: {entry.obtain}"
-        )
-    return entry.loader(root, radius, check_images)
+    if sep and len(kind) > 1 and kind in _FORMATS:
+        return read_spec(kind, rest, radius, check_images)
+    entry = _named(spec)
+    return entry.loader(locate_dataset(entry.name, data_root), radius, check_images)

@@ -8,17 +8,31 @@ settings is reused; the optional checkpoint holds the initialised (untrained) mo
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import ModelConfig
+from mrnetvlad.config import ModelConfig, from_dict
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.model import load_model
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
 
-def main(dataset: str, out: str | Path, model_conf: ModelConfig, cluster: ClusterConfig | None = None,
-         frames: list[int] | None = None, checkpoint_out: str | Path | None = None, progress: bool = True) -> dict:
-    """Cluster the database of ``dataset`` (optionally ``frames``); writes the ``out`` npz cache."""
+@dataclass
+class ClusterRunConfig:
+    """Settings of ``cluster``: the training set, the model whose features are clustered, k-means."""
+
+    dataset: str = ""
+    frames: list[int] | None = None  # [start, stop] or [start, stop, step] of the database rows
+    model: ModelConfig = field(default_factory=ModelConfig)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+
+
+def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | Path | None = None,
+         progress: bool = True) -> dict:
+    """Cluster the database of ``conf.dataset`` (optionally ``conf.frames``); writes the ``out``
+    npz cache (and the initialised model to ``checkpoint_out``)."""
+    conf = from_dict(ClusterRunConfig, conf)
+    dataset, frames, model_conf, cluster = conf.dataset, conf.frames, conf.model, conf.cluster
     from mrnetvlad.pipelines.train import load_split
 
     ds = load_split(dataset, frames)

@@ -16,7 +16,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import VARIANTS, to_dict
+from mrnetvlad.config import VARIANTS, from_dict, to_dict
+from mrnetvlad.data.registry import locate_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.pipelines.evaluate import (
@@ -28,13 +29,6 @@ from mrnetvlad.pipelines.evaluate import (
 )
 
 log = logging.getLogger(__name__)
-
-CORRIDOR_HELP = (
-    "the Corridor dataset (VPR-Bench layout: query/, ref/, ground_truth_new.npy) was not found; "
-    "pass --data DIR, or set MRNETVLAD_DATA to a folder holding corridor/; it is part of the "
-    "VPR-Bench datasets (Zaffar et al., IJCV 2021), which must be downloaded by hand on an offline machine"
-)
-
 
 @dataclass
 class DemoConfig:
@@ -49,26 +43,20 @@ class DemoConfig:
     seed: int = 0
 
 
-default_conf = to_dict(DemoConfig())
-
-
 def find_corridor(data: Path | None) -> Path:
-    """Where the Corridor data is: ``data``, then ``$MRNETVLAD_DATA/corridor``."""
-    candidates = []
-    if data is not None:
-        candidates += [Path(data), Path(data) / "corridor"]
-    elif os.environ.get("MRNETVLAD_DATA"):
-        candidates.append(Path(os.environ["MRNETVLAD_DATA"]) / "corridor")
-    for c in candidates:
-        if (c / "ground_truth_new.npy").is_file() and (c / "query").is_dir() and (c / "ref").is_dir():
-            return c
-    where = f" (looked in {', '.join(str(c) for c in candidates)})" if candidates else ""
-    raise MRNetVLADError(CORRIDOR_HELP + where)
+    """Where the Corridor data is: ``data`` (its folder or a root holding it), then
+    ``$MRNETVLAD_DATA/corridor`` (the registry's entry says which files it needs)."""
+    try:
+        return locate_dataset("corridor", folder=data)
+    except MRNetVLADError as err:
+        raise MRNetVLADError(f"the Corridor dataset was not found; pass --data DIR or set MRNETVLAD_DATA ({err})") from None
 
 
-def main(conf: DemoConfig | None = None, data: Path | None = None, out: Path = Path("outputs/demo"), progress: bool = True) -> dict:
-    """Run the demo; returns the results dict written to ``out/results.json``."""
-    conf = conf or DemoConfig()
+def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: Path = Path("outputs/demo"),
+         progress: bool = True) -> dict:
+    """Run the demo (``conf``: a :class:`DemoConfig`, a dict of its fields or None); returns the
+    results dict written to ``out/results.json``."""
+    conf = from_dict(DemoConfig, conf)
     folder = find_corridor(data)
     out = Path(out)
     check_writable_dir(out / "results.json", "demo output")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mrnetvlad.config import check_variant, parse_resize, to_dict
+from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
@@ -59,9 +59,6 @@ class EvaluateConfig:
     bootstrap: int = 1000
     skip_small_levels: bool = False
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
-
-
-default_conf = to_dict(EvaluateConfig())
 
 
 @dataclass
@@ -160,9 +157,11 @@ def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | 
     }
 
 
-def main(conf: EvaluateConfig, json_path: Path | None = None, progress: bool = True) -> dict:
-    """Evaluate every variant of ``conf``; writes ``json_path`` (one variant: its results at the
-    top level; several: ``{"variants": {...}}``). Returns the results dict."""
+def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: bool = True) -> dict:
+    """Evaluate every variant of ``conf`` (an :class:`EvaluateConfig` or a dict of its fields);
+    writes ``json_path`` (one variant: its results at the top level; several:
+    ``{"variants": {...}}``). Returns the results dict."""
+    conf = from_dict(EvaluateConfig, conf)
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)

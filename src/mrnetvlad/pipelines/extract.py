@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mrnetvlad.config import check_variant, parse_resize, to_dict
+from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.images import iter_batches, list_images
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
@@ -40,12 +40,11 @@ class ExtractConfig:
     skip_small_levels: bool = False
 
 
-default_conf = to_dict(ExtractConfig())
+def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Path:
+    """Describe every image under ``images_dir`` into ``out`` (h5); returns ``out``.
 
-
-def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progress: bool = True) -> Path:
-    """Describe every image under ``images_dir`` into ``out`` (h5); returns ``out``."""
-    conf = conf or ExtractConfig()
+    ``conf``: an :class:`ExtractConfig`, a dict of its fields, or None for the defaults."""
+    conf = from_dict(ExtractConfig, conf)
     check_variant(conf.variant)
     if conf.dtype not in ("float32", "float16"):
         raise MRNetVLADError(f"dtype: expected float32 or float16, got {conf.dtype!r}")

@@ -7,17 +7,33 @@ The training set is the one recorded in the checkpoint's training config (``data
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from mrnetvlad.config import from_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import load_checkpoint, read_checkpoint
 from mrnetvlad.training.pca import append_pca, fit_pca
 
 
-def main(checkpoint: str | Path, out: str | Path | None = None, dataset: str | None = None, frames: list[int] | None = None,
-         dim: int = 4096, variants: tuple[str, ...] = ("BR", "BR+MLR"), scales: str | None = None,
-         batch_size: int = 8, progress: bool = True) -> dict:
+@dataclass
+class FitPCAConfig:
+    """Settings of ``fit-pca``; ``dataset`` / ``frames`` None: the checkpoint's training set."""
+
+    dataset: str | None = None
+    frames: list[int] | None = None
+    dim: int = 4096
+    variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
+    scales: str | None = None  # pyramid for BR+MLR (default: the checkpoint's test scales)
+    batch_size: int = 8
+
+
+def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Path | None = None,
+         progress: bool = True) -> dict:
     """Fit PCA per variant on the training database; writes ``out`` (default: in place)."""
+    conf = from_dict(FitPCAConfig, conf)
+    dataset, frames, dim, variants, scales, batch_size = (
+        conf.dataset, conf.frames, conf.dim, tuple(conf.variants), conf.scales, conf.batch_size)
     from mrnetvlad.pipelines.train import load_split
 
     data = read_checkpoint(checkpoint)

@@ -5,6 +5,10 @@
   vocabulary; trained when a checkpoint is given); ``BR+SPC`` of it is NV+SPC.
 * ``gem``, ``densevlad``, ``hog``, ``cohog`` — :mod:`mrnetvlad.baselines`; one descriptor each.
 
+Model methods are :data:`MODEL_METHODS`; baselines are those registered in
+:mod:`mrnetvlad.baselines` (``register_method``). Both lists feed ``--help``, the checks and the
+rows of ``mrnetvlad table``.
+
 Every method returns ranked predictions, so they are all scored by the same code.
 """
 
@@ -19,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from mrnetvlad.baselines import BASELINES
 from mrnetvlad.config import parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.images import load_image
@@ -26,9 +31,46 @@ from mrnetvlad.errors import MRNetVLADError
 
 log = logging.getLogger(__name__)
 
-MODEL_METHODS = ("mrnetvlad", "netvlad")
-BASELINE_METHODS = ("gem", "densevlad", "hog", "cohog")
-METHODS = MODEL_METHODS + BASELINE_METHODS
+@dataclass(frozen=True)
+class ModelMethod:
+    """A method that is the MR-NetVLAD model itself: its variants (in table order) and labels."""
+
+    name: str
+    labels: dict[str, str]  # variant -> row label of comparison tables
+    help: str
+    refused: dict[str, str] = field(default_factory=dict)  # variant -> why it is not offered
+
+
+MODEL_METHODS: dict[str, ModelMethod] = {
+    m.name: m for m in (
+        ModelMethod("netvlad", {"BR": "NetVLAD (NV)", "BR+SPC": "NV + SPC"}, "L=1; with BR+SPC: NV+SPC",
+                    {"BR+MLR": "netvlad has one resolution (L=1); BR+MLR would equal BR"}),
+        ModelMethod("mrnetvlad", {"BR": "MR-NetVLAD BR", "BR+SPC": "MR-NetVLAD BR + SPC",
+                                  "BR+MLR": "MR-NetVLAD BR + MLR"}, "the pyramid, default L=10"),
+    )
+}
+
+#: The baselines by name: the live registry of :mod:`mrnetvlad.baselines` (methods registered
+#: there appear here).
+BASELINE_METHODS = BASELINES
+
+
+def method_names() -> list[str]:
+    """Every method ``evaluate`` and ``table`` accept: the baselines, then the model methods."""
+    return [e.name for e in BASELINE_METHODS.values()] + list(MODEL_METHODS)
+
+
+def methods_help() -> str:
+    """One line naming every method (for ``--help``)."""
+    model = [f"{m.name} ({m.help})" for m in reversed(MODEL_METHODS.values())]
+    base = [f"{e.name} ({e.help})" if e.help else e.name for e in BASELINE_METHODS.values()]
+    return ", ".join(model + base)
+
+
+def table_rows() -> list[tuple[str, str, str]]:
+    """Rows of the comparison table: ``(method, variant, label)`` of every registered method."""
+    rows = [(e.name, "BR", e.label) for e in BASELINE_METHODS.values()]
+    return rows + [(m.name, v, label) for m in MODEL_METHODS.values() for v, label in m.labels.items()]
 
 
 def check_method(method: str, variants: Sequence[str]) -> None:
@@ -37,11 +79,13 @@ def check_method(method: str, variants: Sequence[str]) -> None:
 
     if method in UNAVAILABLE_METHODS:
         raise MRNetVLADError(f"method {method!r} is not available: {UNAVAILABLE_METHODS[method]}")
-    if method not in METHODS:
-        raise MRNetVLADError(f"method: unknown {method!r}, expected one of {', '.join(METHODS)}")
-    if method == "netvlad" and "BR+MLR" in variants:
-        raise MRNetVLADError("variant: netvlad has one resolution (L=1); BR+MLR would equal BR")
-    if method in BASELINE_METHODS and list(variants) != ["BR"]:
+    if method not in method_names():
+        raise MRNetVLADError(f"method: unknown {method!r}, expected one of {', '.join(method_names())}")
+    model = MODEL_METHODS.get(method)
+    for v in variants:
+        if model is not None and v in model.refused:
+            raise MRNetVLADError(f"variant: {model.refused[v]}")
+    if model is None and list(variants) != ["BR"]:
         raise MRNetVLADError(f"variant: {method} has no descriptor variants (only the default)")
 
 
@@ -75,8 +119,10 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
     from mrnetvlad.baselines import get_method
 
     size = parse_resize(conf.resize)
+    from mrnetvlad.baselines import method_arguments
+
     kwargs = {}
-    if method == "gem":
+    if "encoder" in method_arguments(method):  # a method pooling the encoder's feature map
         from mrnetvlad.pipelines.common import make_model
 
         model = make_model(conf.weights, conf.checkpoint, None, conf.resize).eval()

@@ -17,28 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mrnetvlad.config import to_dict
+from mrnetvlad.config import from_dict, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir, write_json
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, score_variant
-from mrnetvlad.pipelines.methods import MethodOutput, check_method
+from mrnetvlad.pipelines.methods import MethodOutput, check_method, method_names, table_rows
 
 log = logging.getLogger(__name__)
-
-# Rows of the table: (method, variant, label).
-ROWS = [
-    ("hog", "BR", "HOG"),
-    ("cohog", "BR", "CoHOG"),
-    ("densevlad", "BR", "DenseVLAD"),
-    ("gem", "BR", "GeM (VGG-16)"),
-    ("netvlad", "BR", "NetVLAD (NV)"),
-    ("netvlad", "BR+SPC", "NV + SPC"),
-    ("mrnetvlad", "BR", "MR-NetVLAD BR"),
-    ("mrnetvlad", "BR+SPC", "MR-NetVLAD BR + SPC"),
-    ("mrnetvlad", "BR+MLR", "MR-NetVLAD BR + MLR"),
-]
 
 # The paper's supplementary VPR-Bench table (R@1 / R@5, percent), for the rows we also compute.
 # Its Nordland is VPR-Bench's Nordland, not our 64x32 nordland64 subset.
@@ -66,7 +53,7 @@ class TableConfig:
     """Settings of ``table``."""
 
     datasets: list[str] = field(default_factory=lambda: ["corridor", "nordland64"])
-    methods: list[str] = field(default_factory=lambda: ["hog", "cohog", "densevlad", "gem", "netvlad", "mrnetvlad"])
+    methods: list[str] = field(default_factory=method_names)  # every registered method
     resize: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_RESIZE))
     # Keep every N-th query and database image (same N on both sides keeps aligned traverses aligned).
     subsample: dict[str, int] = field(default_factory=lambda: {"nordland64": 12})
@@ -120,15 +107,17 @@ def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
     return outs
 
 
-def main(conf: TableConfig, out: Path, progress: bool = True) -> dict:
+def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
     """Run the table; returns ``{dataset: {label: cell}}`` and writes ``table.md``/``table.png``."""
+    conf = from_dict(TableConfig, conf)
     from mrnetvlad.pipelines.evaluate import describe_with_method
 
     for m in conf.methods:
         check_method(m, ["BR"])
     out = Path(out)
     check_writable_dir(out / "table.md", "table output")
-    rows = [r for r in ROWS if r[0] in conf.methods]
+    all_rows = table_rows()  # (method, variant, label) of every registered method
+    rows = [r for r in all_rows if r[0] in conf.methods]
     cells: dict[str, dict[str, dict]] = {}
     for ds_name in conf.datasets:
         dataset = load_dataset(ds_name)
@@ -136,7 +125,7 @@ def main(conf: TableConfig, out: Path, progress: bool = True) -> dict:
         resize = conf.resize.get(ds_name, "640x480")
         cells[ds_name] = {}
         for method in conf.methods:
-            variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in ROWS].index)
+            variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
             ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
                                 checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,

@@ -222,10 +222,12 @@ def prepare_prefix(conf: TrainConfig, model: MRNetVLAD, sets: Sequence[Dataset |
     return prefix
 
 
-def main(conf: TrainConfig, out_dir: str | Path, resume: bool = False, progress: bool = True,
+def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, progress: bool = True,
          dist: tuple[int, int] = (0, 1), step_callback=None) -> dict:
-    """Run the whole chain of ``conf``; writes ``out_dir/{last,best}.pth``, ``history.json``,
-    ``results.json``. ``resume``: continue from ``out_dir/last.pth``. Returns the results dict."""
+    """Run the whole chain of ``conf`` (a :class:`TrainConfig` or a dict of its fields); writes
+    ``out_dir/{last,best}.pth``, ``history.json``, ``results.json``. ``resume``: continue from
+    ``out_dir/last.pth``. Returns the results dict."""
+    conf = from_dict(TrainConfig, conf)
     out_dir = Path(out_dir)
     if dist[0] == 0:
         check_writable_dir(out_dir / "last.pth", "output folder")

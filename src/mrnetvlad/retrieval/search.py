@@ -8,7 +8,8 @@ matrix of the database is ever made.
 
 For databases too large for float32 in memory, or to search many times faster, ``index`` may
 name a compressed faiss index, always with the inner-product metric, trained on (a seeded sample
-of) the database:
+of) the database. Index types are registered with :func:`register_index` (the recipe for adding
+one is ``docs/extend/index.md``); the built-in ones:
 
 * ``"ivfpq-refine"`` (the fast, accurate choice): an inverted file over a PCA sketch of the
   descriptors (256 dims by default) holding 4-bit fast-scan PQ codes finds ``k_factor * k``
@@ -31,6 +32,8 @@ those slots hold index ``-1`` and similarity ``-inf`` (scoring ignores them).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import faiss
 import numpy as np
@@ -100,11 +103,115 @@ def parse_index_spec(spec: str) -> tuple[str, dict]:
     return name.strip(), dict(parse_index_setting(s) for s in settings.split(";") if s.strip())
 
 
+@dataclass(frozen=True)
+class IndexPlan:
+    """What a registered index type returns: the faiss index to build and its search settings.
+
+    Attributes:
+        factory: faiss factory string (``"Flat"`` is exact search, streamed without an index).
+        nprobe: inverted lists visited per query (IVF indices), or None.
+        k_factor: candidates re-ranked per result (``Refine`` indices), or None.
+    """
+
+    factory: str
+    nprobe: int | None = None
+    k_factor: float | None = None
+
+
+#: An index type: ``(num_database, dim, params) -> IndexPlan``. It pops the ``params`` it reads;
+#: any left over are refused as unknown. ``nprobe`` and ``k_factor`` arrive as keyword
+#: arguments (None when not set) because every IVF / Refine index takes them.
+IndexType = Callable[..., IndexPlan]
+
+_INDEX_TYPES: dict[str, IndexType] = {}
+
+
+def register_index(*names: str) -> Callable[[IndexType], IndexType]:
+    """Decorator registering an index type under ``names`` (the first is listed in ``--help``,
+    the others are aliases); its docstring's first line is its help."""
+
+    def add(fn: IndexType) -> IndexType:
+        for n in names:
+            _INDEX_TYPES[n.lower()] = fn
+        fn.index_names = names
+        return fn
+
+    return add
+
+
+def index_types() -> dict[str, str]:
+    """Registered index names and their one-line help (aliases left out)."""
+    out = {}
+    for fn in dict.fromkeys(_INDEX_TYPES.values()):
+        out[fn.index_names[0]] = (fn.__doc__ or "").strip().splitlines()[0] if fn.__doc__ else ""
+    return out
+
+
+def _nlist_default(num_database: int) -> int:
+    # faiss k-means wants >= 39 training points per centroid.
+    return max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
+
+
+@register_index("flat", "exact", "flatip")
+def _flat(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
+    """exact inner product (streamed, no copy of the database)"""
+    return IndexPlan("Flat", nprobe, k_factor)
+
+
+@register_index("ivfpq-refine")
+def _ivfpq_refine(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
+    """fast, keeps the exact order: IVF + 4-bit PQ of a PCA sketch, re-ranked on float16 vectors"""
+    # The sketch keeps the scan cheap and the re-ranking keeps the order of the exact search.
+    nlist = max(1, min(int(params.pop("nlist", _nlist_default(num_database))), num_database))
+    sketch = int(params.pop("sketch_dim", min(256, dim)))
+    if not 1 <= sketch <= dim:
+        raise MRNetVLADError(f"index ivfpq-refine: sketch_dim={sketch} must be in 1..{dim}")
+    m = int(params.pop("m", max(1, sketch // 2)))
+    if m < 1 or sketch % m:
+        raise MRNetVLADError(f"index ivfpq-refine: m={m} must divide the sketch dimension {sketch}")
+    refine = str(params.pop("refine", "SQfp16"))
+    if refine not in REFINE_CODES:
+        raise MRNetVLADError(f"index ivfpq-refine: refine='{refine}', expected one of {', '.join(REFINE_CODES)}")
+    pca = f"PCA{sketch}," if sketch < dim else ""
+    return IndexPlan(f"{pca}IVF{nlist},PQ{m}x4fs,Refine({refine})",
+                     max(1, min(nlist, 64)) if nprobe is None else nprobe, 2.0 if k_factor is None else k_factor)
+
+
+@register_index("ivfpq")
+def _ivfpq(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
+    """IVF-PQ sized from the database (smaller; its order drifts from the exact one)"""
+    # Size nlist and the PQ code book (2**nbits centroids per sub-quantiser) to what the
+    # database can train.
+    nlist = max(1, min(int(params.pop("nlist", _nlist_default(num_database))), num_database))
+    m = int(params.pop("m", _divisor_at_most(dim, 64)))
+    if m < 1 or dim % m:
+        raise MRNetVLADError(f"index ivfpq: m={m} must divide the descriptor dimension {dim}")
+    nbits_default = 8
+    while nbits_default > 4 and num_database < 39 * 2**nbits_default:
+        nbits_default -= 1
+    nbits = int(params.pop("nbits", nbits_default))
+    return IndexPlan(f"IVF{nlist},PQ{m}x{nbits}", max(1, min(nlist, 32)) if nprobe is None else nprobe, k_factor)
+
+
+def _check_plan(plan: object, name: str) -> IndexPlan:
+    if not isinstance(plan, IndexPlan):
+        raise MRNetVLADError(f"index '{name}': its index type returned {type(plan).__name__}, expected an IndexPlan")
+    if not isinstance(plan.factory, str) or not plan.factory.strip():
+        raise MRNetVLADError(f"index '{name}': factory {plan.factory!r} is not a faiss factory string")
+    n, k = plan.nprobe, plan.k_factor
+    if n is not None and (not isinstance(n, (int, float)) or isinstance(n, bool) or int(n) != n or n < 1):
+        raise MRNetVLADError(f"index '{name}': nprobe={n!r}, expected an integer >= 1")
+    if k is not None and (not isinstance(k, (int, float)) or isinstance(k, bool) or not k > 0):
+        raise MRNetVLADError(f"index '{name}': k_factor={k!r}, expected a number > 0")
+    return plan
+
+
 def resolve_index_config(
     index: str, num_database: int, dim: int, index_params: dict | None = None
 ) -> dict:
     """The effective index configuration for a database of ``num_database`` x ``dim``.
 
+    ``index`` is a registered index type (:func:`index_types`) or else a faiss factory string.
     Returns a dict with ``index`` (the name asked for), ``factory`` (the faiss factory string),
     ``metric`` (``"inner_product"``), ``nprobe`` (IVF indices), ``train_size`` and ``seed``.
     """
@@ -114,46 +221,12 @@ def resolve_index_config(
     max_train = int(params.pop("max_train", DEFAULT_MAX_TRAIN))
     nprobe = params.pop("nprobe", None)
     k_factor = params.pop("k_factor", None)
-    if name.lower() in ("flat", "exact", "flatip"):
-        factory = "Flat"
-    elif name.lower() == "ivfpq":
-        # faiss k-means wants >= 39 training points per centroid: size nlist and the PQ code
-        # book (2**nbits centroids per sub-quantiser) to what the database can train.
-        nlist_default = max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
-        nlist = max(1, min(int(params.pop("nlist", nlist_default)), num_database))
-        m = int(params.pop("m", _divisor_at_most(dim, 64)))
-        if m < 1 or dim % m:
-            raise MRNetVLADError(f"index ivfpq: m={m} must divide the descriptor dimension {dim}")
-        nbits_default = 8
-        while nbits_default > 4 and num_database < 39 * 2**nbits_default:
-            nbits_default -= 1
-        nbits = int(params.pop("nbits", nbits_default))
-        factory = f"IVF{nlist},PQ{m}x{nbits}"
-        if nprobe is None:
-            nprobe = max(1, min(nlist, 32))
-    elif name.lower() == "ivfpq-refine":
-        # Two stages (see the module doc): candidates from 4-bit fast-scan PQ codes of a PCA
-        # sketch, re-ranked on scalar-quantised (float16 by default) full vectors. The sketch keeps the scan
-        # cheap and the re-ranking keeps the order of the exact search.
-        nlist_default = max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
-        nlist = max(1, min(int(params.pop("nlist", nlist_default)), num_database))
-        sketch = int(params.pop("sketch_dim", min(256, dim)))
-        if not 1 <= sketch <= dim:
-            raise MRNetVLADError(f"index ivfpq-refine: sketch_dim={sketch} must be in 1..{dim}")
-        m = int(params.pop("m", max(1, sketch // 2)))
-        if m < 1 or sketch % m:
-            raise MRNetVLADError(f"index ivfpq-refine: m={m} must divide the sketch dimension {sketch}")
-        refine = str(params.pop("refine", "SQfp16"))
-        if refine not in REFINE_CODES:
-            raise MRNetVLADError(f"index ivfpq-refine: refine='{refine}', expected one of {', '.join(REFINE_CODES)}")
-        pca = f"PCA{sketch}," if sketch < dim else ""
-        factory = f"{pca}IVF{nlist},PQ{m}x4fs,Refine({refine})"
-        if nprobe is None:
-            nprobe = max(1, min(nlist, 64))
-        if k_factor is None:
-            k_factor = 2.0
+    index_type = _INDEX_TYPES.get(name.lower())
+    if index_type is None:  # a faiss factory string, used as given
+        plan = _check_plan(IndexPlan(name, nprobe, k_factor), name)
     else:
-        factory = name
+        plan = _check_plan(index_type(num_database, dim, params, nprobe=nprobe, k_factor=k_factor), name)
+    factory, nprobe, k_factor = plan.factory, plan.nprobe, plan.k_factor
     if params:
         raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")
     if nprobe is None and factory.upper().startswith("IVF"):
