@@ -51,7 +51,8 @@ class DatasetFormat:
     max_parts: int
 
 
-_FORMATS: dict[str, DatasetFormat] = {}
+#: Every registered spec kind by name (filled by :func:`register_format`).
+DATASET_FORMATS: dict[str, DatasetFormat] = {}
 
 
 def _arity(form: str) -> tuple[int, int]:
@@ -72,18 +73,13 @@ def register_format(kind: str, form: str, reader: Reader) -> DatasetFormat:
         raise MRNetVLADError(f"dataset format {kind!r}: form {form!r} must start with '{kind}:'")
     lo, hi = _arity(form)
     entry = DatasetFormat(kind, form, reader, lo, hi)
-    _FORMATS[kind] = entry
+    DATASET_FORMATS[kind] = entry
     return entry
-
-
-def dataset_formats() -> dict[str, str]:
-    """Registered spec kinds and their forms, in registration order."""
-    return {k: f.form for k, f in _FORMATS.items()}
 
 
 def spec_forms() -> tuple[str, ...]:
     """Every spec form, e.g. for help texts and error messages."""
-    return tuple(f.form for f in _FORMATS.values())
+    return tuple(f.form for f in DATASET_FORMATS.values())
 
 
 def _read_traverses_spec(query_dir: str, db_dir: str, tolerance: str | None = None,
@@ -114,7 +110,7 @@ SPEC_FORMS = spec_forms()
 
 def read_spec(kind: str, rest: str, radius: float | None = None, check_images: bool = True) -> Dataset:
     """Load ``KIND:REST`` with the registered reader and check that it returned a valid Dataset."""
-    entry = _FORMATS[kind]
+    entry = DATASET_FORMATS[kind]
     parts = [p.strip() for p in rest.split(",")]
     if not (entry.min_parts <= len(parts) <= entry.max_parts) or any(not p for p in parts):
         raise MRNetVLADError(f"dataset spec '{kind}:{rest}': expected {entry.form}")
@@ -150,12 +146,13 @@ class NamedDataset:
         return [folder / e for e in self.expected if not (folder / e).exists()]
 
 
-_NAMED: dict[str, NamedDataset] = {}
+#: Every named dataset by name (filled by :func:`register_dataset`).
+NAMED_DATASETS: dict[str, NamedDataset] = {}
 
 
 def register_dataset(entry: NamedDataset) -> NamedDataset:
     """Make ``entry.name`` a dataset spec of its own."""
-    _NAMED[entry.name] = entry
+    NAMED_DATASETS[entry.name] = entry
     return entry
 
 
@@ -257,7 +254,7 @@ for _n, _f, _d in (
 
 def list_datasets() -> dict[str, str]:
     """Named datasets and a one-line description of each."""
-    return {name: entry.description for name, entry in _NAMED.items()}
+    return {name: entry.description for name, entry in NAMED_DATASETS.items()}
 
 
 def _data_root(data_root: Path | None) -> Path | None:
@@ -268,11 +265,11 @@ def _data_root(data_root: Path | None) -> Path | None:
 
 
 def _named(name: str) -> NamedDataset:
-    entry = _NAMED.get(name.strip().lower())
+    entry = NAMED_DATASETS.get(name.strip().lower())
     if entry is None:
         raise MRNetVLADError(
             f"unknown dataset '{name}': expected one of the forms {'; '.join(spec_forms())}; "
-            f"or a named dataset: {', '.join(_NAMED)}"
+            f"or a named dataset: {', '.join(NAMED_DATASETS)}"
         )
     return entry
 
@@ -324,7 +321,7 @@ def load_dataset(
     spec = spec.strip()
     kind, sep, rest = spec.partition(":")
     # A Windows drive letter ("C:\...") is not a format prefix.
-    if sep and len(kind) > 1 and kind in _FORMATS:
+    if sep and len(kind) > 1 and kind in DATASET_FORMATS:
         return read_spec(kind, rest, radius, check_images)
     entry = _named(spec)
     return entry.loader(locate_dataset(entry.name, data_root), radius, check_images)

@@ -8,8 +8,8 @@ matrix of the database is ever made.
 
 For databases too large for float32 in memory, or to search many times faster, ``index`` may
 name a compressed faiss index, always with the inner-product metric, trained on (a seeded sample
-of) the database. Index types are registered with :func:`register_index` (the recipe for adding
-one is ``docs/extend/index.md``); the built-in ones:
+of) the database. Index types (:mod:`mrnetvlad.retrieval.indexes`) are registered once with
+:func:`register_index` (the recipe for adding one is ``docs/extend/index.md``); the built-in ones:
 
 * ``"ivfpq-refine"`` (the fast, accurate choice): an inverted file over a PCA sketch of the
   descriptors (256 dims by default) holding 4-bit fast-scan PQ codes finds ``k_factor * k``
@@ -31,22 +31,17 @@ those slots hold index ``-1`` and similarity ``-inf`` (scoring ignores them).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import faiss
 import numpy as np
 from tqdm import tqdm
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.retrieval.indexes import IndexPlan, flat, ivfpq, ivfpq_refine
 
 #: Largest number of database vectors used to train a compressed index (seeded sample).
 DEFAULT_MAX_TRAIN = 100_000
-
-#: Codes ``ivfpq-refine`` may re-rank with (faiss factory names): 8-bit, 16-bit float, exact.
-REFINE_CODES = ("SQ8", "SQfp16", "Flat")
-
 
 def _as_2d(x: np.ndarray, label: str) -> np.ndarray:
     if not isinstance(x, np.ndarray) and not hasattr(x, "shape"):
@@ -68,13 +63,6 @@ def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
     norms = np.linalg.norm(out, axis=1, keepdims=True)
     np.divide(out, norms, out=out, where=norms > 0)
     return out
-
-
-def _divisor_at_most(n: int, limit: int) -> int:
-    for m in range(min(limit, n), 0, -1):
-        if n % m == 0:
-            return m
-    return 1
 
 
 def parse_index_setting(text: str) -> tuple[str, int | float | str]:
@@ -103,94 +91,34 @@ def parse_index_spec(spec: str) -> tuple[str, dict]:
     return name.strip(), dict(parse_index_setting(s) for s in settings.split(";") if s.strip())
 
 
-@dataclass(frozen=True)
-class IndexPlan:
-    """What a registered index type returns: the faiss index to build and its search settings.
-
-    Attributes:
-        factory: faiss factory string (``"Flat"`` is exact search, streamed without an index).
-        nprobe: inverted lists visited per query (IVF indices), or None.
-        k_factor: candidates re-ranked per result (``Refine`` indices), or None.
-    """
-
-    factory: str
-    nprobe: int | None = None
-    k_factor: float | None = None
-
-
-#: An index type: ``(num_database, dim, params) -> IndexPlan``. It pops the ``params`` it reads;
-#: any left over are refused as unknown. ``nprobe`` and ``k_factor`` arrive as keyword
-#: arguments (None when not set) because every IVF / Refine index takes them.
+#: An index type (see :mod:`mrnetvlad.retrieval.indexes`): ``(num_database, dim, params,
+#: nprobe=, k_factor=) -> IndexPlan``.
 IndexType = Callable[..., IndexPlan]
 
-_INDEX_TYPES: dict[str, IndexType] = {}
+#: Every registered index type by (lower-case) name, aliases included.
+INDEX_TYPES: dict[str, IndexType] = {}
 
 
-def register_index(*names: str) -> Callable[[IndexType], IndexType]:
-    """Decorator registering an index type under ``names`` (the first is listed in ``--help``,
-    the others are aliases); its docstring's first line is its help."""
+def register_index(fn: IndexType, *names: str) -> IndexType:
+    """Register index type ``fn`` under ``names`` (the first is listed in ``--help``, the others
+    are aliases); the first line of its docstring is its help. Returns ``fn``."""
+    if not names:
+        raise MRNetVLADError(f"register_index({getattr(fn, '__name__', fn)!r}): give at least one name")
+    for n in names:
+        INDEX_TYPES[n.lower()] = fn
+    fn.index_names = names
+    return fn
 
-    def add(fn: IndexType) -> IndexType:
-        for n in names:
-            _INDEX_TYPES[n.lower()] = fn
-        fn.index_names = names
-        return fn
 
-    return add
+register_index(flat, "flat", "exact", "flatip")
+register_index(ivfpq_refine, "ivfpq-refine")
+register_index(ivfpq, "ivfpq")
 
 
 def index_types() -> dict[str, str]:
     """Registered index names and their one-line help (aliases left out)."""
-    out = {}
-    for fn in dict.fromkeys(_INDEX_TYPES.values()):
-        out[fn.index_names[0]] = (fn.__doc__ or "").strip().splitlines()[0] if fn.__doc__ else ""
-    return out
-
-
-def _nlist_default(num_database: int) -> int:
-    # faiss k-means wants >= 39 training points per centroid.
-    return max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
-
-
-@register_index("flat", "exact", "flatip")
-def _flat(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
-    """exact inner product (streamed, no copy of the database)"""
-    return IndexPlan("Flat", nprobe, k_factor)
-
-
-@register_index("ivfpq-refine")
-def _ivfpq_refine(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
-    """fast, keeps the exact order: IVF + 4-bit PQ of a PCA sketch, re-ranked on float16 vectors"""
-    # The sketch keeps the scan cheap and the re-ranking keeps the order of the exact search.
-    nlist = max(1, min(int(params.pop("nlist", _nlist_default(num_database))), num_database))
-    sketch = int(params.pop("sketch_dim", min(256, dim)))
-    if not 1 <= sketch <= dim:
-        raise MRNetVLADError(f"index ivfpq-refine: sketch_dim={sketch} must be in 1..{dim}")
-    m = int(params.pop("m", max(1, sketch // 2)))
-    if m < 1 or sketch % m:
-        raise MRNetVLADError(f"index ivfpq-refine: m={m} must divide the sketch dimension {sketch}")
-    refine = str(params.pop("refine", "SQfp16"))
-    if refine not in REFINE_CODES:
-        raise MRNetVLADError(f"index ivfpq-refine: refine='{refine}', expected one of {', '.join(REFINE_CODES)}")
-    pca = f"PCA{sketch}," if sketch < dim else ""
-    return IndexPlan(f"{pca}IVF{nlist},PQ{m}x4fs,Refine({refine})",
-                     max(1, min(nlist, 64)) if nprobe is None else nprobe, 2.0 if k_factor is None else k_factor)
-
-
-@register_index("ivfpq")
-def _ivfpq(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
-    """IVF-PQ sized from the database (smaller; its order drifts from the exact one)"""
-    # Size nlist and the PQ code book (2**nbits centroids per sub-quantiser) to what the
-    # database can train.
-    nlist = max(1, min(int(params.pop("nlist", _nlist_default(num_database))), num_database))
-    m = int(params.pop("m", _divisor_at_most(dim, 64)))
-    if m < 1 or dim % m:
-        raise MRNetVLADError(f"index ivfpq: m={m} must divide the descriptor dimension {dim}")
-    nbits_default = 8
-    while nbits_default > 4 and num_database < 39 * 2**nbits_default:
-        nbits_default -= 1
-    nbits = int(params.pop("nbits", nbits_default))
-    return IndexPlan(f"IVF{nlist},PQ{m}x{nbits}", max(1, min(nlist, 32)) if nprobe is None else nprobe, k_factor)
+    doc = {fn.index_names[0]: (fn.__doc__ or "").strip() for fn in dict.fromkeys(INDEX_TYPES.values())}
+    return {name: text.splitlines()[0] if text else "" for name, text in doc.items()}
 
 
 def _check_plan(plan: object, name: str) -> IndexPlan:
@@ -221,7 +149,7 @@ def resolve_index_config(
     max_train = int(params.pop("max_train", DEFAULT_MAX_TRAIN))
     nprobe = params.pop("nprobe", None)
     k_factor = params.pop("k_factor", None)
-    index_type = _INDEX_TYPES.get(name.lower())
+    index_type = INDEX_TYPES.get(name.lower())
     if index_type is None:  # a faiss factory string, used as given
         plan = _check_plan(IndexPlan(name, nprobe, k_factor), name)
     else:
