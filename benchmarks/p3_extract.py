@@ -47,7 +47,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
         def e2e() -> None:
             run_no[0] += 1
             with ctx.autocast():
-                extract.main(img_dir, tmp / f"out{run_no[0]}.h5", conf, progress=False)
+                extract.main(conf, img_dir, tmp / f"out{run_no[0]}.h5", progress=False)
 
         def bare() -> None:
             with torch.inference_mode(), ctx.autocast():

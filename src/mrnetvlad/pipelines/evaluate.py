@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import check_variant, parse_resize, to_dict
+from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
@@ -133,9 +133,10 @@ def score_and_write(dataset: Dataset, outputs: dict[str, MethodOutput], conf: Ev
     return writer.results_document(body) if json_path is None else writer.write_results(json_path, body)
 
 
-def main(conf: EvaluateConfig, json_path: Path | None = None, progress: bool = True) -> dict:
-    """Evaluate every variant of ``conf``; writes ``json_path`` (see :func:`score_and_write`).
-    Returns the results document."""
+def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: bool = True) -> dict:
+    """Evaluate every variant of ``conf`` (an :class:`EvaluateConfig` or a dict of its fields);
+    writes ``json_path`` (see :func:`score_and_write`). Returns the results document."""
+    conf = from_dict(EvaluateConfig, conf)
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mrnetvlad.config import check_variant, parse_resize, to_dict
+from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
@@ -41,12 +41,11 @@ class ExtractConfig:
     backbone: str | None = None
 
 
-default_conf = to_dict(ExtractConfig())
+def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Path:
+    """Describe every image under ``images_dir`` into ``out`` (h5); returns ``out``.
 
-
-def main(images_dir: Path, out: Path, conf: ExtractConfig | None = None, progress: bool = True) -> Path:
-    """Describe every image under ``images_dir`` into ``out`` (h5); returns ``out``."""
-    conf = conf or ExtractConfig()
+    ``conf``: an :class:`ExtractConfig`, a dict of its fields, or None for the defaults."""
+    conf = from_dict(ExtractConfig, conf)
     check_variant(conf.variant)
     if conf.dtype not in ("float32", "float16"):
         raise MRNetVLADError(f"dtype: expected float32 or float16, got {conf.dtype!r}")

@@ -8,7 +8,8 @@ matrix of the database is ever made.
 
 For databases too large for float32 in memory, or to search many times faster, ``index`` may
 name a compressed faiss index, always with the inner-product metric, trained on (a seeded sample
-of) the database:
+of) the database. Index types (:mod:`mrnetvlad.retrieval.indexes`) are registered once with
+:func:`register_index` (the recipe for adding one is ``docs/extend/index.md``); the built-in ones:
 
 * ``"ivfpq-refine"`` (the fast, accurate choice): an inverted file over a PCA sketch of the
   descriptors (256 dims by default) holding 4-bit fast-scan PQ codes finds ``k_factor * k``
@@ -30,20 +31,17 @@ those slots hold index ``-1`` and similarity ``-inf`` (scoring ignores them).
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 
 import faiss
 import numpy as np
 from tqdm import tqdm
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.retrieval.indexes import IndexPlan, flat, ivfpq, ivfpq_refine
 
 #: Largest number of database vectors used to train a compressed index (seeded sample).
 DEFAULT_MAX_TRAIN = 100_000
-
-#: Codes ``ivfpq-refine`` may re-rank with (faiss factory names): 8-bit, 16-bit float, exact.
-REFINE_CODES = ("SQ8", "SQfp16", "Flat")
-
 
 def _as_2d(x: np.ndarray, label: str) -> np.ndarray:
     if not isinstance(x, np.ndarray) and not hasattr(x, "shape"):
@@ -65,13 +63,6 @@ def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
     norms = np.linalg.norm(out, axis=1, keepdims=True)
     np.divide(out, norms, out=out, where=norms > 0)
     return out
-
-
-def _divisor_at_most(n: int, limit: int) -> int:
-    for m in range(min(limit, n), 0, -1):
-        if n % m == 0:
-            return m
-    return 1
 
 
 def parse_index_setting(text: str) -> tuple[str, int | float | str]:
@@ -100,11 +91,55 @@ def parse_index_spec(spec: str) -> tuple[str, dict]:
     return name.strip(), dict(parse_index_setting(s) for s in settings.split(";") if s.strip())
 
 
+#: An index type (see :mod:`mrnetvlad.retrieval.indexes`): ``(num_database, dim, params,
+#: nprobe=, k_factor=) -> IndexPlan``.
+IndexType = Callable[..., IndexPlan]
+
+#: Every registered index type by (lower-case) name, aliases included.
+INDEX_TYPES: dict[str, IndexType] = {}
+
+
+def register_index(fn: IndexType, *names: str) -> IndexType:
+    """Register index type ``fn`` under ``names`` (the first is listed in ``--help``, the others
+    are aliases); the first line of its docstring is its help. Returns ``fn``."""
+    if not names:
+        raise MRNetVLADError(f"register_index({getattr(fn, '__name__', fn)!r}): give at least one name")
+    for n in names:
+        INDEX_TYPES[n.lower()] = fn
+    fn.index_names = names
+    return fn
+
+
+register_index(flat, "flat", "exact", "flatip")
+register_index(ivfpq_refine, "ivfpq-refine")
+register_index(ivfpq, "ivfpq")
+
+
+def index_types() -> dict[str, str]:
+    """Registered index names and their one-line help (aliases left out)."""
+    doc = {fn.index_names[0]: (fn.__doc__ or "").strip() for fn in dict.fromkeys(INDEX_TYPES.values())}
+    return {name: text.splitlines()[0] if text else "" for name, text in doc.items()}
+
+
+def _check_plan(plan: object, name: str) -> IndexPlan:
+    if not isinstance(plan, IndexPlan):
+        raise MRNetVLADError(f"index '{name}': its index type returned {type(plan).__name__}, expected an IndexPlan")
+    if not isinstance(plan.factory, str) or not plan.factory.strip():
+        raise MRNetVLADError(f"index '{name}': factory {plan.factory!r} is not a faiss factory string")
+    n, k = plan.nprobe, plan.k_factor
+    if n is not None and (not isinstance(n, (int, float)) or isinstance(n, bool) or int(n) != n or n < 1):
+        raise MRNetVLADError(f"index '{name}': nprobe={n!r}, expected an integer >= 1")
+    if k is not None and (not isinstance(k, (int, float)) or isinstance(k, bool) or not k > 0):
+        raise MRNetVLADError(f"index '{name}': k_factor={k!r}, expected a number > 0")
+    return plan
+
+
 def resolve_index_config(
     index: str, num_database: int, dim: int, index_params: dict | None = None
 ) -> dict:
     """The effective index configuration for a database of ``num_database`` x ``dim``.
 
+    ``index`` is a registered index type (:func:`index_types`) or else a faiss factory string.
     Returns a dict with ``index`` (the name asked for), ``factory`` (the faiss factory string),
     ``metric`` (``"inner_product"``), ``nprobe`` (IVF indices), ``train_size`` and ``seed``.
     """
@@ -114,46 +149,12 @@ def resolve_index_config(
     max_train = int(params.pop("max_train", DEFAULT_MAX_TRAIN))
     nprobe = params.pop("nprobe", None)
     k_factor = params.pop("k_factor", None)
-    if name.lower() in ("flat", "exact", "flatip"):
-        factory = "Flat"
-    elif name.lower() == "ivfpq":
-        # faiss k-means wants >= 39 training points per centroid: size nlist and the PQ code
-        # book (2**nbits centroids per sub-quantiser) to what the database can train.
-        nlist_default = max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
-        nlist = max(1, min(int(params.pop("nlist", nlist_default)), num_database))
-        m = int(params.pop("m", _divisor_at_most(dim, 64)))
-        if m < 1 or dim % m:
-            raise MRNetVLADError(f"index ivfpq: m={m} must divide the descriptor dimension {dim}")
-        nbits_default = 8
-        while nbits_default > 4 and num_database < 39 * 2**nbits_default:
-            nbits_default -= 1
-        nbits = int(params.pop("nbits", nbits_default))
-        factory = f"IVF{nlist},PQ{m}x{nbits}"
-        if nprobe is None:
-            nprobe = max(1, min(nlist, 32))
-    elif name.lower() == "ivfpq-refine":
-        # Two stages (see the module doc): candidates from 4-bit fast-scan PQ codes of a PCA
-        # sketch, re-ranked on scalar-quantised (float16 by default) full vectors. The sketch keeps the scan
-        # cheap and the re-ranking keeps the order of the exact search.
-        nlist_default = max(1, min(65536, int(4 * math.sqrt(num_database)), num_database // 39))
-        nlist = max(1, min(int(params.pop("nlist", nlist_default)), num_database))
-        sketch = int(params.pop("sketch_dim", min(256, dim)))
-        if not 1 <= sketch <= dim:
-            raise MRNetVLADError(f"index ivfpq-refine: sketch_dim={sketch} must be in 1..{dim}")
-        m = int(params.pop("m", max(1, sketch // 2)))
-        if m < 1 or sketch % m:
-            raise MRNetVLADError(f"index ivfpq-refine: m={m} must divide the sketch dimension {sketch}")
-        refine = str(params.pop("refine", "SQfp16"))
-        if refine not in REFINE_CODES:
-            raise MRNetVLADError(f"index ivfpq-refine: refine='{refine}', expected one of {', '.join(REFINE_CODES)}")
-        pca = f"PCA{sketch}," if sketch < dim else ""
-        factory = f"{pca}IVF{nlist},PQ{m}x4fs,Refine({refine})"
-        if nprobe is None:
-            nprobe = max(1, min(nlist, 64))
-        if k_factor is None:
-            k_factor = 2.0
+    index_type = INDEX_TYPES.get(name.lower())
+    if index_type is None:  # a faiss factory string, used as given
+        plan = _check_plan(IndexPlan(name, nprobe, k_factor), name)
     else:
-        factory = name
+        plan = _check_plan(index_type(num_database, dim, params, nprobe=nprobe, k_factor=k_factor), name)
+    factory, nprobe, k_factor = plan.factory, plan.nprobe, plan.k_factor
     if params:
         raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")
     if nprobe is None and factory.upper().startswith("IVF"):
