@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mrnetvlad.cli.common import add_config_args, conf_from_args
+from mrnetvlad.models.backbones import backbone_names
 from mrnetvlad.pipelines.demo import DemoConfig
 
 
@@ -16,6 +17,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--weights", help="encoder weights (see `mrnetvlad extract --help`)")
     p.add_argument("--resize", help="demo resolution")
+    p.add_argument("--backbone", choices=backbone_names(), help="encoder of the model rows (default vgg16)")
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
 

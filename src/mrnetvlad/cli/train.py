@@ -6,6 +6,7 @@ from pathlib import Path
 
 from mrnetvlad.cli.common import conf_from_args
 from mrnetvlad.config import list_presets
+from mrnetvlad.models.backbones import backbone_names
 
 
 def register(sub) -> None:
@@ -22,6 +23,8 @@ def register(sub) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override epochs")
     p.add_argument("--scales", dest="model.scales", default=None,
                    help="override model.scales (e.g. 1, '1,2,4', 1-10, gaussian:2)")
+    p.add_argument("--backbone", dest="model.backbone", default=None, choices=backbone_names(),
+                   help="override the encoder (model.backbone)")
     p.add_argument("--device", default=None, help="override device (cpu, cuda, cuda:0)")
     p.add_argument("--seed", type=int, default=None, help="override seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -35,6 +35,7 @@ class DemoConfig:
     scales: str = "1-10"
     variants: list[str] = field(default_factory=lambda: list(VARIANTS))
     weights: str = "auto"
+    backbone: str | None = None
     batch_size: int = 8
     grid_queries: int = 8
     seed: int = 0
@@ -59,7 +60,7 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     check_writable_dir(out / "results.json", "demo output")
     ev = EvaluateConfig(
         dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
-        weights=conf.weights, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
+        weights=conf.weights, backbone=conf.backbone, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
     )
     from mrnetvlad.data.registry import load_dataset
 

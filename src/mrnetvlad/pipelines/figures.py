@@ -47,6 +47,7 @@ class SensitivityConfig:
     variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
     scales: str | None = None
     weights: str = "auto"
+    backbone: str | None = None
     checkpoint: str | None = None
     batch_size: int = 8
     seed: int = 0
@@ -64,7 +65,8 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
     check_writable_dir(out, "figure")
     seed_everything(conf.seed)
     dataset = load_dataset(conf.dataset)
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels)
+    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
+                       backbone=conf.backbone)
     ensure_vocabulary(model, dataset.database, progress=progress)
     ev = EvaluateConfig(dataset=conf.dataset, variants=list(conf.variants), bootstrap=0, seed=conf.seed)
     recalls: dict[str, list[float]] = {v: [] for v in conf.variants}

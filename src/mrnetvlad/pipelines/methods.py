@@ -125,8 +125,8 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
     if "encoder" in method_arguments(method):  # a method pooling the encoder's feature map
         from mrnetvlad.pipelines.common import make_model
 
-        model = make_model(conf.weights, conf.checkpoint, None, conf.resize).eval()
-        kwargs = {"encoder": model.encoder, "normalize": model.normalize_input}
+        model = make_model(conf.weights, conf.checkpoint, None, conf.resize, backbone=getattr(conf, "backbone", None)).eval()
+        kwargs = {"encoder": model.encoder, "normalize": model.normalize_input, "conf": {"feature_dim": model.encoder.out_dim}}
     impl = get_method(method, **kwargs)
     t0 = time.perf_counter()
     db_imgs = load_arrays(dataset.database, size, "database images", progress)

@@ -61,6 +61,7 @@ class TableConfig:
     # Keep every N-th query and database image (same N on both sides keeps aligned traverses aligned).
     subsample: dict[str, int] = field(default_factory=lambda: {"nordland64": 12})
     weights: str = "auto"
+    backbone: str | None = None
     checkpoint: str | None = None
     batch_size: int = 8
     bootstrap: int = 1000
@@ -130,9 +131,9 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
         for method in conf.methods:
             variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
             ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
-                                checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
+                                backbone=conf.backbone, checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
-                   "variants": variants, "resize": resize, "weights": conf.weights, "checkpoint": conf.checkpoint, "seed": conf.seed}
+                   "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone, "checkpoint": conf.checkpoint, "seed": conf.seed}
 
             def compute(ev=ev, dataset=dataset):
                 t0 = time.perf_counter()
