@@ -7,7 +7,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mrnetvlad.models.netvlad import MultiResNetVLAD, spc_num_regions
+from mrnetvlad.config import ModelConfig
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.netvlad import SPC_REGION_RULES, MultiResNetVLAD, spc_cells, spc_num_regions
 
 
 def loop_oracle(layer: MultiResNetVLAD, levels: list[torch.Tensor]) -> torch.Tensor:
@@ -108,6 +110,103 @@ def test_spc_regions_match_cropped_maps():
     bottom_right = layer.residual_sums([feat[..., 3:, 4:]])
     assert torch.allclose(regions[:, 1], top_left, atol=1e-5)
     assert torch.allclose(regions[:, 4], bottom_right, atol=1e-5)
+
+
+# conv5 maps (rows, cols) of 640x480 and 320x240 images, and each side's cells per grid 1, 2, 4
+SPC_CELLS = {
+    ("cover", 30): [[(0, 30)], [(0, 15), (15, 30)], [(0, 8), (8, 15), (15, 23), (23, 30)]],
+    ("cover", 40): [[(0, 40)], [(0, 20), (20, 40)], [(0, 10), (10, 20), (20, 30), (30, 40)]],
+    ("cover", 15): [[(0, 15)], [(0, 8), (8, 15)], [(0, 4), (4, 8), (8, 12), (12, 15)]],
+    ("cover", 20): [[(0, 20)], [(0, 10), (10, 20)], [(0, 5), (5, 10), (10, 15), (15, 20)]],
+    # the authors' rule: int(size / g) per cell from 0; 640x480 drops rows 28-29 of the 4x4 grid,
+    # 320x240 row 14 of the 2x2 grid (and rows 12-14 of the 4x4 grid)
+    ("paper", 30): [[(0, 30)], [(0, 15), (15, 30)], [(0, 7), (7, 14), (14, 21), (21, 28)]],
+    ("paper", 40): [[(0, 40)], [(0, 20), (20, 40)], [(0, 10), (10, 20), (20, 30), (30, 40)]],
+    ("paper", 15): [[(0, 15)], [(0, 7), (7, 14)], [(0, 3), (3, 6), (6, 9), (9, 12)]],
+    ("paper", 20): [[(0, 20)], [(0, 10), (10, 20)], [(0, 5), (5, 10), (10, 15), (15, 20)]],
+}
+
+
+@pytest.mark.parametrize("regions,size", sorted(SPC_CELLS))
+def test_spc_cell_boundaries(regions, size):
+    assert [spc_cells(size, g, regions) for g in (1, 2, 4)] == SPC_CELLS[(regions, size)]
+
+
+@pytest.mark.parametrize("regions", ["cover", "paper"])
+@pytest.mark.parametrize("hw", [(30, 40), (15, 20)])
+def test_spc_regions_aggregate_exactly_their_cells(regions, hw):
+    """Region r of grid g is the VLAD sum of the crop rows x cols of its cells (nothing else)."""
+    layer = make_layer()
+    feat = torch.randn(1, 16, *hw)
+    sums = layer.spc_region_sums(feat, regions=regions)
+    r = 0
+    for i, g in enumerate((1, 2, 4)):
+        for r0, r1 in SPC_CELLS[(regions, hw[0])][i]:
+            for c0, c1 in SPC_CELLS[(regions, hw[1])][i]:
+                crop = layer.residual_sums([feat[..., r0:r1, c0:c1]])
+                assert torch.allclose(sums[:, r], crop, atol=1e-4), (g, r0, c0)
+                r += 1
+    assert r == sums.shape[1] == 21
+
+
+def authors_spc_numpy(layer: MultiResNetVLAD, feat: np.ndarray, grids=(1, 2, 4)) -> np.ndarray:
+    """The authors' SPC in NumPy: per grid g, blocks of int(H/g) x int(W/g) positions from 0
+    (leftover rows/columns dropped); each block's VLAD intra-normalised; all concatenated, L2."""
+    w = layer.conv.weight.detach().double().numpy()[:, :, 0, 0]  # (K, D)
+    c = layer.centroids.detach().double().numpy()  # (K, D)
+    x = feat.astype(np.float64)[0]  # (D, H, W)
+    x = x / np.maximum(np.linalg.norm(x, axis=0, keepdims=True), 1e-12)
+    _, h, wd = x.shape
+    blocks = []
+    for g in grids:
+        bh, bw = h // g, wd // g
+        for i in range(g):
+            for j in range(g):
+                part = x[:, i * bh : (i + 1) * bh, j * bw : (j + 1) * bw].reshape(x.shape[0], -1)  # (D, n)
+                logits = w @ part
+                a = np.exp(logits - logits.max(0))
+                a /= a.sum(0)
+                vlad = a @ part.T - a.sum(1)[:, None] * c  # (K, D)
+                blocks.append(vlad / np.maximum(np.linalg.norm(vlad, axis=1, keepdims=True), 1e-12))
+    out = np.concatenate(blocks).reshape(-1)
+    return out / np.linalg.norm(out)
+
+
+@pytest.mark.parametrize("hw", [(30, 40), (15, 20)])
+def test_spc_paper_equals_the_authors_rule(hw):
+    layer = make_layer()
+    feat = torch.randn(1, 16, *hw)
+    ours = layer.spc(feat, regions="paper")[0].detach().double().numpy()
+    ref = authors_spc_numpy(layer, feat.numpy())
+    assert np.abs(ours - ref).max() < 1e-5
+    cover = layer.spc(feat)[0].detach().double().numpy()
+    assert np.abs(cover - ref).max() > 1e-3  # the default keeps the rows "paper" drops
+
+
+def test_spc_regions_setting():
+    assert set(SPC_REGION_RULES) == {"cover", "paper"}
+    for name in SPC_REGION_RULES:  # the model config accepts exactly the registered rules
+        ModelConfig(spc_regions=name).validate()
+    assert ModelConfig().spc_regions == "cover"
+    with pytest.raises(MRNetVLADError, match="spc_regions"):
+        ModelConfig(spc_regions="floor").validate()
+    with pytest.raises(MRNetVLADError, match="spc_regions"):
+        make_layer().spc(torch.randn(1, 16, 4, 4), regions="floor")
+
+
+def test_model_passes_spc_regions():
+    from mrnetvlad.models.model import MRNetVLAD
+
+    torch.manual_seed(0)
+    cover = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [80, 48], "weights": "random"}).eval()
+    paper = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [80, 48], "weights": "random", "spc_regions": "paper"})
+    paper.load_state_dict(cover.state_dict())
+    x = torch.rand(1, 3, 48, 80)  # a 3x5 conv5 map: "paper" drops row 2 of the 2x2 grid
+    with torch.inference_mode():
+        base = cover.encode_levels(x)[0]
+        got = paper.eval()(x, "BR+SPC")
+        assert torch.allclose(got, cover.pool.spc(base, regions="paper"), atol=1e-6)
+        assert not torch.allclose(got, cover(x, "BR+SPC"), atol=1e-4)
 
 
 def test_spc_descriptor_normalised():

@@ -71,6 +71,10 @@ class ModelConfig:
     # equal ``num_clusters`` (the descriptor keeps K * D entries); stride pyramids with the base
     # level (factor 1) only, and no ``skip_small_levels`` (each level owns a block).
     scale_clusters: list[int] | None = None
+    # BR+SPC regions: "cover" cuts each side so that every conv5 position is in one region per
+    # grid; "paper" cuts int(size / g) positions per cell from 0 and drops the leftover rows and
+    # columns, as the authors' spnetvlad does (mrnetvlad.models.netvlad.SPC_REGION_RULES).
+    spc_regions: str = "cover"
 
     def validate(self) -> None:
         from mrnetvlad.models.pyramid import parse_scales
@@ -79,6 +83,8 @@ class ModelConfig:
             raise MRNetVLADError(f"num_clusters: expected >= 1, got {self.num_clusters}")
         if self.encoder_dim != 512:
             raise MRNetVLADError(f"encoder_dim: VGG-16 conv5_3 has 512 channels, got {self.encoder_dim}")
+        if self.spc_regions not in ("cover", "paper"):
+            raise MRNetVLADError(f"spc_regions: unknown {self.spc_regions!r}, expected one of cover, paper")
         spec = parse_scales(self.scales)
         if self.scale_clusters is not None:
             self._validate_scale_clusters(spec)

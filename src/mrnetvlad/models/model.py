@@ -156,7 +156,7 @@ class MRNetVLAD(nn.Module):
         else:
             if base is None:
                 base = levels[0]
-            desc = self.pool(base) if variant == "BR" else self.pool.spc(base)
+            desc = self.pool(base) if variant == "BR" else self.pool.spc(base, regions=self.config.spc_regions)
         key = _whitening_key(variant)
         if key in self.whitening:
             desc = self.whitening[key](desc)
