@@ -61,3 +61,36 @@ def test_alpha_needs_descriptors():
     with pytest.raises(MRNetVLADError, match="positive"):
         layer.init_from_clusters(np.ones((4, 8), np.float32), alpha=float("nan"))
     assert layer.init_from_clusters(np.eye(4, 8, dtype=np.float32), alpha=5.0) == 5.0
+
+
+def test_image_and_per_image_counts_default_to_the_netvlad_reference():
+    conf = ClusterConfig()
+    assert conf.images_and_per_image(10_000) == (500, 100)  # 50k = 500 images x 100 (the reference)
+    assert conf.images_and_per_image(40) == (40, 1250)  # a small database: more per image
+    assert ClusterConfig(per_image=7, max_images=30).images_and_per_image(40) == (30, 7)
+    assert "per_image" not in conf.key_fields()  # caches made before the setting still match
+    assert ClusterConfig(per_image=7).key_fields()["per_image"] == 7
+    with pytest.raises(MRNetVLADError, match="cluster.per_image"):
+        ClusterConfig(per_image=0).validate()
+
+
+@pytest.mark.parametrize("conf,expected", [
+    (ClusterConfig(max_descriptors=160, min_per_image=20, max_images=4, niter=2), 160),  # 4 images x ceil(160 / 4)
+    (ClusterConfig(max_descriptors=40, min_per_image=20, max_images=4, niter=2), 40),  # 4 x 20, then <= 40
+    (ClusterConfig(max_descriptors=400, max_images=4, per_image=7, niter=2), 28),  # 4 images x 7
+    (ClusterConfig(max_descriptors=20, max_images=4, per_image=7, niter=2), 20),  # capped by max_descriptors
+])
+def test_sampling_settings_decide_how_many_features_are_clustered(tmp_path, monkeypatch, conf, expected):
+    import mrnetvlad.training.clustering as clustering
+
+    seen = []
+
+    def fake_kmeans(features, k, niter=100, seed=123):
+        seen.append(features.shape)
+        return np.ascontiguousarray(features[:k])
+
+    monkeypatch.setattr(clustering, "kmeans", fake_kmeans)
+    paths = _images(tmp_path, 6)
+    model = MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [128, 96]})  # 6x8 + 3x4 = 60 positions
+    build_vocabulary(model, paths, conf, progress=False)
+    assert seen == [(expected, 512)]

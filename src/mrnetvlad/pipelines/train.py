@@ -174,7 +174,7 @@ def prefix_level_batches(model: MRNetVLAD, prefix: PrefixCache, batch_size: int)
 def vocabulary_from_prefix(model: MRNetVLAD, prefix: PrefixCache, paths: Sequence[Path], conf, progress: bool = True,
                            cache_file: str | Path | None = None) -> float | list[float]:
     """k-means vocabulary exactly like :func:`build_vocabulary`, its features from the prefix cache."""
-    key = f"prefix:{to_dict(conf)}:{model.config.scales}:{model.config.num_clusters}:{len(paths)}:{model.config.weights_resolved or model.config.weights}"
+    key = f"prefix:{conf.key_fields()}:{model.config.scales}:{model.config.num_clusters}:{len(paths)}:{model.config.weights_resolved or model.config.weights}"
     if model.config.scale_clusters is not None:  # shared-vocabulary keys unchanged
         key += f":scale_clusters={list(model.config.scale_clusters)}"
     alpha, _ = build_vocabulary(model, paths, conf, cache_file=cache_file, progress=progress,

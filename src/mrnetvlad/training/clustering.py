@@ -1,14 +1,20 @@
 """Vocabulary initialisation: k-means on sampled, L2-normalised multi-resolution features.
 
-As in the NetVLAD reference (and the paper's code): up to ``max_descriptors`` (50k) local
-features are sampled from database images, a fixed number per image, from the *union* of all
-pyramid levels (the same ``MRNetVLAD.encode_levels`` used everywhere), then clustered with faiss
-k-means (100 iterations). The layer is initialised with NetVLAD's "vladv1" rule
+The sampling is the NetVLAD reference's (Nanne/pytorch-NetVlad ``get_clusters``, the
+re-implementation the paper says it trains with; the paper itself gives no sampling details):
+50k local features, 100 per image from 500 randomly chosen database images, clustered with faiss
+k-means (100 iterations). The paper's change is where the features come from: the *union* of
+all pyramid levels (the same ``MRNetVLAD.encode_levels`` used everywhere). Here the image count
+is ``ClusterConfig.max_images`` (fewer when the database is smaller) and the per-image count
+``ClusterConfig.per_image``; by default (``per_image: null``) enough per image to reach
+``max_descriptors`` from the chosen images, at least ``min_per_image`` (100 per image for 500 or
+more images, as the reference; more from a smaller database), then at most ``max_descriptors``
+of them (seeded). The layer is initialised with NetVLAD's "vladv1" rule
 (:meth:`MultiResNetVLAD.init_from_clusters`). The centres and alpha can be cached in an ``.npz``.
 
 Scale-specific vocabularies (``model.scale_clusters``, the supplementary ablation): one k-means
 of ``K_l`` centres per pyramid level, on features sampled from that level alone. The sampling is
-the shared one applied to each level: the same images, ``per_image`` features from each level's
+the shared one applied to each level: the same images, the per-image count from each level's
 map (all of them when it has fewer positions), up to ``max_descriptors`` per level; each level's
 alpha comes from its own sample. Cached as ``centroids_l`` / ``alpha_l`` per level.
 """
@@ -37,7 +43,18 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class ClusterConfig:
-    """Settings of the vocabulary k-means."""
+    """Settings of the vocabulary k-means (see the module docstring for the sampling).
+
+    Attributes:
+        max_descriptors: the most sampled features clustered (per level when scale-specific).
+        min_per_image: the least features per image when ``per_image`` is not set.
+        max_images: how many database images are sampled (all of them when fewer).
+        per_image: features sampled per image; None: ``max(min_per_image,
+            ceil(max_descriptors / images))``.
+        niter: k-means iterations.
+        seed: seeds the image choice, the per-image positions and the subsampling.
+        batch_size: images per encoder batch.
+    """
 
     max_descriptors: int = 50000
     min_per_image: int = 100
@@ -45,6 +62,29 @@ class ClusterConfig:
     niter: int = 100
     seed: int = 123
     batch_size: int = 8
+    per_image: int | None = None
+
+    def validate(self) -> None:
+        for name in ("max_descriptors", "min_per_image", "max_images", "niter", "batch_size"):
+            if getattr(self, name) < 1:
+                raise MRNetVLADError(f"cluster.{name}: expected >= 1, got {getattr(self, name)}")
+        if self.per_image is not None and self.per_image < 1:
+            raise MRNetVLADError(f"cluster.per_image: expected >= 1 or null, got {self.per_image}")
+
+    def images_and_per_image(self, num_paths: int) -> tuple[int, int]:
+        """How many of ``num_paths`` images are sampled, and how many features from each."""
+        n_img = min(self.max_images, num_paths)
+        if self.per_image is not None:
+            return n_img, self.per_image
+        return n_img, max(self.min_per_image, math.ceil(self.max_descriptors / max(n_img, 1)))
+
+    def key_fields(self) -> dict:
+        """The settings that identify a cached vocabulary (``per_image`` only when set, so keys
+        made before it existed still match)."""
+        fields = dict(vars(self))
+        if fields["per_image"] is None:
+            del fields["per_image"]
+        return fields
 
 
 def sample_features(levels: Sequence[torch.Tensor], per_image: int, generator: torch.Generator) -> torch.Tensor:
@@ -84,7 +124,7 @@ def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
         "weights": model.config.weights_resolved or model.config.weights,
         "num_images": len(paths),
         "first": str(paths[0]) if paths else "",
-        "conf": vars(conf),
+        "conf": conf.key_fields(),
     }
     if getattr(model.config, "scale_clusters", None) is not None:  # absent: shared keys unchanged
         info["scale_clusters"] = list(model.config.scale_clusters)
@@ -163,6 +203,7 @@ def build_vocabulary(
         the per-level alphas.
     """
     conf = conf or ClusterConfig()
+    conf.validate()
     paths = [Path(p) for p in paths]
     if not paths:
         raise MRNetVLADError("vocabulary: no images to cluster")
@@ -171,9 +212,8 @@ def build_vocabulary(
     if alpha is not None:
         return alpha, {}
     rng = np.random.default_rng(conf.seed)
-    n_img = min(conf.max_images, len(paths))
+    n_img, per_image = conf.images_and_per_image(len(paths))
     chosen = np.sort(rng.choice(len(paths), size=n_img, replace=False)) if n_img < len(paths) else np.arange(len(paths))
-    per_image = max(conf.min_per_image, math.ceil(conf.max_descriptors / n_img))
     generator = torch.Generator().manual_seed(conf.seed)
     source = level_batches or image_level_batches(model, conf.batch_size)
     kept: dict[int, list[torch.Tensor]] = {}
