@@ -152,7 +152,7 @@ def _modes_folder(w: World, d: Path) -> list[str]:
 
 
 def _check_modes(w: World, d: Path) -> None:
-    from mrnetvlad.pipelines.features import list_names, read_descriptors
+    from mrnetvlad.io.features import list_names, read_descriptors
 
     out = d / "feats.h5"
     names = sorted(list_names(out))

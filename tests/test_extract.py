@@ -8,8 +8,8 @@ import pytest
 from PIL import Image
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.features import list_names, read_config, read_descriptors
 from mrnetvlad.pipelines.extract import ExtractConfig, main
-from mrnetvlad.pipelines.features import list_names, read_config, read_descriptors
 
 
 @pytest.fixture()

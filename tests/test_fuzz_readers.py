@@ -122,7 +122,7 @@ def _read_image(path: Path) -> None:
 
 
 def _read_h5(path: Path) -> None:
-    from mrnetvlad.pipelines.features import list_names, read_config, read_descriptors
+    from mrnetvlad.io.features import list_names, read_config, read_descriptors
 
     read_config(path)
     names = list_names(path)

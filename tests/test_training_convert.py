@@ -13,7 +13,7 @@ from torch import nn
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import load_checkpoint
 from mrnetvlad.models.encoder import VGG16Encoder
-from mrnetvlad.training.released import convert, scales_from_flags
+from mrnetvlad.weights.released import convert, scales_from_flags
 
 K, D = 4, 512
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)

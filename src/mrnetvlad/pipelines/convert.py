@@ -1,11 +1,11 @@
 """``mrnetvlad convert``: released checkpoints of other implementations -> mrnetvlad checkpoint.
-See :mod:`mrnetvlad.training.released` for the layouts and the ``--trust-checkpoint`` rule."""
+See :mod:`mrnetvlad.weights.released` for the layouts and the ``--trust-checkpoint`` rule."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.training.released import convert
+from mrnetvlad.weights.released import convert
 
 
 def main(src: str | Path, out: str | Path, wpca: str | Path | None = None, flags: str | Path | None = None,

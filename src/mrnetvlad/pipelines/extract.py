@@ -18,8 +18,8 @@ from mrnetvlad.config import check_variant, parse_resize, to_dict
 from mrnetvlad.data.images import iter_batches, list_images
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
+from mrnetvlad.io.features import PartWriter, check_compatible, list_names
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
-from mrnetvlad.pipelines.features import PartWriter, check_compatible, list_names
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,9 @@
-"""Atomic file output: write to a temporary file beside the target, then rename.
+"""File input and output below every other layer.
 
-A reader (or a re-run after a crash) sees either the old file or the complete new one, never a
-half-written one. Temporary files are removed when the write fails.
+Atomic output (here): write to a temporary file beside the target, then rename, so that a reader
+(or a re-run after a crash) sees either the old file or the complete new one, never a
+half-written one; temporary files are removed when the write fails. Safe ``torch.load``
+(:func:`load_torch_file`). Global-descriptor h5 feature files: :mod:`mrnetvlad.io.features`.
 """
 
 from __future__ import annotations
