@@ -4,20 +4,10 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 from mrnetvlad.cli.main import main as cli
-from mrnetvlad.data.dataset import Dataset
-from mrnetvlad.pipelines.table import TableConfig, format_markdown, main, subsample_dataset
-
-
-def test_subsample_keeps_aligned_positives(tmp_path):
-    ds = Dataset("t", [tmp_path / f"q{i}" for i in range(10)], [tmp_path / f"d{i}" for i in range(10)],
-                 [np.array([max(0, i - 1), i, min(9, i + 1)]) for i in range(10)])
-    sub = subsample_dataset(ds, 3)
-    assert sub.num_queries == 4 and sub.num_database == 4
-    assert [p.tolist() for p in sub.positives] == [[0], [1], [2], [3]]
+from mrnetvlad.pipelines.table import TableConfig, format_markdown, main
 
 
 def test_markdown_marks_best_and_second():

@@ -55,3 +55,40 @@ def test_pca_fitted_on_training_database_only(tmp_path, monkeypatch):
     _, b_test, _, _ = fit_pca_whitening(raw_test, 3)
     assert not np.allclose(np.abs(got_b), np.abs(b_test), atol=1e-3)
     assert torch.is_tensor(data["state_dict"]["whitening.BR_MLR.proj.weight"])
+
+
+def test_fit_pca_on_a_checkpoint_of_an_untrained_run(tmp_path):
+    """``train: false`` records its config in best.pth the same way training does (JSON), so
+    ``fit-pca`` finds the training set there (it once failed with a traceback)."""
+    from PIL import Image
+
+    from mrnetvlad.cli.main import main as cli
+    from mrnetvlad.training.clustering import ClusterConfig
+    from test_training_utils import tiny_train_config
+
+    rng = np.random.default_rng(0)
+    for side in ("q", "d"):
+        (tmp_path / side).mkdir()
+        for i in range(8):
+            Image.fromarray(rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)).save(tmp_path / side / f"{i:03d}.png")
+    spec = f"traverses:{tmp_path / 'q'},{tmp_path / 'd'},0"
+    conf = tiny_train_config(train=False, dataset=spec, frames=[0, 6], test_scales="1,2", cache_frozen_prefix=False,
+                             cluster=ClusterConfig(max_descriptors=200, min_per_image=10, niter=3))
+    train_pipeline.main(conf, tmp_path / "run", progress=False)
+    best = tmp_path / "run" / "best.pth"
+    recorded = train_pipeline.read_train_config(best)
+    assert recorded["dataset"] == spec and recorded["frames"] == [0, 6] and recorded["train"] is False
+    assert cli(["fit-pca", "--checkpoint", str(best), "--dim", "3"]) == 0
+    data = read_checkpoint(best)
+    assert data["whitening"] == {"BR": [4 * 512, 3], "BR_MLR": [4 * 512, 3]}
+    assert json.loads(data["train_config"]) == recorded  # the record survives the PCA append
+
+
+def test_read_train_config_refuses_a_checkpoint_without_one(tmp_path):
+    import pytest
+
+    from mrnetvlad.errors import MRNetVLADError
+
+    ckpt = save_checkpoint(tiny_model(), tmp_path / "bare.pth", train_config="{'not': 'json'}")
+    with pytest.raises(MRNetVLADError, match="train_config holds no JSON training config"):
+        train_pipeline.read_train_config(ckpt)

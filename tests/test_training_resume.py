@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mrnetvlad.pipelines.train import prepare_prefix
-from mrnetvlad.training.trainer import Trainer
+from mrnetvlad.pipelines.train import prepare_prefix, train_config_record
+from mrnetvlad.training.trainer import Trainer, TrainerConfig
 from test_training_utils import init_vocabulary, make_tiny_set, tiny_model, tiny_train_config
 
 
@@ -20,7 +20,8 @@ def _run(ds, out, callback=None, resume=False):
     model = tiny_model(seed=1)
     prefix = prepare_prefix(conf, model, [ds], progress=False)
     init_vocabulary(model, prefix, ds.database)
-    trainer = Trainer(conf, model, ds, out, prefix=prefix, progress=False, step_callback=callback)
+    trainer = Trainer(conf, model, ds, out, prefix=prefix, progress=False, step_callback=callback,
+                      extras=train_config_record(conf))
     if resume:
         trainer.load(out / "last.pth")
     trainer.fit()
@@ -51,3 +52,20 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     assert full.history[-1]["loss"] == pytest.approx(resumed.history[-1]["loss"], abs=1e-6)
     for key in ("optimizer", "scheduler", "negative_cache", "rng", "train_config", "config"):
         assert key in data
+
+
+def test_trainer_needs_only_its_own_settings(tmp_path):
+    """The trainer runs from a bare TrainerConfig (no run fields); checkpoint extras are the caller's."""
+    ds = make_tiny_set(tmp_path / "img", n=4)
+    run = tiny_train_config(epochs=1, cache_refresh=100, batch_queries=2)
+    model = tiny_model(seed=1)
+    prefix = prepare_prefix(run, model, [ds], progress=False)
+    init_vocabulary(model, prefix, ds.database)
+    own = {name: getattr(run, name) for name in TrainerConfig.__dataclass_fields__}
+    trainer = Trainer(TrainerConfig(**own), model, ds, tmp_path / "out", prefix=prefix, progress=False,
+                      extras={"note": "from the caller"})
+    trainer.fit()
+    data = torch.load(tmp_path / "out" / "last.pth", weights_only=True)
+    assert data["train_state"]["epoch"] == 1 and data["note"] == "from the caller"
+    assert "train_config" not in data  # the run's record is the run's to add
+    assert not hasattr(trainer.conf, "dataset")

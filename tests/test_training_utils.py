@@ -10,8 +10,8 @@ from PIL import Image
 from mrnetvlad.config import ModelConfig
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.pipelines.train import TrainConfig
 from mrnetvlad.training.mining import MiningConfig
-from mrnetvlad.training.trainer import TrainConfig
 
 
 def make_tiny_set(root: Path, n: int = 10, size: tuple[int, int] = (32, 32), seed: int = 0) -> Dataset:

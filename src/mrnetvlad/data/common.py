@@ -8,13 +8,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
+from mrnetvlad.data.images import list_images
 from mrnetvlad.errors import MRNetVLADError
 
-__all__ = ["IMAGE_SUFFIXES", "list_images", "check_exist", "positives_within_radius", "read_lines", "dataset_from_positions"]
-
-#: File suffixes treated as images when a reader lists a folder.
-IMAGE_SUFFIXES = IMAGE_EXTENSIONS
+__all__ = ["list_images", "check_exist", "positives_within_radius", "read_lines", "dataset_from_positions"]
 
 #: Localisation radius (metres) per dataset family, as used in the paper.
 DEFAULT_RADII: dict[str, float] = {

@@ -8,6 +8,7 @@ traverses, CSV) build this object and validate it, so that scoring never sees a 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,6 +57,54 @@ class Dataset:
     @property
     def num_database(self) -> int:
         return len(self.database)
+
+    def subset(self, queries: Sequence[int] | None = None, database: Sequence[int] | None = None,
+               name: str | None = None, meta: dict | None = None) -> Dataset:
+        """The dataset restricted to the query indices ``queries`` and the database indices
+        ``database`` (each in the order given; None keeps every image of that side).
+
+        Positives are re-indexed into the kept database (sorted; a positive that is not kept is
+        dropped), positions follow their images, ``radius`` and ``db_group_size`` are kept and
+        ``meta`` is the dataset's updated with ``meta``. Every aligned-traverse selection (a
+        frame range, every N-th frame) is one call: the same indices on both sides.
+        """
+        qi = self._indices(queries, self.num_queries, "query")
+        di = self._indices(database, self.num_database, "database")
+        if len(np.unique(di)) != len(di):
+            raise MRNetVLADError(f"dataset '{self.name}': a subset names a database image twice")
+        remap = np.full(self.num_database, -1, dtype=np.int64)
+        remap[di] = np.arange(len(di))
+        positives = [np.unique(remap[p][remap[p] >= 0]) for p in (self.positives[i] for i in qi)]
+
+        def rows(arr: np.ndarray | None, idx: np.ndarray) -> np.ndarray | None:
+            return None if arr is None else np.asarray(arr)[idx]
+
+        return Dataset(
+            name=self.name if name is None else name,
+            queries=[self.queries[i] for i in qi],
+            database=[self.database[i] for i in di],
+            positives=positives,
+            query_positions=rows(self.query_positions, qi),
+            db_positions=rows(self.db_positions, di),
+            radius=self.radius,
+            db_group_size=self.db_group_size,
+            meta={**self.meta, **(meta or {})},
+        )
+
+    def _indices(self, idx: Sequence[int] | None, n: int, side: str) -> np.ndarray:
+        if idx is None:
+            return np.arange(n)
+        arr = np.asarray(idx)
+        if arr.size == 0:
+            return arr.astype(np.int64)
+        if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
+            raise MRNetVLADError(f"dataset '{self.name}': {side} subset must be a list of integer indices")
+        if arr.min() < 0 or arr.max() >= n:
+            raise MRNetVLADError(
+                f"dataset '{self.name}': {side} subset names index {int(arr.min() if arr.min() < 0 else arr.max())}, "
+                f"expected 0..{n - 1}"
+            )
+        return arr.astype(np.int64)
 
     def validate(self) -> None:
         """Raise :class:`MRNetVLADError` if the parts of the dataset do not fit together."""

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from mrnetvlad.config import to_dict
-from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir, write_json
@@ -77,22 +76,6 @@ class TableConfig:
     seed: int = 0
 
 
-def subsample_dataset(dataset: Dataset, every: int) -> Dataset:
-    """Every ``every``-th query and database image, positives re-indexed (lost ones dropped)."""
-    if every <= 1:
-        return dataset
-    q_idx = np.arange(0, dataset.num_queries, every)
-    db_idx = np.arange(0, dataset.num_database, every)
-    remap = -np.ones(dataset.num_database, dtype=np.int64)
-    remap[db_idx] = np.arange(len(db_idx))
-    positives = [np.unique(remap[p][remap[p] >= 0]) for p in (dataset.positives[i] for i in q_idx)]
-    return Dataset(
-        name=f"{dataset.name}/every{every}", queries=[dataset.queries[i] for i in q_idx],
-        database=[dataset.database[i] for i in db_idx], positives=positives,
-        radius=dataset.radius, db_group_size=dataset.db_group_size, meta={**dataset.meta, "subsample": every},
-    )
-
-
 def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
     """Load descriptors from ``cache`` if made with ``key``, else compute and store them."""
     text = json.dumps(key, sort_keys=True, default=str)
@@ -132,7 +115,10 @@ def main(conf: TableConfig, out: Path, progress: bool = True) -> dict:
     cells: dict[str, dict[str, dict]] = {}
     for ds_name in conf.datasets:
         dataset = load_dataset(ds_name)
-        dataset = subsample_dataset(dataset, int(conf.subsample.get(ds_name, 1)))
+        every = int(conf.subsample.get(ds_name, 1))
+        if every > 1:  # the same indices on both sides keep aligned traverses aligned
+            dataset = dataset.subset(range(0, dataset.num_queries, every), range(0, dataset.num_database, every),
+                                     name=f"{dataset.name}/every{every}", meta={"subsample": every})
         resize = conf.resize.get(ds_name, "640x480")
         cells[ds_name] = {}
         for method in conf.methods:
@@ -268,4 +254,4 @@ def draw_png(cells: dict, labels: list[str], path: Path) -> Path:
     return path
 
 
-__all__ = ["TableConfig", "main", "subsample_dataset", "format_markdown", "PAPER_VPRBENCH"]
+__all__ = ["TableConfig", "main", "format_markdown", "PAPER_VPRBENCH"]

@@ -1,35 +1,93 @@
 """``mrnetvlad train``: vocabulary -> triplet training -> (PCA) -> (test), from one config.
 
 Datasets come from :func:`mrnetvlad.data.registry.load_dataset`; ``frames`` selects a range of an
-aligned traverse pair (Nordland: position = frame index). Ground truth of a selection is
-recomputed from positions with the dataset's radius.
+aligned traverse pair (Nordland: position = frame index) with :meth:`Dataset.subset`: the
+dataset's positives, re-indexed into the selection. :class:`TrainConfig` is the run's config:
+the trainer's settings (:class:`~mrnetvlad.training.trainer.TrainerConfig`) and what the run
+reads around them, all top-level keys of one YAML file.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from mrnetvlad.config import ModelConfig, from_dict, load_preset, load_yaml, to_dict
 from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.model import MRNetVLAD, load_model
+from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.pipelines.common import describe_images, seed_everything
-from mrnetvlad.training.clustering import build_vocabulary
+from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 from mrnetvlad.training.feature_cache import PrefixCache, level_keys
-from mrnetvlad.training.trainer import TrainConfig, Trainer
+from mrnetvlad.training.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger(__name__)
 
 
 # -- configuration ------------------------------------------------------------------------------
+@dataclass
+class TrainConfig(TrainerConfig):
+    """A training run (YAML presets in ``mrnetvlad/presets``): the trainer's settings plus the
+    model, the datasets, the vocabulary, PCA and the test.
+
+    Dataset fields take :func:`mrnetvlad.data.registry.load_dataset` specs; ``*_frames`` select
+    ``[start, stop]`` or ``[start, stop, step]`` of both queries and database (aligned traverses).
+    """
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    dataset: str = "mat:pitts30k_train.mat"
+    frames: list[int] | None = None
+    val_dataset: str | None = None
+    val_frames: list[int] | None = None
+    test_dataset: str | None = None
+    test_frames: list[int] | None = None
+    test_variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
+    test_scales: str | None = "1-10"
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    vocabulary: str | None = None
+    train: bool = True
+    recall_ns: list[int] = field(default_factory=lambda: [1, 5, 10, 20])
+    cache_frozen_prefix: bool = False
+    prefix_cache: str | None = None
+    prefix_dtype: str = "float16"
+    device: str = "cpu"
+    num_threads: int | None = None
+    fit_pca: bool = False
+    pca_dim: int = 4096
+    pca_variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
+    bootstrap: int = 1000
+
+    def validate(self) -> None:
+        super().validate()
+        self.cluster.validate()
+        if self.cache_frozen_prefix and self.random_resize:
+            raise MRNetVLADError("random_resize: cannot be combined with cache_frozen_prefix")
+        scale_clusters = getattr(self.model, "scale_clusters", None)
+        if scale_clusters is not None:
+            if self.random_resize:
+                raise MRNetVLADError(
+                    "random_resize: cannot be combined with model.scale_clusters (a randomly resized image "
+                    "belongs to no pyramid level's vocabulary)"
+                )
+            if self.test_scales is not None and parse_scales(self.test_scales) != parse_scales(self.model.scales):
+                raise MRNetVLADError(
+                    f"test_scales: {self.test_scales!r} differs from model.scales {self.model.scales!r}, but a "
+                    "scale-specific vocabulary (model.scale_clusters) is tied to its pyramid"
+                )
+
+
 def load_train_config(config: str | Path | None = None, preset: str | None = None, overrides: dict | None = None) -> TrainConfig:
     """A :class:`TrainConfig` from a YAML file or a shipped preset, with top-level overrides."""
     if (config is None) == (preset is None):
@@ -49,49 +107,46 @@ def load_train_config(config: str | Path | None = None, preset: str | None = Non
     return conf
 
 
+#: The checkpoint entry that records the run's config (read by ``fit-pca`` and ``train --resume``).
+TRAIN_CONFIG_KEY = "train_config"
+
+
+def train_config_record(conf: TrainConfig) -> dict[str, str]:
+    """The checkpoint entry recording ``conf``: its dict as a JSON string (weights_only-safe).
+    Every checkpoint of a run (trained or not) records it this one way."""
+    return {TRAIN_CONFIG_KEY: json.dumps(to_dict(conf))}
+
+
+def read_train_config(checkpoint: str | Path) -> dict:
+    """The run config recorded in ``checkpoint`` (as a dict), or a clear error when it has none."""
+    data = read_checkpoint(checkpoint)
+    text = data.get(TRAIN_CONFIG_KEY)
+    try:
+        conf = json.loads(text) if isinstance(text, str) else None
+    except ValueError:
+        conf = None
+    if not isinstance(conf, dict):
+        raise MRNetVLADError(f"checkpoint {checkpoint}: {TRAIN_CONFIG_KEY} holds no JSON training config")
+    return conf
+
+
 # -- datasets -----------------------------------------------------------------------------------
-def select_frames(dataset: Dataset, frames: Sequence[int] | None, name: str | None = None) -> Dataset:
-    """Queries and database rows ``range(*frames)`` of a dataset with positions; positives are
-    recomputed within the dataset's radius."""
+def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None:
+    """``load_dataset(spec)`` (``$VARS`` expanded; None when no spec), restricted to the queries
+    and database rows ``range(*frames)`` (clipped to each side) when ``frames`` is given."""
+    if spec is None:
+        return None
+    dataset = load_dataset(os.path.expandvars(spec))
     if frames is None:
         return dataset
     if not 2 <= len(frames) <= 3:
         raise MRNetVLADError(f"frames: expected [start, stop] or [start, stop, step], got {list(frames)}")
-    if dataset.query_positions is None or dataset.db_positions is None or dataset.radius is None:
-        raise MRNetVLADError(f"dataset '{dataset.name}': frames need positions and a radius")
-    qi = np.arange(*frames)
+    qi, di = np.arange(*frames), np.arange(*frames)
     qi = qi[(qi >= 0) & (qi < dataset.num_queries)]
-    di = np.arange(*frames)
     di = di[(di >= 0) & (di < dataset.num_database)]
     if qi.size == 0 or di.size == 0:
         raise MRNetVLADError(f"frames {list(frames)}: select no image of dataset '{dataset.name}'")
-    qpos = np.asarray(dataset.query_positions)[qi]
-    dpos = np.asarray(dataset.db_positions)[di]
-    qpos2 = qpos[:, None] if qpos.ndim == 1 else qpos
-    dpos2 = dpos[:, None] if dpos.ndim == 1 else dpos
-    tree = cKDTree(dpos2)
-    positives = [np.sort(np.asarray(r, dtype=np.int64)) for r in tree.query_ball_point(qpos2, r=dataset.radius + 1e-9)]
-    return Dataset(
-        name=name or f"{dataset.name}[{':'.join(map(str, frames))}]",
-        queries=[dataset.queries[i] for i in qi],
-        database=[dataset.database[i] for i in di],
-        positives=positives,
-        query_positions=qpos,
-        db_positions=dpos,
-        radius=dataset.radius,
-        meta={**dataset.meta, "frames": list(frames)},
-    )
-
-
-def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None:
-    """``load_dataset(spec)`` (``$VARS`` expanded) then :func:`select_frames` (None when no spec)."""
-    if spec is None:
-        return None
-    import os
-
-    from mrnetvlad.data.registry import load_dataset
-
-    return select_frames(load_dataset(os.path.expandvars(spec)), frames)
+    return dataset.subset(qi, di, name=f"{dataset.name}[{':'.join(map(str, frames))}]", meta={"frames": list(frames)})
 
 
 # -- descriptors of whole sets ----------------------------------------------------------------
@@ -252,19 +307,15 @@ def main(conf: TrainConfig, out_dir: str | Path, resume: bool = False, progress:
     t2 = time.perf_counter()
     if conf.train:
         trainer = Trainer(conf, model, train_set, out_dir, val_fn if val_set is not None else None, prefix, dist,
-                          progress, step_callback)
+                          progress, step_callback, extras=train_config_record(conf))
         if resume:
             trainer.load(out_dir / "last.pth")
         history = trainer.fit()
         best = out_dir / "best.pth"
         if best.is_file():
-            from mrnetvlad.models.checkpoint import read_checkpoint
-
             model.load_state_dict(read_checkpoint(best)["state_dict"], strict=False)
     elif dist[0] == 0:
-        from mrnetvlad.models.checkpoint import save_checkpoint
-
-        save_checkpoint(model, out_dir / "best.pth", train_config=str(to_dict(conf)))
+        save_checkpoint(model, out_dir / "best.pth", **train_config_record(conf))
     timings["train_seconds"] = round(time.perf_counter() - t2, 1)
     results: dict = {"config": to_dict(conf), "history": history, "timings": timings}
     if dist[0] != 0:

@@ -6,7 +6,8 @@ training image is rebuilt with the current model; each batch of ``batch_queries`
 mined (best positive, 10 hardest violating negatives of 1000 samples + the cached ones) and one
 SGD step is taken on the triplet loss. After each epoch: StepLR, validation Recall@N, the
 ``last.pth`` checkpoint (everything to resume exactly: model, optimiser, scheduler, the
-hard-negative cache, Python/numpy/torch RNG states, config, history) and ``best.pth`` (by R@5).
+hard-negative cache, Python/numpy/torch RNG states, history, and what the run adds: its config)
+and ``best.pth`` (by R@5).
 """
 
 from __future__ import annotations
@@ -25,11 +26,9 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from mrnetvlad.config import ModelConfig, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
-from mrnetvlad.training.clustering import ClusterConfig
 from mrnetvlad.training.feature_cache import PrefixCache, TrainEncoder, refresh_descriptors
 from mrnetvlad.training.loss import TripletLoss
 from mrnetvlad.training.mining import HardNegativeCache, MiningConfig, Triplet, TripletMiner
@@ -38,26 +37,14 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class TrainConfig:
-    """Everything a training run needs (YAML presets in ``mrnetvlad/presets``).
+class TrainerConfig:
+    """What the :class:`Trainer` reads: mining, optimiser, schedule, epochs, batches, seed.
 
-    Dataset fields take :func:`mrnetvlad.data.registry.load_dataset` specs; ``*_frames`` select
-    ``[start, stop]`` or ``[start, stop, step]`` of both queries and database (aligned traverses).
+    A training run's settings (datasets, vocabulary, PCA, test: ``pipelines.train.TrainConfig``)
+    extend these; the YAML presets in ``mrnetvlad/presets`` hold both, at the top level.
     """
 
-    model: ModelConfig = field(default_factory=ModelConfig)
-    dataset: str = "mat:pitts30k_train.mat"
-    frames: list[int] | None = None
-    val_dataset: str | None = None
-    val_frames: list[int] | None = None
-    test_dataset: str | None = None
-    test_frames: list[int] | None = None
-    test_variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
-    test_scales: str | None = "1-10"
     mining: MiningConfig = field(default_factory=MiningConfig)
-    cluster: ClusterConfig = field(default_factory=ClusterConfig)
-    vocabulary: str | None = None
-    train: bool = True
     lr: float = 1e-4
     momentum: float = 0.9
     weight_decay: float = 1e-3
@@ -68,21 +55,11 @@ class TrainConfig:
     cache_refresh: int = 1000
     queries_per_epoch: int | None = None
     patience: int = 10
-    recall_ns: list[int] = field(default_factory=lambda: [1, 5, 10, 20])
     seed: int = 123
     batch_size: int = 8
-    cache_frozen_prefix: bool = False
-    prefix_cache: str | None = None
-    prefix_dtype: str = "float16"
     random_resize: list[int] | None = None
     bf16: bool = False
-    device: str = "cpu"
-    num_threads: int | None = None
     tensorboard: bool = False
-    fit_pca: bool = False
-    pca_dim: int = 4096
-    pca_variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
-    bootstrap: int = 1000
 
     def validate(self) -> None:
         self.mining.validate()
@@ -91,25 +68,8 @@ class TrainConfig:
                 raise MRNetVLADError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise MRNetVLADError(f"lr: expected > 0, got {self.lr}")
-        if self.cache_frozen_prefix and self.random_resize:
-            raise MRNetVLADError("random_resize: cannot be combined with cache_frozen_prefix")
         if self.random_resize and any(int(f) < 1 for f in self.random_resize):
             raise MRNetVLADError("random_resize: factors must be >= 1")
-        scale_clusters = getattr(self.model, "scale_clusters", None)
-        if scale_clusters is not None:
-            if self.random_resize:
-                raise MRNetVLADError(
-                    "random_resize: cannot be combined with model.scale_clusters (a randomly resized image "
-                    "belongs to no pyramid level's vocabulary)"
-                )
-            if self.test_scales is not None:
-                from mrnetvlad.models.pyramid import parse_scales
-
-                if parse_scales(self.test_scales) != parse_scales(self.model.scales):
-                    raise MRNetVLADError(
-                        f"test_scales: {self.test_scales!r} differs from model.scales {self.model.scales!r}, but a "
-                        "scale-specific vocabulary (model.scale_clusters) is tied to its pyramid"
-                    )
 
 
 # -- RNG state (weights_only-loadable) ---------------------------------------------------------
@@ -157,7 +117,7 @@ class Trainer:
     """Trains ``model`` on ``train_set`` (its queries vs its database, positions required).
 
     Args:
-        conf: :class:`TrainConfig`.
+        conf: :class:`TrainerConfig` (a run's config extends it).
         model: a :class:`~mrnetvlad.models.model.MRNetVLAD` with an initialised vocabulary.
         train_set: queries/database with ``query_positions``/``db_positions``.
         out_dir: where ``last.pth``, ``best.pth`` and ``history.json`` go (rank 0 only).
@@ -166,11 +126,13 @@ class Trainer:
         dist: ``(rank, world_size)`` when running under torch.distributed.
         step_callback: called as ``step_callback(trainer, global_step)`` after each step (tests
             use it to simulate an interruption).
+        extras: more checkpoint entries (weights_only-safe types), written into every
+            checkpoint; the run records its config there (``train_config``).
     """
 
     def __init__(
         self,
-        conf: TrainConfig,
+        conf: TrainerConfig,
         model,
         train_set: Dataset,
         out_dir: str | Path | None,
@@ -179,6 +141,7 @@ class Trainer:
         dist: tuple[int, int] = (0, 1),
         progress: bool = True,
         step_callback: Callable | None = None,
+        extras: dict | None = None,
     ) -> None:
         conf.validate()
         if train_set.query_positions is None or train_set.db_positions is None:
@@ -186,6 +149,7 @@ class Trainer:
         self.conf, self.model, self.train_set = conf, model, train_set
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.val_fn, self.progress, self.step_callback = val_fn, progress, step_callback
+        self.extras = dict(extras or {})
         self.rank, self.world_size = dist
         self.nq = train_set.num_queries
         self.paths = list(train_set.queries) + list(train_set.database)
@@ -242,7 +206,7 @@ class Trainer:
             "scheduler": self.scheduler.state_dict(),
             "negative_cache": self.neg_cache.state_dict(),
             "rng": rng_state(self.np_rng, self.torch_gen),
-            "train_config": json.dumps(to_dict(self.conf)),
+            **self.extras,
         }
 
     def save(self, name: str = "last.pth") -> Path | None:
