@@ -9,7 +9,8 @@ import torch.nn.functional as F
 
 from mrnetvlad.config import ModelConfig
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.models.netvlad import SPC_REGION_RULES, MultiResNetVLAD, spc_cells, spc_num_regions
+from mrnetvlad.models.netvlad import MultiResNetVLAD, spc_num_regions
+from mrnetvlad.models.spc import SPC_REGION_RULES, spc_cells
 
 
 def loop_oracle(layer: MultiResNetVLAD, levels: list[torch.Tensor]) -> torch.Tensor:
