@@ -20,7 +20,6 @@ from mrnetvlad.evaluation.recall import recall_at_n
 from mrnetvlad.factory import load_model
 from mrnetvlad.models.whitening import PCAWhitening
 from mrnetvlad.pipelines.common import ensure_vocabulary
-from mrnetvlad.pipelines.table import subsample_dataset
 from mrnetvlad.retrieval.search import build_index, parse_index_spec, search_index, search_with_info
 from mrnetvlad.training.clustering import ClusterConfig
 
@@ -64,7 +63,8 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     nc = sizes.p5_images or corridor.num_queries
     c_q, c_db = corridor.queries[:nc], corridor.database[:nc]
     c_pos = [p[p < nc] for p in corridor.positives[:nc]]
-    nordland = subsample_dataset(nordland, sizes.p5_nordland_step)
+    step = sizes.p5_nordland_step
+    nordland = nordland.subset(range(0, nordland.num_queries, step), range(0, nordland.num_database, step))
     model = load_model(weights=weights, config={"resize": None, "scales": "1"}, device=device)
     t0 = time.perf_counter()
     kept = ensure_vocabulary(model, c_db, conf=ClusterConfig(), keep_levels=True, progress=False)

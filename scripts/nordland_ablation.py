@@ -21,8 +21,7 @@ import time
 from pathlib import Path
 
 from mrnetvlad.config import from_dict, load_preset
-from mrnetvlad.pipelines.train import main
-from mrnetvlad.training.trainer import TrainConfig
+from mrnetvlad.pipelines.train import TrainConfig, main
 
 RUNS = [
     ("no training (k-means only)", "1-10", False),

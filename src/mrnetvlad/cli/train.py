@@ -32,22 +32,16 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import json
-
     from mrnetvlad.config import load_preset, load_yaml
     from mrnetvlad.errors import MRNetVLADError
-    from mrnetvlad.pipelines.train import main
+    from mrnetvlad.pipelines.train import TrainConfig, main, read_train_config
     from mrnetvlad.training.distributed import distributed_context
-    from mrnetvlad.training.trainer import TrainConfig
 
     if args.resume is not None:
-        from mrnetvlad.models.checkpoint import read_checkpoint
-
-        data = read_checkpoint(Path(args.resume) / "last.pth")
-        if "train_config" not in data or not isinstance(data["train_config"], str):
-            raise MRNetVLADError(f"--resume {args.resume}: last.pth holds no training config")
-        vars(args).pop("model.scales")  # a resumed run keeps the model it was trained with
-        conf = conf_from_args(TrainConfig, args, base=json.loads(data["train_config"]))
+        base = read_train_config(Path(args.resume) / "last.pth")
+        for fixed in ("model.scales", "model.backbone"):  # a resumed run keeps the model it was trained with
+            vars(args).pop(fixed)
+        conf = conf_from_args(TrainConfig, args, base=base)
         out = Path(args.resume)
     else:
         if args.out is None:

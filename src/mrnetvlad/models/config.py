@@ -9,6 +9,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.preprocessing import PreprocessingConfig
 from mrnetvlad.models.pyramid import parse_scales
+from mrnetvlad.models.spc import SPC_REGION_RULES
 
 
 @dataclass
@@ -38,6 +39,10 @@ class ModelConfig:
     # equal ``num_clusters`` (the descriptor keeps K * D entries); stride pyramids with the base
     # level (factor 1) only, and no ``skip_small_levels`` (each level owns a block).
     scale_clusters: list[int] | None = None
+    # BR+SPC regions: "cover" cuts each side so that every feature position is in one region per
+    # grid; "paper" cuts int(size / g) positions per cell from 0 and drops the leftover rows and
+    # columns, as the authors' spnetvlad does (mrnetvlad.models.spc.SPC_REGION_RULES).
+    spc_regions: str = "cover"
 
     def validate(self) -> None:
         """Check every field and fill those the backbone decides (encoder_dim, trainable)."""
@@ -50,6 +55,8 @@ class ModelConfig:
             raise MRNetVLADError(
                 f"encoder_dim: backbone {self.backbone} gives {backbone.out_dim} channels, got {self.encoder_dim}"
             )
+        if self.spc_regions not in SPC_REGION_RULES:
+            raise MRNetVLADError(f"spc_regions: unknown {self.spc_regions!r}, expected one of {', '.join(SPC_REGION_RULES)}")
         if self.trainable is None:
             self.trainable = backbone.default_trainable
         elif self.trainable not in backbone.trainable_groups:

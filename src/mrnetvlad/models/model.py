@@ -178,7 +178,7 @@ class MRNetVLAD(nn.Module):
         else:
             if base is None:
                 base = levels[0]
-            desc = self.pool(base) if variant == "BR" else self.pool.spc(base)
+            desc = self.pool(base) if variant == "BR" else self.pool.spc(base, regions=self.config.spc_regions)
         key = whitening_key(variant)
         if whiten and key in self.whitening:
             desc = self.whitening[key](desc)

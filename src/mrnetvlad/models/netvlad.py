@@ -23,8 +23,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.spc import SPC_GRIDS, spc_atoms
+from mrnetvlad.models.spc import spc_num_regions as spc_num_regions  # re-exported
 
-SPC_GRIDS = (1, 2, 4)  # whole image + 2x2 + 4x4 = 21 regions (SPE-NetVLAD's 3 levels)
 SPC_SCALE_SPECIFIC = "BR+SPC: not defined for a scale-specific vocabulary (use BR or BR+MLR)"
 #: Pyramid levels with at most this many positions are aggregated together (one concatenated
 #: block): below it a level costs per-op overhead, not FLOPs (640x480 L=10: levels l >= 3).
@@ -221,40 +222,40 @@ class MultiResNetVLAD(nn.Module):
         return self.normalize(self.residual_sums(levels))
 
     # -- spatial pyramid concatenation ---------------------------------------------------------
-    def spc_region_sums(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
+    def spc_region_sums(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS, regions: str = "cover") -> torch.Tensor:
         """Un-normalised residual sums of every SPC region: (B, R, K, D), R = sum(g*g).
 
-        Regions split the map at ``floor(i * size / g)``; these boundaries nest, so the finest
-        grid's sums are computed with one matrix product and coarser grids are their block sums.
+        ``regions`` names how a side is cut (``mrnetvlad.models.spc.SPC_REGION_RULES``): ``"cover"`` at
+        ``ceil(r * size / g)``, every position in one region per grid; ``"paper"`` at
+        ``r * int(size / g)``, the leftover positions in none (see ``spc.spc_cells``).
+        The map is split into *atoms*, the cells between every boundary of every grid; the
+        atoms' sums come from one matrix product and each region adds up its atoms. With the
+        default rule the grids 1, 2, 4 nest, so the atoms are the 4x4 cells.
         """
-        finest = max(grids)
-        if any(finest % g for g in grids):
-            raise MRNetVLADError(f"spc: every grid must divide the finest one, got {grids}")
         b, _, h, w = feat.shape
+        atom_of, member = spc_atoms(h, w, tuple(grids), regions)
         x, inv = self._features(feat)
         a = self._assign(x, inv)  # (B, K, N)
         weighted = a if inv is None else a * inv.unsqueeze(1)  # a_n / |x_n| (see _features)
-        rows = (torch.arange(h, device=feat.device) * finest) // h
-        cols = (torch.arange(w, device=feat.device) * finest) // w
-        region = (rows[:, None] * finest + cols[None, :]).flatten()  # (N,)
-        onehot = F.one_hot(region, finest * finest).to(a.dtype)  # (N, R)
+        n_atoms = member.shape[1]
+        onehot = F.one_hot(torch.from_numpy(atom_of).to(feat.device), n_atoms).to(a.dtype)  # (N, A)
         k = self.num_clusters
-        # (B, K, R, N) weights of each position for each region and centre
+        # (B, K, A, N) weights of each position for each atom and centre
         ar = weighted.unsqueeze(2) * onehot.t().unsqueeze(0).unsqueeze(0)
-        ar = ar.reshape(b, k * finest * finest, -1)
-        sums = torch.bmm(ar, x.transpose(1, 2)).view(b, k, finest * finest, self.dim)
-        mass = torch.matmul(a, onehot).view(b, k, finest * finest, 1)  # sum_n a_kn per region
-        fine = (sums - mass * self.centroids.view(1, k, 1, self.dim)).permute(0, 2, 1, 3)
-        fine = fine.reshape(b, finest, finest, k, self.dim)
-        out = []
-        for g in grids:
-            s = finest // g
-            out.append(fine.reshape(b, g, s, g, s, k, self.dim).sum(dim=(2, 4)).reshape(b, g * g, k, self.dim))
-        return torch.cat(out, dim=1)
+        ar = ar.reshape(b, k * n_atoms, -1)
+        sums = torch.bmm(ar, x.transpose(1, 2)).view(b, k, n_atoms, self.dim)
+        mass = torch.matmul(a, onehot).view(b, k, n_atoms, 1)  # sum_n a_kn per atom
+        atoms = (sums - mass * self.centroids.view(1, k, 1, self.dim)).permute(0, 2, 1, 3)  # (B, A, K, D)
+        member_t = torch.from_numpy(member).to(device=feat.device, dtype=atoms.dtype)  # (R, A)
+        return torch.einsum("ra,bakd->brkd", member_t, atoms)
 
-    def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
-        """BR+SPC descriptor (B, R*K*D): each region's VLAD intra-normalised, concatenated, L2."""
-        return self.normalize(self.spc_region_sums(feat, grids))
+    def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS, regions: str = "cover") -> torch.Tensor:
+        """BR+SPC descriptor (B, R*K*D): each region's VLAD intra-normalised, concatenated, L2.
+
+        A region holding no position (a ``"paper"`` cell of a map smaller than its grid) is a
+        zero block.
+        """
+        return self.normalize(self.spc_region_sums(feat, grids, regions))
 
 
 class ScaleSpecificNetVLAD(nn.Module):
@@ -362,10 +363,5 @@ class ScaleSpecificNetVLAD(nn.Module):
         or the maps of the levels ``indices``)."""
         return MultiResNetVLAD.normalize(self.residual_sums(levels, indices))
 
-    def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS) -> torch.Tensor:
+    def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS, regions: str = "cover") -> torch.Tensor:
         raise MRNetVLADError(SPC_SCALE_SPECIFIC)
-
-
-def spc_num_regions(grids: tuple[int, ...] = SPC_GRIDS) -> int:
-    """How many regions the spatial pyramid has (21 for 1+4+16)."""
-    return sum(g * g for g in grids)
