@@ -83,7 +83,7 @@ def test_nested_config_fields():
 
 def test_train_scales_reach_the_model():
     from mrnetvlad.config import load_preset
-    from mrnetvlad.training.trainer import TrainConfig
+    from mrnetvlad.pipelines.train import TrainConfig
 
     args = parse(["train", "--preset", "nordland64-smoke", "--out", "run", "--scales", "1,2", "--epochs", "1"])
     conf = conf_from_args(TrainConfig, args, base=load_preset("nordland64-smoke"))

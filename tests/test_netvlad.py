@@ -7,8 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mrnetvlad.config import ModelConfig
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.netvlad import MultiResNetVLAD, spc_num_regions
 from mrnetvlad.models.spc import SPC_REGION_RULES, spc_cells
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from mrnetvlad.cli.common import add_config_args, conf_from_args
 from mrnetvlad.models.backbones import backbone_names
+from mrnetvlad.models.precision import COMMAND_PRECISIONS
 from mrnetvlad.pipelines.demo import DemoConfig
 
 
@@ -17,7 +18,8 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--weights", help="encoder weights (see `mrnetvlad extract --help`)")
     p.add_argument("--resize", help="demo resolution")
-    p.add_argument("--backbone", choices=backbone_names(), help="encoder of the model rows (default vgg16)")
+    p.add_argument("--backbone", choices=backbone_names(), help="encoder (default vgg16)")
+    p.add_argument("--precision", choices=list(COMMAND_PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto")
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
 

@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "cluster",
     "fit_pca",
     "convert",
+    "export",
 ]
 
 

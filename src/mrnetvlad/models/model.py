@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -20,12 +21,14 @@ from mrnetvlad.config import check_variant, from_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import build_backbone
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.int8 import Int8Graphs
 from mrnetvlad.models.netvlad import (
     SPC_SCALE_SPECIFIC,
     MultiResNetVLAD,
     ScaleSpecificNetVLAD,
     spc_num_regions,
 )
+from mrnetvlad.models.precision import encoder_precision, resolve_precision
 from mrnetvlad.models.preprocessing import Normalize
 from mrnetvlad.models.pyramid import (
     PyramidSpec,
@@ -67,6 +70,10 @@ class MRNetVLAD(nn.Module):
         else:
             self.pool = MultiResNetVLAD(config.num_clusters, dim, bias=config.vlad_bias)
         self.whitening = nn.ModuleDict()
+        # Run-time, not part of the model's identity: the encoder's numeric precision (and, for
+        # int8, the exported graphs that replace the whole forward).
+        self.precision = "fp32"
+        self.int8: Int8Graphs | None = None
 
     # -- configuration --------------------------------------------------------------------
     def set_scales(self, scales: str | PyramidSpec) -> None:
@@ -78,6 +85,17 @@ class MRNetVLAD(nn.Module):
             )
         self.pyramid = spec
         self.config.scales = str(self.pyramid) if self.pyramid.mode == "gaussian" else ",".join(map(str, self.pyramid.factors))
+
+    def set_precision(self, precision: str | None, checkpoint: str | Path | None = None) -> str:
+        """Run the encoder in ``fp32``, ``bf16`` or ``auto`` (bf16 where native), or the whole
+        forward as the int8 graphs exported beside ``checkpoint``; returns the choice."""
+        if precision == "int8":
+            if checkpoint is None:
+                raise MRNetVLADError("precision int8: runs graphs exported from a checkpoint; give --checkpoint")
+            self.precision, self.int8 = "int8", Int8Graphs(checkpoint)
+            return self.precision
+        self.precision, self.int8 = resolve_precision(precision, self.device), None
+        return self.precision
 
     @contextlib.contextmanager
     def scales_set_to(self, scales: str | PyramidSpec | None) -> Iterator[MRNetVLAD]:
@@ -161,10 +179,13 @@ class MRNetVLAD(nn.Module):
         """The backbone on one level, run channels-last; the map comes back contiguous (NCHW).
 
         The strided pyramid views are copied once into the channels-last layout the CPU (oneDNN)
-        and cuDNN convolutions use natively, instead of each conv reordering its input.
+        and cuDNN convolutions use natively, instead of each conv reordering its input. In bf16
+        the map is returned as fp32: the aggregation stays fp32.
         """
         run = self.encoder if part == "all" else self.encoder.prefix
-        return run(level.contiguous(memory_format=torch.channels_last)).contiguous()
+        with encoder_precision(self.precision, level.device):
+            out = run(level.contiguous(memory_format=torch.channels_last))
+        return out.contiguous() if out.dtype == torch.float32 else out.float().contiguous()
 
     def aggregate(self, levels: list[torch.Tensor], variant: str, base: torch.Tensor | None = None,
                   whiten: bool = True) -> torch.Tensor:
@@ -205,6 +226,8 @@ class MRNetVLAD(nn.Module):
             check_variant(v)
         if self.scale_specific and "BR+SPC" in variants:
             raise MRNetVLADError(SPC_SCALE_SPECIFIC)
+        if self.int8 is not None:
+            return {v: self.int8.describe(images, v) for v in variants}
         multires = "BR+MLR" in variants
         levels = self.encode_levels(images, multires=multires, source=source)
         base = None

@@ -131,6 +131,8 @@ class MultiResNetVLAD(nn.Module):
     def _position_norms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if not self.normalize_input:
             return x, None
+        if torch.onnx.is_in_onnx_export():  # ONNX has no vecdot; the graph runtime fuses this itself
+            return x, (x * x).sum(1).sqrt().clamp_min(1e-12).reciprocal()
         # the sum of squares runs over blocks of NORM_CHANNELS channels: each block's squares
         # stay in the core's cache instead of one (B, D, N) temporary going out to memory
         blocks = x.split(NORM_CHANNELS, dim=1)

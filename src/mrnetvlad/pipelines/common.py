@@ -36,10 +36,12 @@ def make_model(
     fold_preprocessing: bool = False,
     skip_small_levels: bool = False,
     backbone: str | None = None,
+    precision: str | None = None,
 ) -> MRNetVLAD:
     """The model of a run: a checkpoint (vocabulary included) or encoder weights alone.
 
-    ``backbone`` None: the checkpoint's, or VGG-16 for weights alone.
+    ``backbone`` None: the checkpoint's, or VGG-16 for weights alone. ``precision``: the
+    encoder's (``fp32``, ``bf16``, ``auto``; None is fp32), see :mod:`mrnetvlad.models.precision`.
     """
     size = parse_resize(resize)
     over: dict = {"resize": list(size) if size else None, "skip_small_levels": skip_small_levels}
@@ -48,9 +50,12 @@ def make_model(
     if backbone is not None:
         over["backbone"] = backbone
     if checkpoint is not None:
-        return load_model(checkpoint=checkpoint, config=over)
-    conf = ModelConfig(num_clusters=num_clusters, **over)
-    return load_model(weights=weights, config=conf, fold_preprocessing=fold_preprocessing)
+        model = load_model(checkpoint=checkpoint, config=over)
+    else:
+        model = load_model(weights=weights, config=ModelConfig(num_clusters=num_clusters, **over),
+                           fold_preprocessing=fold_preprocessing)
+    model.set_precision(precision, checkpoint)
+    return model
 
 
 def ensure_vocabulary(

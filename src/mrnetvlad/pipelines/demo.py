@@ -36,6 +36,8 @@ class DemoConfig:
     variants: list[str] = field(default_factory=lambda: list(VARIANTS))
     weights: str = "auto"
     backbone: str | None = None
+    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
+    precision: str = "auto"
     batch_size: int = 8
     grid_queries: int = 8
     seed: int = 0
@@ -60,7 +62,7 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     check_writable_dir(out / "results.json", "demo output")
     ev = EvaluateConfig(
         dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
-        weights=conf.weights, backbone=conf.backbone, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
+        weights=conf.weights, backbone=conf.backbone, precision=conf.precision, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
     )
     from mrnetvlad.data.registry import load_dataset
 

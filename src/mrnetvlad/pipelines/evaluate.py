@@ -50,6 +50,8 @@ class EvaluateConfig:
     bootstrap: int = 1000
     skip_small_levels: bool = False
     backbone: str | None = None
+    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
+    precision: str = "fp32"
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
@@ -64,7 +66,7 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
     scales = "1" if conf.method == "netvlad" else conf.scales
     seed_everything(conf.seed)  # random weights (--weights random) are drawn from the seed too
     model = make_model(conf.weights, conf.checkpoint, scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone)
+                       backbone=conf.backbone, precision=conf.precision)
     seed_everything(conf.seed)
     kept = ensure_vocabulary(
         model, dataset.database, Path(conf.vocabulary) if conf.vocabulary else None,
@@ -72,7 +74,7 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
     )
     db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")
     q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc="queries")
-    return q, db, {"model": to_dict(model.config), "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database"}
+    return q, db, {"model": to_dict(model.config), "precision": model.precision, "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database"}
 
 
 def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:

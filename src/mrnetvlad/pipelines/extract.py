@@ -39,6 +39,8 @@ class ExtractConfig:
     seed: int = 0
     skip_small_levels: bool = False
     backbone: str | None = None
+    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
+    precision: str = "fp32"
 
 
 def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Path:
@@ -57,7 +59,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     check_writable_dir(out, "feature file")
     seed_everything(conf.seed)
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone)
+                       backbone=conf.backbone, precision=conf.precision)
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     if conf.checkpoint is None:
         ensure_vocabulary(model, paths, cache_file=vocab_file, progress=progress)
@@ -67,6 +69,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
         "model": to_dict(model.config),
         "checkpoint": str(conf.checkpoint) if conf.checkpoint else None,
         "vocabulary": None if conf.checkpoint else str(vocab_file.name),
+        "precision": model.precision,
         "dtype": conf.dtype,
         "dim": model.descriptor_dim(conf.variant),
     }

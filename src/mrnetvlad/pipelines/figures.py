@@ -48,6 +48,8 @@ class SensitivityConfig:
     scales: str | None = None
     weights: str = "auto"
     backbone: str | None = None
+    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
+    precision: str = "fp32"
     checkpoint: str | None = None
     batch_size: int = 8
     seed: int = 0
@@ -66,7 +68,7 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
     seed_everything(conf.seed)
     dataset = load_dataset(conf.dataset)
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone)
+                       backbone=conf.backbone, precision=conf.precision)
     ensure_vocabulary(model, dataset.database, progress=progress)
     ev = EvaluateConfig(dataset=conf.dataset, variants=list(conf.variants), bootstrap=0, seed=conf.seed)
     recalls: dict[str, list[float]] = {v: [] for v in conf.variants}

@@ -61,6 +61,8 @@ class TableConfig:
     subsample: dict[str, int] = field(default_factory=lambda: {"nordland64": 12})
     weights: str = "auto"
     backbone: str | None = None
+    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
+    precision: str = "fp32"
     checkpoint: str | None = None
     batch_size: int = 8
     bootstrap: int = 1000
@@ -117,9 +119,9 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
         for method in conf.methods:
             variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
             ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
-                                backbone=conf.backbone, checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
+                                backbone=conf.backbone, precision=conf.precision, checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
-                   "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone, "checkpoint": conf.checkpoint, "seed": conf.seed}
+                   "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone, "precision": conf.precision, "checkpoint": conf.checkpoint, "seed": conf.seed}
 
             def compute(ev=ev, dataset=dataset):
                 t0 = time.perf_counter()

@@ -1,0 +1,145 @@
+"""``mrnetvlad export``: the whole descriptor as an ONNX graph, optionally quantised to int8.
+
+The graph takes float32 RGB ``(B, 3, H, W)`` in [0, 1] at the exported size (the batch axis is
+dynamic) and returns the L2-normalised descriptor of one variant: input normalisation, the
+pyramid, the backbone, MR-NetVLAD and a fitted PCA-whitening, exactly what ``extract`` computes.
+The int8 graph (OpenVINO IR) has its convolutions quantised statically by NNCF, calibrated on
+images the user gives (the database's); its descriptors are close to, not equal to, fp32.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mrnetvlad.config import check_variant, from_dict, parse_resize
+from mrnetvlad.data.images import iter_batches, list_images
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path, check_writable_dir
+from mrnetvlad.models.int8 import int8_graph_path
+from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.pipelines.common import make_model
+
+log = logging.getLogger(__name__)
+
+INPUT, OUTPUT = "images", "descriptor"
+
+
+@dataclass
+class ExportConfig:
+    """Settings of ``export``."""
+
+    checkpoint: str | None = None
+    weights: str = "auto"  # used only without a checkpoint (a model whose vocabulary is fitted)
+    variant: str = "BR"
+    resize: str | None = "640x480"
+    scales: str | None = None
+    format: str = "onnx"
+    opset: int = 17
+    # int8: static quantisation calibrated on the images of this folder (e.g. the database)
+    int8_calibration: str | None = None
+    calibration_images: int = 64
+
+
+class DescriptorGraph(nn.Module):
+    """One variant of a model as a plain ``images -> descriptor`` module (for tracing)."""
+
+    def __init__(self, model: MRNetVLAD, variant: str) -> None:
+        super().__init__()
+        self.model = model
+        self.variant = variant
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.model.describe_batch(images, (self.variant,))[self.variant]
+
+
+def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path, opset: int = 17) -> Path:
+    """Trace ``model``'s ``variant`` at ``size`` (width, height) into ``out`` (atomic)."""
+    check_variant(variant)
+    if variant == "BR+SPC":
+        raise MRNetVLADError("variant: BR+SPC is not exported (688k-D descriptors); export BR or BR+MLR")
+    if not bool(model.pool.initialised):
+        raise MRNetVLADError("export: the model has no vocabulary; give --checkpoint (e.g. from `mrnetvlad cluster --checkpoint-out`)")
+    model = model.eval()
+    model.set_precision("fp32")
+    example = torch.rand(2, 3, size[1], size[0])
+    graph = DescriptorGraph(model, variant).eval()
+    with atomic_path(out, ".onnx") as tmp, torch.no_grad():
+        torch.onnx.export(graph, (example,), str(tmp), input_names=[INPUT], output_names=[OUTPUT],
+                          dynamic_axes={INPUT: {0: "batch"}, OUTPUT: {0: "batch"}}, opset_version=opset, dynamo=False)
+    return Path(out)
+
+
+def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], out: Path) -> Path:
+    """Static int8 quantisation of the convolutions (NNCF, OpenVINO IR ``out``: .xml + .bin),
+    calibrated on ``images``; the VLAD products, softmax and normalisations stay fp32.
+
+    OpenVINO runs int8 convolutions on AMX/VNNI; ONNX Runtime's int8 graph was slower than
+    torch's bf16 here and quantising the VLAD products cost accuracy (docs/performance.md).
+    """
+    try:
+        import nncf
+        import openvino as ov
+    except ImportError:
+        raise MRNetVLADError("export int8: needs OpenVINO and NNCF: pip install 'mrnetvlad[int8]'") from None
+    if not images:
+        raise MRNetVLADError("int8_calibration: the calibration folder holds no images")
+    core = ov.Core()
+    model = core.read_model(str(fp32_path))
+    keep_fp32 = sorted({op.get_type_name() for op in model.get_ops()} - {"Convolution"})
+    batches = [b.numpy() for _, b in iter_batches(images, size, 1, prefetch=False)]
+    quantised = nncf.quantize(model, nncf.Dataset(batches), subset_size=len(batches),
+                              ignored_scope=nncf.IgnoredScope(types=keep_fp32))
+    out = Path(out)
+    tmp_dir = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
+    try:
+        ov.save_model(quantised, str(tmp_dir / out.name))
+        for suffix in (".bin", ".xml"):  # the .xml names its .bin: it lands last
+            os.replace(tmp_dir / out.with_suffix(suffix).name, out.with_suffix(suffix))
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+    return out
+
+
+def int8_path(onnx_path: Path) -> Path:
+    """Where ``export`` puts the int8 graph of ``onnx_path``: ``NAME.int8.xml``."""
+    return onnx_path.with_name(onnx_path.name.removesuffix(".onnx") + ".int8.xml")
+
+
+def default_out(checkpoint: str | Path, variant: str, size: tuple[int, int]) -> Path:
+    """``MODEL.pth`` -> ``MODEL.BR.640x480.onnx``: where ``--precision int8`` finds the int8 graph."""
+    return int8_graph_path(checkpoint, variant, *size).with_name(
+        int8_graph_path(checkpoint, variant, *size).name.removesuffix(".int8.xml") + ".onnx")
+
+
+def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
+    """Export the descriptor graph to ``out`` (and the int8 graph beside it when calibrating)."""
+    conf = from_dict(ExportConfig, conf)
+    if conf.format != "onnx":
+        raise MRNetVLADError(f"format: unknown {conf.format!r}, expected onnx")
+    check_variant(conf.variant)
+    size = parse_resize(conf.resize)
+    if size is None:
+        raise MRNetVLADError("resize: an exported graph has a fixed input size; give --resize WxH")
+    if out is None:
+        if conf.checkpoint is None:
+            raise MRNetVLADError("export: give --out FILE.onnx (or --checkpoint, to write beside it)")
+        out = default_out(conf.checkpoint, conf.variant, size)
+    out = Path(out)
+    check_writable_dir(out, "export")
+    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize)
+    export_onnx(model, conf.variant, size, out, conf.opset)
+    result = {"onnx": str(out), "variant": conf.variant, "size": list(size), "dim": model.descriptor_dim(conf.variant)}
+    if conf.int8_calibration is not None:
+        images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]
+        int8 = quantise_int8(out, images, size, int8_path(out))
+        result["int8"] = str(int8)
+    log.info("export: %s", result)
+    return result

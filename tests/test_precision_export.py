@@ -1,0 +1,109 @@
+"""Encoder precision (fp32 / bf16 / auto / int8) and the ONNX export of the whole descriptor."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from conftest import write_random_images
+from mrnetvlad.cli.main import main as cli
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.factory import load_model
+from mrnetvlad.models import precision as precision_module
+from mrnetvlad.models.checkpoint import save_checkpoint
+from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
+
+HAVE_INT8 = all(importlib.util.find_spec(m) for m in ("openvino", "nncf"))
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """ImageNet VGG-16 (the offline weights) with a k-means vocabulary of 4 centres, and its images."""
+    root = tmp_path_factory.mktemp("prec")
+    images = write_random_images(root / "db", 6, (64, 48), seed=3)
+    torch.manual_seed(0)
+    model = load_model(weights="auto", config={"num_clusters": 4, "scales": "1,2", "resize": [64, 48]})
+    build_vocabulary(model, images, ClusterConfig(), progress=False)
+    save_checkpoint(model, root / "m.pth")
+    return root / "m.pth", root / "db"
+
+
+def _read(h5):
+    with h5py.File(h5) as fh:
+        names = sorted(fh)
+        return names, np.stack([fh[n]["global_descriptor"][()] for n in names]), json.loads(fh.attrs["mrnetvlad_config"])
+
+
+def test_auto_follows_the_hardware(monkeypatch):
+    monkeypatch.setattr(precision_module, "cpu_has_native_bf16", lambda: True)
+    assert precision_module.resolve_precision("auto", "cpu") == "bf16"
+    monkeypatch.setattr(precision_module, "cpu_has_native_bf16", lambda: False)
+    assert precision_module.resolve_precision("auto", "cpu") == "fp32"
+    assert precision_module.resolve_precision(None) == "fp32"
+    with pytest.raises(MRNetVLADError, match="precision: unknown 'fp8'"):
+        precision_module.resolve_precision("fp8")
+
+
+def test_bf16_encoder_keeps_descriptors_close_and_is_recorded(tiny_checkpoint, tmp_path):
+    ckpt, db = tiny_checkpoint
+    for prec in ("fp32", "bf16"):
+        cli(["extract", str(db), "--checkpoint", str(ckpt), "--variant", "BR+MLR", "--resize", "64x48",
+             "--precision", prec, "--out", str(tmp_path / f"{prec}.h5")])
+    n32, d32, c32 = _read(tmp_path / "fp32.h5")
+    n16, d16, c16 = _read(tmp_path / "bf16.h5")
+    assert n32 == n16 and c32["precision"] == "fp32" and c16["precision"] == "bf16"
+    cos = (d32 * d16).sum(1)
+    assert cos.min() > 0.999 and not np.allclose(d32, d16, atol=1e-7)  # bf16 really ran
+
+
+def test_onnx_export_matches_extract(tiny_checkpoint, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    ckpt, db = tiny_checkpoint
+    out = tmp_path / "m.onnx"
+    cli(["export", "--checkpoint", str(ckpt), "--format", "onnx", "--variant", "BR+MLR", "--resize", "64x48", "--out", str(out)])
+    cli(["extract", str(db), "--checkpoint", str(ckpt), "--variant", "BR+MLR", "--resize", "64x48", "--out", str(tmp_path / "x.h5")])
+    names, ref, _ = _read(tmp_path / "x.h5")
+    from mrnetvlad.data.images import load_tensor
+
+    batch = torch.stack([load_tensor(db / n, [64, 48]) for n in names]).numpy()
+    session = ort.InferenceSession(str(out))
+    got = session.run(None, {"images": batch})[0]  # one batch of 6 (dynamic batch axis)
+    assert got.shape == ref.shape and np.abs(got - ref).max() <= 1e-4
+    got1 = session.run(None, {"images": batch[:1]})[0]
+    assert np.abs(got1 - ref[:1]).max() <= 1e-4
+
+
+def test_export_refuses_what_it_cannot(tiny_checkpoint, tmp_path, capsys):
+    ckpt, _ = tiny_checkpoint
+    assert cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "none", "--out", str(tmp_path / "a.onnx")]) == 2
+    assert "resize: an exported graph has a fixed input size" in capsys.readouterr().err
+    assert not (tmp_path / "a.onnx").exists()
+
+
+def test_int8_missing_graph_names_the_command(tiny_checkpoint, tmp_path, capsys):
+    ckpt, db = tiny_checkpoint
+    assert cli(["extract", str(db), "--checkpoint", str(ckpt), "--resize", "64x48", "--precision", "int8",
+                "--out", str(tmp_path / "q.h5")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "no int8 graph" in err and "mrnetvlad export --checkpoint" in err and "--int8-calibration" in err
+    assert not (tmp_path / "q.h5").exists()
+
+
+@pytest.mark.skipif(not HAVE_INT8 and not os.environ.get("CI"), reason="OpenVINO/NNCF not installed (pip install 'mrnetvlad[int8]')")
+def test_int8_graph_runs_where_present(tiny_checkpoint, tmp_path):
+    ckpt, db = tiny_checkpoint
+    cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "64x48", "--int8-calibration", str(db)])
+    assert (ckpt.parent / "m.BR.64x48.int8.xml").is_file() and (ckpt.parent / "m.BR.64x48.int8.bin").is_file()
+    for prec in ("fp32", "int8"):
+        cli(["extract", str(db), "--checkpoint", str(ckpt), "--resize", "64x48", "--precision", prec,
+             "--out", str(tmp_path / f"{prec}.h5")])
+    _, d32, _ = _read(tmp_path / "fp32.h5")
+    _, d8, c8 = _read(tmp_path / "int8.h5")
+    assert c8["precision"] == "int8"
+    assert (d32 * d8).sum(1).min() > 0.9 and not np.allclose(d32, d8, atol=1e-6)
