@@ -6,18 +6,13 @@ whiten, write h5); the bare side only runs the encoder on the already decoded ba
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-from pathlib import Path
-
 import numpy as np
 import torch
 
 from benchmarks.inputs import corridor_paths, load_batch, timing_model
 from benchmarks.timing import Context, Sizes, entry, ratio, time_side_by_side
-from mrnetvlad.models.checkpoint import save_checkpoint
+from benchmarks.workdir import extract_setup
 from mrnetvlad.models.whitening import PCAWhitening
-from mrnetvlad.pipelines import extract
 
 ID = "P3"
 TARGETS = {"P3": (">=", 0.85)}
@@ -31,23 +26,13 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     model = timing_model(sizes.p3_resize, device)
     rng = np.random.default_rng(0)
     model.set_whitening("BR", PCAWhitening.fit(rng.standard_normal((256, model.pool.output_dim)).astype(np.float32), 255))
-    tmp = Path(tempfile.mkdtemp(prefix="mrnetvlad-bench-"))
-    try:
-        img_dir = tmp / "images"
-        img_dir.mkdir()
-        for i, p in enumerate(paths):
-            shutil.copy(p, img_dir / f"{i:05d}{p.suffix}")
-        ckpt = save_checkpoint(model, tmp / "model.pt")
-        batch = load_batch(paths, sizes.p3_resize).to(device)
-        bs = sizes.batch_size * 2
-        conf = extract.ExtractConfig(variant="BR", checkpoint=str(ckpt), resize="{}x{}".format(*sizes.p3_resize),
-                                     batch_size=bs)
-        run_no = [0]
+    batch = load_batch(paths, sizes.p3_resize).to(device)
+    with extract_setup(model, paths, sizes) as (run_extract, conf):
+        bs = conf.batch_size
 
         def e2e() -> None:
-            run_no[0] += 1
             with ctx.autocast():
-                extract.main(conf, img_dir, tmp / f"out{run_no[0]}.h5", progress=False)
+                run_extract(conf)
 
         def bare() -> None:
             with torch.inference_mode(), ctx.autocast():
@@ -55,8 +40,6 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
                     model.encode_levels(batch[s : s + bs], multires=False)
 
         times = time_side_by_side({"e2e": e2e, "bare": bare}, sizes.repeats, device, warmup=ctx.warmup)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     r = ratio(times, "bare", "e2e")
     return [entry("P3", TARGETS["P3"], "end-to-end extract throughput / bare encoder throughput", r["min_ratio"], "",
                   images=len(paths), resize="{}x{}".format(*sizes.p3_resize), pca_dim=255, **r)]

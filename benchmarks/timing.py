@@ -50,6 +50,14 @@ class Sizes:
     p6_images: int = 16
     p6_extra_repeats: int = 4
     p6_resize: tuple[int, int] = (320, 240)
+    p7_image: tuple[int, int] = (640, 480)
+    p7_batch: int = 4
+    p7_gemm: list[int] = field(default_factory=lambda: [1024, 2048, 4096])
+    p8_nordland_step: int = 12  # Nordland64 every n-th frame for the precision recall checks
+    p8_corridor_images: int = 0  # Corridor queries / refs for them (0: all 111)
+    p8_corridor_resize: tuple[int, int] = (320, 240)
+    p8_nordland_resize: tuple[int, int] = (320, 160)
+    p8_scales: str = "1-10"
     batch_size: int = 4
 
 
@@ -58,13 +66,15 @@ SIZES = {
     "quick": Sizes(
         "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=4, p3_images=8, p4_database=20_000,
         p4_queries=2_000, p5_nordland_step=8, p5_distractors=50_000, p5_pca=512, p5_indices=["ivfpq-refine"],
-        p5_query_repeat=10, p6_images=8, p6_extra_repeats=2,
+        p5_query_repeat=10, p6_images=8, p6_extra_repeats=2, p7_gemm=[2048], p8_nordland_step=48,
     ),
     "smoke": Sizes(
         "smoke", repeats=1, p1_batch=1, p1_image=(320, 240), p2_sizes=[(160, 160)], p2_images=1, p3_images=2,
         p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
         p5_nordland_resize=(64, 32), p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2,
-        p6_extra_repeats=0, p6_resize=(160, 160), batch_size=2,
+        p6_extra_repeats=0, p6_resize=(160, 160), p7_image=(160, 128), p7_batch=1, p7_gemm=[256],
+        p8_nordland_step=600, p8_corridor_images=8, p8_corridor_resize=(64, 48), p8_nordland_resize=(64, 32),
+        p8_scales="1", batch_size=2,
     ),
 }
 

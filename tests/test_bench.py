@@ -40,9 +40,9 @@ def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
 
 
 def test_bad_only_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
-    assert suite.main(["--only", "P1,P9"]) == 2
+    assert suite.main(["--only", "P1,P99"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("python -m benchmarks: error: --only 'P1,P9'") and "\n" not in err
+    assert err.startswith("python -m benchmarks: error: --only 'P1,P99'") and "\n" not in err
     assert suite.parse_only("p1, P3") == ["P1", "P3"]
 
 
