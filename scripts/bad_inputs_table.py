@@ -5,6 +5,8 @@ Usage: python scripts/bad_inputs_table.py > docs/bad_inputs.md
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import re
 import sys
@@ -22,7 +24,9 @@ def main() -> int:
     warnings.simplefilter("ignore")
     logging.disable(logging.WARNING)
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    # Everything the rows print (a row may run a command outside run_case, e.g. to prepare a
+    # file) stays out of the document: stdout carries only the table.
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         tmp_path = Path(tmp)
         world = T.build_world(tmp_path / "world")
         for case in T.CASES:

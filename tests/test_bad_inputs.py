@@ -310,6 +310,17 @@ def _yaml_unknown_field(w: World, d: Path) -> list[str]:
     return ["train", "--config", str(d / "in" / "train.yaml"), "--out", str(d / "run")]
 
 
+def _non_utf8_name(w: World, d: Path) -> list[str]:
+    imgs = d / "in"
+    save_png(imgs / "00.png", 0)
+    save_png(Path(os.fsdecode(bytes(imgs) + b"/bad\xff.png")), 1)  # a Latin-1 name: not UTF-8
+    return _extract(imgs, d / "feats.h5", w)
+
+
+def _table_resize_key(w: World, d: Path) -> list[str]:
+    return ["table", "--datasets", "corridor", "--methods", "hog", "--resize", "coridor=160x120", "--out", str(d / "out")]
+
+
 CASES: list[Case] = [
     Case("corrupt-jpeg", "corrupt JPEG in the image folder", _corrupt_jpeg, ("01.jpg", "not a readable image")),
     Case("zero-byte", "zero-byte image file", _zero_byte, ("01.png", "empty (0 bytes)")),
@@ -325,6 +336,10 @@ CASES: list[Case] = [
     Case("list-vs-gt", "image list and gt .npz of different datasets (3 vs 5 queries)", _list_vs_gt,
          ("q.txt", "3 query names", "5 rows")),
     Case("empty-folder", "empty image folder", _empty_folder, ("in", "no image files")),
+    Case("non-utf8-name", "an image whose file name is not valid UTF-8 (b'bad\\xff.png')", _non_utf8_name,
+         ("in", "not valid UTF-8", "b'bad\\xff.png'")),
+    Case("table-resize-key", "table --resize key that names no dataset of the run", _table_resize_key,
+         ("coridor", "not a dataset of this run")),
     Case("unknown-dataset", "unknown dataset spec", lambda w, d: ["evaluate", "--dataset", "foo:bar", *w.model()],
          ("unknown dataset 'foo:bar'", "vprbench:DIR")),
     Case("scales-zero", "--scales 0", _scales("0"), ("scales", ">= 1, got 0")),

@@ -38,14 +38,21 @@ UNAVAILABLE_METHODS: dict[str, str] = {
     "regionvlad": f"RegionVLAD (Khaliq et al. 2019) {_CAFFE} (its AlexNet-365 backbone)",
 }
 
+#: Optional modules the baselines import, and the PyPI package of each (the ``baselines`` extra).
+OPTIONAL_MODULES = {"cv2": "opencv-python-headless", "skimage": "scikit-image"}
+EXTRA_INSTALL = "pip install 'mrnetvlad[baselines]'"
+
+
 @dataclass(frozen=True)
 class MethodEntry:
-    """A registered baseline: where its class is, its table label and a one-line help."""
+    """A registered baseline: where its class is, its table label, a one-line help and the
+    optional modules it imports (checked before any work: :func:`check_requirements`)."""
 
     name: str
     target: str | type[BaselineMethod]  # "module:Class" (imported on first use) or the class
     label: str
     help: str
+    requires: tuple[str, ...] = ()
 
 
 #: Every registered baseline by name, in registration order (filled by :func:`register_method`).
@@ -57,7 +64,8 @@ def _key(name: str) -> str:
 
 
 def register_method(
-    name: str, target: str | type[BaselineMethod], label: str | None = None, help: str = ""
+    name: str, target: str | type[BaselineMethod], label: str | None = None, help: str = "",
+    requires: tuple[str, ...] = (),
 ) -> MethodEntry:
     """Register a baseline under ``name`` (looked up case- and ``-``/``_``-insensitively).
 
@@ -65,20 +73,23 @@ def register_method(
     the method is first asked for, so optional dependencies load only then). Constructor
     arguments other than ``conf`` become the ``**kwargs`` of :func:`get_method`; those without
     a default are required (the pipeline passes ``encoder=`` and ``normalize=`` to a method whose
-    constructor names ``encoder``).
+    constructor names ``encoder``). ``requires``: modules it imports that may be missing (keys
+    of :data:`OPTIONAL_MODULES`, or any importable name).
     """
     if not isinstance(target, str) and not (isinstance(target, type) and issubclass(target, BaselineMethod)):
         raise MRNetVLADError(f"method {name!r}: expected a BaselineMethod subclass or 'module:Class', got {target!r}")
     for old in [n for n in BASELINES if _key(n) == _key(name)]:
         del BASELINES[old]  # re-registering replaces
-    entry = MethodEntry(name, target, label or name, help)
+    entry = MethodEntry(name, target, label or name, help, tuple(requires))
     BASELINES[name] = entry
     return entry
 
 
-register_method("hog", "mrnetvlad.baselines.hog:HOGMethod", "HOG", "HOG of the whole image")
-register_method("cohog", "mrnetvlad.baselines.cohog:CoHOGMethod", "CoHOG", "region HOG, region-to-region matching")
-register_method("densevlad", "mrnetvlad.baselines.densevlad:DenseVLADMethod", "DenseVLAD", "dense RootSIFT VLAD")
+register_method("hog", "mrnetvlad.baselines.hog:HOGMethod", "HOG", "HOG of the whole image", ("cv2", "skimage"))
+register_method("cohog", "mrnetvlad.baselines.cohog:CoHOGMethod", "CoHOG", "region HOG, region-to-region matching",
+                ("cv2", "skimage"))
+register_method("densevlad", "mrnetvlad.baselines.densevlad:DenseVLADMethod", "DenseVLAD", "dense RootSIFT VLAD",
+                ("cv2",))
 register_method("gem", "mrnetvlad.baselines.gem:GeMMethod", "GeM (VGG-16)", "GeM pooling of the encoder's map")
 
 
@@ -87,8 +98,7 @@ def available_methods() -> list[str]:
     return list(BASELINES)
 
 
-def method_class(name: str) -> type[BaselineMethod]:
-    """The class registered as ``name`` (imported now if registered by path)."""
+def _entry(name: str) -> MethodEntry:
     key = _key(name)
     if key in UNAVAILABLE_METHODS:
         raise MRNetVLADError(f"method {name!r} is not available: {UNAVAILABLE_METHODS[key]}")
@@ -98,6 +108,28 @@ def method_class(name: str) -> type[BaselineMethod]:
             f"method {name!r}: unknown, expected one of {available_methods()} "
             f"(not available here: {sorted(UNAVAILABLE_METHODS)})"
         )
+    return entry
+
+
+def check_requirements(name: str) -> None:
+    """Refuse, in one line naming the install command, a method whose optional modules are
+    missing (so a run stops before describing anything)."""
+    entry = _entry(name)
+    missing = []
+    for module in entry.requires:
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            missing.append(module)
+    if missing:
+        what = ", ".join(f"{OPTIONAL_MODULES.get(m, m)} (module {m})" for m in missing)
+        raise MRNetVLADError(f"method {entry.name!r} needs {what}, which is not installed: {EXTRA_INSTALL}")
+
+
+def method_class(name: str) -> type[BaselineMethod]:
+    """The class registered as ``name`` (imported now if registered by path)."""
+    entry = _entry(name)
+    check_requirements(name)
     if isinstance(entry.target, str):
         module, _, attr = entry.target.partition(":")
         return getattr(importlib.import_module(module), attr)
@@ -140,6 +172,7 @@ def get_method(name: str, conf: Any = None, **kwargs: Any) -> BaselineMethod:
 
 
 __all__ = [
-    "BASELINES", "BaselineMethod", "MethodEntry", "UNAVAILABLE_METHODS", "available_methods",
+    "BASELINES", "BaselineMethod", "MethodEntry", "OPTIONAL_MODULES", "UNAVAILABLE_METHODS", "available_methods",
+    "check_requirements",
     "get_method", "method_arguments", "method_class", "register_method",
 ]

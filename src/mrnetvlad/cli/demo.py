@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mrnetvlad.cli.common import add_config_args, conf_from_args
+from mrnetvlad.config import VARIANTS
 from mrnetvlad.models.backbones import backbone_names
 from mrnetvlad.pipelines.demo import DemoConfig
 
@@ -16,8 +17,11 @@ def register(sub) -> None:
     p.add_argument("--data", type=Path, default=None, help="Corridor folder (default: $MRNETVLAD_DATA/corridor)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--weights", help="encoder weights (see `mrnetvlad extract --help`)")
-    p.add_argument("--resize", help="demo resolution")
+    p.add_argument("--resize", help="demo resolution ('none': Corridor's own 160x120; pyramid levels that do "
+                   "not fit are then left out of BR+MLR, with a warning)")
     p.add_argument("--backbone", choices=backbone_names(), help="encoder of the model rows (default vgg16)")
+    p.add_argument("--grid-variant", choices=list(VARIANTS),
+                   help="variant drawn in matches.png (default: BR+MLR)")
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
 

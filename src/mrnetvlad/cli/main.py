@@ -5,13 +5,20 @@ Each subcommand lives in its own module under :mod:`mrnetvlad.cli` and exposes
 arguments. Subcommands only parse and call library pipelines; they hold no logic of their own.
 Settings reach a pipeline's config through :func:`mrnetvlad.cli.common.conf_from_args`; every
 ``--help`` shows the defaults.
+
+Progress bars are drawn only when stderr is a terminal: elsewhere (a log file, CI, a pipe) they
+are disabled, so logs hold no carriage returns or escape codes. On a terminal, log lines are
+written above the bars, and open bars are closed before an error line so that it starts a line
+of its own.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import sys
+from collections.abc import Iterator
 
 from mrnetvlad import __version__
 from mrnetvlad.cli.common import EXPLICIT, Parser, explicit_dests
@@ -63,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        result = args.func(args)
+        with progress_bars(_is_terminal(sys.stderr)):
+            result = args.func(args)
     except MRNetVLADError as err:
         if args.debug:
             raise
@@ -73,6 +81,43 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mrnetvlad {args.command}: interrupted", file=sys.stderr)
         return 130
     return int(result) if isinstance(result, int) else 0
+
+
+def _is_terminal(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no isatty, or a closed stream
+        return False
+
+
+@contextlib.contextmanager
+def progress_bars(terminal: bool) -> Iterator[None]:
+    """Inside the block, tqdm bars are drawn only on a ``terminal``; on one, log records go
+    through ``tqdm.write`` (above the bars) and any bar still open at an error is closed first."""
+    from tqdm import std
+
+    if terminal:
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        try:
+            with logging_redirect_tqdm():
+                yield
+        finally:
+            for bar in list(getattr(std.tqdm, "_instances", ())):
+                bar.close()  # the error (or the shell prompt) then starts on its own line
+        return
+    original = vars(std.tqdm)["__init__"]  # the raw attribute, restored exactly
+    unpatched = std.tqdm.__init__
+
+    def disabled_init(self, *args, **kwargs):
+        kwargs["disable"] = True
+        unpatched(self, *args, **kwargs)
+
+    std.tqdm.__init__ = disabled_init
+    try:
+        yield
+    finally:
+        std.tqdm.__init__ = original
 
 
 if __name__ == "__main__":  # pragma: no cover

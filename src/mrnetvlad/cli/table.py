@@ -1,10 +1,15 @@
-"""``mrnetvlad table --datasets corridor,nordland64 --methods ... --out DIR``."""
+"""``mrnetvlad table --datasets corridor,nordland64 --methods ... --out DIR``.
+
+Datasets: ``--datasets`` takes names separated by commas; a spec that holds commas itself
+(``utm:Q,DB``, ``traverses:Q,DB,3``) goes in ``--dataset SPEC``, which can be repeated.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from mrnetvlad.cli.common import (
+    EXPLICIT,
     KeyValueAction,
     add_config_args,
     conf_from_args,
@@ -22,8 +27,10 @@ def register(sub) -> None:
     p = sub.add_parser("table", help="every method x variant on every dataset, in the paper's table form",
                        description="Runs each method (and its variants) on each dataset with the same scoring, "
                        "writes OUT/table.md, OUT/table.png and OUT/table.json; descriptors are cached in OUT/cache.")
-    p.add_argument("--datasets", type=parse_csv, default=",".join(defaults.datasets),
-                   help="comma-separated dataset specs or names")
+    p.add_argument("--datasets", default=None,
+                   help=f"comma-separated dataset names (default: {','.join(defaults.datasets)})")
+    p.add_argument("--dataset", dest="dataset_specs", action="append", default=None, metavar="SPEC",
+                   help="a dataset spec or name, repeatable (for specs with commas, e.g. utm:QUERY_DIR,DB_DIR)")
     p.add_argument("--methods", type=parse_csv, default=",".join(defaults.methods),
                    help=f"comma-separated methods, of: {', '.join(method_names())}")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -48,6 +55,31 @@ def run(args) -> int:
         if not v.isdigit() or int(v) < 1:
             raise MRNetVLADError(f"--subsample: {k}={v} is not a positive integer")
     args.subsample = {k: int(v) for k, v in (args.subsample or {}).items()}
+    given = dataset_args(args.datasets, args.dataset_specs)
+    if given is not None:
+        args.datasets = given
+        getattr(args, EXPLICIT, set()).add("datasets")  # wins over a --config's list
     main(conf_from_args(TableConfig, args), args.out)
     print(f"wrote {args.out / 'table.md'} and {args.out / 'table.png'}")
     return 0
+
+
+def dataset_args(names: str | None, specs: list[str] | None) -> list[str] | None:
+    """The datasets of ``--datasets NAMES`` then ``--dataset SPEC``s (None: neither given).
+
+    A comma separates names; a part holding ``:`` is a spec cut at its own commas, refused
+    with the option that takes it whole.
+    """
+    if names is None and not specs:
+        return None
+    out = []
+    if names is not None:
+        parts = parse_csv(names)
+        if len(parts) > 1 and any(":" in part for part in parts):
+            spec = next(part for part in parts if ":" in part)
+            raise MRNetVLADError(
+                f"--datasets: {names!r} is split at its commas, which cuts the spec {spec!r}; "
+                "give each spec with --dataset SPEC (repeatable) and names with --datasets NAME,NAME"
+            )
+        out += parts
+    return out + list(specs or [])

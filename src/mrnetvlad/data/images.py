@@ -32,7 +32,9 @@ def list_images(folder: str | Path, what: str = "image folder", recursive: bool 
     ``recursive`` includes sub-folders.
 
     Raises:
-        MRNetVLADError: the folder does not exist or holds no image files.
+        MRNetVLADError: the folder does not exist or holds no image files, or an image's path
+            relative to it is not valid UTF-8 (its name could not be stored in an h5 file,
+            results or predictions): refused before any image is described, naming the files.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -44,7 +46,28 @@ def list_images(folder: str | Path, what: str = "image folder", recursive: bool 
     )
     if not files:
         raise MRNetVLADError(f"{what} {folder}: no image files (expected {', '.join(IMAGE_EXTENSIONS[:3])}, ...)")
+    bad = [p for p in files if not _is_utf8(p.relative_to(folder).as_posix())]
+    if bad:
+        shown = ", ".join(repr(os.fsencode(p.relative_to(folder))) for p in bad[:3])
+        more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+        raise MRNetVLADError(
+            f"{what} {_printable(folder)}: {len(bad)} file name(s) are not valid UTF-8 and cannot be stored: "
+            f"{shown}{more}; rename them (e.g. convmv -f latin1 -t utf8)"
+        )
     return files
+
+
+def _is_utf8(name: str) -> bool:
+    """Python decodes undecodable bytes of file names to lone surrogates, which UTF-8 refuses."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _printable(path: Path) -> str:
+    return str(path) if _is_utf8(str(path)) else repr(os.fsencode(path))
 
 
 def _to_rgb(img: Image.Image, path: Path) -> Image.Image:

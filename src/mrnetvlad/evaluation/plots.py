@@ -118,6 +118,7 @@ def plot_qualitative_grid(
     query_titles: Sequence[str] | None = None,
     cell_size: float = 1.8,
     title: str | None = None,
+    match_titles: Sequence[Sequence[str]] | None = None,
 ) -> Path:
     """One row per query: the query, then its top-k matches with green (correct) or red
     (incorrect) borders.
@@ -128,6 +129,7 @@ def plot_qualitative_grid(
         correct: per query, k booleans (is the match a positive).
         query_titles: a caption per query (default ``"query i"``).
         title: a title over the whole grid.
+        match_titles: per query, a caption per match (default ``"top-j"``).
     """
     if not queries:
         raise MRNetVLADError("qualitative grid: no queries")
@@ -160,7 +162,7 @@ def plot_qualitative_grid(
             for spine in ax.spines.values():
                 spine.set_edgecolor(colour)
                 spine.set_linewidth(4)
-            ax.set_title(f"top-{j + 1}", fontsize=7, color=colour)
+            ax.set_title(match_titles[i][j] if match_titles else f"top-{j + 1}", fontsize=7, color=colour)
     if title:
         fig.suptitle(title, fontsize=9)
     return _save(fig, out)

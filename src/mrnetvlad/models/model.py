@@ -41,6 +41,19 @@ log = logging.getLogger(__name__)
 BASE = PyramidSpec("stride", (1,))
 
 
+def _level_name(spec: PyramidSpec, level: int) -> str:
+    """A level as users name it: its stride factor, or its scale in a Gaussian pyramid."""
+    return str(spec.factors[level]) if spec.mode == "stride" else f"1/{1 / spec.relative_scales()[level]:.3g}"
+
+
+def _span(names: list[str]) -> str:
+    """``["1", "2", "3"]`` -> ``"1-3"`` (consecutive factors), else the names joined."""
+    if len(names) > 2 and all(n.isdigit() for n in names) and [int(n) for n in names] == list(
+            range(int(names[0]), int(names[0]) + len(names))):
+        return f"{names[0]}-{names[-1]}"
+    return ", ".join(names)
+
+
 def whitening_key(variant: str) -> str:
     """The ``model.whitening`` entry of a variant (``BR+MLR`` -> ``BR_MLR``: module names)."""
     return variant.replace("+", "_")
@@ -67,6 +80,8 @@ class MRNetVLAD(nn.Module):
         else:
             self.pool = MultiResNetVLAD(config.num_clusters, dim, bias=config.vlad_bias)
         self.whitening = nn.ModuleDict()
+        #: Pyramid levels left out per image size (``{"160x120": ["8", "9", "10"]}``), for results.
+        self.skipped_levels: dict[str, list[str]] = {}
 
     # -- configuration --------------------------------------------------------------------
     def set_scales(self, scales: str | PyramidSpec) -> None:
@@ -117,19 +132,40 @@ class MRNetVLAD(nn.Module):
             return self.pyramid.factors.index(1) if 1 in self.pyramid.factors else -1
         return 0
 
-    def usable_levels(self, height: int, width: int, source: str = "image", spec: PyramidSpec | None = None) -> list[int]:
-        """Indices of the pyramid levels that give a non-empty feature map at this size."""
+    def usable_levels(self, height: int, width: int, source: str = "image", spec: PyramidSpec | None = None,
+                      skip: bool | None = None) -> list[int]:
+        """Indices of the pyramid levels that give a non-empty feature map at this size.
+
+        Levels that do not fit are an error, or left out when ``skip`` (default: the config's
+        ``skip_small_levels``): then one warning per image size names them, and
+        :attr:`skipped_levels` records them for the results.
+        """
         spec = spec or self.pyramid
         stride = self.encoder.stride
         levels = list(range(spec.num_levels))
         ok = [i for i in levels if min(level_size(height, width, spec, i)) >= stride]
-        if len(ok) < len(levels):
-            if not self.config.skip_small_levels:
-                check_image_size(height, width, spec, stride, source)
-            log.debug("%s: skipping %d pyramid levels too small at %dx%d", source, len(levels) - len(ok), width, height)
         if not ok:
             check_image_size(height, width, BASE, stride, source)
+        if len(ok) < len(levels):
+            if not (self.config.skip_small_levels if skip is None else skip):
+                check_image_size(height, width, spec, stride, source)
+            self._note_skipped(height, width, spec, [i for i in levels if i not in ok])
         return ok
+
+    def _note_skipped(self, height: int, width: int, spec: PyramidSpec, skipped: list[int]) -> None:
+        """Record the left-out levels of this size; warn once per size (and say what BR+MLR
+        needs when only the caller, e.g. the vocabulary, allowed it)."""
+        names = [_level_name(spec, i) for i in skipped]
+        size = f"{width}x{height}"
+        if self.skipped_levels.get(size) == names:
+            return
+        self.skipped_levels[size] = names
+        kept = [_level_name(spec, i) for i in range(spec.num_levels) if i not in skipped]
+        scales = self.config.scales if spec == self.pyramid else str(spec)
+        hint = "" if self.config.skip_small_levels else (
+            "; BR+MLR descriptors at this size need --skip-small-levels, fewer --scales or a larger --resize")
+        log.warning("scales %s: level%s %s left out at %s (empty conv5_3 map below %d px per side); using %s%s",
+                    scales, "s" if len(names) > 1 else "", _span(names), size, self.encoder.stride, _span(kept), hint)
 
     def encode_levels(
         self,
@@ -138,13 +174,15 @@ class MRNetVLAD(nn.Module):
         source: str = "image",
         spec: PyramidSpec | None = None,
         part: str = "all",
+        skip_small: bool | None = None,
     ) -> list[torch.Tensor]:
         """Feature maps of each pyramid level of a (B, 3, H, W) RGB batch in [0, 1].
 
         ``multires=False`` returns only the base level (BR); ``spec`` replaces the model's
         pyramid (e.g. one subsampling factor for random-resize training). ``part="prefix"``
         stops at the backbone's ``prefix_split`` (what a frozen-prefix cache stores). The level
-        order is the spec's; levels too small are an error or skipped (``skip_small_levels``).
+        order is the spec's; levels too small are an error or skipped (``skip_small``, default
+        the config's ``skip_small_levels``; see :meth:`usable_levels`).
         """
         if images.dim() != 4 or images.shape[1] != 3:
             raise MRNetVLADError(f"{source}: expected a (B, 3, H, W) image batch, got {tuple(images.shape)}")
@@ -152,7 +190,7 @@ class MRNetVLAD(nn.Module):
             raise ValueError(f"part: expected 'all' or 'prefix', got {part!r}")
         spec = (spec or self.pyramid) if multires else BASE
         h, w = images.shape[-2:]
-        keep = self.usable_levels(h, w, source, spec)
+        keep = self.usable_levels(h, w, source, spec, skip_small)
         x = self.normalize_input(images.to(self.device, non_blocking=True))
         levels = build_pyramid(x, spec)
         return [self._encode(levels[i], part) for i in keep]

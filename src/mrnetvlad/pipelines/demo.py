@@ -3,8 +3,10 @@
 On the Corridor dataset (VPR-Bench layout) with ImageNet VGG-16 weights: build the k-means
 vocabulary from the database, evaluate BR, BR+MLR and BR+SPC from one encoder pass per image,
 print the Recall@N table, write ``OUT/results.json`` and a PNG grid of queries with their top-3
-matches. The images (160x120) are upsampled to 320x240 so every level of the L=10 pyramid has a
-non-empty conv5_3 map (a level needs >= 16 px per side).
+matches (failures first, each match captioned with its name and similarity). The images
+(160x120) are upsampled to 320x240 so every level of the L=10 pyramid has a non-empty conv5_3
+map (a level needs >= 16 px per side); at other sizes (``--resize none``) the levels that do not
+fit are left out of BR+MLR with one warning and listed in the results (``skipped_levels``).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import VARIANTS, from_dict, to_dict
+from mrnetvlad.config import VARIANTS, check_variant, from_dict, to_dict
 from mrnetvlad.data.registry import locate_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.report import format_table
@@ -38,7 +40,24 @@ class DemoConfig:
     backbone: str | None = None
     batch_size: int = 8
     grid_queries: int = 8
+    # The variant matches.png shows (None: BR+MLR when evaluated, else the first variant).
+    grid_variant: str | None = None
+    # Pyramid levels too small at the chosen size are left out of BR+MLR (warned, recorded).
+    skip_small_levels: bool = True
     seed: int = 0
+
+    def validate(self) -> None:
+        for v in self.variants:
+            check_variant(v)
+        if self.grid_variant is not None and self.grid_variant not in self.variants:
+            raise MRNetVLADError(f"grid_variant: {self.grid_variant!r} is not one of the variants evaluated "
+                                 f"({', '.join(self.variants)})")
+
+    def drawn_variant(self) -> str:
+        """The variant shown in matches.png."""
+        if self.grid_variant is not None:
+            return self.grid_variant
+        return "BR+MLR" if "BR+MLR" in self.variants else self.variants[0]
 
 
 def find_corridor(data: Path | None) -> Path:
@@ -55,29 +74,32 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     """Run the demo (``conf``: a :class:`DemoConfig`, a dict of its fields or None); returns the
     results dict written to ``out/results.json``."""
     conf = from_dict(DemoConfig, conf)
+    conf.validate()
     folder = find_corridor(data)
     out = Path(out)
     check_writable_dir(out / "results.json", "demo output")
     ev = EvaluateConfig(
         dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
         weights=conf.weights, backbone=conf.backbone, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
+        skip_small_levels=conf.skip_small_levels,
     )
     from mrnetvlad.data.registry import load_dataset
 
     t0 = time.perf_counter()
     dataset = load_dataset(ev.dataset)
     print(f"demo: Corridor from {folder}: {dataset.num_queries} queries, {dataset.num_database} database images")
-    print(f"demo: settings: resize {conf.resize} (images upsampled so all L=10 levels fit), scales {conf.scales}, "
-          "untrained: ImageNet VGG-16 + k-means vocabulary on the database")
+    print(f"demo: settings: resize {conf.resize}, scales {conf.scales}, weights {conf.weights} "
+          "(a model without a vocabulary gets k-means on the database)")
     q, db, extra = describe_dataset(dataset, ev, progress)
     outputs = {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
     variants, runs = score_outputs(dataset, outputs, ev, lambda v: out / f"predictions.{v.replace('+', '_')}.npz")
     elapsed = time.perf_counter() - t0
     grid = out / "matches.png"
-    _draw_grid(dataset, runs[conf.variants[-1]], grid, conf.grid_queries)
+    draw_matches(dataset, runs[conf.drawn_variant()], grid, conf.grid_queries)
     results = write_results(out / "results.json", {
         "dataset": "corridor",
         "variants": variants,
+        "skipped_levels": extra.get("skipped_levels") or {},
         "wall_seconds": round(elapsed, 1),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
         "config": to_dict(conf),
@@ -88,23 +110,35 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     return results
 
 
-def _draw_grid(dataset, run, path: Path, num_queries: int) -> None:
+def grid_queries(correct_top1: list[bool], num_queries: int) -> list[int]:
+    """Which queries the grid shows, in row order: the failures first (up to half the rows, in
+    query order), then evenly spaced queries of the rest."""
+    n = len(correct_top1)
+    picks = [i for i in range(n) if not correct_top1[i]][: max(1, num_queries // 2)]
+    chosen = set(picks)
+    rest = [i for i in range(n) if i not in chosen]
+    want = min(num_queries - len(picks), len(rest))
+    for j in range(want):
+        picks.append(rest[round(j * (len(rest) - 1) / max(1, want - 1))])
+    return picks
+
+
+def draw_matches(dataset, run, path: Path, num_queries: int, top: int = 3) -> Path:
+    """The query grid of ``run`` (its variant): failures first, each match captioned with its
+    database name and similarity, green when it is a positive, red otherwise."""
     from mrnetvlad.evaluation.plots import plot_qualitative_grid
 
-    n = dataset.num_queries
-    # Show the failures first (up to half the rows), then evenly spaced queries.
-    wrong = [i for i in range(n) if int(run.predictions[i, 0]) not in set(dataset.positives[i].tolist())]
-    picks = wrong[: num_queries // 2]
-    for i in range(num_queries):
-        j = round(i * (n - 1) / max(1, num_queries - 1))
-        if len(picks) < num_queries and j not in picks:
-            picks.append(j)
-    picks = sorted(picks)
-    plot_qualitative_grid(
+    positives = [set(p.tolist()) for p in dataset.positives]
+    correct = [int(run.predictions[i, 0]) in positives[i] for i in range(dataset.num_queries)]
+    picks = grid_queries(correct, num_queries)
+    matches = [[int(j) for j in run.predictions[i, :top]] for i in picks]
+    return plot_qualitative_grid(
         [dataset.queries[i] for i in picks],
-        [[dataset.database[j] for j in run.predictions[i, :3]] for i in picks],
-        [[int(j) in set(dataset.positives[i].tolist()) for j in run.predictions[i, :3]] for i in picks],
+        [[dataset.database[j] for j in row] for row in matches],
+        [[j in positives[i] for j in row] for i, row in zip(picks, matches)],
         path,
-        query_titles=[f"query {dataset.queries[i].name}" for i in picks],
-        title=f"Corridor, {run.variant}: top-3 matches (green correct, red wrong)",
+        query_titles=[f"query {dataset.queries[i].name}" + ("" if correct[i] else " (failure)") for i in picks],
+        match_titles=[[f"{dataset.database[j].name} {float(run.similarities[i, r]):.3f}" for r, j in enumerate(row)]
+                      for i, row in zip(picks, matches)],
+        title=f"Corridor, {run.variant}: top-{top} matches, failures first (green correct, red wrong; similarity)",
     )

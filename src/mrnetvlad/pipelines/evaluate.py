@@ -72,7 +72,8 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
     )
     db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")
     q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc="queries")
-    return q, db, {"model": to_dict(model.config), "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database"}
+    return q, db, {"model": to_dict(model.config), "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database",
+                   "skipped_levels": dict(model.skipped_levels)}
 
 
 def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:

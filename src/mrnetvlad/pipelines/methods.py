@@ -74,8 +74,9 @@ def table_rows() -> list[tuple[str, str, str]]:
 
 
 def check_method(method: str, variants: Sequence[str]) -> None:
-    """Refuse unknown methods and variants a method does not have."""
-    from mrnetvlad.baselines import UNAVAILABLE_METHODS
+    """Refuse unknown methods, variants a method does not have, and a baseline whose optional
+    modules are not installed (one line naming the install command, before any work)."""
+    from mrnetvlad.baselines import UNAVAILABLE_METHODS, check_requirements
 
     if method in UNAVAILABLE_METHODS:
         raise MRNetVLADError(f"method {method!r} is not available: {UNAVAILABLE_METHODS[method]}")
@@ -87,6 +88,8 @@ def check_method(method: str, variants: Sequence[str]) -> None:
             raise MRNetVLADError(f"variant: {model.refused[v]}")
     if model is None and list(variants) != ["BR"]:
         raise MRNetVLADError(f"variant: {method} has no descriptor variants (only the default)")
+    if method in BASELINE_METHODS:
+        check_requirements(method)
 
 
 @dataclass

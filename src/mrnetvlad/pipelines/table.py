@@ -101,6 +101,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
 
     for m in conf.methods:
         check_method(m, ["BR"])
+    check_dataset_keys(conf)
     out = Path(out)
     check_writable_dir(out / "table.md", "table output")
     all_rows = table_rows()  # (method, variant, label) of every registered method
@@ -116,8 +117,10 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
         cells[ds_name] = {}
         for method in conf.methods:
             variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
+            # no --scales here: pyramid levels that do not fit the resize are left out (warned, recorded)
             ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
-                                backbone=conf.backbone, checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed)
+                                backbone=conf.backbone, checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed,
+                                skip_small_levels=True)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
                    "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone, "checkpoint": conf.checkpoint, "seed": conf.seed}
 
@@ -126,7 +129,8 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
                 outs = describe_with_method(dataset, ev, progress)
                 wall = round(time.perf_counter() - t0, 1)
                 for o in outs.values():
-                    o.info = {"method": ev.method, "describe_seconds": wall, "note": o.info.get("note", "")}
+                    o.info = {"method": ev.method, "describe_seconds": wall, "note": o.info.get("note", ""),
+                              **({"skipped_levels": o.info["skipped_levels"]} if o.info.get("skipped_levels") else {})}
                 return outs
 
             outs = _cached_outputs(out / "cache" / f"{dataset.name.replace('/', '_')}_{method}.npz", key, compute)
@@ -147,6 +151,24 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
     draw_png(cells, [r[2] for r in rows], out / "table.png")
     print(md)
     return cells
+
+
+def check_dataset_keys(conf: TableConfig) -> None:
+    """Refuse a ``resize`` / ``subsample`` entry that names no dataset of the run (a typo would
+    otherwise be ignored); the shipped defaults for datasets not in the run are left alone."""
+    if not conf.datasets:
+        raise MRNetVLADError("datasets: none given (e.g. --datasets corridor,nordland64 or --dataset SPEC)")
+    if len(set(conf.datasets)) != len(conf.datasets):
+        raise MRNetVLADError(f"datasets: {conf.datasets} names a dataset twice")
+    defaults = TableConfig()
+    for name in ("resize", "subsample"):
+        shipped = getattr(defaults, name)
+        for key, value in getattr(conf, name).items():
+            if key not in conf.datasets and shipped.get(key) != value:
+                raise MRNetVLADError(
+                    f"--{name} {key}={value}: {key!r} is not a dataset of this run (datasets: {', '.join(conf.datasets)}); "
+                    "the key must be written as the dataset is given"
+                )
 
 
 def _rank_marks(values: list[float | None]) -> list[str]:

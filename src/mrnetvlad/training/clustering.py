@@ -21,6 +21,7 @@ alpha comes from its own sample. Cached as ``centroids_l`` / ``alpha_l`` per lev
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -132,11 +133,18 @@ def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
 
 
 def image_level_batches(model, batch_size: int) -> Callable[[Sequence[Path]], Iterable[tuple[list[int], list[torch.Tensor]]]]:
-    """The default feature source: decode images and run ``model.encode_levels`` on batches."""
+    """The default feature source: decode images and run ``model.encode_levels`` on batches.
+
+    The vocabulary samples the union of the levels' features; a level too small for a conv5_3
+    map holds none, so it is left out (one warning naming it) rather than refused: a model whose
+    descriptors need only the base level (BR, BR+SPC) then works at any image size. A
+    scale-specific vocabulary needs every level (each has its own centres): there it is an error.
+    """
+    skip = None if _scale_specific(model) else True
 
     def batches(paths: Sequence[Path]):
         for idx, batch in iter_batches(paths, model.config.resize, batch_size, prefetch=should_prefetch(model.device)):
-            yield idx, model.encode_levels(batch, multires=True, source=f"image {paths[idx[0]]}")
+            yield idx, model.encode_levels(batch, multires=True, source=f"image {paths[idx[0]]}", skip_small=skip)
 
     return batches
 
@@ -225,7 +233,7 @@ def build_vocabulary(
     was_training = model.training
     model.eval()
     bar = tqdm(total=n_img, desc="vocabulary features", unit="img", disable=not progress, leave=False)
-    with torch.inference_mode():
+    with torch.inference_mode(), contextlib.closing(bar):  # closed on errors too
         for idx, levels in source([paths[i] for i in chosen]):
             if scale_specific:
                 if len(levels) != len(samples):
@@ -234,14 +242,14 @@ def build_vocabulary(
                     bucket.append(sample_features([lv], per_image, generator))
             else:
                 samples.append(sample_features(levels, per_image, generator))
-            if keep_levels:
+            # a pyramid with levels left out is kept only where descriptors leave them out too
+            if keep_levels and (len(levels) == model.pyramid.num_levels or model.config.skip_small_levels):
                 size = sum(lv.numel() for lv in levels) * 2
                 if kept_bytes + size <= keep_budget_bytes:
                     for j, i in enumerate(idx):
                         kept[int(chosen[i])] = [lv[j : j + 1].to(torch.float16).cpu() for lv in levels]
                     kept_bytes += size
             bar.update(len(idx))
-    bar.close()
     model.train(was_training)
     if scale_specific:
         return _fit_levels(model, samples, rng, conf, key, cache_file, n_img), kept
