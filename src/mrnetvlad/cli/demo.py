@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mrnetvlad.cli.common import add_config_args, conf_from_args
+from mrnetvlad.config import VARIANTS
 from mrnetvlad.models.backbones import backbone_names
 from mrnetvlad.models.precision import COMMAND_PRECISIONS
 from mrnetvlad.pipelines.demo import DemoConfig
@@ -17,8 +18,11 @@ def register(sub) -> None:
     p.add_argument("--data", type=Path, default=None, help="Corridor folder (default: $MRNETVLAD_DATA/corridor)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--weights", help="encoder weights (see `mrnetvlad extract --help`)")
-    p.add_argument("--resize", help="demo resolution")
+    p.add_argument("--resize", help="demo resolution ('none': Corridor's own 160x120; pyramid levels that do "
+                   "not fit are then left out of BR+MLR, with a warning)")
     p.add_argument("--backbone", choices=backbone_names(), help="encoder (default vgg16)")
+    p.add_argument("--grid-variant", choices=list(VARIANTS),
+                   help="variant drawn in matches.png (default: BR+MLR)")
     p.add_argument("--precision", choices=list(COMMAND_PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto")
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
