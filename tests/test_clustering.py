@@ -8,6 +8,7 @@ import torch
 
 from conftest import write_random_images
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.netvlad import MultiResNetVLAD
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary, sample_features
@@ -29,10 +30,19 @@ def test_cached_vocabulary_gives_the_same_layer(tmp_path):
     assert alpha_b == pytest.approx(alpha)
     assert torch.equal(a.pool.centroids, b.pool.centroids)
     assert torch.allclose(a.pool.conv.weight, b.pool.conv.weight)
-    # another setting (scales) does not reuse the cache
+    # another setting (scales) does not reuse the cache, nor replace it: refused
+    before = (tmp_path / "v.npz").read_bytes()
     c = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 48]})
-    build_vocabulary(c, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
-    assert not torch.equal(a.pool.centroids, c.pool.centroids)
+    with pytest.raises(MRNetVLADError, match="fitted on other scales; it is never replaced"):
+        build_vocabulary(c, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
+    assert (tmp_path / "v.npz").read_bytes() == before
+    # fitted on other images: refused too
+    with pytest.raises(MRNetVLADError, match="fitted on other images"):
+        build_vocabulary(MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [64, 48]}), paths[:-1], conf,
+                         cache_file=tmp_path / "v.npz", progress=False)
+    with np.load(tmp_path / "v.npz") as data:  # what the cache records beside the vocabulary
+        assert str(data["fingerprint"]) == model_fingerprint(a) and str(data["backbone"]) == "vgg16"
+        assert int(data["num_images"]) == len(paths)
 
 
 def test_keep_levels_returns_encoded_pyramids(tmp_path):

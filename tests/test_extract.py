@@ -42,9 +42,16 @@ def test_layout_and_resume(image_dir, tmp_path):
     first = read_descriptors(out, names)
     assert np.allclose(np.linalg.norm(first, axis=1), 1.0, atol=1e-5)
     assert not (tmp_path / "feats.h5.parts").exists()
-    # add an image and re-run: only it is computed, the others are kept byte for byte
+    # add an image: the cached vocabulary was fitted on the other five, so it is refused, never
+    # replaced; passed as --vocabulary it describes the new image, the others are kept byte for byte
     Image.fromarray(np.full((40, 56, 3), 90, dtype=np.uint8)).save(image_dir / "im9.png")
-    main(conf(), image_dir, out, progress=False)
+    vocab = tmp_path / "feats.h5.vocabulary.npz"
+    vocab_bytes = vocab.read_bytes()
+    with pytest.raises(MRNetVLADError, match="fitted on other images.*--vocabulary"):
+        main(conf(), image_dir, out, progress=False)
+    assert vocab.read_bytes() == vocab_bytes
+    main(conf(vocabulary=str(vocab)), image_dir, out, progress=False)
+    assert vocab.read_bytes() == vocab_bytes
     again = sorted(list_names(out))
     assert again == sorted([*names, "im9.png"])
     assert np.array_equal(read_descriptors(out, names), first)

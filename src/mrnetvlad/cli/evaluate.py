@@ -39,7 +39,12 @@ def register(sub) -> None:
                    type=parse_index_param, help="index setting, repeatable: nprobe, nlist, k_factor, sketch_dim, m, "
                    "refine, nbits, seed")
     p.add_argument("--top-k", type=int, help="predictions kept per query")
-    p.add_argument("--vocabulary", default=None, help="k-means vocabulary cache file (.npz), reused when it matches")
+    p.add_argument("--vocabulary", default=None, help="vocabulary file (.npz): used as it is when it exists (never "
+                   "rebuilt or overwritten), else k-means on the database written there")
+    p.add_argument("--features", default=None, metavar="Q.h5,DB.h5",
+                   help="score descriptors extracted before (`mrnetvlad extract`; same model fingerprint) instead of "
+                   "describing the images; each image is looked up by its path relative to its side's folder, after "
+                   "the file's --prefix")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the intervals (0: none)")
     add_model_args(p)
     add_config_args(p, EvaluateConfig, "evaluate", required=("dataset",))

@@ -11,13 +11,17 @@ from mrnetvlad.pipelines.extract import ExtractConfig
 def register(sub) -> None:
     p = sub.add_parser("extract", help="describe an image folder into an h5 feature file (resumable)",
                        description="Global descriptors of every image under IMAGES_DIR, one h5 group per relative "
-                       "path holding dataset 'global_descriptor' (hloc's layout). Re-running skips done images.")
+                       "path holding dataset 'global_descriptor' (hloc's layout) and the model fingerprint in the file's "
+                       "attributes. Re-running skips done images.")
     p.add_argument("images_dir", type=Path, help="folder of images (searched recursively)")
     p.add_argument("--out", type=Path, required=True, help="output h5 file")
     add_variant_arg(p)
     add_model_args(p)
-    p.add_argument("--vocabulary", default=None, help="k-means vocabulary cache (.npz) when no checkpoint is given "
-                   "(default OUT.vocabulary.npz, built from these images)")
+    p.add_argument("--vocabulary", default=None, help="vocabulary (.npz) when no checkpoint is given: an existing file "
+                   "is used as it is, never rebuilt or overwritten (describe queries with the database's "
+                   "DB.h5.vocabulary.npz); a new one is k-means on these images (default cache OUT.vocabulary.npz)")
+    p.add_argument("--prefix", default="", help="prepended to every name in the h5 file (e.g. 'query/'), so query and "
+                   "database names never collide in hloc")
     p.add_argument("--float16", dest="dtype", action="store_const", const="float16", default="float32",
                    help="store descriptors as float16")
     add_config_args(p, ExtractConfig, "extract")

@@ -48,6 +48,8 @@ class RunResults:
     positives: list[np.ndarray] | None = None
     db_group_size: int = 1
     query_names: list[str] | None = None
+    database_names: list[str] | None = None
+    fingerprint: str | None = None  # the model identity of the run's variant (ours, when recorded)
     config: dict = field(default_factory=dict)
     intervals: dict | None = None
     dataset: str | None = None
@@ -165,6 +167,7 @@ def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
         intervals=_normalise_intervals(doc.get("intervals")),
         dataset=None if dataset is None else str(dataset),
         version=version,
+        fingerprint=None if doc.get("fingerprint") is None else str(doc["fingerprint"]),
     )
     ref = doc.get("predictions_file")
     if not ref:
@@ -177,6 +180,8 @@ def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
     run.db_group_size = int(data.get("db_group_size", 1))
     if data.get("query_names") is not None:
         run.query_names = [str(s) for s in data["query_names"]]
+    if data.get("database_names") is not None:
+        run.database_names = [str(s) for s in data["database_names"]]
     run.positives = data.get("positives")
     if run.positives is None and ground_truth is not None and isinstance(config.get("dataset"), str):
         radius = config.get("radius")

@@ -42,7 +42,8 @@ def write_predictions(
 
     Arrays: ``indices`` (Nq, k) int64, ``similarities`` (Nq, k) float32, ``positives_flat`` +
     ``positives_offsets`` (query ``i`` owns ``flat[offsets[i]:offsets[i+1]]``),
-    ``db_group_size``, ``query_names``, ``database_names`` (the optional ones when given).
+    ``db_group_size``, ``query_names``, ``database_names`` (the optional ones when given;
+    ``evaluate`` stores dataset-relative names, see ``docs/results.md``).
     """
     indices = np.asarray(indices, dtype=np.int64)
     if indices.ndim != 2:
@@ -84,11 +85,14 @@ def variant_entry(
     index: dict,
     predictions_file: str | None,
     config: dict,
+    fingerprint: str | None = None,
 ) -> dict:
     """The results entry of one variant (the keys of ``docs/results.md``, in that order).
 
     ``intervals`` maps N to ``[low, high]`` (empty without bootstrap); ``predictions_file`` is
-    the ``.npz``'s path relative to the JSON's folder (``None``: not written).
+    the ``.npz``'s path relative to the JSON's folder (``None``: not written); ``fingerprint``
+    the model identity of this variant (``model_fingerprint(model, variant)``; ``None`` for
+    methods that are not a mrnetvlad model).
     """
     return {
         "dataset": str(dataset),
@@ -99,6 +103,7 @@ def variant_entry(
         "num_queries": int(num_queries),
         "num_database": int(num_database),
         "descriptor_dim": int(descriptor_dim),
+        "fingerprint": None if fingerprint is None else str(fingerprint),
         "index": index,
         "predictions_file": predictions_file,
         "config": config,

@@ -2,7 +2,9 @@
 
 Atomic output (here): write to a temporary file beside the target, then rename, so that a reader
 (or a re-run after a crash) sees either the old file or the complete new one, never a
-half-written one; temporary files are removed when the write fails. Safe ``torch.load``
+half-written one; temporary files are removed when the write fails. The renamed file gets the
+mode a plain ``open()`` would give it (``0o666`` less the umask: 0644 under umask 022), not the
+0600 of the temporary file. Safe ``torch.load``
 (:func:`load_torch_file`). Global-descriptor h5 feature files: :mod:`mrnetvlad.io.features`.
 """
 
@@ -12,6 +14,7 @@ import contextlib
 import json
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -32,9 +35,31 @@ def check_writable_dir(path: Path, what: str = "output") -> None:
         raise MRNetVLADError(f"{what} {path}: cannot write in {folder} ({reason})") from None
 
 
+_UMASK_LOCK = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process umask, read without changing it where the system says it (Linux
+    ``/proc/self/status``); elsewhere set and restored at once under a lock."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _UMASK_LOCK:  # os.umask can only be read by setting it; threads of ours wait meanwhile
+        mask = os.umask(0o077)
+        os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary path in the target's folder; on success it replaces ``path``."""
+    """Yield a temporary path in the target's folder; on success it replaces ``path``.
+
+    Whatever was written at the temporary path (by ``open``, h5py, ``np.savez``, ``torch.save``,
+    matplotlib) gets mode ``0o666 & ~umask`` before the rename."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -47,6 +72,7 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb+") as fh:  # make the bytes durable before the rename
             os.fsync(fh.fileno())
+        os.chmod(tmp_path, 0o666 & ~current_umask())  # mkstemp made it 0600
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(OSError):

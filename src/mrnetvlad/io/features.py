@@ -1,7 +1,11 @@
 """Global-descriptor feature files (h5) in the layout hloc reads.
 
-One group per image path relative to the image folder, holding dataset ``global_descriptor``;
-the extraction configuration is a JSON string in the file attribute ``mrnetvlad_config``.
+One group per image name (the image's path relative to the image folder, after an optional
+prefix such as ``query/``), holding dataset ``global_descriptor``; the extraction configuration
+is a JSON string in the file attribute ``mrnetvlad_config`` and the model fingerprint
+(:func:`mrnetvlad.models.fingerprint.model_fingerprint` of the model and variant) is the file
+attribute ``mrnetvlad_fingerprint``. Attributes, not datasets: hloc's ``list_h5_names`` takes
+the parent group of *every* dataset in the file as an image name.
 
 Writing is kill-safe: each batch is first saved as its own part file (``OUT.parts/``, atomic
 rename), and the h5 file is assembled from the parts into a temporary file that replaces
@@ -15,6 +19,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -24,7 +29,44 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
 
 CONFIG_ATTR = "mrnetvlad_config"
+FINGERPRINT_ATTR = "mrnetvlad_fingerprint"
 DATASET = "global_descriptor"
+
+
+def check_prefix(prefix: str) -> str:
+    """Refuse a name prefix that h5 or a pairs file cannot hold as given (returns it).
+
+    A prefix is prepended verbatim (``query/`` makes ``query/0001.jpg``); it may not start with
+    ``/``, hold empty, ``.`` or ``..`` path parts, whitespace (pairs files are space-separated)
+    or commas (Kapture's pairs files are comma-separated)."""
+    if not prefix:
+        return prefix
+    parts = prefix.split("/")
+    inner = parts[:-1] if prefix.endswith("/") else parts
+    bad = (prefix.startswith("/") or any(p in ("", ".", "..") for p in inner)
+           or any(c.isspace() for c in prefix) or "," in prefix)
+    if bad:
+        raise MRNetVLADError(
+            f"prefix {prefix!r}: expected a relative name prefix such as 'query/' (no leading '/', no empty, '.' "
+            "or '..' parts, no spaces or commas)"
+        )
+    return prefix
+
+
+def _open_error(path: Path, err: Exception) -> MRNetVLADError:
+    return MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})")
+
+
+def read_fingerprint(path: Path) -> str | None:
+    """The model fingerprint stored in an h5 feature file (None: written without one)."""
+    try:
+        with h5py.File(path, "r") as fh:
+            raw = fh.attrs.get(FINGERPRINT_ATTR)
+    except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
+        raise _open_error(path, err) from None
+    if raw is None:
+        return None
+    return raw.decode() if isinstance(raw, bytes) else str(raw)
 
 
 def read_config(path: Path) -> dict | None:
@@ -98,8 +140,9 @@ def check_compatible(path: Path, config: dict) -> None:
 class PartWriter:
     """Per-batch part files beside the output, assembled into the h5 file at the end."""
 
-    def __init__(self, out: Path, config: dict) -> None:
+    def __init__(self, out: Path, config: dict, fingerprint: str | None = None) -> None:
         self.out = Path(out)
+        self.fingerprint = fingerprint
         self.dir = self.out.with_name(self.out.name + ".parts")
         self.config = config
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -151,6 +194,8 @@ class PartWriter:
                 shutil.copyfile(self.out, tmp)
             with h5py.File(tmp, "a") as fh:
                 fh.attrs[CONFIG_ATTR] = json.dumps(self.config, sort_keys=True)
+                if self.fingerprint is not None:
+                    fh.attrs[FINGERPRINT_ATTR] = self.fingerprint
                 for b in range(num_batches):
                     part = self.part_path(b)
                     if not part.is_file():
@@ -163,3 +208,31 @@ class PartWriter:
                             written += 1
         shutil.rmtree(self.dir, ignore_errors=True)
         return written
+
+
+@dataclass
+class FeatureFile:
+    """Everything of one h5 feature file: names (file order), descriptors (rows follow the
+    names, float32), the model fingerprint and the extraction configuration (None: absent)."""
+
+    path: Path
+    names: list[str]
+    descriptors: np.ndarray
+    fingerprint: str | None
+    config: dict | None
+
+    @property
+    def prefix(self) -> str:
+        """The name prefix the file was extracted with (``extract --prefix``; '' when none)."""
+        return str((self.config or {}).get("prefix") or "")
+
+
+def load_features(path: str | Path) -> FeatureFile:
+    """Read a whole h5 feature file (one error line naming it when it is missing or corrupt)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MRNetVLADError(f"feature file {path}: no such file")
+    names = list_names(path)
+    if not names:
+        raise MRNetVLADError(f"feature file {path}: holds no '{DATASET}' datasets")
+    return FeatureFile(path, names, read_descriptors(path, names), read_fingerprint(path), read_config(path))

@@ -7,7 +7,11 @@ Layout (a plain dict of tensors, strings and numbers)::
 
     {"format": "mrnetvlad-checkpoint", "version": 1,
      "config": ModelConfig as dict, "state_dict": model.state_dict(),
-     "whitening": {variant_key: [in_dim, out_dim]}, "meta": {...}, ...training extras}
+     "whitening": {variant_key: [in_dim, out_dim]}, "fingerprint": model_fingerprint(model),
+     "meta": {...}, ...training extras}
+
+``fingerprint`` is the variant-free model identity (:mod:`mrnetvlad.models.fingerprint`) of
+the saved state; checkpoints written before it existed lack it.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path, load_torch_file
 from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.preprocessing import PreprocessingConfig
 
@@ -36,6 +41,7 @@ def checkpoint_dict(model: MRNetVLAD, **extra) -> dict:
         "config": to_dict(model.config),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "whitening": model.whitening_shapes(),
+        "fingerprint": model_fingerprint(model),
         **extra,
     }
 

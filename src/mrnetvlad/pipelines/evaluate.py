@@ -4,7 +4,13 @@ Describes the database and the queries, searches with faiss, scores Recall@N wit
 95% intervals, and writes (atomically) a results JSON plus the per-query predictions (top-k
 database indices and similarities) so any run can be re-scored and compared later; the
 files are described in ``docs/results.md``, the scoring is ``pipelines.score.score_variant``.
-Without a trained checkpoint the vocabulary comes from k-means on the database images.
+Without a trained checkpoint the vocabulary comes from k-means on the database images, or from
+``vocabulary`` when that file exists (used as it is, never rebuilt or overwritten).
+
+``features: "Q.h5,DB.h5"`` scores descriptors extracted before (``mrnetvlad extract``) instead
+of describing the images: the two files must carry the same model fingerprint, and each
+dataset image is found in its file by name (:func:`match_names`). Predictions store the images'
+dataset-relative names (relative to the folder holding all of the dataset's images).
 """
 
 from __future__ import annotations
@@ -20,11 +26,15 @@ from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.evaluation import writer
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
+from mrnetvlad.io.features import FeatureFile, load_features
+from mrnetvlad.io.names import common_folder, relative_names
+from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.pipelines.score import VariantRun, score_variant
-from mrnetvlad.training.clustering import ClusterConfig
+from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +60,7 @@ class EvaluateConfig:
     bootstrap: int = 1000
     skip_small_levels: bool = False
     backbone: str | None = None
+    features: str | None = None  # "Q.h5,DB.h5": score these extracted descriptors instead
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
@@ -66,13 +77,17 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
     model = make_model(conf.weights, conf.checkpoint, scales, conf.resize, skip_small_levels=conf.skip_small_levels,
                        backbone=conf.backbone)
     seed_everything(conf.seed)
-    kept = ensure_vocabulary(
-        model, dataset.database, Path(conf.vocabulary) if conf.vocabulary else None,
-        conf.cluster, keep_levels=True, progress=progress,
-    )
+    vocab = Path(conf.vocabulary) if conf.vocabulary else None
+    kept, source = None, "checkpoint" if conf.checkpoint else "k-means on database"
+    if conf.checkpoint is None and vocab is not None and vocab.is_file():
+        load_vocabulary_file(model, vocab)  # read only: e.g. the vocabulary of another database
+        source = f"file {vocab.name}"
+    else:
+        kept = ensure_vocabulary(model, dataset.database, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")
     q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc="queries")
-    return q, db, {"model": to_dict(model.config), "vocabulary": "checkpoint" if conf.checkpoint else "k-means on database"}
+    return q, db, {"model": to_dict(model.config), "vocabulary": source,
+                   "fingerprints": {v: model_fingerprint(model, v) for v in conf.variants}}
 
 
 def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:
@@ -86,22 +101,33 @@ def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool 
     return {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
 
 
+def dataset_names(dataset: Dataset) -> tuple[list[str], list[str]]:
+    """Query and database names relative to the folder holding all of the dataset's images
+    (Corridor: ``query/0000000.jpg``, ``ref/0000000.jpg``): what predictions store."""
+    root = common_folder([*dataset.queries, *dataset.database])
+    return relative_names(dataset.queries, root), relative_names(dataset.database, root)
+
+
 def write_predictions(path: Path, run: VariantRun, dataset: Dataset) -> Path:
-    """Per-query top-k indices, similarities and the ground truth used (``.npz``, atomic)."""
+    """Per-query top-k indices, similarities, the ground truth used and the images'
+    dataset-relative names (``.npz``, atomic)."""
+    q_names, db_names = dataset_names(dataset)
     return writer.write_predictions(
         path, run.predictions, run.similarities, positives=dataset.positives,
-        db_group_size=dataset.db_group_size,
-        query_names=[str(p) for p in dataset.queries], database_names=[str(p) for p in dataset.database],
+        db_group_size=dataset.db_group_size, query_names=q_names, database_names=db_names,
     )
 
 
 def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | None, conf: EvaluateConfig, extra: dict) -> dict:
     """The results entry of one variant (``predictions_file`` lies beside the results JSON)."""
+    extra = dict(extra)
+    fingerprint = (extra.pop("fingerprints", None) or {}).get(run.variant)
     return writer.variant_entry(
         dataset=dataset.name, variant=run.variant, method=conf.method, recalls=run.recalls,
         intervals=run.intervals, num_queries=dataset.num_queries, num_database=dataset.num_database,
         descriptor_dim=run.dim, index=run.index_info,
         predictions_file=predictions_file.name if predictions_file else None, config={**to_dict(conf), **extra},
+        fingerprint=fingerprint,
     )
 
 
@@ -144,4 +170,52 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
     dataset = load_dataset(conf.dataset, radius=conf.radius)
-    return score_and_write(dataset, describe_with_method(dataset, conf, progress), conf, json_path)
+    outputs = describe_features(dataset, conf) if conf.features else describe_with_method(dataset, conf, progress)
+    return score_and_write(dataset, outputs, conf, json_path)
+
+
+def match_names(paths: list[Path], features: FeatureFile, side: str) -> list[int]:
+    """The row of ``features`` holding each of ``paths`` (one side of a dataset).
+
+    An image's name is its path relative to the folder holding all images of its side, after
+    the file's prefix (``extract --prefix``): exactly the name ``extract`` gives it when run on
+    that folder. Images not found so are looked up by the one name that ends with
+    ``/RELATIVE_PATH`` (a file extracted from a parent folder, or prefixed otherwise).
+    """
+    index = {n: i for i, n in enumerate(features.names)}
+    rel = relative_names(paths)
+    rows = [index.get(features.prefix + r) for r in rel]
+    if None in rows:
+        by_tail: dict[str, list[int]] = {}
+        for i, n in enumerate(features.names):
+            parts = n.split("/")
+            for k in range(len(parts)):
+                by_tail.setdefault("/".join(parts[k:]), []).append(i)
+        rows = [by_tail.get(r, []) for r in rel]
+        bad = next((j for j, hits in enumerate(rows) if len(hits) != 1), None)
+        if bad is not None:
+            what = "has no descriptor named" if not rows[bad] else "has several descriptors ending in"
+            raise MRNetVLADError(
+                f"feature file {features.path}: {what} {features.prefix + rel[bad]!r} ({side} image {paths[bad]}; its "
+                f"names look like {features.names[0]!r}); extract the {side} folder of the dataset"
+            )
+        rows = [hits[0] for hits in rows]
+    return [int(r) for r in rows]
+
+
+def describe_features(dataset: Dataset, conf: EvaluateConfig) -> dict[str, MethodOutput]:
+    """The descriptors of ``conf.features`` ("Q.h5,DB.h5") for the dataset's queries and
+    database, refused unless both files carry the same model fingerprint."""
+    parts = [p.strip() for p in str(conf.features).split(",")]
+    if len(parts) != 2 or not all(parts):
+        raise MRNetVLADError(f"features {conf.features!r}: expected QUERIES.h5,DATABASE.h5")
+    qf, dbf = (load_features(p) for p in parts)
+    check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
+    variant = str((dbf.config or {}).get("variant", "BR"))
+    check_variant(variant)
+    q = qf.descriptors[match_names(dataset.queries, qf, "query")]
+    db = dbf.descriptors[match_names(dataset.database, dbf, "database")]
+    info = {"features": parts, "model": (dbf.config or {}).get("model"), "vocabulary": (dbf.config or {}).get("vocabulary"),
+            "fingerprints": {variant: dbf.fingerprint}}
+    conf.variants = [variant]
+    return {variant: MethodOutput(variant, q, db, info)}

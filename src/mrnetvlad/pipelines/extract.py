@@ -1,7 +1,14 @@
 """``mrnetvlad extract``: global descriptors of an image folder into an h5 feature file.
 
-Resumable and kill-safe (see :mod:`mrnetvlad.pipelines.features`): re-running skips images
+Resumable and kill-safe (see :mod:`mrnetvlad.io.features`): re-running skips images
 already in the file and recomputes only missing batches.
+
+The vocabulary (without a checkpoint): ``vocabulary`` names a file that, when it exists, is used
+as it is (never rebuilt, never written) even though it was fitted on other images: queries are
+described with the database's vocabulary that way. Otherwise k-means on these images, written
+to ``vocabulary`` or the cache ``OUT.vocabulary.npz``; a cache fitted on other images is refused,
+never replaced. The file records the model fingerprint of the variant, and each name is
+``prefix`` + the image's path relative to ``images_dir``.
 """
 
 from __future__ import annotations
@@ -18,8 +25,10 @@ from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.features import PartWriter, check_compatible, list_names
+from mrnetvlad.io.features import PartWriter, check_compatible, check_prefix, list_names
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.training.clustering import load_vocabulary_file
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +48,7 @@ class ExtractConfig:
     seed: int = 0
     skip_small_levels: bool = False
     backbone: str | None = None
+    prefix: str = ""
 
 
 def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Path:
@@ -52,6 +62,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     parse_resize(conf.resize)
     if int(conf.batch_size) < 1:
         raise MRNetVLADError(f"batch_size: expected >= 1, got {conf.batch_size}")
+    check_prefix(conf.prefix)
     images_dir, out = Path(images_dir), Path(out)
     paths = list_images(images_dir, recursive=True)
     check_writable_dir(out, "feature file")
@@ -60,9 +71,15 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
                        backbone=conf.backbone)
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     if conf.checkpoint is None:
-        ensure_vocabulary(model, paths, cache_file=vocab_file, progress=progress)
-    names = [p.relative_to(images_dir).as_posix() for p in paths]
+        if conf.vocabulary and vocab_file.is_file():
+            load_vocabulary_file(model, vocab_file)
+        else:
+            ensure_vocabulary(model, paths, cache_file=vocab_file, progress=progress)
+    names = [conf.prefix + p.relative_to(images_dir).as_posix() for p in paths]
+    fingerprint = model_fingerprint(model, conf.variant)
     run_config = {
+        "fingerprint": fingerprint,
+        "prefix": conf.prefix,
         "variant": conf.variant,
         "model": to_dict(model.config),
         "checkpoint": str(conf.checkpoint) if conf.checkpoint else None,
@@ -74,7 +91,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     if out.is_file():
         check_compatible(out, run_config)
         done = set(list_names(out))
-    writer = PartWriter(out, run_config)
+    writer = PartWriter(out, run_config, fingerprint)
     batches = [list(range(i, min(len(paths), i + conf.batch_size))) for i in range(0, len(paths), conf.batch_size)]
     todo = [b for b, idx in enumerate(batches)
             if any(names[i] not in done for i in idx) and not writer.done(b, [names[i] for i in idx])]
@@ -90,7 +107,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
         raise
     bar.close()
     written = writer.finalise(len(batches))
-    log.info("extract: wrote %d new descriptors to %s", written, out)
+    log.info("extract: wrote %d new descriptors to %s (model %s)", written, out, fingerprint)
     return out
 
 

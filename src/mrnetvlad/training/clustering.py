@@ -36,6 +36,7 @@ from tqdm import tqdm
 from mrnetvlad.data.images import iter_batches, should_prefetch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.netvlad import ScaleSpecificNetVLAD
 
 log = logging.getLogger(__name__)
@@ -145,9 +146,40 @@ def _scale_specific(model) -> bool:
     return isinstance(model.pool, ScaleSpecificNetVLAD)
 
 
-def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | list[float] | None:
-    """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no).
+def _key_difference(old: str, new: str) -> str:
+    """Which settings two cache keys differ in (``images`` for the image set), for the error."""
+    try:
+        a, b = json.loads(old), json.loads(new)
+    except ValueError:
+        return "images or settings"
+    if not isinstance(a, dict) or not isinstance(b, dict):
+        return "images or settings"
+    diff = sorted({"images" if k in ("num_images", "first") else k for k in set(a) | set(b) if a.get(k) != b.get(k)})
+    return ", ".join(diff) or "images or settings"
 
+
+def _init_from_file(model, data, source: str | Path) -> float | list[float]:
+    """Initialise ``model``'s layer from an open vocabulary ``.npz`` (shapes checked)."""
+    if _scale_specific(model):
+        if "num_levels" not in data:
+            raise MRNetVLADError(f"vocabulary {source}: holds one shared vocabulary; the model has a scale-specific one "
+                                 f"({model.pool.num_levels} levels)")
+        n = int(data["num_levels"])
+        if n != model.pool.num_levels:
+            raise MRNetVLADError(f"vocabulary {source}: has {n} levels, the model {model.pool.num_levels}")
+        return model.pool.init_from_level_clusters(
+            [data[f"centroids_{i}"] for i in range(n)], alphas=[float(data[f"alpha_{i}"]) for i in range(n)]
+        )
+    if "centroids" not in data:
+        raise MRNetVLADError(f"vocabulary {source}: holds a scale-specific vocabulary; the model has one shared vocabulary")
+    return model.pool.init_from_clusters(data["centroids"], alpha=float(data["alpha"]))
+
+
+def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | list[float] | None:
+    """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no file).
+
+    A cache is never replaced: one made with another key (other images or settings) or that
+    cannot be read is refused with one line saying how to use it anyway or how to fit anew.
     Shared vocabulary: ``centroids``, ``alpha``. Scale-specific: ``num_levels`` and, per level
     ``l``, ``centroids_l``, ``alpha_l`` (the alphas are returned as a list).
     """
@@ -155,22 +187,61 @@ def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> fl
         return None
     try:
         with np.load(cache_file, allow_pickle=False) as data:
-            if str(data["key"]) != key:
-                return None
-            if _scale_specific(model):
-                n = int(data["num_levels"])
-                if n != model.pool.num_levels:
-                    raise MRNetVLADError(f"vocabulary: cache has {n} levels, expected {model.pool.num_levels}")
-                alpha = model.pool.init_from_level_clusters(
-                    [data[f"centroids_{i}"] for i in range(n)], alphas=[float(data[f"alpha_{i}"]) for i in range(n)]
+            stored = str(data["key"])
+            if stored != key:
+                raise MRNetVLADError(
+                    f"vocabulary cache {cache_file}: was fitted on other {_key_difference(stored, key)}; it is never "
+                    "replaced: pass it as --vocabulary to describe these images with it, or delete it to fit a new one"
                 )
-            else:
-                alpha = model.pool.init_from_clusters(data["centroids"], alpha=float(data["alpha"]))
-    except (OSError, KeyError, ValueError, MRNetVLADError):
-        log.warning("vocabulary: cache %s unreadable, rebuilding", cache_file)
-        return None
+            alpha = _init_from_file(model, data, cache_file)
+    except MRNetVLADError:
+        raise
+    except (OSError, KeyError, ValueError) as err:
+        raise MRNetVLADError(f"vocabulary cache {cache_file}: unreadable ({type(err).__name__}); delete it to fit a "
+                             "new one") from None
     log.info("vocabulary: reused %s", cache_file)
     return alpha
+
+
+def load_vocabulary_file(model, path: str | Path) -> float | list[float]:
+    """Use the vocabulary in ``path`` as it is (never rebuilt, never written): the way queries
+    are described with the database's vocabulary. Returns alpha.
+
+    Raises:
+        MRNetVLADError: the file is missing or unreadable, or does not fit the model (number of
+            clusters, feature dimension, backbone, pyramid levels of a scale-specific one).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MRNetVLADError(f"vocabulary {path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            backbone = str(data["backbone"]) if "backbone" in data else None
+            if backbone is not None and backbone != model.config.backbone:
+                raise MRNetVLADError(f"vocabulary {path}: was fitted on {backbone} features, the model uses "
+                                     f"{model.config.backbone} (pass --backbone {backbone})")
+            stored_fp = str(data["fingerprint"]) if "fingerprint" in data else None
+            alpha = _init_from_file(model, data, path)
+    except MRNetVLADError as err:  # name the file in the layer's own "vocabulary: ..." messages
+        text = str(err)
+        raise MRNetVLADError(text if text.startswith(f"vocabulary {path}") else
+                             f"vocabulary {path}: does not fit the model ({text.split(': ', 1)[-1]})") from None
+    except (OSError, KeyError, ValueError, TypeError) as err:
+        raise MRNetVLADError(f"vocabulary {path}: not a readable vocabulary .npz ({type(err).__name__}: {err})") from None
+    if stored_fp is not None and stored_fp != model_fingerprint(model):
+        log.warning("vocabulary %s: fitted with other weights or settings (model %s, now %s): descriptors made now "
+                    "do not match those made with it", path, stored_fp, model_fingerprint(model))
+    log.info("vocabulary: %s (read only)", path)
+    return alpha
+
+
+def _save_cache(model, cache_file: str | Path, key: str, n_img: int, arrays: dict[str, np.ndarray]) -> None:
+    """Write a vocabulary cache atomically, with the model's fingerprint and what it fits."""
+    meta = {"key": np.array(key), "fingerprint": np.array(model_fingerprint(model)),
+            "backbone": np.array(str(model.config.backbone)), "num_images": np.int64(n_img)}
+    with atomic_path(cache_file, ".npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **meta, **arrays)
 
 
 def build_vocabulary(
@@ -189,8 +260,9 @@ def build_vocabulary(
     Args:
         model: a :class:`~mrnetvlad.models.model.MRNetVLAD`.
         paths: database image paths; up to ``conf.max_images`` are sampled (seeded).
-        cache_file: ``.npz`` holding the centroids and alpha; reused if it was made with the
-            same settings, written atomically otherwise.
+        cache_file: ``.npz`` holding the centroids and alpha (and the model fingerprint); reused
+            if it was made with the same images and settings, refused if made with others (a
+            cache is never replaced), written atomically when it does not exist.
         keep_levels: also return the encoded pyramid of each sampled image (float16, while
             under ``keep_budget_bytes``) so callers can aggregate them without re-encoding.
         level_batches: where the multi-resolution features come from: a function of the chosen
@@ -251,9 +323,7 @@ def build_vocabulary(
     log.info("vocabulary: %d centres from %d features of %d images, alpha %.2f",
              centroids.shape[0], descriptors.shape[0], n_img, alpha)
     if cache_file is not None:
-        with atomic_path(cache_file, ".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, key=np.array(key), centroids=centroids, alpha=np.float64(alpha))
+        _save_cache(model, cache_file, key, n_img, {"centroids": centroids, "alpha": np.float64(alpha)})
     return alpha, kept
 
 
@@ -277,7 +347,5 @@ def _fit_levels(model, samples: list[list[torch.Tensor]], rng: np.random.Generat
     if cache_file is not None:
         arrays = {f"centroids_{i}": c for i, c in enumerate(cents)}
         arrays.update({f"alpha_{i}": np.float64(a) for i, a in enumerate(alphas)})
-        with atomic_path(cache_file, ".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, key=np.array(key), num_levels=np.int64(len(cents)), **arrays)
+        _save_cache(model, cache_file, key, n_img, {"num_levels": np.int64(len(cents)), **arrays})
     return alphas

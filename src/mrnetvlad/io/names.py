@@ -1,0 +1,24 @@
+"""Image names: paths relative to a folder, in ``/`` form, as feature files, predictions and
+pairs files store them (never absolute paths, which break when data moves)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def common_folder(paths: Sequence[str | Path]) -> Path:
+    """The deepest folder holding every one of ``paths`` (files)."""
+    if not paths:
+        raise ValueError("common_folder: no paths")
+    parents = [os.path.abspath(Path(p).parent) for p in paths]
+    return Path(os.path.commonpath(parents))
+
+
+def relative_names(paths: Sequence[str | Path], root: str | Path | None = None) -> list[str]:
+    """``paths`` relative to ``root`` (default: their :func:`common_folder`), ``/``-separated."""
+    if not paths:
+        return []
+    base = os.path.abspath(root if root is not None else common_folder(paths))
+    return [Path(os.path.relpath(os.path.abspath(p), base)).as_posix() for p in paths]
