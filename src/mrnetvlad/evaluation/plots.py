@@ -22,6 +22,7 @@ ImageLike = np.ndarray | str | Path
 
 CORRECT_COLOUR = "#1a9641"
 WRONG_COLOUR = "#d7191c"
+UNKNOWN_COLOUR = "#808080"  # no ground truth (``mrnetvlad rank``)
 
 
 def _new_figure(width: float, height: float) -> Figure:
@@ -113,14 +114,15 @@ def plot_recall_curves(
 def plot_qualitative_grid(
     queries: Sequence[ImageLike],
     retrieved: Sequence[Sequence[ImageLike]],
-    correct: Sequence[Sequence[bool]],
+    correct: Sequence[Sequence[bool | None]],
     out: str | Path,
     query_titles: Sequence[str] | None = None,
     cell_size: float = 1.8,
     title: str | None = None,
+    match_titles: Sequence[Sequence[str]] | None = None,
 ) -> Path:
     """One row per query: the query, then its top-k matches with green (correct) or red
-    (incorrect) borders.
+    (incorrect) borders, grey where correctness is unknown (``None``: no ground truth).
 
     Args:
         queries: query images (HxW[x3] arrays or image paths).
@@ -128,6 +130,7 @@ def plot_qualitative_grid(
         correct: per query, k booleans (is the match a positive).
         query_titles: a caption per query (default ``"query i"``).
         title: a title over the whole grid.
+        match_titles: per query, a caption per retrieved image (default ``"top-j"``).
     """
     if not queries:
         raise MRNetVLADError("qualitative grid: no queries")
@@ -156,11 +159,11 @@ def plot_qualitative_grid(
             ax.imshow(_load_image(img), cmap="gray")
             ax.set_xticks([])
             ax.set_yticks([])
-            colour = CORRECT_COLOUR if ok else WRONG_COLOUR
+            colour = UNKNOWN_COLOUR if ok is None else CORRECT_COLOUR if ok else WRONG_COLOUR
             for spine in ax.spines.values():
                 spine.set_edgecolor(colour)
                 spine.set_linewidth(4)
-            ax.set_title(f"top-{j + 1}", fontsize=7, color=colour)
+            ax.set_title(match_titles[i][j] if match_titles else f"top-{j + 1}", fontsize=7, color=colour)
     if title:
         fig.suptitle(title, fontsize=9)
     return _save(fig, out)

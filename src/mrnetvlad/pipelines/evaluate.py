@@ -25,8 +25,8 @@ from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.evaluation import writer
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation import writer
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.io.names import common_folder, relative_names
@@ -174,33 +174,39 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     return score_and_write(dataset, outputs, conf, json_path)
 
 
-def match_names(paths: list[Path], features: FeatureFile, side: str) -> list[int]:
+def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None) -> list[int]:
     """The row of ``features`` holding each of ``paths`` (one side of a dataset).
 
-    An image's name is its path relative to the folder holding all images of its side, after
-    the file's prefix (``extract --prefix``): exactly the name ``extract`` gives it when run on
-    that folder. Images not found so are looked up by the one name that ends with
-    ``/RELATIVE_PATH`` (a file extracted from a parent folder, or prefixed otherwise).
+    Names are tried in this order, the first rule that finds every image of the side wins:
+    the file's prefix (``extract --prefix``) + the image's path relative to the folder holding
+    all images of its side (what ``extract SIDE_FOLDER --prefix P`` names it), then prefix +
+    the path relative to ``root`` (the folder of all the dataset's images: what ``extract
+    ROOT`` names it, e.g. ``query/0001.jpg``). Otherwise each image is looked up by the one
+    name ending in ``/`` + its side-relative path (a file prefixed otherwise).
     """
     index = {n: i for i, n in enumerate(features.names)}
     rel = relative_names(paths)
-    rows = [index.get(features.prefix + r) for r in rel]
-    if None in rows:
-        by_tail: dict[str, list[int]] = {}
-        for i, n in enumerate(features.names):
-            parts = n.split("/")
-            for k in range(len(parts)):
-                by_tail.setdefault("/".join(parts[k:]), []).append(i)
-        rows = [by_tail.get(r, []) for r in rel]
-        bad = next((j for j, hits in enumerate(rows) if len(hits) != 1), None)
-        if bad is not None:
-            what = "has no descriptor named" if not rows[bad] else "has several descriptors ending in"
-            raise MRNetVLADError(
-                f"feature file {features.path}: {what} {features.prefix + rel[bad]!r} ({side} image {paths[bad]}; its "
-                f"names look like {features.names[0]!r}); extract the {side} folder of the dataset"
-            )
-        rows = [hits[0] for hits in rows]
-    return [int(r) for r in rows]
+    rules = [[features.prefix + r for r in rel]]
+    if root is not None:
+        rules.append([features.prefix + r for r in relative_names(paths, root)])
+    for names in rules:
+        rows = [index.get(n) for n in names]
+        if None not in rows:
+            return [int(r) for r in rows]
+    by_tail: dict[str, list[int]] = {}
+    for i, n in enumerate(features.names):
+        parts = n.split("/")
+        for k in range(1, len(parts)):
+            by_tail.setdefault("/".join(parts[k:]), []).append(i)
+    hits = [by_tail.get(r, []) for r in rel]
+    bad = next((j for j, h in enumerate(hits) if len(h) != 1), None)
+    if bad is not None:
+        what = "has no descriptor named" if not hits[bad] else "has several descriptors ending in"
+        raise MRNetVLADError(
+            f"feature file {features.path}: {what} {rules[0][bad]!r} ({side} image {paths[bad]}; its names look like "
+            f"{features.names[0]!r}); extract the {side} folder of the dataset"
+        )
+    return [h[0] for h in hits]
 
 
 def describe_features(dataset: Dataset, conf: EvaluateConfig) -> dict[str, MethodOutput]:
@@ -213,8 +219,9 @@ def describe_features(dataset: Dataset, conf: EvaluateConfig) -> dict[str, Metho
     check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
     variant = str((dbf.config or {}).get("variant", "BR"))
     check_variant(variant)
-    q = qf.descriptors[match_names(dataset.queries, qf, "query")]
-    db = dbf.descriptors[match_names(dataset.database, dbf, "database")]
+    root = common_folder([*dataset.queries, *dataset.database])
+    q = qf.descriptors[match_names(dataset.queries, qf, "query", root)]
+    db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]
     info = {"features": parts, "model": (dbf.config or {}).get("model"), "vocabulary": (dbf.config or {}).get("vocabulary"),
             "fingerprints": {variant: dbf.fingerprint}}
     conf.variants = [variant]

@@ -1,0 +1,131 @@
+"""``mrnetvlad rank QUERIES_DIR DATABASE_DIR --out DIR``: retrieval without ground truth.
+
+Describes the database and the queries with one model (k-means vocabulary on the database
+unless a checkpoint or an existing ``vocabulary`` file gives it), searches, and writes, with
+nothing to score:
+
+* ``DIR/predictions.json`` (``"format": "mrnetvlad-ranking"``): per query its top-k database
+  images with their similarities, the model fingerprint and the settings;
+* ``DIR/pairs.txt``: the same pairs in hloc's format;
+* ``DIR/matches.png``: ``grid_queries`` evenly spaced queries (0: no figure) with their top-3
+  matches, captioned with name and similarity (grey borders: nothing says which are correct).
+
+Names are the images' paths relative to the folder holding both folders (``query/0001.jpg``,
+``ref/0001.jpg`` for sibling folders), so query and database names never collide. When both
+folders are the same folder, a query is not matched with itself.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
+from mrnetvlad.data.images import list_images
+from mrnetvlad.describe import describe_paths
+from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.io.names import common_folder, relative_names
+from mrnetvlad.io.pairs import write_pairs
+from mrnetvlad.models.fingerprint import model_fingerprint
+from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.pairs import Ranking, rank
+from mrnetvlad.training.clustering import load_vocabulary_file
+
+log = logging.getLogger(__name__)
+
+RANKING_FORMAT = "mrnetvlad-ranking"
+RANKING_VERSION = 1
+
+
+@dataclass
+class RankConfig:
+    """Settings of ``rank``."""
+
+    variant: str = "BR"
+    scales: str | None = None
+    resize: str | None = "640x480"
+    batch_size: int = 8
+    weights: str = "auto"
+    checkpoint: str | None = None
+    vocabulary: str | None = None
+    top_k: int = 10
+    index: str = "flat"
+    index_params: dict = field(default_factory=dict)
+    seed: int = 0
+    skip_small_levels: bool = False
+    backbone: str | None = None
+    grid_queries: int = 8
+
+
+def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], variant: str, fingerprint: str,
+                     config: dict) -> dict:
+    """The ``predictions.json`` content of a ranking (documented in ``docs/results.md``)."""
+    queries = []
+    for i, name in enumerate(q_names):
+        matches = [{"name": db_names[int(j)], "similarity": float(s)}
+                   for j, s in zip(ranking.indices[i], ranking.similarities[i], strict=True) if int(j) >= 0]
+        queries.append({"name": name, "matches": matches})
+    return {"format": RANKING_FORMAT, "version": RANKING_VERSION, "variant": variant, "fingerprint": fingerprint,
+            "num_queries": len(q_names), "num_database": len(db_names), "index": ranking.index_info,
+            "config": config, "queries": queries}
+
+
+def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, out: Path = Path("outputs/rank"),
+         progress: bool = True) -> dict:
+    """Rank ``queries_dir`` against ``database_dir``; writes ``out/predictions.json``,
+    ``out/pairs.txt`` and ``out/matches.png``; returns the predictions document."""
+    conf = from_dict(RankConfig, conf)
+    check_variant(conf.variant)
+    parse_resize(conf.resize)
+    q_paths = list_images(queries_dir, "query folder", recursive=True)
+    db_paths = list_images(database_dir, "database folder", recursive=True)
+    out = Path(out)
+    check_writable_dir(out / "predictions.json", "rank output")
+    seed_everything(conf.seed)
+    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
+                       backbone=conf.backbone)
+    seed_everything(conf.seed)
+    kept = None
+    vocab = Path(conf.vocabulary) if conf.vocabulary else None
+    if conf.checkpoint is None:
+        if vocab is not None and vocab.is_file():
+            load_vocabulary_file(model, vocab)
+        else:
+            kept = ensure_vocabulary(model, db_paths, vocab, keep_levels=True, progress=progress)
+    v = conf.variant
+    db = describe_paths(model, db_paths, (v,), conf.batch_size, kept, progress=progress, desc="database")[v]
+    q = describe_paths(model, q_paths, (v,), conf.batch_size, progress=progress, desc="queries")[v]
+    root = common_folder([*q_paths, *db_paths])
+    q_names, db_names = relative_names(q_paths, root), relative_names(db_paths, root)
+    same = os.path.samefile(queries_dir, database_dir)
+    ranking = rank(q_names, q, db_names, db, conf.top_k, same, conf.index, conf.index_params)
+    fingerprint = model_fingerprint(model, v)
+    doc = ranking_document(ranking, q_names, db_names, v, fingerprint,
+                           {**to_dict(conf), "queries_dir": str(queries_dir), "database_dir": str(database_dir),
+                            "model": to_dict(model.config)})
+    write_pairs(out / "pairs.txt", ranking.rows, "hloc")
+    if conf.grid_queries > 0:
+        _draw_grid(q_paths, db_paths, q_names, db_names, ranking, out / "matches.png", conf.grid_queries, v)
+    write_json(out / "predictions.json", doc)
+    log.info("rank: %d queries x %d database images, top-%d, model %s; wrote %s", len(q_names), len(db_names),
+             ranking.index_info["k"], fingerprint, out)
+    return doc
+
+
+def _draw_grid(q_paths: list[Path], db_paths: list[Path], q_names: list[str], db_names: list[str], ranking: Ranking,
+               path: Path, num_queries: int, variant: str) -> None:
+    from mrnetvlad.evaluation.plots import plot_qualitative_grid
+
+    n = len(q_paths)
+    picks = sorted({round(i * (n - 1) / max(1, num_queries - 1)) for i in range(min(num_queries, n))})
+    top = [[(int(j), float(s)) for j, s in zip(ranking.indices[i][:3], ranking.similarities[i][:3], strict=True)
+            if int(j) >= 0] for i in picks]
+    plot_qualitative_grid(
+        [q_paths[i] for i in picks], [[db_paths[j] for j, _ in row] for row in top],
+        [[None] * len(row) for row in top], path,
+        query_titles=[f"query {q_names[i]}" for i in picks],
+        match_titles=[[f"{db_names[j]} ({s:.3f})" for j, s in row] for row in top],
+        title=f"{variant}: top-3 matches by similarity (no ground truth)",
+    )

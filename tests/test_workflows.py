@@ -1,0 +1,277 @@
+"""Two-command workflows: database and queries described apart, pairs, hloc's reading rules,
+ranking without labels, prediction exports, the model fingerprint in every file, file modes."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from mrnetvlad.cli.main import main as cli
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path, atomic_write_text, current_umask, write_json
+from mrnetvlad.io.features import FINGERPRINT_ATTR, check_prefix, list_names, read_fingerprint
+from mrnetvlad.io.pairs import format_pairs, read_pairs
+from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
+from mrnetvlad.models.fingerprint import model_fingerprint
+from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.pipelines import extract, pairs
+
+MODEL = ["--weights", "random", "--scales", "1,2", "--resize", "64x48", "--batch-size", "4"]
+N = 8  # 8 images x 14 conv5_3 features >= the 64 k-means centres
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def places(tmp_path_factory) -> Path:
+    """``db/00.png ...`` and ``query/00.png ...``: each query is its database image plus noise."""
+    root = tmp_path_factory.mktemp("places")
+    rng = np.random.default_rng(0)
+    for folder in ("db", "query"):
+        (root / folder).mkdir()
+    for i in range(N):
+        img = rng.integers(0, 256, (48, 64, 3)).astype(np.int16)
+        Image.fromarray(img.astype(np.uint8)).save(root / "db" / f"{i:02d}.png")
+        noisy = np.clip(img + rng.integers(-12, 13, img.shape), 0, 255).astype(np.uint8)
+        Image.fromarray(noisy).save(root / "query" / f"{i:02d}.png")
+    return root
+
+
+@pytest.fixture(scope="module")
+def two_files(places, tmp_path_factory) -> dict:
+    """The database extracted (vocabulary fitted on it), then the queries with its vocabulary."""
+    out = tmp_path_factory.mktemp("feats")
+    db, q = out / "db.h5", out / "q.h5"
+    assert run_cli(["extract", str(places / "db"), "--out", str(db), "--prefix", "db/", *MODEL])[0] == 0
+    vocab = out / "db.h5.vocabulary.npz"
+    before = vocab.read_bytes()
+    code, _, err = run_cli(["extract", str(places / "query"), "--out", str(q), "--prefix", "query/",
+                            "--vocabulary", str(vocab), *MODEL])
+    assert code == 0, err
+    return {"db": db, "q": q, "vocab": vocab, "vocab_before": before, "dir": out}
+
+
+def test_queries_use_the_database_vocabulary_read_only(two_files):
+    assert two_files["vocab"].read_bytes() == two_files["vocab_before"]
+    fp = read_fingerprint(two_files["db"])
+    assert fp is not None and len(fp) == 16 and read_fingerprint(two_files["q"]) == fp
+    with np.load(two_files["vocab"]) as data:  # the cache records the model it made (variant-free)
+        assert len(str(data["fingerprint"])) == 16
+    assert sorted(list_names(two_files["q"]))[:2] == ["query/00.png", "query/01.png"]
+    assert sorted(list_names(two_files["db"]))[0] == "db/00.png"
+
+
+def test_default_cache_of_other_images_is_refused(places, two_files, tmp_path):
+    # the database's default cache, next to an output made of the query images: refused, untouched
+    out = two_files["dir"] / "db.h5"
+    target = tmp_path / "db.h5"
+    (tmp_path / "db.h5.vocabulary.npz").write_bytes(two_files["vocab"].read_bytes())
+    code, _, err = run_cli(["extract", str(places / "query"), "--out", str(target), *MODEL])
+    assert code == 2 and "fitted on other images" in err and "--vocabulary" in err and "delete it" in err
+    assert len(err.strip().splitlines()) == 1
+    assert (tmp_path / "db.h5.vocabulary.npz").read_bytes() == two_files["vocab_before"] and not target.exists()
+    assert out.is_file()
+
+
+def test_vocabulary_that_does_not_fit_is_one_line(places, tmp_path):
+    bad = tmp_path / "v.npz"
+    np.savez(bad, centroids=np.ones((64, 100), np.float32), alpha=np.float64(10.0))
+    code, _, err = run_cli(["extract", str(places / "db"), "--out", str(tmp_path / "f.h5"), "--vocabulary", str(bad), *MODEL])
+    assert code == 2 and "does not fit the model" in err and "(64, 100)" in err and str(bad) in err
+    np.savez(bad, centroids=np.ones((64, 512), np.float32), alpha=np.float64(10.0), backbone=np.array("resnet50"))
+    code, _, err = run_cli(["extract", str(places / "db"), "--out", str(tmp_path / "f.h5"), "--vocabulary", str(bad), *MODEL])
+    assert code == 2 and "resnet50" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "f.h5").exists()
+
+
+@pytest.mark.parametrize("prefix", ["/abs/", "a//b/", "../x/", "q uery/", "a,b/"])
+def test_bad_prefix_refused(prefix):
+    with pytest.raises(MRNetVLADError, match="prefix"):
+        check_prefix(prefix)
+
+
+def _hloc_list_h5_names(path: Path) -> list[str]:
+    """hloc ``utils.io.list_h5_names``: the parent group of every dataset, '/' stripped, as a set."""
+    names = []
+    with h5py.File(path, "r") as fd:
+        fd.visititems(lambda _, obj: names.append(obj.parent.name.strip("/")) if isinstance(obj, h5py.Dataset) else None)
+    return list(set(names))
+
+
+def _hloc_pairs(query_file: Path, db_files: list[Path], k: int, query_prefix=None, db_prefix=None) -> list[tuple[str, str]]:
+    """hloc ``pairs_from_retrieval.main`` as its source reads: names from the files (prefix
+    selection by ``str.startswith``), ``fd[name]['global_descriptor']``, inner products, every
+    equal name masked, top-k with ``min_score=0``."""
+    name2db = {n: i for i, p in enumerate(db_files) for n in _hloc_list_h5_names(p)}
+    db_names = [n for n in name2db if db_prefix is None or n.startswith(db_prefix)]
+    q_names = [n for n in _hloc_list_h5_names(query_file) if query_prefix is None or n.startswith(query_prefix)]
+
+    def desc(names, paths):
+        out = []
+        for n in names:
+            with h5py.File(paths[name2db[n]] if paths is not None else query_file, "r") as fd:
+                out.append(fd[n]["global_descriptor"].__array__())
+        return torch.from_numpy(np.stack(out)).float()
+
+    sim = torch.einsum("id,jd->ij", desc(q_names, None), desc(db_names, db_files))
+    invalid = torch.from_numpy(np.array(q_names)[:, None] == np.array(db_names)[None]) | (sim < 0)
+    sim = sim.masked_fill(invalid, float("-inf"))
+    top = torch.topk(sim, k, dim=1)
+    return [(q_names[i], db_names[int(top.indices[i, j])]) for i in range(len(q_names)) for j in range(k)
+            if torch.isfinite(top.values[i, j])]
+
+
+def test_our_files_read_by_hlocs_rules(two_files, places, tmp_path):
+    q, db = two_files["q"], two_files["db"]
+    hloc = _hloc_pairs(q, [db], 2)
+    ours = pairs.main({"top_k": 2}, q, db, tmp_path / "pairs.txt")
+    assert ours["num_pairs"] == 2 * N and ours["colliding_names"] == 0
+    got = read_pairs(tmp_path / "pairs.txt")
+    assert set(hloc) == set(got)  # the same pairs
+    assert sum(a.split("/")[1] == b.split("/")[1] for a, b in got[::2]) == N  # every top-1 its own place
+    # one file holding both (query/ and db/ names): hloc's prefix selection finds the same pairs
+    both = tmp_path / "both.h5"
+    with h5py.File(both, "w") as fh:
+        for src in (q, db):
+            with h5py.File(src, "r") as s:
+                for n in list_names(src):
+                    fh.create_group(n).create_dataset("global_descriptor", data=s[f"{n}/global_descriptor"][()])
+    assert set(_hloc_pairs(both, [both], 2, "query/", "db/")) == set(hloc)
+    # the trap the prefixes avoid: unprefixed query and database files share names, and hloc's
+    # self mask then drops every true match
+    plain_q, plain_db = tmp_path / "pq.h5", tmp_path / "pdb.h5"
+    for src, dst in ((q, plain_q), (db, plain_db)):
+        with h5py.File(src, "r") as s, h5py.File(dst, "w") as d:
+            for n in list_names(src):
+                d.create_group(n.split("/", 1)[1]).create_dataset("global_descriptor", data=s[f"{n}/global_descriptor"][()])
+    assert not any(a == b for a, b in _hloc_pairs(plain_q, [plain_db], 2))
+
+
+def test_pairs_self_and_fingerprint_rules(two_files, places, tmp_path):
+    db = two_files["db"]
+    # the same file: a query is never paired with itself
+    pairs.main({"top_k": 3}, db, db, tmp_path / "self.txt")
+    rows = read_pairs(tmp_path / "self.txt")
+    assert len(rows) == 3 * N and not any(a == b for a, b in rows)
+    # a copy is another file: equal names are true matches there, kept
+    copy = tmp_path / "copy.h5"
+    copy.write_bytes(db.read_bytes())
+    res = pairs.main({"top_k": 1}, copy, db, tmp_path / "copy.txt")
+    assert res["colliding_names"] == N and all(a == b for a, b in read_pairs(tmp_path / "copy.txt"))
+    # another model (vocabulary fitted on the queries): refused with one line
+    other = tmp_path / "other.h5"
+    assert run_cli(["extract", str(places / "query"), "--out", str(other), *MODEL])[0] == 0
+    code, _, err = run_cli(["pairs", "--queries", str(other), "--db", str(db), "--top-k", "2", "--out", str(tmp_path / "x.txt")])
+    assert code == 2 and "made by different models" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.txt").exists()
+    with h5py.File(copy, "a") as fh:
+        del fh.attrs[FINGERPRINT_ATTR]
+    code, _, err = run_cli(["pairs", "--queries", str(copy), "--db", str(db), "--out", str(tmp_path / "x.txt")])
+    assert code == 2 and "carries no model fingerprint" in err
+
+
+def test_pair_formats():
+    rows = [("query/a b.jpg", "db/1.jpg", 0.5)]
+    with pytest.raises(MRNetVLADError, match="hloc pairs file cannot hold it"):
+        format_pairs(rows, "hloc")
+    ok = [("query/0.jpg", "db/1.jpg", 0.5), ("query/0.jpg", "db/2.jpg", 0.25)]
+    assert format_pairs(ok, "hloc") == "query/0.jpg db/1.jpg\nquery/0.jpg db/2.jpg\n"
+    assert format_pairs(ok, "patchnetvlad").splitlines() == [
+        "# kapture format: 1.0", "# query_image, map_image", "query/0.jpg, db/1.jpg", "query/0.jpg, db/2.jpg"]
+    assert format_pairs(ok, "kapture").splitlines()[:3] == [
+        "# kapture format: 1.1", "# query_image, map_image, score", "query/0.jpg, db/1.jpg, 0.500000"]
+    with pytest.raises(MRNetVLADError, match="kapture pairs file"):
+        format_pairs([("a,b.jpg", "c.jpg", 1.0)], "kapture")
+    assert format_pairs(rows, "kapture").count("a b.jpg") == 1  # spaces are fine in comma files
+
+
+def test_rank_without_labels_and_exports(places, tmp_path):
+    out = tmp_path / "rank"
+    code, _, err = run_cli(["rank", str(places / "query"), str(places / "db"), "--out", str(out), "--top-k", "3",
+                            "--grid-queries", "3", *MODEL])
+    assert code == 0, err
+    doc = json.loads((out / "predictions.json").read_text())
+    assert doc["format"] == "mrnetvlad-ranking" and doc["num_queries"] == N and len(doc["fingerprint"]) == 16
+    first = doc["queries"][0]
+    assert first["name"] == "query/00.png" and len(first["matches"]) == 3
+    sims = [m["similarity"] for m in first["matches"]]
+    assert sims == sorted(sims, reverse=True)
+    assert sum(q["matches"][0]["name"] == "db/" + q["name"].split("/")[1] for q in doc["queries"]) == N
+    assert read_pairs(out / "pairs.txt")[0] == ("query/00.png", first["matches"][0]["name"])
+    assert (out / "matches.png").stat().st_size > 1000
+    for fmt, header in (("hloc", 0), ("patchnetvlad", 2), ("kapture", 2)):
+        f = tmp_path / f"p.{fmt}.txt"
+        code, _, err = run_cli(["export-predictions", str(out / "predictions.json"), "--format", fmt, "--out", str(f),
+                                "--top-k", "2"])
+        assert code == 0, err
+        lines = f.read_text().splitlines()
+        assert len(lines) == header + 2 * N
+        assert read_pairs(f, fmt)[0][:2] == ("query/00.png", first["matches"][0]["name"])
+    # one folder ranked against itself: no query is its own match
+    code, _, err = run_cli(["rank", str(places / "db"), str(places / "db"), "--out", str(tmp_path / "self"),
+                            "--grid-queries", "0", *MODEL])
+    assert code == 0, err
+    doc = json.loads((tmp_path / "self" / "predictions.json").read_text())
+    assert not any(m["name"] == q["name"] for q in doc["queries"] for m in q["matches"])
+    assert not (tmp_path / "self" / "matches.png").exists()
+
+
+def test_evaluate_features_one_parent_file_and_exports(places, tmp_path):
+    """One h5 of the parent folder (names ``db/..``, ``query/..``) scored for a dataset of the two
+    folders: images are found by their path relative to their own folder."""
+    feats = tmp_path / "all.h5"
+    assert run_cli(["extract", str(places), "--out", str(feats), *MODEL])[0] == 0
+    spec = f"traverses:{places / 'query'},{places / 'db'},0"
+    code, _, err = run_cli(["evaluate", "--dataset", spec, "--features", f"{feats},{feats}", "--json",
+                            str(tmp_path / "r.json"), "--bootstrap", "0"])
+    assert code == 0, err
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["recalls"]["1"] == 1.0 and res["fingerprint"] == read_fingerprint(feats)
+    with np.load(tmp_path / res["predictions_file"]) as z:  # dataset-relative names, not absolute paths
+        assert z["query_names"][0] == "query/00.png" and z["database_names"][0] == "db/00.png"
+    code, _, err = run_cli(["export-predictions", str(tmp_path / "r.json"), "--format", "kapture", "--out",
+                            str(tmp_path / "k.txt"), "--top-k", "1", "--root", "/data/places"])
+    assert code == 0, err
+    assert read_pairs(tmp_path / "k.txt", "kapture")[0][:2] == ("/data/places/query/00.png", "/data/places/db/00.png")
+    code, _, err = run_cli(["evaluate", "--dataset", spec, "--features", f"{feats}", "--json", str(tmp_path / "x.json")])
+    assert code == 2 and "Q" in err and "DATABASE.h5" in err
+
+
+def test_checkpoint_carries_the_fingerprint(tmp_path):
+    torch.manual_seed(0)
+    model = MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [64, 48]})
+    save_checkpoint(model, tmp_path / "m.pth")
+    assert read_checkpoint(tmp_path / "m.pth")["fingerprint"] == model_fingerprint(model)
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600)])
+def test_files_respect_the_umask(umask, mode, places, tmp_path):
+    old = os.umask(umask)
+    try:
+        assert current_umask() == umask
+        atomic_write_text(tmp_path / "a.txt", "x")
+        write_json(tmp_path / "b.json", {"a": 1})
+        with atomic_path(tmp_path / "c.h5", ".h5.tmp") as tmp, h5py.File(tmp, "w") as fh:
+            fh["x"] = np.zeros(3)
+        with atomic_path(tmp_path / "d.npz", ".npz") as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, x=np.zeros(3))
+        extract.main({"weights": "random", "scales": "1,2", "resize": "64x48", "batch_size": 4}, places / "db",
+                     tmp_path / "e.h5", progress=False)
+    finally:
+        os.umask(old)
+    for name in ("a.txt", "b.json", "c.h5", "d.npz", "e.h5", "e.h5.vocabulary.npz"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == mode, name
