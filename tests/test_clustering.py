@@ -52,7 +52,13 @@ def test_keep_levels_returns_encoded_pyramids(tmp_path):
                                keep_levels=True, progress=False)
     assert sorted(kept) == [0, 1, 2, 3]
     assert [tuple(lv.shape) for lv in kept[0]] == [(1, 512, 3, 4), (1, 512, 1, 2)]
-    assert kept[0][0].dtype == torch.float16
+    assert kept[0][0].dtype == torch.float32  # as encoded: aggregating them equals a second pass
+    from mrnetvlad.describe import KeptLevels, describe_paths
+
+    reused = describe_paths(model, paths, ["BR", "BR+MLR"], encoded=KeptLevels(kept, model), progress=False)
+    fresh = describe_paths(model, paths, ["BR", "BR+MLR"], progress=False)
+    for v in ("BR", "BR+MLR"):
+        assert np.abs(reused[v] - fresh[v]).max() <= 1e-6
 
 
 def test_sample_features_from_union_is_normalised():

@@ -80,3 +80,27 @@ def test_float16_and_bad_inputs(image_dir, tmp_path):
     with pytest.raises(MRNetVLADError, match="broken.jpg"):
         main(conf(), image_dir, tmp_path / "z.h5", progress=False)
     assert not (tmp_path / "z.h5").exists()
+
+
+def test_one_encoder_pass_per_image(image_dir, tmp_path, monkeypatch):
+    """Without a checkpoint the vocabulary pass's feature maps are aggregated, not encoded again,
+    and the descriptors equal those of a second pass (the vocabulary file reused)."""
+    from mrnetvlad.models.model import MRNetVLAD
+
+    encoded: list[int] = []
+    real = MRNetVLAD.encode_levels
+
+    def counting(self, images, *a, **k):
+        encoded.append(len(images))
+        return real(self, images, *a, **k)
+
+    monkeypatch.setattr(MRNetVLAD, "encode_levels", counting)
+    out = tmp_path / "once.h5"
+    main(conf(), image_dir, out, progress=False)
+    assert sum(encoded) == 5  # five images, each encoded once (in the vocabulary pass)
+    encoded.clear()
+    again = tmp_path / "again.h5"
+    main(conf(vocabulary=str(out) + ".vocabulary.npz"), image_dir, again, progress=False)
+    assert sum(encoded) == 5  # the vocabulary given: one describe pass
+    names = list_names(out)
+    assert np.abs(read_descriptors(out, names) - read_descriptors(again, names)).max() <= 1e-6

@@ -41,6 +41,10 @@ class KeptLevels:
     def __contains__(self, index: object) -> bool:
         return index in self.maps
 
+    def subset(self, indices: Sequence[int]) -> KeptLevels:
+        """The maps of ``indices``, renumbered 0.. in that order (for describing a batch)."""
+        return KeptLevels({j: self.maps[i] for j, i in enumerate(indices) if i in self.maps}, self.model)
+
     def levels(self, indices: Sequence[int], multires: bool) -> list[torch.Tensor]:
         num = len(self.maps[indices[0]])
         out = [torch.cat([self.maps[i][lv] for i in indices]).float().to(self.model.device) for lv in range(num)]

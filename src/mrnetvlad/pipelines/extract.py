@@ -22,13 +22,13 @@ from tqdm import tqdm
 
 from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.images import list_images
-from mrnetvlad.describe import describe_paths
+from mrnetvlad.describe import KeptLevels, describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.features import PartWriter, check_compatible, check_prefix, list_names
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
-from mrnetvlad.training.clustering import load_vocabulary_file
+from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +72,15 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
                        backbone=conf.backbone, precision=conf.precision)
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
+    kept = None
     if conf.checkpoint is None:
         if conf.vocabulary and vocab_file.is_file():
             load_vocabulary_file(model, vocab_file)
         else:
-            ensure_vocabulary(model, paths, cache_file=vocab_file, progress=progress)
+            # one encoder pass per image: the vocabulary pass's maps are aggregated, not re-encoded
+            # (in batches of the extraction's size: the kept maps are those a second pass would give)
+            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=ClusterConfig(batch_size=conf.batch_size),
+                                     keep_levels=True, progress=progress)
     names = [conf.prefix + p.relative_to(images_dir).as_posix() for p in paths]
     fingerprint = model_fingerprint(model, conf.variant)
     run_config = {
@@ -103,7 +107,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     bar = tqdm(total=sum(len(batches[b]) for b in todo), desc="extract", unit="img", disable=not progress)
     model.eval()
     try:
-        _extract_batches(model, conf, writer, todo, batches, paths, names, dtype, bar)
+        _extract_batches(model, conf, writer, todo, batches, paths, names, dtype, bar, kept)
     except BaseException:
         bar.close()  # the error message then starts on its own line
         writer.discard_if_empty()
@@ -115,9 +119,11 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
 
 
 def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],
-                     paths: list[Path], names: list[str], dtype, bar) -> None:
+                     paths: list[Path], names: list[str], dtype, bar, kept: KeptLevels | None = None) -> None:
     for b in todo:
         idx = batches[b]
-        desc = describe_paths(model, [paths[i] for i in idx], (conf.variant,), len(idx), dtype=dtype, progress=False)
+        encoded = kept.subset(idx) if kept is not None else None
+        desc = describe_paths(model, [paths[i] for i in idx], (conf.variant,), len(idx), encoded=encoded, dtype=dtype,
+                              progress=False)
         writer.write(b, [names[i] for i in idx], desc[conf.variant])
         bar.update(len(idx))

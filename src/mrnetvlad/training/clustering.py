@@ -271,8 +271,9 @@ def build_vocabulary(
         cache_file: ``.npz`` holding the centroids and alpha (and the model fingerprint); reused
             if it was made with the same images and settings, refused if made with others (a
             cache is never replaced), written atomically when it does not exist.
-        keep_levels: also return the encoded pyramid of each sampled image (float16, while
-            under ``keep_budget_bytes``) so callers can aggregate them without re-encoding.
+        keep_levels: also return the encoded pyramid of each sampled image (as the encoder gave
+            it: descriptors aggregated from it equal a second pass; while under
+            ``keep_budget_bytes``) so callers can aggregate them without re-encoding.
         level_batches: where the multi-resolution features come from: a function of the chosen
             paths yielding ``(indices, levels)`` batches (default: decode + ``encode_levels``;
             training passes its frozen-prefix cache).
@@ -316,10 +317,10 @@ def build_vocabulary(
                 samples.append(sample_features(levels, per_image, generator))
             # a pyramid with levels left out is kept only where descriptors leave them out too
             if keep_levels and (len(levels) == model.pyramid.num_levels or model.config.skip_small_levels):
-                size = sum(lv.numel() for lv in levels) * 2
+                size = sum(lv.numel() * lv.element_size() for lv in levels)
                 if kept_bytes + size <= keep_budget_bytes:
                     for j, i in enumerate(idx):
-                        kept[int(chosen[i])] = [lv[j : j + 1].to(torch.float16).cpu() for lv in levels]
+                        kept[int(chosen[i])] = [lv[j : j + 1].cpu() for lv in levels]
                     kept_bytes += size
             bar.update(len(idx))
     model.train(was_training)
