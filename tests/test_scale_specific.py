@@ -187,8 +187,8 @@ def test_training_step_with_prefix_cache(tmp_path):
     for old, p in zip(before, model.pool.pools):  # every level's vocabulary trains
         assert not torch.equal(old, p.centroids)
     # the full-forward training descriptor equals the prefix-cache one
-    full = TrainEncoder(model, list(ds.queries)[:2]).describe([0, 1])
-    cached = trainer.encoder.describe([0, 1])
+    full = TrainEncoder(model, list(ds.queries)[:2]).descriptors([0, 1])
+    cached = trainer.encoder.descriptors([0, 1])
     assert full.shape == (2, 4 * 512) and torch.allclose(full, cached, atol=1e-5)
 
 

@@ -39,7 +39,7 @@ def test_one_step_decreases_loss_on_fixed_batch(tmp_path):
     def batch_loss() -> float:
         with torch.no_grad():
             idx = [0, 4, 6 + 0, 6 + 4, 7, 8, 9, 11, 8]
-            d = trainer.encoder.describe(idx)
+            d = trainer.encoder.descriptors(idx)
             q = d[[0, 0, 0, 1, 1]]
             p = d[[2, 2, 2, 3, 3]]
             return float(trainer.loss_fn(q, p, d[4:], normaliser=5.0))

@@ -19,15 +19,15 @@ def test_prefix_cache_equals_full_forward(tmp_path):
     exact.build(model, progress=False, file=tmp_path / "p.pt")
     cached = TrainEncoder(model, paths, exact)
     idx = [0, 2, 1]
-    a = full.describe(idx)
-    b = cached.describe(idx)
+    a = full.descriptors(idx)
+    b = cached.descriptors(idx)
     assert torch.allclose(a, b, atol=1e-6)
     b.sum().backward()  # gradient reaches conv5
     assert model.encoder.features[28].weight.grad is not None
     assert model.encoder.features[21].weight.grad is None
     half = PrefixCache(paths, model.config.resize, dtype="float16")
     half.build(model, progress=False)
-    assert torch.allclose(a, TrainEncoder(model, paths, half).describe(idx), atol=2e-3)
+    assert torch.allclose(a, TrainEncoder(model, paths, half).descriptors(idx), atol=2e-3)
     # the mining cache built both ways agrees too
     r1 = refresh_descriptors(full, progress=False).astype("float32")
     r2 = refresh_descriptors(cached, progress=False).astype("float32")

@@ -17,8 +17,8 @@ from mrnetvlad.io.pairs import read_pairs
 from mrnetvlad.pipelines import extract, pairs
 from mrnetvlad.pipelines.evaluate import (
     EvaluateConfig,
-    describe_features,
-    describe_with_method,
+    feature_file_descriptors,
+    method_descriptors,
     score_and_write,
 )
 
@@ -61,13 +61,13 @@ def test_two_files_pairs_and_evaluate_agree(corridor: Path, tmp_path: Path) -> N
     dataset = load_dataset(spec)
     conf = EvaluateConfig(dataset=spec, variants=["BR"], resize="128x96", scales="1,2", weights="random",
                           batch_size=8, seed=0, bootstrap=0)
-    outputs = describe_with_method(dataset, conf, progress=False)
+    outputs = method_descriptors(dataset, conf, progress=False)
     res = score_and_write(dataset, outputs, conf, tmp_path / "r.json")
     assert res["fingerprint"] == fingerprint  # evaluate built the same model (its own k-means on the database)
     assert within == round(res["recalls"]["1"] * FRAMES)
     assert within >= FRAMES // 2  # the true matches are kept (nothing masks query/x against ref/x)
 
-    feats = score_and_write(dataset, describe_features(dataset, EvaluateConfig(dataset=spec, features=f"{q},{db}",
+    feats = score_and_write(dataset, feature_file_descriptors(dataset, EvaluateConfig(dataset=spec, features=f"{q},{db}",
                                                                                bootstrap=0)), conf)
     assert feats["fingerprint"] == fingerprint and feats["recalls"]["1"] == res["recalls"]["1"]
 

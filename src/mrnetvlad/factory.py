@@ -102,9 +102,9 @@ def load_model(
         return model_from_checkpoint_dict(resolved.checkpoint, resolved.path, overrides=config).to(device)
     conf.preprocessing = resolved.preprocessing
     conf.weights = "random" if resolved.path is None else (str(weights) if weights not in (None, "") else "auto")
-    conf.weights_resolved = resolved.describe()
+    conf.weights_resolved = resolved.label()
     model = MRNetVLAD(conf)
     if resolved.state_dict is not None:
         model.encoder.load_features_state_dict(resolved.state_dict, str(resolved.path))
-    log.info("encoder weights: %s", resolved.describe())
+    log.info("encoder weights: %s", resolved.label())
     return model.to(device)

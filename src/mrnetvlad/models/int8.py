@@ -28,7 +28,7 @@ class Int8Graphs:
         self.checkpoint = Path(checkpoint)
         self.compiled: dict[Path, object] = {}
 
-    def describe(self, images: torch.Tensor, variant: str) -> torch.Tensor:
+    def descriptors(self, images: torch.Tensor, variant: str) -> torch.Tensor:
         """Descriptors (B, dim) of a (B, 3, H, W) RGB batch in [0, 1]."""
         h, w = images.shape[-2:]
         path = int8_graph_path(self.checkpoint, variant, w, h)

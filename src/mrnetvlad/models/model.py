@@ -265,7 +265,7 @@ class MRNetVLAD(nn.Module):
         if self.scale_specific and "BR+SPC" in variants:
             raise MRNetVLADError(SPC_SCALE_SPECIFIC)
         if self.int8 is not None:
-            return {v: self.int8.describe(images, v) for v in variants}
+            return {v: self.int8.descriptors(images, v) for v in variants}
         multires = "BR+MLR" in variants
         levels = self.encode_levels(images, multires=multires, source=source)
         base = None

@@ -24,7 +24,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.report import format_table
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.pipelines.evaluate import EvaluateConfig, describe_dataset, score_outputs
+from mrnetvlad.pipelines.evaluate import EvaluateConfig, model_descriptors, score_outputs
 from mrnetvlad.pipelines.methods import MethodOutput
 
 log = logging.getLogger(__name__)
@@ -92,7 +92,7 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     print(f"demo: Corridor from {folder}: {dataset.num_queries} queries, {dataset.num_database} database images")
     print(f"demo: settings: resize {conf.resize}, scales {conf.scales}, weights {conf.weights} "
           "(a model without a vocabulary gets k-means on the database)")
-    q, db, extra = describe_dataset(dataset, ev, progress)
+    q, db, extra = model_descriptors(dataset, ev, progress)
     outputs = {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
     variants, runs = score_outputs(dataset, outputs, ev, lambda v: out / f"predictions.{v.replace('+', '_')}.npz")
     elapsed = time.perf_counter() - t0

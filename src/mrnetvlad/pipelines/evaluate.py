@@ -69,7 +69,7 @@ class EvaluateConfig:
 default_conf = to_dict(EvaluateConfig())
 
 
-def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> tuple[dict, dict, dict]:
+def model_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> tuple[dict, dict, dict]:
     """Query and database descriptors of every variant asked, and model information.
 
     ``conf.method`` ``netvlad`` is the same model with one resolution (L=1).
@@ -93,13 +93,13 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
                    "fingerprints": {v: model_fingerprint(model, v) for v in conf.variants}}
 
 
-def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:
+def method_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:
     """Descriptors of every variant of ``conf.method`` (one encoder pass for model methods)."""
     check_method(conf.method, conf.variants)
     if conf.method in BASELINE_METHODS:
         return {"BR": run_baseline(conf.method, dataset, conf, conf.top_k, progress)}
     t0 = time.perf_counter()
-    q, db, extra = describe_dataset(dataset, conf, progress)
+    q, db, extra = model_descriptors(dataset, conf, progress)
     extra["describe_seconds"] = round(time.perf_counter() - t0, 2)
     return {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
 
@@ -173,7 +173,7 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
     dataset = load_dataset(conf.dataset, radius=conf.radius)
-    outputs = describe_features(dataset, conf) if conf.features else describe_with_method(dataset, conf, progress)
+    outputs = feature_file_descriptors(dataset, conf) if conf.features else method_descriptors(dataset, conf, progress)
     return score_and_write(dataset, outputs, conf, json_path)
 
 
@@ -212,7 +212,7 @@ def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path 
     return [h[0] for h in hits]
 
 
-def describe_features(dataset: Dataset, conf: EvaluateConfig) -> dict[str, MethodOutput]:
+def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str, MethodOutput]:
     """The descriptors of ``conf.features`` ("Q.h5,DB.h5") for the dataset's queries and
     database, refused unless both files carry the same model fingerprint."""
     parts = [p.strip() for p in str(conf.features).split(",")]

@@ -99,7 +99,7 @@ def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
 def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
     """Run the table; returns ``{dataset: {label: cell}}`` and writes ``table.md``/``table.png``."""
     conf = from_dict(TableConfig, conf)
-    from mrnetvlad.pipelines.evaluate import describe_with_method
+    from mrnetvlad.pipelines.evaluate import method_descriptors
 
     for m in conf.methods:
         check_method(m, ["BR"])
@@ -128,7 +128,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
 
             def compute(ev=ev, dataset=dataset):
                 t0 = time.perf_counter()
-                outs = describe_with_method(dataset, ev, progress)
+                outs = method_descriptors(dataset, ev, progress)
                 wall = round(time.perf_counter() - t0, 1)
                 for o in outs.values():
                     o.info = {"method": ev.method, "describe_seconds": wall, "note": o.info.get("note", ""),

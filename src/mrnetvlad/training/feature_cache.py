@@ -201,7 +201,7 @@ class TrainEncoder:
             return self.prefix.encode(self.model, [self.prefix_rows[i] for i in indices])
         return self.model.encode_levels(self._images(indices), multires=True)
 
-    def describe(self, indices: Sequence[int], generator: torch.Generator | None = None) -> torch.Tensor:
+    def descriptors(self, indices: Sequence[int], generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, K*D) training descriptors (with grad where the model trains)."""
         if self.random_resize is None:
             return self.model.pool(self.levels(indices))

@@ -110,7 +110,7 @@ class _Describe(nn.Module):
         self._encoder = encoder
 
     def forward(self, indices: list[int], generator: torch.Generator | None = None) -> torch.Tensor:
-        return self._encoder.describe(indices, generator)
+        return self._encoder.descriptors(indices, generator)
 
 
 class Trainer:

@@ -65,7 +65,7 @@ class ResolvedWeights:
     # A full mrnetvlad checkpoint when the file was one (model config, vocabulary, PCA).
     checkpoint: dict | None = None
 
-    def describe(self) -> str:
+    def label(self) -> str:
         return "random (untrained)" if self.path is None else f"{self.source}: {self.path}"
 
 
