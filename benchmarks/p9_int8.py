@@ -26,7 +26,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     model = timing_model(sizes.p3_resize, ctx.device)
     with extract_setup(model, paths, sizes, precision="fp32") as (run_extract, conf):
         export.main({"checkpoint": conf.checkpoint, "variant": conf.variant, "resize": conf.resize,
-                     "int8_calibration": str(paths[0].parent), "calibration_images": 32})
+                     "int8_calibration": str(paths[0].parent), "calibration_images": sizes.p9_calibration})
         int8_conf = dataclasses.replace(conf, precision="int8")
         times = time_side_by_side({"fp32": lambda: run_extract(conf), "int8": lambda: run_extract(int8_conf)},
                                   sizes.repeats, ctx.device, warmup=ctx.warmup)

@@ -53,7 +53,7 @@ def _models(step: int, corridor_images: int, weights: str, device: str, scales: 
 
 
 @functools.cache
-def recalls(step: int, corridor_images: int, weights: str, device: str, scales: str, sizes: tuple,
+def recalls(step: int, corridor_images: int, weights: str, device: str, scales: str, sizes: tuple, calibration: int,
             precision: str) -> dict[tuple[str, str], float]:
     """``{(dataset, variant): R@1}`` in ``precision`` (``sizes``: ((dataset, (W, H)), ...))."""
     out = {}
@@ -64,7 +64,7 @@ def recalls(step: int, corridor_images: int, weights: str, device: str, scales: 
             for v in VARIANTS:
                 if not export.int8_path(export.default_out(ckpt, v, size)).is_file():
                     export.main({"checkpoint": str(ckpt), "variant": v, "resize": "{}x{}".format(*size),
-                                 "int8_calibration": str(Path(ds.database[0]).parent), "calibration_images": 64})
+                                 "int8_calibration": str(Path(ds.database[0]).parent), "calibration_images": calibration})
         model = make_model(None, ckpt, None, "{}x{}".format(*size), precision=precision).to(device)
         q = describe_paths(model, ds.queries, VARIANTS, progress=False)
         db = describe_paths(model, ds.database, VARIANTS, progress=False)
@@ -77,7 +77,7 @@ def recalls(step: int, corridor_images: int, weights: str, device: str, scales: 
 def recall_changes(sizes: Sizes, ctx: Context, precision: str) -> list[dict]:
     """R@1 of fp32 and of ``precision`` per dataset and variant, and the change in points."""
     key = (sizes.p8_nordland_step, sizes.p8_corridor_images, ctx.weights, str(ctx.device), sizes.p8_scales,
-           (("corridor", sizes.p8_corridor_resize), ("nordland64", sizes.p8_nordland_resize)))
+           (("corridor", sizes.p8_corridor_resize), ("nordland64", sizes.p8_nordland_resize)), sizes.p9_calibration)
     base, other = recalls(*key, "fp32"), recalls(*key, precision)
     return [{"dataset": d, "variant": v, "fp32": round(100 * base[(d, v)], 2), precision: round(100 * other[(d, v)], 2),
              "change_points": round(100 * (other[(d, v)] - base[(d, v)]), 2)} for (d, v) in base]

@@ -58,6 +58,7 @@ class Sizes:
     p8_corridor_resize: tuple[int, int] = (320, 240)
     p8_nordland_resize: tuple[int, int] = (320, 160)
     p8_scales: str = "1-10"
+    p9_calibration: int = 64  # int8 calibration images (database images)
     batch_size: int = 4
 
 
@@ -73,8 +74,8 @@ SIZES = {
         p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
         p5_nordland_resize=(64, 32), p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2,
         p6_extra_repeats=0, p6_resize=(160, 160), p7_image=(160, 128), p7_batch=1, p7_gemm=[256],
-        p8_nordland_step=600, p8_corridor_images=8, p8_corridor_resize=(64, 48), p8_nordland_resize=(64, 32),
-        p8_scales="1", batch_size=2,
+        p8_nordland_step=150, p8_corridor_images=16, p8_corridor_resize=(96, 64), p8_nordland_resize=(64, 32),
+        p8_scales="1", p9_calibration=4, batch_size=2,
     ),
 }
 
