@@ -30,6 +30,8 @@ COMMAND_MODULES = [
     "cluster",
     "fit_pca",
     "convert",
+    "map",
+    "serve",
 ]
 
 

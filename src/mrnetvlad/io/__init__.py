@@ -19,6 +19,20 @@ from typing import Any
 from mrnetvlad.errors import MRNetVLADError
 
 
+def current_umask() -> int:
+    """The process umask, read without changing it where the system allows (Linux)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)  # elsewhere: read by setting it (briefly) and putting it back
+    os.umask(old)
+    return old
+
+
 def check_writable_dir(path: Path, what: str = "output") -> None:
     """Fail early, with a clear message, if files cannot be created in ``path``'s folder."""
     folder = Path(path).parent if not Path(path).is_dir() else Path(path)
@@ -39,6 +53,8 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or ".tmp")
+        # mkstemp creates 0600 files; outputs get the mode the umask gives a new file (0644 under 022).
+        os.chmod(fd, 0o666 & ~current_umask())
         os.close(fd)
     except OSError as err:
         raise MRNetVLADError(f"output {path}: cannot write in {path.parent} ({err.strerror})") from None

@@ -1,0 +1,174 @@
+"""``mrnetvlad map build|add|query|info|verify|remove|merge|threshold``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mrnetvlad.cli.common import (
+    KeyValueAction,
+    add_config_args,
+    add_model_args,
+    add_variant_arg,
+    conf_from_args,
+)
+from mrnetvlad.pipelines.maps import MapAddConfig, MapBuildConfig, MapQueryConfig
+
+
+def _index_args(p) -> None:
+    from mrnetvlad.cli.evaluate import index_help, parse_index_param
+
+    p.add_argument("--index", default="flat", help=index_help())
+    p.add_argument("--index-param", dest="index_params", action=KeyValueAction, metavar="KEY=VALUE",
+                   type=parse_index_param, help="index setting, repeatable (nprobe, nlist, k_factor, sketch_dim, m, refine, seed)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("map", help="place maps: build once, query and add for hours",
+                       description="A map is a directory: the model, float16 descriptors, a faiss index and SQLite "
+                       "metadata (docs/maps.md). Queries always use the map's own model.")
+    cmds = p.add_subparsers(dest="map_command", metavar="COMMAND", required=True)
+
+    b = cmds.add_parser("build", help="describe an image folder into a new map",
+                        description="Fits the model on the images (k-means vocabulary) unless --checkpoint is given, "
+                        "describes every image under IMAGES_DIR and writes the map.")
+    b.add_argument("images_dir", type=Path, help="folder of images (searched recursively); names are relative to it")
+    b.add_argument("--out", type=Path, required=True, help="the map directory to create")
+    add_variant_arg(b)
+    add_model_args(b)
+    b.add_argument("--num-clusters", type=int, help="vocabulary size K when fitting (no --checkpoint)")
+    _index_args(b)
+    b.add_argument("--float32", dest="dtype", action="store_const", const="float32", default="float16",
+                   help="store descriptors as float32 (default float16)")
+    b.add_argument("--metadata", default=None, help="CSV with a 'name' column and metadata fields (docs/maps.md)")
+    b.add_argument("--threshold", type=float, default=None, help="accept threshold on the best match's similarity")
+    b.add_argument("--shard", default=None, metavar="I/N", help="describe only part I of N (needs --checkpoint); "
+                   "join the parts with `map merge`")
+    add_config_args(b, MapBuildConfig, "map-build")
+    b.set_defaults(func=run_build)
+
+    a = cmds.add_parser("add", help="append images to a map with the map's model (no re-clustering)")
+    a.add_argument("map", type=Path, help="the map directory")
+    a.add_argument("images", type=Path, nargs="*", help="image folders (names relative to each) or image files")
+    a.add_argument("--metadata", default=None, help="CSV with a 'name' column and metadata fields")
+    a.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
+    a.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    a.set_defaults(func=run_add)
+
+    q = cmds.add_parser("query", help="top matches in the map of each query image (no ground truth)")
+    q.add_argument("map", type=Path, help="the map directory")
+    q.add_argument("images", type=Path, nargs="*", help="query folders (names relative to each) or image files")
+    q.add_argument("--top-k", type=int, default=5, help="matches per query")
+    q.add_argument("--json", type=Path, default=None, help="results JSON to write")
+    q.add_argument("--pairs", type=Path, default=None, help="hloc pairs file to write (QUERY MATCH per line)")
+    q.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
+    q.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    q.set_defaults(func=run_query)
+
+    i = cmds.add_parser("info", help="images, model, index and sizes of a map")
+    i.add_argument("map", type=Path, help="the map directory")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=run_info)
+
+    v = cmds.add_parser("verify", help="exit 0 when descriptors, index, metadata and manifest agree")
+    v.add_argument("map", type=Path, help="the map directory")
+    v.set_defaults(func=run_verify)
+
+    r = cmds.add_parser("remove", help="remove images from a map by name")
+    r.add_argument("map", type=Path, help="the map directory")
+    r.add_argument("names", nargs="+", help="image names as stored in the map")
+    r.set_defaults(func=run_remove)
+
+    m = cmds.add_parser("merge", help="join shards (or maps of one model) into one map")
+    m.add_argument("parts", type=Path, nargs="+", help="map directories (e.g. the shards of `map build --shard`)")
+    m.add_argument("--out", type=Path, required=True, help="the map directory to create")
+    _index_args(m)
+    m.set_defaults(func=run_merge)
+
+    t = cmds.add_parser("threshold", help="store the accept threshold of a map")
+    t.add_argument("map", type=Path, help="the map directory")
+    g = t.add_mutually_exclusive_group(required=True)
+    g.add_argument("--similarity", type=float, help="accept a query when its best similarity is >= this")
+    g.add_argument("--clear", action="store_true", help="remove the threshold (accepted is then null)")
+    t.set_defaults(func=run_threshold)
+
+
+def run_build(args) -> int:
+    from mrnetvlad.pipelines.maps import build
+
+    m = build(conf_from_args(MapBuildConfig, args, command="map-build"), args.images_dir, args.out)
+    print(f"wrote map {args.out} ({m.count} images, fingerprint {m.fingerprint})")
+    return 0
+
+
+def run_add(args) -> int:
+    from mrnetvlad.pipelines.maps import add
+
+    conf = MapAddConfig(batch_size=args.batch_size, metadata=args.metadata, features=args.features)
+    n = add(conf, args.map, args.images)
+    print(f"added {n} images to {args.map}")
+    return 0
+
+
+def run_query(args) -> int:
+    from mrnetvlad.pipelines.maps import query
+
+    conf = MapQueryConfig(top_k=args.top_k, batch_size=args.batch_size, features=args.features)
+    doc = query(conf, args.map, args.images, args.json, args.pairs)
+    if args.json is None:
+        for q in doc["queries"]:
+            best = q["matches"][0] if q["matches"] else {"name": "-", "similarity": float("nan")}
+            print(f"{q['name']}\t{best['name']}\t{best['similarity']:.4f}\taccepted={q['accepted']}")
+    else:
+        print(f"wrote {args.json} ({len(doc['queries'])} queries)")
+    return 0
+
+
+def run_info(args) -> int:
+    from mrnetvlad.pipelines.maps import info
+
+    doc = info(args.map)
+    if args.json:
+        print(json.dumps(doc, indent=2))
+        return 0
+    model = doc["model"]
+    print(f"map {doc['map']}: {doc['images']} images, {doc['variant']} {doc['dim']}-D {doc['dtype']}, "
+          f"index {doc['index']['factory']}, threshold {doc['threshold']}")
+    print(f"model {doc['model_fingerprint']}: {model['backbone']} K={model['num_clusters']} resize={model['resize']} "
+          f"scales={model['scales']} weights={model['weights']}")
+    sizes = doc["sizes_bytes"]
+    print("sizes: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items())
+          + f"; {doc['bytes_per_image']:.0f} bytes per image (without the model)")
+    return 0
+
+
+def run_verify(args) -> int:
+    from mrnetvlad.pipelines.maps import verify
+
+    doc = verify(args.map)
+    tail = f" ({doc['uncommitted_bytes']} bytes of an interrupted write, dropped by the next writer)" if doc["uncommitted_bytes"] else ""
+    print(f"map {args.map}: ok, {doc['images']} images{tail}")
+    return 0
+
+
+def run_remove(args) -> int:
+    from mrnetvlad.pipelines.maps import remove
+
+    print(f"removed {remove(args.map, args.names)} images from {args.map}")
+    return 0
+
+
+def run_merge(args) -> int:
+    from mrnetvlad.pipelines.maps import merge
+
+    m = merge(args.parts, args.out, args.index, args.index_params)
+    print(f"wrote map {args.out} ({m.count} images from {len(args.parts)} maps)")
+    return 0
+
+
+def run_threshold(args) -> int:
+    from mrnetvlad.pipelines.maps import threshold
+
+    value = threshold(args.map, None if args.clear else args.similarity)
+    print(f"map {args.map}: threshold {value}")
+    return 0

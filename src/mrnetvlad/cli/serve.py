@@ -1,0 +1,42 @@
+"""``mrnetvlad serve MAP [--host 127.0.0.1] [--port 8000]``: the place-recognition service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="serve a map over HTTP (FastAPI + uvicorn; docs at /docs)",
+                       description="Loads the map and its model once and answers GET /health, POST /query, "
+                       "POST /add, GET /stats and the page at GET /. Needs the 'service' extra.")
+    p.add_argument("map", type=Path, help="the map directory")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port")
+    p.add_argument("--max-upload-mb", type=float, default=20.0, help="largest request body accepted (413 above it)")
+    p.add_argument("--max-top-k", type=int, default=100, help="largest top_k a query may ask for")
+    p.add_argument("--image-root", type=Path, default=None, help="folder of the map's images for thumbnails "
+                   "(default: the folder the map was built from)")
+    p.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mrnetvlad.errors import MRNetVLADError
+
+    try:
+        import uvicorn
+
+        from mrnetvlad.service import ServiceSettings, create_app
+    except ImportError as err:
+        raise MRNetVLADError(f"serve: needs the service extra ({err.name} missing): pip install 'mrnetvlad[service]'") from None
+    from mrnetvlad.maps import open_map
+
+    if args.max_upload_mb <= 0:
+        raise MRNetVLADError(f"--max-upload-mb: expected > 0, got {args.max_upload_mb}")
+    m = open_map(args.map)
+    settings = ServiceSettings(max_upload_bytes=int(args.max_upload_mb * 1024 * 1024), max_top_k=args.max_top_k,
+                               image_root=str(args.image_root) if args.image_root else None, batch_size=args.batch_size)
+    app = create_app(m, settings)
+    print(f"serving map {args.map} ({m.count} images) on http://{args.host}:{args.port} (API docs at /docs)", flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0

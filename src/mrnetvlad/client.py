@@ -1,0 +1,85 @@
+"""A small Python client of the place-recognition service (``mrnetvlad serve``), stdlib only.
+
+>>> from mrnetvlad.client import Client
+>>> c = Client("http://127.0.0.1:8000")
+>>> c.health()                                   # {"status": "ok", "images": 111}
+>>> doc = c.query(["q1.jpg", "q2.jpg"], top_k=5)  # {"queries": [{"name", "matches", "accepted"}, ...], ...}
+>>> c.add(["new.jpg"], metadata=[{"sequence": "run2", "frame": 7}])   # {"added": 1, "images": 112}
+"""
+
+from __future__ import annotations
+
+import json
+import mimetypes
+import urllib.error
+import urllib.request
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+
+class ServiceError(Exception):
+    """The service refused a request: HTTP ``status``, its ``error`` message and ``field``."""
+
+    def __init__(self, status: int, error: str, field: str | None = None) -> None:
+        super().__init__(f"HTTP {status}: {error}")
+        self.status, self.error, self.field = status, error, field
+
+
+Image = str | Path | tuple[str, bytes]  # a file, or (file name, encoded image bytes)
+
+
+def encode_multipart(files: Sequence[Image], fields: dict[str, str]) -> tuple[bytes, str]:
+    """A multipart/form-data body: ``files`` in field ``images``, then the text ``fields``."""
+    boundary = uuid.uuid4().hex
+    parts: list[bytes] = []
+    for item in files:
+        name, data = (item[0], item[1]) if isinstance(item, tuple) else (Path(item).name, Path(item).read_bytes())
+        kind = mimetypes.guess_type(name)[0] or "application/octet-stream"
+        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="images"; filename="{name}"\r\n'
+                     f"Content-Type: {kind}\r\n\r\n".encode() + data + b"\r\n")
+    for key, value in fields.items():
+        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{key}"\r\n\r\n{value}\r\n'.encode())
+    return b"".join(parts) + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
+
+
+class Client:
+    """Talks to one service at ``url`` (e.g. ``http://127.0.0.1:8000``)."""
+
+    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 60.0) -> None:
+        self.url = url.rstrip("/")
+        self.timeout = timeout
+
+    def _request(self, path: str, body: bytes | None = None, content_type: str | None = None) -> dict:
+        req = urllib.request.Request(self.url + path, data=body, method="POST" if body is not None else "GET")
+        if content_type:
+            req.add_header("Content-Type", content_type)
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                return json.loads(resp.read())
+        except urllib.error.HTTPError as err:
+            raw = err.read()
+            try:
+                doc = json.loads(raw)
+            except ValueError:
+                doc = {"error": raw.decode(errors="replace")[:200]}
+            raise ServiceError(err.code, str(doc.get("error", doc)), doc.get("field")) from None
+
+    def health(self) -> dict:
+        """``{"status": "ok", "images": N}``."""
+        return self._request("/health")
+
+    def stats(self) -> dict:
+        """Images, model, index and latency percentiles."""
+        return self._request("/stats")
+
+    def query(self, images: Sequence[Image], top_k: int = 5) -> dict:
+        """Top-``top_k`` matches of each image, as ``mrnetvlad map query`` writes them."""
+        body, kind = encode_multipart(images, {"top_k": str(int(top_k))})
+        return self._request("/query", body, kind)
+
+    def add(self, images: Sequence[Image], metadata: Sequence[dict] | None = None) -> dict:
+        """Add images to the map (``metadata``: one dict per image, ``name`` overrides the file's)."""
+        fields = {} if metadata is None else {"metadata": json.dumps(list(metadata))}
+        body, kind = encode_multipart(images, fields)
+        return self._request("/add", body, kind)

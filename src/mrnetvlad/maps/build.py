@@ -1,0 +1,177 @@
+"""Creating a map directory from described images, and merging maps (or the shards of one).
+
+A new map is assembled in a temporary folder beside the target and renamed into place at the
+end, so an interrupted build leaves no map (and no half of one) at ``out``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad import __version__
+from mrnetvlad.config import check_variant, to_dict
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import current_umask
+from mrnetvlad.maps import store
+from mrnetvlad.maps.map import Map, load_map_model
+from mrnetvlad.maps.metadata import FIELDS, check_name
+from mrnetvlad.models.checkpoint import save_checkpoint
+from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
+from mrnetvlad.retrieval.search import build_index, resolve_index_config
+
+
+def check_new_map(out: Path) -> None:
+    """Refuse to build over an existing map or a non-empty folder."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise MRNetVLADError(f"map {out}: already exists and is not empty; choose a new --out (or `mrnetvlad map add` to it)")
+
+
+def create_map(out: str | Path, model, variant: str, names: Sequence[str], descriptors: np.ndarray,
+               metadata: Sequence[dict] | None = None, index: str = "flat", index_params: dict | None = None,
+               dtype: str = "float16", image_root: str | Path | None = None, shard: dict | None = None,
+               threshold: float | None = None) -> Map:
+    """Write a new map at ``out`` (atomically) and return it opened (with ``model``).
+
+    Args:
+        model: the map's model; saved inside the map as a mrnetvlad checkpoint.
+        variant: the descriptor variant ``descriptors`` were made with.
+        names: image names relative to the image folder (unique).
+        descriptors: (N, dim) descriptors, row i of ``names[i]``.
+        metadata: one dict of metadata fields (:data:`mrnetvlad.maps.metadata.FIELDS`) per image.
+        index: ``flat`` (exact), ``ivfpq-refine`` or another registered index / faiss factory
+            string (:mod:`mrnetvlad.retrieval.search`), trained on these descriptors.
+        dtype: how descriptors are stored, ``float16`` or ``float32``.
+        image_root: the folder the names are relative to (thumbnails in the service).
+        shard: ``{"index": i, "count": n}`` for one part of a sharded build (``merge_maps``).
+        threshold: accept threshold on the best match's similarity (None: none).
+    """
+    out = Path(out)
+    check_variant(variant)
+    if dtype not in store.DTYPES:
+        raise MRNetVLADError(f"dtype: expected one of {', '.join(store.DTYPES)}, got {dtype!r}")
+    names = [check_name(n) for n in names]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise MRNetVLADError(f"name {dup!r}: given twice (names must be unique in a map)")
+    descriptors = np.asarray(descriptors)
+    dim = model.descriptor_dim(variant)
+    if descriptors.shape != (len(names), dim):
+        raise MRNetVLADError(f"descriptors of shape {tuple(descriptors.shape)}, expected ({len(names)}, {dim})")
+    if not names:
+        raise MRNetVLADError(f"map {out}: no images to build it from")
+    metadata = list(metadata) if metadata is not None else [{} for _ in names]
+    if threshold is not None and not -1.0 <= float(threshold) <= 1.0:
+        raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {threshold}")
+    check_new_map(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.build-"))
+    try:
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700 folders
+        manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
+                                image_root, shard, threshold)
+        with contextlib.suppress(FileNotFoundError):
+            out.rmdir()  # an empty folder given as --out
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return Map(out, manifest, model)
+
+
+def _write_parts(root: Path, model, variant, names, descriptors, metadata, index, index_params, dtype, image_root,
+                 shard, threshold) -> dict:
+    save_checkpoint(model, root / store.MODEL)
+    stored = np.ascontiguousarray(descriptors, dtype=store.DTYPES[dtype][0])
+    desc_name = store.descriptor_file(dtype, 0)
+    store.append_descriptors(root, desc_name, dtype, stored.shape[1], 0, stored)
+    cfg = resolve_index_config(index, len(names), stored.shape[1], index_params)
+    index_name = None
+    if cfg["factory"] != "Flat":
+        fidx, cfg = build_index(stored, index, index_params=index_params)
+        index_name = store.index_file(0)
+        store.write_index_file(root, index_name, fidx)
+    con = store.connect(root, create=True)
+    try:
+        con.execute("BEGIN IMMEDIATE")
+        store.insert_rows(con, 0, names, metadata)
+        store.write_state(con, count=len(names), generation=0, descriptors=desc_name, index=index_name,
+                          threshold=None if threshold is None else float(threshold))
+        con.execute("COMMIT")
+    finally:
+        con.close()
+    manifest = {
+        "format": store.FORMAT,
+        "version": store.VERSION,
+        "model_fingerprint": model_fingerprint(model, variant),
+        "variant": variant,
+        "dim": int(stored.shape[1]),
+        "dtype": dtype,
+        "model": store.MODEL,
+        "model_config": to_dict(model.config),
+        "index": {k: v for k, v in cfg.items() if k not in ("num_database",)},
+        "image_root": str(Path(image_root).resolve()) if image_root else None,
+        "shard": shard,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "mrnetvlad": __version__,
+    }
+    store.write_manifest(root, manifest)
+    return manifest
+
+
+def open_data_only(root: Path) -> Map:
+    """A map opened for its descriptors and rows, without loading its model (for merging)."""
+    return Map(root, store.read_manifest(root), model=None)
+
+
+def order_parts(parts: list[Map]) -> list[Map]:
+    """Shards in shard order (a complete set of one sharded build), other maps as given."""
+    shards = [p.manifest.get("shard") for p in parts]
+    if not any(shards):
+        return parts
+    if not all(shards):
+        plain = next(p for p, s in zip(parts, shards) if not s)
+        raise MRNetVLADError(f"map {plain.root}: is not a shard, but other maps given are; merge shards alone")
+    counts = {int(s["count"]) for s in shards}
+    if len(counts) != 1:
+        raise MRNetVLADError(f"shards: come from builds split in different numbers of parts ({sorted(counts)})")
+    n = counts.pop()
+    have = sorted(int(s["index"]) for s in shards)
+    if have != list(range(n)):
+        missing = sorted(set(range(n)) - set(have))
+        what = f"shard {missing[0]}/{n} is missing" if missing else "a shard is given twice"
+        raise MRNetVLADError(f"shards: {what} (got {', '.join(f'{i}/{n}' for i in have)})")
+    return sorted(parts, key=lambda p: int(p.manifest["shard"]["index"]))
+
+
+def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat",
+               index_params: dict | None = None) -> Map:
+    """One map from several maps of one model (e.g. the shards of ``map build --shard i/n``)."""
+    if not parts:
+        raise MRNetVLADError("map merge: give at least one map")
+    check_new_map(Path(out))
+    maps = order_parts([open_data_only(Path(p)) for p in parts])
+    first = maps[0]
+    for m in maps[1:]:
+        check_same_model(first.fingerprint, m.fingerprint, f"map {first.root}", f"map {m.root}")
+    seen: dict[str, Path] = {}
+    for m in maps:
+        for n in m.names():
+            if n in seen:
+                raise MRNetVLADError(f"name {n!r}: in both map {seen[n]} and map {m.root} (names must be unique)")
+            seen[n] = m.root
+    model = load_map_model(first.root, first.manifest)
+    descriptors = np.concatenate([np.asarray(m.descriptors()) for m in maps])
+    rows = [r for m in maps for r in m.rows()]
+    thresholds = {m.threshold for m in maps}
+    return create_map(out, model, first.variant, [r["name"] for r in rows], descriptors,
+                      [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, first.manifest["dtype"],
+                      first.manifest.get("image_root"), None, thresholds.pop() if len(thresholds) == 1 else None)

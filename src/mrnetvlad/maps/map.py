@@ -1,0 +1,411 @@
+"""A place map: describe images once with the map's own model, then query it and add to it.
+
+:class:`Map` is one opened map directory (:mod:`mrnetvlad.maps.store` has the layout). It holds
+the model (loaded once), the faiss index and the names and metadata in memory; a query takes a
+consistent snapshot of them, so queries run concurrently with one writer. Writers (add, remove,
+threshold) are one at a time: a thread lock inside the process and the map's file lock across
+processes (a second writer gets "map is locked" at once).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad.describe import describe_paths
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.factory import load_checkpoint
+from mrnetvlad.maps import store
+from mrnetvlad.maps.metadata import check_name, public_fields
+from mrnetvlad.models.fingerprint import model_fingerprint
+from mrnetvlad.retrieval.search import build_index, normalize_chunk, search_index
+
+log = logging.getLogger(__name__)
+
+
+class ReadWriteLock:
+    """Many readers or one writer (queries share the index; a commit swaps it alone)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._readers = 0
+        self._writing = False
+
+    @contextlib.contextmanager
+    def read(self) -> Iterator[None]:
+        with self._cond:
+            while self._writing:
+                self._cond.wait()
+            self._readers += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._readers -= 1
+                self._cond.notify_all()
+
+    @contextlib.contextmanager
+    def write(self) -> Iterator[None]:
+        with self._cond:
+            while self._writing or self._readers:
+                self._cond.wait()
+            self._writing = True
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._writing = False
+                self._cond.notify_all()
+
+
+@dataclass
+class Snapshot:
+    """One committed state of the map, as the readers see it."""
+
+    generation: int
+    count: int
+    rows: list[dict]
+    index: object  # faiss.Index holding exactly ``count`` vectors
+    descriptors: str  # file name
+    index_file: str | None
+    threshold: float | None
+
+
+def set_search_params(fidx, cfg: dict) -> None:
+    """Apply the stored search settings (nprobe, k_factor) to a loaded faiss index."""
+    import faiss
+
+    if cfg.get("nprobe") is not None:
+        with contextlib.suppress(RuntimeError):
+            faiss.extract_index_ivf(fidx).nprobe = int(cfg["nprobe"])
+    if cfg.get("k_factor") is not None and isinstance(fidx, faiss.IndexRefine):
+        fidx.k_factor = float(cfg["k_factor"])
+
+
+class Map:
+    """An opened map directory. Use :func:`open_map` (or :func:`mrnetvlad.maps.build.create_map`)."""
+
+    def __init__(self, root: Path, manifest: dict, model, device: str = "cpu") -> None:
+        self.root = Path(root)
+        self.manifest = manifest
+        self.model = model
+        self.device = device
+        self._rw = ReadWriteLock()
+        self._writer_mutex = threading.Lock()
+        self._snap = self._load_snapshot()
+
+    # -- what the map is ---------------------------------------------------------------------
+    @property
+    def fingerprint(self) -> str:
+        return self.manifest["model_fingerprint"]
+
+    @property
+    def variant(self) -> str:
+        return self.manifest["variant"]
+
+    @property
+    def dim(self) -> int:
+        return int(self.manifest["dim"])
+
+    @property
+    def is_exact(self) -> bool:
+        return self.manifest["index"].get("factory") == "Flat"
+
+    @property
+    def count(self) -> int:
+        return self._snap.count
+
+    @property
+    def threshold(self) -> float | None:
+        return self._snap.threshold
+
+    @property
+    def generation(self) -> int:
+        return self._snap.generation
+
+    @property
+    def image_root(self) -> Path | None:
+        root = self.manifest.get("image_root")
+        return Path(root) if root else None
+
+    def names(self) -> list[str]:
+        """Every image name, in row order."""
+        return [r["name"] for r in self._snap.rows]
+
+    def rows(self) -> list[dict]:
+        """Every image row (``row``, ``name`` and the metadata columns)."""
+        return list(self._snap.rows)
+
+    def descriptors(self) -> np.ndarray:
+        """The stored descriptors (count, dim), memory-mapped."""
+        snap = self._snap
+        return store.open_descriptors(self.root, snap.descriptors, self.manifest["dtype"], self.dim, snap.count)
+
+    # -- loading -----------------------------------------------------------------------------
+    def _read_state(self) -> tuple[dict, list[dict]]:
+        con = store.connect(self.root)
+        try:
+            con.execute("BEGIN")
+            state = store.read_state(con)
+            if not {"count", "generation", "descriptors"} <= set(state):
+                raise MRNetVLADError(f"map {self.root}: {store.DATABASE} has no map state (count, generation)")
+            rows = store.read_rows(con, int(state["count"]))
+            con.execute("COMMIT")
+        except sqlite3.DatabaseError as err:
+            raise store.db_error(self.root, err) from None
+        finally:
+            con.close()
+        count = int(state["count"])
+        if [r["row"] for r in rows] != list(range(count)):
+            raise MRNetVLADError(
+                f"map {self.root}: {store.DATABASE} holds {len(rows)} image rows, but its state counts {count} "
+                "(metadata count mismatch)"
+            )
+        return state, rows
+
+    def _load_snapshot(self, state_rows: tuple[dict, list[dict]] | None = None) -> Snapshot:
+        import faiss
+
+        state, rows = state_rows or self._read_state()
+        count, cfg = int(state["count"]), self.manifest["index"]
+        desc = store.open_descriptors(self.root, state["descriptors"], self.manifest["dtype"], self.dim, count)
+        if self.is_exact:
+            fidx = faiss.IndexFlatIP(self.dim)
+            if count:
+                fidx, _ = build_index(desc, "flat")
+        else:
+            path = self.root / str(state.get("index"))
+            try:
+                fidx = faiss.read_index(str(path))
+            except RuntimeError:
+                raise MRNetVLADError(f"map {self.root}: index file {path.name} is missing or not a faiss index") from None
+            set_search_params(fidx, cfg)
+        if fidx.ntotal != count or fidx.d != self.dim:
+            raise MRNetVLADError(
+                f"map {self.root}: the index holds {fidx.ntotal} vectors of dimension {fidx.d}, but the map has "
+                f"{count} of dimension {self.dim} (index/metadata count mismatch)"
+            )
+        return Snapshot(int(state["generation"]), count, rows, fidx, state["descriptors"], state.get("index"),
+                        state.get("threshold"))
+
+    def refresh(self) -> bool:
+        """Reload when another process committed a change; returns whether it did."""
+        con = store.connect(self.root)
+        try:
+            row = con.execute("SELECT value FROM state WHERE key = 'generation'").fetchone()
+        except sqlite3.DatabaseError as err:
+            raise store.db_error(self.root, err) from None
+        finally:
+            con.close()
+        if row is None or int(row[0]) == self._snap.generation:
+            return False
+        snap = self._load_snapshot()
+        with self._rw.write():
+            self._snap = snap
+        return True
+
+    # -- describing and searching ------------------------------------------------------------
+    def describe(self, paths: Sequence[str | Path], batch_size: int = 8) -> np.ndarray:
+        """Descriptors of image files with the map's own model: (N, dim) float32."""
+        return describe_paths(self.model, paths, (self.variant,), batch_size, progress=False)[self.variant]
+
+    def search(self, descriptors: np.ndarray, k: int) -> list[list[tuple[int, float]]]:
+        """Each query's top-``k`` map rows with their cosine similarity, best first."""
+        descriptors = np.asarray(descriptors)
+        if descriptors.ndim != 2 or descriptors.shape[1] != self.dim:
+            raise MRNetVLADError(f"query descriptors: expected shape (N, {self.dim}), got {tuple(descriptors.shape)}")
+        with self._rw.read():
+            snap = self._snap
+            if snap.count == 0:
+                raise MRNetVLADError(f"map {self.root}: holds no images to match")
+            sims, idx = search_index(snap.index, descriptors, k)
+        return [[(int(i), float(s)) for i, s in zip(ri, rs) if i >= 0] for ri, rs in zip(idx, sims)]
+
+    def match(self, descriptors: np.ndarray, names: Sequence[str], k: int) -> list[dict]:
+        """Query results ``{"name", "matches": [{"name", "similarity", <metadata>}], "accepted"}``.
+
+        ``accepted`` is whether the best similarity reaches the map's threshold (None when the
+        map has no threshold).
+        """
+        with self._rw.read():
+            snap = self._snap
+            found = self.search(descriptors, k)
+        out = []
+        for name, hits in zip(names, found):
+            matches = [{"name": snap.rows[i]["name"], "similarity": round(s, 6), **public_fields(snap.rows[i])}
+                       for i, s in hits]
+            best = matches[0]["similarity"] if matches else None
+            accepted = None if snap.threshold is None else bool(best is not None and best >= snap.threshold)
+            out.append({"name": name, "matches": matches, "accepted": accepted})
+        return out
+
+    def document(self, results: list[dict], top_k: int) -> dict:
+        """The JSON document of ``map query`` and of the service's ``/query`` around ``results``."""
+        return {"map": str(self.root), "model_fingerprint": self.fingerprint, "variant": self.variant,
+                "threshold": self.threshold, "top_k": int(top_k), "queries": results}
+
+    # -- writing -----------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def writer(self) -> Iterator[None]:
+        """Be the map's one writer: the process's writer thread lock, then the file lock."""
+        with self._writer_mutex, store.file_lock(self.root):
+            self.refresh()
+            yield
+
+    def check_new_names(self, names: Sequence[str]) -> list[str]:
+        """``names`` checked: safe, distinct, and not in the map yet."""
+        names = [check_name(n) for n in names]
+        seen: set[str] = set()
+        for n in names:
+            if n in seen:
+                raise MRNetVLADError(f"name {n!r}: given twice (names must be unique in a map)")
+            seen.add(n)
+        have = {r["name"] for r in self._snap.rows}
+        dup = [n for n in names if n in have]
+        if dup:
+            raise MRNetVLADError(f"name {dup[0]!r}: already in map {self.root} ({len(dup)} name(s) already there)")
+        return names
+
+    def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None) -> int:
+        """Append described images (call inside :meth:`writer`); returns how many were added."""
+        names = self.check_new_names(names)
+        metadata = list(metadata) if metadata is not None else [{} for _ in names]
+        descriptors = np.asarray(descriptors)
+        if descriptors.shape != (len(names), self.dim) or len(metadata) != len(names):
+            raise MRNetVLADError(f"add: {len(names)} names, {len(metadata)} metadata and descriptors of shape "
+                                 f"{tuple(descriptors.shape)} (expected ({len(names)}, {self.dim}))")
+        if not names:
+            return 0
+        snap, dtype = self._snap, self.manifest["dtype"]
+        stored = np.ascontiguousarray(descriptors, dtype=store.DTYPES[dtype][0])
+        vectors = normalize_chunk(stored, "new descriptors")
+        store.append_descriptors(self.root, snap.descriptors, dtype, self.dim, snap.count, stored)
+        gen = snap.generation + 1
+        index_name = None if self.is_exact else store.index_file(gen)
+        try:
+            with self._rw.write():
+                snap.index.add(vectors)
+                if index_name:
+                    store.write_index_file(self.root, index_name, snap.index)
+                con = store.connect(self.root)
+                try:
+                    con.execute("BEGIN IMMEDIATE")
+                    store.insert_rows(con, snap.count, names, metadata)
+                    store.write_state(con, count=snap.count + len(names), generation=gen, index=index_name)
+                    con.execute("COMMIT")
+                finally:
+                    con.close()
+                self._snap = self._load_snapshot_after_add(snap, names, metadata, gen, index_name)
+        except sqlite3.DatabaseError as err:
+            self._snap = self._load_snapshot()  # the in-memory index already took the vectors
+            raise store.db_error(self.root, err) from None
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self._snap = self._load_snapshot()
+            raise
+        store.remove_stale(self.root, {snap.descriptors, index_name or ""} | ({snap.index_file} if snap.index_file else set()))
+        return len(names)
+
+    def _load_snapshot_after_add(self, snap: Snapshot, names, metadata, gen: int, index_name) -> Snapshot:
+        rows = snap.rows + [{"row": snap.count + i, "name": n, **m} for i, (n, m) in enumerate(zip(names, metadata))]
+        return Snapshot(gen, snap.count + len(names), rows, snap.index, snap.descriptors,
+                        index_name or snap.index_file, snap.threshold)
+
+    def add_images(self, paths: Sequence[str | Path], names: Sequence[str], metadata: Sequence[dict] | None = None,
+                   batch_size: int = 8) -> int:
+        """Describe image files with the map's model and append them (one writer at a time)."""
+        with self.writer():
+            self.check_new_names(names)
+            return self.add(names, self.describe(paths, batch_size), metadata)
+
+    def rewrite(self, keep: Sequence[int], threshold: float | None) -> None:
+        """Keep only rows ``keep`` (in that order) under a new generation (call inside :meth:`writer`)."""
+        import faiss
+
+        snap, dtype = self._snap, self.manifest["dtype"]
+        gen = snap.generation + 1
+        keep = list(keep)
+        kept = np.asarray(self.descriptors()[keep]) if keep else np.zeros((0, self.dim), store.DTYPES[dtype][0])
+        desc_name = store.descriptor_file(dtype, gen)
+        store.append_descriptors(self.root, desc_name, dtype, self.dim, 0, kept)
+        index_name = None
+        if not self.is_exact:
+            fidx = faiss.clone_index(snap.index)
+            fidx.reset()  # keeps the trained quantiser and codebooks
+            if keep:
+                fidx.add(normalize_chunk(kept))
+            index_name = store.index_file(gen)
+            store.write_index_file(self.root, index_name, fidx)
+        rows = [snap.rows[i] for i in keep]
+        con = store.connect(self.root)
+        try:
+            con.execute("BEGIN IMMEDIATE")
+            con.execute("DELETE FROM images")
+            store.insert_rows(con, 0, [r["name"] for r in rows], rows)
+            store.write_state(con, count=len(rows), generation=gen, descriptors=desc_name, index=index_name,
+                              threshold=threshold)
+            con.execute("COMMIT")
+        except sqlite3.DatabaseError as err:
+            raise store.db_error(self.root, err) from None
+        finally:
+            con.close()
+        new = self._load_snapshot()
+        with self._rw.write():
+            self._snap = new
+        store.remove_stale(self.root, {desc_name, index_name or ""})
+
+    def remove(self, names: Sequence[str]) -> int:
+        """Remove images by name (all or none: an unknown name changes nothing)."""
+        with self.writer():
+            by_name = {r["name"]: r["row"] for r in self._snap.rows}
+            missing = [n for n in names if n not in by_name]
+            if missing:
+                raise MRNetVLADError(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
+            drop = {by_name[n] for n in names}
+            self.rewrite([i for i in range(self._snap.count) if i not in drop], self._snap.threshold)
+            return len(drop)
+
+    def set_threshold(self, similarity: float | None) -> None:
+        """Store (or clear, with None) the accept threshold on the best match's similarity."""
+        if similarity is not None and not -1.0 <= float(similarity) <= 1.0:
+            raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {similarity}")
+        with self.writer():
+            con = store.connect(self.root)
+            try:
+                con.execute("BEGIN IMMEDIATE")
+                store.write_state(con, threshold=None if similarity is None else float(similarity),
+                                  generation=self._snap.generation + 1)
+                con.execute("COMMIT")
+            finally:
+                con.close()
+            self.refresh()
+
+
+def load_map_model(root: Path, manifest: dict, device: str = "cpu"):
+    """The map's own model, checked against the manifest's fingerprint."""
+    path = Path(root) / store.MODEL
+    if not path.is_file():
+        raise MRNetVLADError(f"map {root}: its model {store.MODEL} is missing")
+    model = load_checkpoint(path).to(device).eval()
+    have = model_fingerprint(model, manifest["variant"])
+    if have != manifest["model_fingerprint"]:
+        raise MRNetVLADError(
+            f"map {root}: its model {store.MODEL} has fingerprint {have}, but the manifest says "
+            f"{manifest['model_fingerprint']} (wrong fingerprint: the model file was replaced)"
+        )
+    return model
+
+
+def open_map(root: str | Path, device: str = "cpu") -> Map:
+    """Open a map directory: manifest, model (fingerprint checked), metadata, descriptors, index."""
+    root = Path(root)
+    manifest = store.read_manifest(root)
+    model = load_map_model(root, manifest, device)
+    return Map(root, manifest, model, device)

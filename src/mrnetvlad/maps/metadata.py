@@ -1,0 +1,159 @@
+"""What a map knows about each image besides its descriptor: its name and optional metadata.
+
+Names are POSIX paths relative to the image folder they came from (``seq1/0001.jpg``); they may
+not be absolute, contain ``..``, a backslash or a NUL. Metadata fields (all optional, one
+column each in the map's SQLite table):
+
+=============== ====== ============================================================
+field           type   meaning
+=============== ====== ============================================================
+timestamp       text   when the image was taken (ISO 8601 recommended)
+utm_easting     real   UTM easting (m)
+utm_northing    real   UTM northing (m)
+utm_zone        text   UTM zone (``32N``)
+latitude        real   GPS latitude (degrees)
+longitude       real   GPS longitude (degrees)
+pose            list   camera pose, numbers (CSV: separated by spaces; JSON: a list)
+sequence        text   sequence (traverse) id
+frame           int    frame index within the sequence
+=============== ====== ============================================================
+
+They come from a CSV file (``--metadata FILE.csv``: a ``name`` column and any of the fields) or,
+in the service, from a JSON list with one object per uploaded image.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from mrnetvlad.errors import MRNetVLADError
+
+#: Metadata field -> SQL column type.
+FIELDS: dict[str, str] = {
+    "timestamp": "TEXT", "utm_easting": "REAL", "utm_northing": "REAL", "utm_zone": "TEXT",
+    "latitude": "REAL", "longitude": "REAL", "pose": "TEXT", "sequence": "TEXT", "frame": "INTEGER",
+}
+
+
+def check_name(name: object, what: str = "name") -> str:
+    """``name`` as a safe relative POSIX path, or a one-line error naming ``what``."""
+    if not isinstance(name, str) or not name.strip():
+        raise MRNetVLADError(f"{what}: expected a non-empty relative image name, got {name!r}")
+    if "\x00" in name or "\\" in name:
+        raise MRNetVLADError(f"{what}: {name!r} contains a NUL or a backslash")
+    path = PurePosixPath(name)
+    if path.is_absolute() or (len(name) > 1 and name[1] == ":"):
+        raise MRNetVLADError(f"{what}: {name!r} is an absolute path, expected a name relative to the image folder")
+    if any(part == ".." for part in path.parts):
+        raise MRNetVLADError(f"{what}: {name!r} contains '..', expected a name inside the image folder")
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise MRNetVLADError(f"{what}: {name!r} is not valid UTF-8") from None
+    return path.as_posix()
+
+
+def _pose(value: Any, what: str) -> str:
+    items = value.split() if isinstance(value, str) else value
+    if not isinstance(items, (list, tuple)) or not items:
+        raise MRNetVLADError(f"{what}: expected numbers (a list, or separated by spaces), got {value!r}")
+    try:
+        nums = [float(v) for v in items]
+    except (TypeError, ValueError):
+        raise MRNetVLADError(f"{what}: expected numbers, got {value!r}") from None
+    if not all(math.isfinite(v) for v in nums):
+        raise MRNetVLADError(f"{what}: numbers must be finite, got {value!r}")
+    return json.dumps(nums)
+
+
+def clean_fields(record: dict, what: str) -> dict:
+    """Metadata ``record`` checked and converted to column values (empty strings are None)."""
+    if not isinstance(record, dict):
+        raise MRNetVLADError(f"{what}: expected an object of metadata fields, got {type(record).__name__}")
+    unknown = sorted(set(record) - set(FIELDS) - {"name"})
+    if unknown:
+        raise MRNetVLADError(f"{what}: unknown field {unknown[0]!r}, expected name or one of {', '.join(FIELDS)}")
+    out: dict[str, Any] = {}
+    for key, kind in FIELDS.items():
+        value = record.get(key)
+        if value is None or (isinstance(value, str) and not value.strip()):
+            continue
+        where = f"{what}.{key}"
+        if key == "pose":
+            out[key] = _pose(value, where)
+        elif kind == "TEXT":
+            out[key] = str(value).strip()
+        else:
+            try:
+                num = float(value) if kind == "REAL" else int(str(value).strip())
+            except (TypeError, ValueError):
+                expected = "a number" if kind == "REAL" else "an integer"
+                raise MRNetVLADError(f"{where}: expected {expected}, got {value!r}") from None
+            if isinstance(value, bool) or (kind == "REAL" and not math.isfinite(num)):
+                raise MRNetVLADError(f"{where}: expected a finite number, got {value!r}")
+            out[key] = num
+    return out
+
+
+def public_fields(row: dict) -> dict:
+    """A stored row's metadata as returned to users: non-null fields, pose as a list."""
+    out = {k: row[k] for k in FIELDS if row.get(k) is not None}
+    if "pose" in out:
+        out["pose"] = json.loads(out["pose"])
+    return out
+
+
+def read_metadata_csv(path: Path, names: list[str]) -> list[dict]:
+    """Metadata of ``names`` (in that order) from a CSV with a ``name`` column.
+
+    Images the CSV does not list get no metadata; a CSV row naming no image is an error (a
+    misspelt name would otherwise be dropped silently).
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            if not reader.fieldnames or "name" not in reader.fieldnames:
+                raise MRNetVLADError(f"metadata {path}: expected a header row with a 'name' column")
+            rows = list(reader)
+    except OSError as err:
+        raise MRNetVLADError(f"metadata {path}: cannot read ({err.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise MRNetVLADError(f"metadata {path}: not a readable UTF-8 CSV file ({err})") from None
+    wanted = set(names)
+    by_name: dict[str, dict] = {}
+    for line, row in enumerate(rows, start=2):
+        if None in row:
+            raise MRNetVLADError(f"metadata {path}: line {line} has more values than the header")
+        name = check_name(row.get("name"), f"metadata {path} line {line}: name")
+        if name in by_name:
+            raise MRNetVLADError(f"metadata {path}: line {line} repeats name {name!r}")
+        if name not in wanted:
+            raise MRNetVLADError(f"metadata {path}: line {line} names {name!r}, which is not among the images given")
+        by_name[name] = clean_fields(row, f"metadata {path} line {line}")
+    return [by_name.get(n, {}) for n in names]
+
+
+def parse_metadata_json(text: str | None, names: list[str], what: str = "metadata") -> tuple[list[str], list[dict]]:
+    """Names and metadata from a JSON list of objects, one per image, in upload order.
+
+    An object's ``name`` replaces the uploaded file's name. ``text`` None or empty: no metadata.
+    """
+    if text is None or not str(text).strip():
+        return names, [{} for _ in names]
+    try:
+        data = json.loads(text)
+    except ValueError as err:
+        raise MRNetVLADError(f"{what}: not valid JSON ({err})") from None
+    if not isinstance(data, list) or len(data) != len(names):
+        raise MRNetVLADError(f"{what}: expected a JSON list of {len(names)} object(s), one per image")
+    out_names, records = [], []
+    for i, (name, record) in enumerate(zip(names, data)):
+        where = f"{what}[{i}]"
+        records.append(clean_fields(record, where))
+        out_names.append(check_name(record.get("name", name), f"{where}.name"))
+    return out_names, records

@@ -1,0 +1,216 @@
+"""The files of a map directory and their low-level reading and writing.
+
+Layout (``docs/maps.md``)::
+
+    MAP/manifest.json        format, version, model fingerprint, variant, dim, dtype, index settings
+    MAP/model.pth            the map's model (a mrnetvlad checkpoint: weights, vocabulary, PCA, config)
+    MAP/meta.sqlite          images (row, name, metadata) and state (count, generation, files, threshold)
+    MAP/descriptors.G.f16    descriptors, row-major, float16 (or .f32), memory-mapped
+    MAP/index.G.faiss        the trained faiss index (compressed indices only; an exact map has none)
+    MAP/lock                 the writers' lock (fcntl.flock)
+
+The SQLite transaction that writes ``state`` is the commit point of every change: descriptors
+are appended (or a new file written) and the new index file written *before* it, so a crash
+leaves the previous state complete and the next writer drops the uncommitted tail.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import os
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path, write_json
+from mrnetvlad.maps.metadata import FIELDS
+
+FORMAT = "mrnetvlad-map"
+VERSION = 1
+MANIFEST = "manifest.json"
+MODEL = "model.pth"
+DATABASE = "meta.sqlite"
+LOCK = "lock"
+DTYPES = {"float16": (np.float16, "f16"), "float32": (np.float32, "f32")}
+
+
+def read_manifest(root: Path) -> dict:
+    """The manifest of map ``root``, its format and version checked."""
+    path = Path(root) / MANIFEST
+    if not Path(root).is_dir():
+        raise MRNetVLADError(f"map {root}: no such directory")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise MRNetVLADError(f"map {root}: has no {MANIFEST} (not a mrnetvlad map, or its build was interrupted)") from None
+    except (OSError, ValueError) as err:
+        raise MRNetVLADError(f"map {root}: {MANIFEST} is not readable JSON ({type(err).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise MRNetVLADError(f"map {root}: {MANIFEST} is not a mrnetvlad map manifest (no format '{FORMAT}')")
+    if data.get("version") != VERSION:
+        raise MRNetVLADError(
+            f"map {root}: format version {data.get('version')!r} is not supported (this mrnetvlad reads version "
+            f"{VERSION}); use the mrnetvlad that wrote it, or rebuild the map"
+        )
+    for key, kind in (("model_fingerprint", str), ("variant", str), ("dim", int), ("dtype", str), ("index", dict)):
+        if not isinstance(data.get(key), kind):
+            raise MRNetVLADError(f"map {root}: {MANIFEST} field {key!r} is missing or not a {kind.__name__}")
+    if data["dtype"] not in DTYPES:
+        raise MRNetVLADError(f"map {root}: {MANIFEST} dtype {data['dtype']!r}, expected one of {', '.join(DTYPES)}")
+    return data
+
+
+def write_manifest(root: Path, manifest: dict) -> None:
+    """Write the manifest (atomically)."""
+    write_json(Path(root) / MANIFEST, manifest)
+
+
+# -- SQLite --------------------------------------------------------------------------------------
+SCHEMA = (
+    "CREATE TABLE IF NOT EXISTS images (row INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, "
+    + ", ".join(f"{k} {t}" for k, t in FIELDS.items()) + ")",
+    "CREATE TABLE IF NOT EXISTS state (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
+)
+
+
+def connect(root: Path, create: bool = False) -> sqlite3.Connection:
+    """A connection to the map's SQLite database (WAL mode, full sync: a commit survives a crash)."""
+    path = Path(root) / DATABASE
+    if not create and not path.is_file():
+        raise MRNetVLADError(f"map {root}: has no {DATABASE}")
+    try:
+        con = sqlite3.connect(path, timeout=30, isolation_level=None)
+        con.execute("PRAGMA journal_mode=WAL")
+        con.execute("PRAGMA synchronous=FULL")
+        if create:
+            for stmt in SCHEMA:
+                con.execute(stmt)
+    except sqlite3.DatabaseError as err:
+        raise MRNetVLADError(f"map {root}: {DATABASE} is not a readable SQLite database ({err})") from None
+    return con
+
+
+def db_error(root: Path, err: sqlite3.Error) -> MRNetVLADError:
+    """A one-line error for an SQLite failure on map ``root``."""
+    return MRNetVLADError(f"map {root}: {DATABASE} is corrupt or not a map database ({type(err).__name__}: {err})")
+
+
+def read_state(con: sqlite3.Connection) -> dict:
+    """The state table as a dict of decoded JSON values."""
+    return {k: json.loads(v) for k, v in con.execute("SELECT key, value FROM state")}
+
+
+def write_state(con: sqlite3.Connection, **values) -> None:
+    """Set state keys (inside the caller's transaction)."""
+    con.executemany("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)",
+                    [(k, json.dumps(v)) for k, v in values.items()])
+
+
+COLUMNS = ("row", "name", *FIELDS)
+
+
+def read_rows(con: sqlite3.Connection, count: int) -> list[dict]:
+    """The first ``count`` image rows, ordered by row."""
+    cur = con.execute(f"SELECT {', '.join(COLUMNS)} FROM images WHERE row < ? ORDER BY row", (count,))
+    return [dict(zip(COLUMNS, r)) for r in cur]
+
+
+def insert_rows(con: sqlite3.Connection, start: int, names: list[str], metadata: list[dict]) -> None:
+    """Insert images ``start, start+1, ...`` (inside the caller's transaction)."""
+    cols = ", ".join(COLUMNS)
+    marks = ", ".join("?" * len(COLUMNS))
+    con.executemany(f"INSERT INTO images ({cols}) VALUES ({marks})",
+                    [(start + i, n, *(m.get(k) for k in FIELDS)) for i, (n, m) in enumerate(zip(names, metadata))])
+
+
+# -- descriptors and index -----------------------------------------------------------------------
+def descriptor_file(dtype: str, generation: int) -> str:
+    return f"descriptors.{generation}.{DTYPES[dtype][1]}"
+
+
+def index_file(generation: int) -> str:
+    return f"index.{generation}.faiss"
+
+
+def open_descriptors(root: Path, name: str, dtype: str, dim: int, count: int) -> np.ndarray:
+    """The first ``count`` descriptors, memory-mapped read-only."""
+    path = Path(root) / name
+    np_dtype = DTYPES[dtype][0]
+    need = count * dim * np.dtype(np_dtype).itemsize
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise MRNetVLADError(f"map {root}: descriptor file {name} is missing") from None
+    if size < need:
+        raise MRNetVLADError(
+            f"map {root}: {name} holds {size // (dim * np.dtype(np_dtype).itemsize)} descriptors, but the metadata "
+            f"counts {count} (descriptor/metadata count mismatch)"
+        )
+    if count == 0:
+        return np.zeros((0, dim), dtype=np_dtype)
+    return np.memmap(path, dtype=np_dtype, mode="r", shape=(count, dim))
+
+
+def append_descriptors(root: Path, name: str, dtype: str, dim: int, count: int, rows: np.ndarray) -> None:
+    """Write ``rows`` after the first ``count`` descriptors (dropping any uncommitted tail), synced."""
+    np_dtype = DTYPES[dtype][0]
+    path = Path(root) / name
+    keep = count * dim * np.dtype(np_dtype).itemsize
+    with open(path, "r+b" if path.exists() else "w+b") as fh:
+        fh.truncate(keep)
+        fh.seek(keep)
+        fh.write(np.ascontiguousarray(rows, dtype=np_dtype).tobytes())
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def write_index_file(root: Path, name: str, fidx) -> None:
+    """Write a faiss index atomically (temporary file, synced, renamed)."""
+    import faiss
+
+    with atomic_path(Path(root) / name, ".faiss.tmp") as tmp:
+        faiss.write_index(fidx, str(tmp))
+
+
+def remove_stale(root: Path, keep: set[str]) -> None:
+    """Delete descriptor and index files (and temporary files) that no committed state names."""
+    for p in Path(root).iterdir():
+        stale = p.name.startswith((".descriptors.", ".index.")) or (
+            p.name.startswith(("descriptors.", "index.")) and p.name not in keep)
+        if stale and p.is_file():
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+
+# -- the writers' lock ---------------------------------------------------------------------------
+@contextlib.contextmanager
+def file_lock(root: Path) -> Iterator[None]:
+    """Hold the map's writer lock; another holder makes this fail at once ("map is locked")."""
+    path = Path(root) / LOCK
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            raise MRNetVLADError(
+                f"map {root} is locked: another writer (process {holder or '?'}) is changing it; try again when it is done"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)

@@ -1,0 +1,88 @@
+"""Checking that a map's parts agree (``map verify``) and describing a map (``map info``)."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.maps import store
+from mrnetvlad.maps.map import Map, load_map_model
+from mrnetvlad.maps.metadata import check_name
+
+
+def verify_map(root: str | Path) -> dict:
+    """Check manifest, model, metadata, descriptors and index agree; one-line error otherwise.
+
+    Returns a summary (``images``, ``generation``, ``uncommitted_bytes``: the tail an interrupted
+    write left after the committed descriptors, dropped by the next writer).
+    """
+    root = Path(root)
+    manifest = store.read_manifest(root)
+    model = load_map_model(root, manifest)
+    if model.descriptor_dim(manifest["variant"]) != manifest["dim"]:
+        raise MRNetVLADError(f"map {root}: the model gives {manifest['variant']} descriptors of dimension "
+                             f"{model.descriptor_dim(manifest['variant'])}, the manifest says {manifest['dim']}")
+    con = store.connect(root)
+    try:
+        check = con.execute("PRAGMA integrity_check").fetchone()[0]
+        total = con.execute("SELECT COUNT(*) FROM images").fetchone()[0]
+    except sqlite3.DatabaseError as err:
+        raise store.db_error(root, err) from None
+    finally:
+        con.close()
+    if check != "ok":
+        raise MRNetVLADError(f"map {root}: {store.DATABASE} fails SQLite's integrity check ({check})")
+    opened = Map(root, manifest, model)  # counts of descriptors, index and rows
+    if total != opened.count:
+        raise MRNetVLADError(f"map {root}: {store.DATABASE} holds {total} image rows, but its state counts "
+                             f"{opened.count} (metadata count mismatch)")
+    for r in opened.rows():
+        check_name(r["name"], f"map {root}: image row {r['row']}")
+    desc = opened.descriptors()
+    for s in range(0, len(desc), 4096):
+        if not np.isfinite(np.asarray(desc[s : s + 4096], dtype=np.float32)).all():
+            raise MRNetVLADError(f"map {root}: descriptors near row {s} hold NaN or inf")
+    snap = opened._snap
+    itemsize = np.dtype(store.DTYPES[manifest["dtype"]][0]).itemsize
+    size = (root / snap.descriptors).stat().st_size
+    return {"map": str(root), "images": opened.count, "generation": opened.generation,
+            "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), "ok": True}
+
+
+def _size(path: Path) -> int:
+    return path.stat().st_size if path.is_file() else 0
+
+
+def map_info(m: Map) -> dict:
+    """What ``map info`` shows: images, model, index, threshold and the sizes on disk."""
+    snap = m._snap
+    conf = m.manifest.get("model_config") or {}
+    sizes = {
+        "descriptors": _size(m.root / snap.descriptors),
+        "index": _size(m.root / snap.index_file) if snap.index_file else 0,
+        "metadata": sum(_size(m.root / (store.DATABASE + s)) for s in ("", "-wal", "-shm")),
+        "model": _size(m.root / store.MODEL),
+    }
+    sizes["total"] = sum(sizes.values())
+    per_image = (sizes["descriptors"] + sizes["index"] + sizes["metadata"]) / max(1, m.count)
+    return {
+        "map": str(m.root),
+        "format": m.manifest["format"],
+        "version": m.manifest["version"],
+        "images": m.count,
+        "model_fingerprint": m.fingerprint,
+        "variant": m.variant,
+        "dim": m.dim,
+        "dtype": m.manifest["dtype"],
+        "model": {k: conf.get(k) for k in ("backbone", "num_clusters", "scales", "resize", "weights", "weights_resolved")},
+        "index": m.manifest["index"],
+        "threshold": m.threshold,
+        "image_root": m.manifest.get("image_root"),
+        "shard": m.manifest.get("shard"),
+        "generation": m.generation,
+        "sizes_bytes": sizes,
+        "bytes_per_image": round(per_image, 1),
+    }

@@ -1,0 +1,108 @@
+"""Request checks of the service: the size limit, uploaded images, JSON errors naming the field."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+from mrnetvlad.data.images import IMAGE_EXTENSIONS, load_image
+from mrnetvlad.errors import MRNetVLADError
+
+
+class ServiceError(Exception):
+    """A bad request: HTTP ``status`` and a JSON body ``{"error": message, "field": field}``."""
+
+    def __init__(self, status: int, field: str | None, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
+        self.status = status
+        self.field = field
+
+    def body(self) -> dict:
+        return {"error": str(self), "field": self.field}
+
+
+class SizeLimit:
+    """ASGI middleware refusing request bodies over ``limit`` bytes (413, before parsing)."""
+
+    def __init__(self, app, limit: int) -> None:
+        self.app = app
+        self.limit = int(limit)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            return await self._refuse(send)
+        seen, exceeded, refused = 0, False, False
+
+        async def counted():
+            nonlocal seen, exceeded
+            message = await receive()
+            seen += len(message.get("body", b""))
+            if seen > self.limit:
+                exceeded = True  # a body without Content-Length: stop reading, answer 413 below
+                raise _TooLarge
+            return message
+
+        async def guarded_send(message):
+            nonlocal refused
+            if not exceeded:
+                return await send(message)
+            if not refused:  # whatever the app answers to the cut body, the client gets the 413
+                refused = True
+                await self._refuse(send)
+
+        try:
+            await self.app(scope, counted, guarded_send)
+        except _TooLarge:
+            if not refused:
+                await self._refuse(send)
+
+    async def _refuse(self, send) -> None:
+        body = json.dumps(ServiceError(413, "images", f"request larger than the service's upload limit of "
+                                       f"{self.limit} bytes (serve --max-upload-mb)").body()).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+@dataclass
+class Upload:
+    """One uploaded image: its file name as sent, and where it was saved for decoding."""
+
+    filename: str
+    path: Path
+
+
+def save_uploads(files, folder: Path, field: str = "images") -> list[Upload]:
+    """Save uploaded files into ``folder`` under safe names and check each is a readable image."""
+    if not files:
+        raise ServiceError(400, field, f"{field}: no image uploaded (send one or more files in field '{field}')")
+    out = []
+    for i, f in enumerate(files):
+        name = f.filename or f"upload-{i}"
+        data = f.file.read()
+        if not data:
+            raise ServiceError(400, field, f"{field}[{i}] {name!r}: empty file")
+        suffix = PurePosixPath(name).suffix.lower()
+        path = Path(folder) / f"{i}{suffix if suffix in IMAGE_EXTENSIONS else '.img'}"
+        path.write_bytes(data)
+        try:
+            load_image(path)
+        except MRNetVLADError:
+            raise ServiceError(400, field, f"{field}[{i}] {name!r}: not a readable image (corrupt or not an image file)") from None
+        out.append(Upload(name, path))
+    return out
+
+
+def upload_folder() -> tempfile.TemporaryDirectory:
+    """A temporary folder for one request's uploads (removed afterwards)."""
+    return tempfile.TemporaryDirectory(prefix="mrnetvlad-upload-")
