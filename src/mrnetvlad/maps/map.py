@@ -143,6 +143,14 @@ class Map:
         """Every image row (``row``, ``name`` and the metadata columns)."""
         return list(self._snap.rows)
 
+    def snapshot_descriptor_file(self) -> str:
+        """The descriptor file the committed state names."""
+        return self._snap.descriptors
+
+    def snapshot_index_file(self) -> str | None:
+        """The index file the committed state names (None for an exact map)."""
+        return self._snap.index_file
+
     def descriptors(self) -> np.ndarray:
         """The stored descriptors (count, dim), memory-mapped."""
         snap = self._snap

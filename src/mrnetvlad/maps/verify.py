@@ -45,9 +45,8 @@ def verify_map(root: str | Path) -> dict:
     for s in range(0, len(desc), 4096):
         if not np.isfinite(np.asarray(desc[s : s + 4096], dtype=np.float32)).all():
             raise MRNetVLADError(f"map {root}: descriptors near row {s} hold NaN or inf")
-    snap = opened._snap
     itemsize = np.dtype(store.DTYPES[manifest["dtype"]][0]).itemsize
-    size = (root / snap.descriptors).stat().st_size
+    size = (root / opened.snapshot_descriptor_file()).stat().st_size
     return {"map": str(root), "images": opened.count, "generation": opened.generation,
             "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), "ok": True}
 
@@ -58,11 +57,10 @@ def _size(path: Path) -> int:
 
 def map_info(m: Map) -> dict:
     """What ``map info`` shows: images, model, index, threshold and the sizes on disk."""
-    snap = m._snap
     conf = m.manifest.get("model_config") or {}
     sizes = {
-        "descriptors": _size(m.root / snap.descriptors),
-        "index": _size(m.root / snap.index_file) if snap.index_file else 0,
+        "descriptors": _size(m.root / m.snapshot_descriptor_file()),
+        "index": _size(m.root / m.snapshot_index_file()) if m.snapshot_index_file() else 0,
         "metadata": sum(_size(m.root / (store.DATABASE + s)) for s in ("", "-wal", "-shm")),
         "model": _size(m.root / store.MODEL),
     }

@@ -1,0 +1,176 @@
+"""Place maps: the lifecycle through the CLI, h5 features of the map's model, shards and merge,
+compressed maps, file modes, and the atomic commit (an interrupted write leaves the map whole)."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mrnetvlad.cli.main import main
+from mrnetvlad.maps import open_map, verify_map
+from mrnetvlad.maps import store
+from tests.maps_fixtures import digest, tiny_checkpoint, write_place_images
+
+TINY = ["--weights", "random", "--resize", "64x48", "--scales", "1", "--num-clusters", "4"]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("maps")
+    refs = write_place_images(root / "refs", 10, seed=1)
+    new = write_place_images(root / "new" / "seq2", 3, seed=2, prefix="n")
+    ckpt = tiny_checkpoint(root / "tiny.pth", refs)
+    return {"root": root, "refs": root / "refs", "new": root / "new", "ckpt": ckpt, "ref_paths": refs, "new_paths": new}
+
+
+def build(world, out: Path, *extra: str) -> Path:
+    assert main(["map", "build", str(world["refs"]), "--out", str(out), "--checkpoint", str(world["ckpt"]),
+                 "--resize", "64x48", *extra]) == 0
+    return out
+
+
+def test_lifecycle_build_query_add_remove_threshold(world, tmp_path: Path, capsys) -> None:
+    old = os.umask(0o022)
+    try:
+        csv = tmp_path / "meta.csv"
+        csv.write_text("name,timestamp,sequence,frame,utm_easting,utm_northing,pose\n"
+                       "003.png,2024-01-01T10:00:00,s1,3,500.5,4200.25,1 2 3 0 0 0 1\n")
+        m_dir = tmp_path / "map"
+        # no checkpoint: the model is fitted once on the map's images
+        assert main(["map", "build", str(world["refs"]), "--out", str(m_dir), *TINY, "--metadata", str(csv),
+                     "--threshold", "0.9"]) == 0
+        capsys.readouterr()
+        assert main(["map", "info", str(m_dir), "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["images"] == 10 and info["dtype"] == "float16" and info["model"]["num_clusters"] == 4
+        assert info["index"]["factory"] == "Flat" and info["threshold"] == 0.9
+        assert info["sizes_bytes"]["descriptors"] == 10 * info["dim"] * 2
+
+        out = tmp_path / "q.json"
+        pairs = tmp_path / "pairs.txt"
+        assert main(["map", "query", str(m_dir), str(world["refs"]), "--top-k", "3", "--json", str(out),
+                     "--pairs", str(pairs)]) == 0
+        doc = json.loads(out.read_text())
+        assert doc["model_fingerprint"] == info["model_fingerprint"] and len(doc["queries"]) == 10
+        for q in doc["queries"]:  # every map image finds itself first
+            assert q["matches"][0]["name"] == q["name"] and q["matches"][0]["similarity"] > 0.99
+            assert len(q["matches"]) == 3 and q["accepted"] is True
+        hit = next(q for q in doc["queries"] if q["name"] == "003.png")["matches"][0]
+        assert hit["sequence"] == "s1" and hit["frame"] == 3 and hit["pose"] == [1, 2, 3, 0, 0, 0, 1]
+        assert hit["utm_easting"] == 500.5 and hit["timestamp"] == "2024-01-01T10:00:00"
+        assert pairs.read_text().splitlines()[0] == "000.png 000.png" and len(pairs.read_text().splitlines()) == 30
+
+        assert main(["map", "add", str(m_dir), str(world["new"])]) == 0
+        m = open_map(m_dir)
+        assert m.count == 13 and m.names()[-3:] == ["seq2/n000.png", "seq2/n001.png", "seq2/n002.png"]
+        res = m.match(m.describe(world["new_paths"]), ["a", "b", "c"], 1)
+        assert [r["matches"][0]["name"] for r in res] == m.names()[-3:]
+
+        assert main(["map", "threshold", str(m_dir), "--similarity", "1.0"]) == 0
+        assert main(["map", "query", str(m_dir), str(world["new_paths"][0]), "--json", str(out)]) == 0
+        q = json.loads(out.read_text())["queries"][0]
+        assert q["name"] == "n000.png" and q["accepted"] is (q["matches"][0]["similarity"] >= 1.0)
+        assert main(["map", "threshold", str(m_dir), "--clear"]) == 0
+        assert main(["map", "query", str(m_dir), str(world["new_paths"][0]), "--json", str(out)]) == 0
+        assert json.loads(out.read_text())["queries"][0]["accepted"] is None
+
+        assert main(["map", "remove", str(m_dir), "003.png", "seq2/n001.png"]) == 0
+        assert main(["map", "verify", str(m_dir)]) == 0
+        m = open_map(m_dir)
+        assert m.count == 11 and "003.png" not in m.names() and m.names()[-2:] == ["seq2/n000.png", "seq2/n002.png"]
+        res = m.match(m.describe([world["new_paths"][2]]), ["x"], 1)
+        assert res[0]["matches"][0]["name"] == "seq2/n002.png"
+        for p in list(m_dir.iterdir()) + [m_dir, out, pairs]:  # files respect the umask
+            want = 0o755 if p.is_dir() else 0o644
+            assert stat.S_IMODE(p.stat().st_mode) == want, p
+    finally:
+        os.umask(old)
+
+
+def test_h5_features_of_the_map_model_only(world, tmp_path: Path, capsys) -> None:
+    m_dir = build(world, tmp_path / "map")
+    feats = tmp_path / "new.h5"
+    assert main(["extract", str(world["new"]), "--out", str(feats), "--checkpoint", str(world["ckpt"]),
+                 "--resize", "64x48"]) == 0
+    assert main(["map", "add", str(m_dir), "--features", str(feats)]) == 0
+    m = open_map(m_dir)
+    assert m.count == 13
+    np.testing.assert_allclose(np.asarray(m.descriptors()[10:], dtype=np.float32),
+                               m.describe(world["new_paths"]), atol=2e-3)
+    # another model (other input size: other fingerprint) is refused, nothing changed
+    other = tmp_path / "other.h5"
+    assert main(["extract", str(world["new"]), "--out", str(other), "--checkpoint", str(world["ckpt"]),
+                 "--resize", "48x48"]) == 0
+    before = digest(m_dir)
+    capsys.readouterr()
+    assert main(["map", "query", str(m_dir), "--features", str(other)]) == 2
+    assert main(["map", "add", str(m_dir), "--features", str(other)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("different models" in e for e in err)
+    assert digest(m_dir) == before
+
+
+def test_shards_merge_like_one_build(world, tmp_path: Path, capsys) -> None:
+    whole = open_map(build(world, tmp_path / "whole"))
+    parts = [build(world, tmp_path / f"s{i}", "--shard", f"{i}/3") for i in (0, 2)]
+    capsys.readouterr()
+    assert main(["map", "merge", str(parts[0]), str(parts[1]), "--out", str(tmp_path / "bad")]) == 2
+    assert "shard 1/3 is missing" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    parts.insert(1, build(world, tmp_path / "s1", "--shard", "1/3"))
+    assert [open_map(p).count for p in parts] == [3, 3, 4]
+    assert main(["map", "merge", str(parts[2]), str(parts[0]), str(parts[1]), "--out", str(tmp_path / "merged")]) == 0
+    merged = open_map(tmp_path / "merged")
+    assert merged.names() == whole.names() and merged.fingerprint == whole.fingerprint
+    np.testing.assert_array_equal(np.asarray(merged.descriptors()), np.asarray(whole.descriptors()))
+    assert main(["map", "build", str(world["refs"]), "--out", str(tmp_path / "x"), "--shard", "0/2", *TINY]) == 2
+    assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_ivfpq_refine_map_add_remove(world, tmp_path: Path) -> None:
+    refs = write_place_images(tmp_path / "many", 40, seed=7)
+    ckpt = world["ckpt"]
+    m_dir = tmp_path / "ivf"
+    assert main(["map", "build", str(tmp_path / "many"), "--out", str(m_dir), "--checkpoint", str(ckpt), "--resize",
+                 "64x48", "--index", "ivfpq-refine", "--index-param", "sketch_dim=32", "--index-param", "nlist=2", "--index-param", "k_factor=8"]) == 0
+    m = open_map(m_dir)
+    assert m.manifest["index"]["factory"].startswith("PCA32,IVF2,") and m.snapshot_index_file() is not None
+    top = m.match(m.describe(refs[:5]), ["q"] * 5, 1)
+    assert [r["matches"][0]["name"] for r in top] == [p.name for p in refs[:5]]
+    assert main(["map", "add", str(m_dir), str(world["new"])]) == 0
+    assert main(["map", "remove", str(m_dir), "000.png"]) == 0
+    assert verify_map(m_dir)["images"] == 42
+    m = open_map(m_dir)
+    top = m.match(m.describe(world["new_paths"]), ["q"] * 3, 1)
+    assert [r["matches"][0]["name"] for r in top] == [f"seq2/n{i:03d}.png" for i in range(3)]
+    assert sorted(p.name for p in m_dir.glob("index.*")) == [m.snapshot_index_file()]
+
+
+def test_interrupted_write_leaves_the_last_commit(world, tmp_path: Path) -> None:
+    """What a kill between the descriptor append and the commit leaves: a tail and an index file
+    that no state names. Readers ignore both; the next writer drops them."""
+    m_dir = build(world, tmp_path / "map")
+    m = open_map(m_dir)
+    desc = m_dir / m.snapshot_descriptor_file()
+    with open(desc, "ab") as fh:
+        fh.write(b"\x07" * 1000)
+    (m_dir / "index.9.faiss").write_bytes(b"partial")
+    assert verify_map(m_dir)["uncommitted_bytes"] == 1000
+    assert open_map(m_dir).count == 10
+    assert main(["map", "add", str(m_dir), str(world["new"])]) == 0
+    assert desc.stat().st_size == 13 * m.dim * 2 and not (m_dir / "index.9.faiss").exists()
+    assert verify_map(m_dir) == {"map": str(m_dir), "images": 13, "generation": 1, "uncommitted_bytes": 0, "ok": True}
+
+
+def test_store_layout_constants_name_real_files(world, tmp_path: Path) -> None:
+    m_dir = build(world, tmp_path / "map")
+    names = {p.name for p in m_dir.iterdir()}
+    assert {store.MANIFEST, store.MODEL, store.DATABASE, "descriptors.0.f16"} <= names
+    manifest = json.loads((m_dir / store.MANIFEST).read_text())
+    assert manifest["format"] == store.FORMAT and manifest["version"] == store.VERSION
+    assert manifest["image_root"] == str(world["refs"].resolve())

@@ -1,0 +1,121 @@
+"""``mrnetvlad serve``: /health, a 3-image /query equal to ``map query``, bad requests answered
+4xx with a JSON error naming the field (the map unchanged), /add, /stats, /docs, thumbnails."""
+
+from __future__ import annotations
+
+import json
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from mrnetvlad.cli.main import main
+from mrnetvlad.client import Client, ServiceError
+from tests.maps_fixtures import Server, digest, tiny_checkpoint, write_place_images
+
+pytest.importorskip("fastapi")
+pytest.importorskip("multipart")
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    root = tmp_path_factory.mktemp("service")
+    refs = write_place_images(root / "refs", 8, seed=21)
+    queries = write_place_images(root / "queries", 3, seed=22, prefix="q")
+    ckpt = tiny_checkpoint(root / "tiny.pth", refs)
+    m_dir = root / "map"
+    assert main(["map", "build", str(root / "refs"), "--out", str(m_dir), "--checkpoint", str(ckpt),
+                 "--resize", "64x48", "--threshold", "0.5"]) == 0
+    with Server(m_dir, "--max-upload-mb", "0.05") as server:
+        yield {"root": root, "map": m_dir, "refs": refs, "queries": queries, "server": server,
+               "client": Client(server.url, timeout=60)}
+
+
+def test_health_and_three_image_query_equal_map_query(served, tmp_path: Path) -> None:
+    c = served["client"]
+    assert c.health() == {"status": "ok", "images": 8}
+    doc = c.query(served["queries"], top_k=4)
+    out = tmp_path / "q.json"
+    assert main(["map", "query", str(served["map"]), str(served["root"] / "queries"), "--top-k", "4",
+                 "--json", str(out)]) == 0
+    cli_doc = json.loads(out.read_text())
+    assert [q["name"] for q in doc["queries"]] == ["q000.png", "q001.png", "q002.png"]
+    for a, b in zip(doc["queries"], cli_doc["queries"]):
+        assert [m["name"] for m in a["matches"]] == [m["name"] for m in b["matches"]]
+        assert [m["similarity"] for m in a["matches"]] == pytest.approx([m["similarity"] for m in b["matches"]], abs=1e-5)
+        assert a["accepted"] == b["accepted"] == (a["matches"][0]["similarity"] >= 0.5)
+    assert doc["model_fingerprint"] == cli_doc["model_fingerprint"] and doc["threshold"] == 0.5
+    own = c.query([served["refs"][5]], top_k=1)["queries"][0]["matches"][0]
+    assert own["name"] == "005.png" and own["similarity"] > 0.999
+
+
+def _png(path: Path) -> bytes:
+    return path.read_bytes()
+
+
+def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
+    c, m_dir = served["client"], served["map"]
+    before = digest(m_dir)
+    img = _png(served["queries"][0])
+    cases = [
+        ("query", [("notes.txt", b"just some text, not an image")], {}, 400, "images"),
+        ("query", [("big.png", img + b"\0" * 60_000)], {}, 413, "images"),
+        ("query", [], {}, 400, "images"),
+        ("query", [("q.png", img)], {"top_k": "lots"}, 422, "top_k"),
+        ("query", [("q.png", img)], {"top_k": "0"}, 422, "top_k"),
+        ("add", [("../escape.png", img)], {}, 400, "images"),
+        ("add", [("/etc/abs.png", img)], {}, 400, "images"),
+        ("add", [("ok.png", img)], {"metadata": "{not json"}, 400, "metadata"),
+        ("add", [("ok.png", img)], {"metadata": '[{"frame": 1}, {"frame": 2}]'}, 400, "metadata"),
+        ("add", [("ok.png", img)], {"metadata": '[{"colour": "red"}]'}, 400, "metadata"),
+        ("add", [("ok.png", img)], {"metadata": '[{"name": "../x.png"}]'}, 400, "metadata"),
+        ("add", [("000.png", img)], {}, 409, "images"),
+        ("add", [], {}, 400, "images"),
+    ]
+    from mrnetvlad.client import encode_multipart
+
+    for path, files, fields, status, field in cases:
+        body, kind = encode_multipart(files, fields)
+        req = urllib.request.Request(served["server"].url + "/" + path, data=body, method="POST",
+                                     headers={"Content-Type": kind})
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(req, timeout=60)
+        doc = json.loads(err.value.read())
+        assert err.value.code == status and doc["field"] == field and doc["error"], (path, files, fields, doc)
+    with pytest.raises(ServiceError) as err:  # the client raises with the service's message
+        c.add([("bad.png", b"GIF89a broken")])
+    assert err.value.status == 400 and err.value.field == "images" and "bad.png" in err.value.error
+    assert c.health()["images"] == 8
+    assert digest(m_dir) == before
+
+
+def test_docs_stats_and_thumbnails(served) -> None:
+    url = served["server"].url
+    with urllib.request.urlopen(url + "/openapi.json", timeout=30) as r:
+        spec = json.loads(r.read())
+    assert {"/health", "/query", "/add", "/stats"} <= set(spec["paths"])
+    with urllib.request.urlopen(url + "/docs", timeout=30) as r:
+        assert b"swagger" in r.read().lower()
+    with urllib.request.urlopen(url + "/image/003.png", timeout=30) as r:
+        assert r.read() == served["refs"][3].read_bytes()
+    for name, status in (("nope.png", 404), ("..%2F..%2Fetc%2Fpasswd", 400)):
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(f"{url}/image/{name}", timeout=30)
+        assert err.value.code == status and json.loads(err.value.read())["field"] == "name"
+    stats = served["client"].stats()
+    assert stats["images"] == 8 and stats["model"]["num_clusters"] == 4 and stats["index"]["factory"] == "Flat"
+    q = stats["latency_ms_per_image"]["query"]
+    assert q["count"] >= 4 and 0 < q["p50"] <= q["p99"]
+
+
+def test_add_then_query_finds_it(served) -> None:
+    c = served["client"]
+    new = write_place_images(served["root"] / "added", 2, seed=23, prefix="a")
+    res = c.add(new, metadata=[{"sequence": "run2", "frame": 7}, {"name": "sub/renamed.png", "latitude": 48.1}])
+    assert res == {"added": 2, "images": 10}
+    hits = c.query(new, top_k=1)["queries"]
+    assert hits[0]["matches"][0] == {**hits[0]["matches"][0], "name": "a000.png", "sequence": "run2", "frame": 7}
+    assert hits[1]["matches"][0]["name"] == "sub/renamed.png" and hits[1]["matches"][0]["latitude"] == 48.1
+    with urllib.request.urlopen(served["server"].url + "/image/sub/renamed.png", timeout=30) as r:
+        assert r.read() == new[1].read_bytes()  # kept in the map for thumbnails
+    assert main(["map", "verify", str(served["map"])]) == 0
