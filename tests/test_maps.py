@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from mrnetvlad.cli.main import main
-from mrnetvlad.maps import open_map, verify_map
-from mrnetvlad.maps import store
+from mrnetvlad.maps import open_map, store, verify_map
 from tests.maps_fixtures import digest, tiny_checkpoint, write_place_images
 
 TINY = ["--weights", "random", "--resize", "64x48", "--scales", "1", "--num-clusters", "4"]
