@@ -1,4 +1,4 @@
-"""The suite's command line and its run: the targets P1..P6, one module each."""
+"""The suite's command line and its run: the targets P1..P6 and P10, one module each."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from benchmarks import (
     p4_memory,
     p5_index,
     p6_cache,
+    p10_maps,
     timing,
 )
 from benchmarks.timing import SIZES, Context, Sizes
@@ -27,7 +28,7 @@ from mrnetvlad.retrieval.search import parse_index_spec
 PROG = "python -m benchmarks"
 #: target id -> its module (each has ``ID``, ``TARGETS`` and ``run(sizes, ctx) -> list[dict]``)
 MODULES: dict[str, ModuleType] = {
-    m.ID: m for m in (p1_aggregation, p2_multires, p3_extract, p4_memory, p5_index, p6_cache)
+    m.ID: m for m in (p1_aggregation, p2_multires, p3_extract, p4_memory, p5_index, p6_cache, p10_maps)
 }
 
 
@@ -56,7 +57,7 @@ def parse_device(name: str | None) -> torch.device:
 
 
 def run(sizes: Sizes, ctx: Context, only: list[str] | None = None) -> dict:
-    """Run the suite (or the ``only`` targets: P1..P6) and return the JSON document."""
+    """Run the suite (or the ``only`` targets: P1..P6, P10) and return the JSON document."""
     start = time.perf_counter()
     results: list[dict] = []
     durations: dict[str, float] = {}

@@ -13,6 +13,7 @@ import pytest
 
 from mrnetvlad.cli.main import main
 from mrnetvlad.maps import store
+from mrnetvlad.maps.locks import file_lock
 from tests.maps_fixtures import digest, tiny_checkpoint, write_place_images
 
 
@@ -119,7 +120,7 @@ def test_second_writer_is_told_map_is_locked_at_once(pristine, tmp_path: Path, c
     m = tmp_path / "map"
     shutil.copytree(pristine["map"], m)
     before = digest(m)
-    with store.file_lock(m):  # the first writer
+    with file_lock(m):  # the first writer
         capsys.readouterr()
         t0 = time.monotonic()
         assert main(["map", "add", str(m), str(pristine["new"])]) == 2

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+import mrnetvlad.maps.store as store
 from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import current_umask
-from mrnetvlad.maps import store
 from mrnetvlad.maps.map import Map, load_map_model
 from mrnetvlad.maps.metadata import FIELDS, check_name
 from mrnetvlad.models.checkpoint import save_checkpoint

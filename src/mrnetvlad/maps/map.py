@@ -19,50 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
+import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_checkpoint
-from mrnetvlad.maps import store
+from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.retrieval.search import build_index, normalize_chunk, search_index
 
 log = logging.getLogger(__name__)
-
-
-class ReadWriteLock:
-    """Many readers or one writer (queries share the index; a commit swaps it alone)."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._readers = 0
-        self._writing = False
-
-    @contextlib.contextmanager
-    def read(self) -> Iterator[None]:
-        with self._cond:
-            while self._writing:
-                self._cond.wait()
-            self._readers += 1
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._readers -= 1
-                self._cond.notify_all()
-
-    @contextlib.contextmanager
-    def write(self) -> Iterator[None]:
-        with self._cond:
-            while self._writing or self._readers:
-                self._cond.wait()
-            self._writing = True
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._writing = False
-                self._cond.notify_all()
 
 
 @dataclass
@@ -263,7 +229,7 @@ class Map:
     @contextlib.contextmanager
     def writer(self) -> Iterator[None]:
         """Be the map's one writer: the process's writer thread lock, then the file lock."""
-        with self._writer_mutex, store.file_lock(self.root):
+        with self._writer_mutex, file_lock(self.root):
             self.refresh()
             yield
 

@@ -7,7 +7,7 @@ Layout (``docs/maps.md``)::
     MAP/meta.sqlite          images (row, name, metadata) and state (count, generation, files, threshold)
     MAP/descriptors.G.f16    descriptors, row-major, float16 (or .f32), memory-mapped
     MAP/index.G.faiss        the trained faiss index (compressed indices only; an exact map has none)
-    MAP/lock                 the writers' lock (fcntl.flock)
+    MAP/lock                 the writers' lock (fcntl.flock, :mod:`mrnetvlad.maps.locks`)
 
 The SQLite transaction that writes ``state`` is the commit point of every change: descriptors
 are appended (or a new file written) and the new index file written *before* it, so a crash
@@ -17,12 +17,9 @@ leaves the previous state complete and the next writer drops the uncommitted tai
 from __future__ import annotations
 
 import contextlib
-import errno
-import fcntl
 import json
 import os
 import sqlite3
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +33,6 @@ VERSION = 1
 MANIFEST = "manifest.json"
 MODEL = "model.pth"
 DATABASE = "meta.sqlite"
-LOCK = "lock"
 DTYPES = {"float16": (np.float16, "f16"), "float32": (np.float32, "f32")}
 
 
@@ -186,31 +182,3 @@ def remove_stale(root: Path, keep: set[str]) -> None:
         if stale and p.is_file():
             with contextlib.suppress(OSError):
                 p.unlink()
-
-
-# -- the writers' lock ---------------------------------------------------------------------------
-@contextlib.contextmanager
-def file_lock(root: Path) -> Iterator[None]:
-    """Hold the map's writer lock; another holder makes this fail at once ("map is locked")."""
-    path = Path(root) / LOCK
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as err:
-            if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
-            raise MRNetVLADError(
-                f"map {root} is locked: another writer (process {holder or '?'}) is changing it; try again when it is done"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        try:
-            yield
-        finally:
-            with contextlib.suppress(OSError):
-                os.ftruncate(fd, 0)
-            fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)

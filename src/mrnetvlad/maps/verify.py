@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+import mrnetvlad.maps.store as store
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.maps import store
 from mrnetvlad.maps.map import Map, load_map_model
 from mrnetvlad.maps.metadata import check_name
 
