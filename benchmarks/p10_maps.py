@@ -70,6 +70,8 @@ def _http_latencies(m, paths: list[Path], samples: int) -> dict | None:
 
 def _memory_per_image(tmp: Path, num: int, device) -> dict:
     """Bytes per image of an exact and an ivfpq-refine map of ``num`` 4096-D descriptors (K=8)."""
+    import faiss
+
     from mrnetvlad.factory import load_model
 
     model = load_model(weights="random", config={"num_clusters": 8, "resize": [160, 120], "scales": "1"}, device=device)
@@ -81,9 +83,9 @@ def _memory_per_image(tmp: Path, num: int, device) -> dict:
     for index in ("flat", "ivfpq-refine"):
         m = create_map(tmp / f"mem-{index}", model, "BR", [f"{i}.jpg" for i in range(num)], desc, index=index)
         info = map_info(m)
-        sizes = info["sizes_bytes"]
-        # what a loaded map keeps in RAM: the faiss index (exact maps: float32 vectors)
-        ram = m.dim * 4 if index == "flat" else sizes["index"] / num
+        # what a loaded map keeps in RAM to answer queries: its faiss index (exact maps: an
+        # IndexFlatIP of float32 vectors); the descriptor file is memory-mapped
+        ram = faiss.serialize_index(m.search_index()).nbytes / num
         out[index] = {"disk_bytes_per_image": info["bytes_per_image"], "index_ram_bytes_per_image": round(ram, 1),
                       "factory": info["index"]["factory"]}
     return out

@@ -117,6 +117,10 @@ class Map:
         """The index file the committed state names (None for an exact map)."""
         return self._snap.index_file
 
+    def search_index(self):
+        """The loaded faiss index of the committed state (read it, do not change it)."""
+        return self._snap.index
+
     def descriptors(self) -> np.ndarray:
         """The stored descriptors (count, dim), memory-mapped."""
         snap = self._snap
