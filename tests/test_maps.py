@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from mrnetvlad.cli.main import main
+from mrnetvlad.io.features import PartWriter
 from mrnetvlad.maps import open_map, store, verify_map
 from tests.maps_fixtures import digest, tiny_checkpoint, write_place_images
 
@@ -91,26 +92,36 @@ def test_lifecycle_build_query_add_remove_threshold(world, tmp_path: Path, capsy
         os.umask(old)
 
 
+def _h5(path: Path, names: list[str], desc: np.ndarray, fingerprint: str) -> Path:
+    """An h5 feature file as ``extract`` writes it, carrying ``fingerprint`` in its configuration."""
+    writer = PartWriter(path, {"variant": "BR", "model_fingerprint": fingerprint})
+    writer.write(0, names, desc)
+    writer.finalise(1)
+    return path
+
+
 def test_h5_features_of_the_map_model_only(world, tmp_path: Path, capsys) -> None:
     m_dir = build(world, tmp_path / "map")
-    feats = tmp_path / "new.h5"
-    assert main(["extract", str(world["new"]), "--out", str(feats), "--checkpoint", str(world["ckpt"]),
-                 "--resize", "64x48"]) == 0
-    assert main(["map", "add", str(m_dir), "--features", str(feats)]) == 0
     m = open_map(m_dir)
-    assert m.count == 13
-    np.testing.assert_allclose(np.asarray(m.descriptors()[10:], dtype=np.float32),
-                               m.describe(world["new_paths"]), atol=2e-3)
-    # another model (other input size: other fingerprint) is refused, nothing changed
-    other = tmp_path / "other.h5"
-    assert main(["extract", str(world["new"]), "--out", str(other), "--checkpoint", str(world["ckpt"]),
-                 "--resize", "48x48"]) == 0
+    desc = m.describe(world["new_paths"])
+    names = [f"h5/{p.name}" for p in world["new_paths"]]
+    assert main(["map", "add", str(m_dir), "--features", str(_h5(tmp_path / "new.h5", names, desc, m.fingerprint))]) == 0
+    m = open_map(m_dir)
+    assert m.count == 13 and m.names()[10:] == names
+    np.testing.assert_allclose(np.asarray(m.descriptors()[10:], dtype=np.float32), desc, atol=2e-3)
+    out = tmp_path / "q.json"
+    assert main(["map", "query", str(m_dir), "--features", str(tmp_path / "new.h5"), "--json", str(out)]) == 0
+    assert [q["matches"][0]["name"] for q in json.loads(out.read_text())["queries"]] == names
+    # a file of another model, or of unknown origin, is refused: one line each, nothing changed
+    other = _h5(tmp_path / "other.h5", ["o1.png", "o2.png", "o3.png"], desc, "0123456789abcdef")
+    unknown = _h5(tmp_path / "unknown.h5", ["u1.png", "u2.png", "u3.png"], desc, None)
     before = digest(m_dir)
     capsys.readouterr()
     assert main(["map", "query", str(m_dir), "--features", str(other)]) == 2
     assert main(["map", "add", str(m_dir), "--features", str(other)]) == 2
+    assert main(["map", "add", str(m_dir), "--features", str(unknown)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all("different models" in e for e in err)
+    assert len(err) == 3 and all("different models" in e for e in err[:2]) and "no model fingerprint" in err[2]
     assert digest(m_dir) == before
 
 

@@ -19,7 +19,6 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.features import PartWriter, check_compatible, list_names
-from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
 
 log = logging.getLogger(__name__)
@@ -70,7 +69,6 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
         "vocabulary": None if conf.checkpoint else str(vocab_file.name),
         "dtype": conf.dtype,
         "dim": model.descriptor_dim(conf.variant),
-        "model_fingerprint": model_fingerprint(model, conf.variant),  # maps refuse another model's files
     }
     done: set[str] = set()
     if out.is_file():
