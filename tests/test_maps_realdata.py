@@ -20,6 +20,7 @@ SETTINGS = ["--weights", "random", "--scales", "1", "--resize", "160x120", "--va
 
 
 @pytest.mark.realdata
+@pytest.mark.slow
 def test_map_query_equals_evaluate_on_corridor(data_dir: Path, tmp_path: Path) -> None:
     corridor = load_dataset("corridor")
     results = tmp_path / "eval.json"
