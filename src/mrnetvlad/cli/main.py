@@ -41,6 +41,8 @@ COMMAND_MODULES = [
     "fit_pca",
     "convert",
     "export",
+    "map",
+    "serve",
 ]
 
 
