@@ -12,6 +12,7 @@ from mrnetvlad.cli.common import (
     add_variant_arg,
     conf_from_args,
 )
+from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.maps import MapAddConfig, MapBuildConfig, MapQueryConfig
 
 
@@ -53,6 +54,7 @@ def register(sub) -> None:
     a.add_argument("--metadata", default=None, help="CSV with a 'name' column and metadata fields")
     a.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
     a.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    a.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")
     a.set_defaults(func=run_add)
 
     q = cmds.add_parser("query", help="top matches in the map of each query image (no ground truth)")
@@ -63,6 +65,7 @@ def register(sub) -> None:
     q.add_argument("--pairs", type=Path, default=None, help="hloc pairs file to write (QUERY MATCH per line)")
     q.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
     q.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    q.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")
     q.set_defaults(func=run_query)
 
     i = cmds.add_parser("info", help="images, model, index and sizes of a map")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mrnetvlad.models.precision import PRECISIONS
+
 
 def register(sub) -> None:
     p = sub.add_parser("serve", help="serve a map over HTTP (FastAPI + uvicorn; docs at /docs)",
@@ -17,6 +19,8 @@ def register(sub) -> None:
     p.add_argument("--image-root", type=Path, default=None, help="folder of the map's images for thumbnails "
                    "(default: the folder the map was built from)")
     p.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    p.add_argument("--precision", choices=list(PRECISIONS), default=None,
+                   help="encoder arithmetic for query and added images (default: the map's own)")
     p.set_defaults(func=run)
 
 
@@ -33,7 +37,7 @@ def run(args) -> int:
 
     if args.max_upload_mb <= 0:
         raise MRNetVLADError(f"--max-upload-mb: expected > 0, got {args.max_upload_mb}")
-    m = open_map(args.map)
+    m = open_map(args.map, precision=args.precision)
     settings = ServiceSettings(max_upload_bytes=int(args.max_upload_mb * 1024 * 1024), max_top_k=args.max_top_k,
                                image_root=str(args.image_root) if args.image_root else None, batch_size=args.batch_size)
     app = create_app(m, settings)

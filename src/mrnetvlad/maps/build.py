@@ -38,7 +38,7 @@ def check_new_map(out: Path) -> None:
 def create_map(out: str | Path, model, variant: str, names: Sequence[str], descriptors: np.ndarray,
                metadata: Sequence[dict] | None = None, index: str = "flat", index_params: dict | None = None,
                dtype: str = "float16", image_root: str | Path | None = None, shard: dict | None = None,
-               threshold: float | None = None) -> Map:
+               threshold: float | None = None, precision: str = "fp32") -> Map:
     """Write a new map at ``out`` (atomically) and return it opened (with ``model``).
 
     Args:
@@ -77,7 +77,7 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
     try:
         os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700 folders
         manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
-                                image_root, shard, threshold)
+                                image_root, shard, threshold, precision)
         with contextlib.suppress(FileNotFoundError):
             out.rmdir()  # an empty folder given as --out
         os.rename(tmp, out)
@@ -88,7 +88,7 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
 
 
 def _write_parts(root: Path, model, variant, names, descriptors, metadata, index, index_params, dtype, image_root,
-                 shard, threshold) -> dict:
+                 shard, threshold, precision) -> dict:
     save_checkpoint(model, root / store.MODEL)
     stored = np.ascontiguousarray(descriptors, dtype=store.DTYPES[dtype][0])
     desc_name = store.descriptor_file(dtype, 0)
@@ -117,6 +117,7 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
         "dtype": dtype,
         "model": store.MODEL,
         "model_config": to_dict(model.config),
+        "precision": precision,  # the encoder's when the map was described (queries may use another)
         "index": {k: v for k, v in cfg.items() if k not in ("num_database",)},
         "image_root": str(Path(image_root).resolve()) if image_root else None,
         "shard": shard,
@@ -174,4 +175,5 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
     thresholds = {m.threshold for m in maps}
     return create_map(out, model, first.variant, [r["name"] for r in rows], descriptors,
                       [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, first.manifest["dtype"],
-                      first.manifest.get("image_root"), None, thresholds.pop() if len(thresholds) == 1 else None)
+                      first.manifest.get("image_root"), None, thresholds.pop() if len(thresholds) == 1 else None,
+                      precision=first.manifest.get("precision", "fp32"))

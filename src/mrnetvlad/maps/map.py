@@ -381,9 +381,18 @@ def load_map_model(root: Path, manifest: dict, device: str = "cpu"):
     return model
 
 
-def open_map(root: str | Path, device: str = "cpu") -> Map:
-    """Open a map directory: manifest, model (fingerprint checked), metadata, descriptors, index."""
+def open_map(root: str | Path, device: str = "cpu", precision: str | None = None) -> Map:
+    """Open a map directory: manifest, model (fingerprint checked), metadata, descriptors, index.
+
+    ``precision``: the encoder's for new descriptors (None: the one the map was built with). Another
+    precision than the map's is allowed (descriptors differ in their last bits) and said once.
+    """
     root = Path(root)
     manifest = store.read_manifest(root)
     model = load_map_model(root, manifest, device)
+    built = manifest.get("precision", "fp32")
+    model.set_precision(precision or built, Path(root) / store.MODEL)
+    if model.precision != built:
+        log.warning("map %s: described in %s, queried in %s (allowed; descriptors differ slightly)", root, built,
+                    model.precision)
     return Map(root, manifest, model, device)

@@ -54,6 +54,7 @@ class MapBuildConfig:
     seed: int = 0
     skip_small_levels: bool = False
     backbone: str | None = None
+    precision: str = "fp32"  # the encoder's: fp32, bf16, auto (bf16 where native)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
@@ -64,6 +65,7 @@ class MapAddConfig:
     batch_size: int = 8
     metadata: str | None = None
     features: str | None = None  # an h5 feature file made by the map's model, instead of images
+    precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
 
 
 @dataclass
@@ -73,6 +75,7 @@ class MapQueryConfig:
     top_k: int = 5
     batch_size: int = 8
     features: str | None = None
+    precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -145,13 +148,14 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
     seed_everything(conf.seed)  # as evaluate: random weights and k-means sampling from the seed
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, num_clusters=conf.num_clusters,
-                       skip_small_levels=conf.skip_small_levels, backbone=conf.backbone)
+                       skip_small_levels=conf.skip_small_levels, backbone=conf.backbone, precision=conf.precision)
     seed_everything(conf.seed)
     kept = ensure_vocabulary(model, paths, None, conf.cluster, keep_levels=True, progress=progress)
     model.eval()
     desc = describe_paths(model, paths, (conf.variant,), conf.batch_size, kept, progress=progress, desc="map")
     m = create_map(out, model, conf.variant, names, desc[conf.variant], metadata, conf.index, conf.index_params,
-                   conf.dtype, images_dir, {"index": shard[0], "count": shard[1]} if shard else None, conf.threshold)
+                   conf.dtype, images_dir, {"index": shard[0], "count": shard[1]} if shard else None, conf.threshold,
+                   precision=model.precision)
     log.info("map build: %d images into %s", m.count, out)
     return m
 
@@ -159,7 +163,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
 def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]) -> int:
     """Append images (or an h5 feature file of the map's model) to a map; returns how many."""
     conf = from_dict(MapAddConfig, conf)
-    m = open_map(map_path)
+    m = open_map(map_path, precision=conf.precision)
     with m.writer():  # a second writer fails here, before any work
         if conf.features:
             if inputs:
@@ -188,7 +192,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     for p, what in ((json_path, "results file"), (pairs_path, "pairs file")):
         if p is not None:
             check_writable_dir(Path(p), what)
-    m = open_map(map_path)
+    m = open_map(map_path, precision=conf.precision)
     if conf.features:
         if inputs:
             raise MRNetVLADError("map query: give images or --features, not both")
