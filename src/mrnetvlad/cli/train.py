@@ -7,6 +7,7 @@ from pathlib import Path
 from mrnetvlad.cli.common import conf_from_args
 from mrnetvlad.config import list_presets
 from mrnetvlad.models.backbones import backbone_names
+from mrnetvlad.models.precision import PRECISIONS
 
 
 def register(sub) -> None:
@@ -26,6 +27,8 @@ def register(sub) -> None:
     p.add_argument("--backbone", dest="model.backbone", default=None, choices=backbone_names(),
                    help="override the encoder (model.backbone)")
     p.add_argument("--device", default=None, help="override device (cpu, cuda, cuda:0)")
+    p.add_argument("--precision", default=None, choices=list(PRECISIONS),
+                   help="encoder arithmetic (fp32, bf16, auto): cache refreshes, evaluations, training forwards")
     p.add_argument("--seed", type=int, default=None, help="override seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)

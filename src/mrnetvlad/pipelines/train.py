@@ -67,6 +67,9 @@ class TrainConfig(TrainerConfig):
     prefix_cache: str | None = None
     prefix_dtype: str = "float16"
     device: str = "cpu"
+    # the encoder's arithmetic (fp32, bf16, auto) wherever it runs: feature-cache refreshes,
+    # evaluations and the training steps' forward (``bf16: true`` adds CUDA autocast around a step)
+    precision: str = "fp32"
     num_threads: int | None = None
     fit_pca: bool = False
     pca_dim: int = 4096
@@ -225,6 +228,7 @@ def build_model(conf: TrainConfig) -> MRNetVLAD:
     """The model to train: encoder weights from ``conf.model.weights``, trainable layers set."""
     model = load_model(weights=conf.model.weights, config=conf.model, device=conf.device)
     model.encoder.set_trainable(conf.model.trainable)
+    model.set_precision(conf.precision)
     return model
 
 
