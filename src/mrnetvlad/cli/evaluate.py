@@ -45,6 +45,11 @@ def register(sub) -> None:
                    help="score descriptors extracted before (`mrnetvlad extract`; same model fingerprint) instead of "
                    "describing the images; each image is looked up by its path relative to its side's folder, after "
                    "the file's --prefix")
+    p.add_argument("--rerank", default=None, metavar="patches[:KEY=VALUE,...]",
+                   help="re-rank the top k of the global ranking by multi-resolution patch matching; keys: k (100), "
+                   "sizes (2,5,8), strides (1), levels (1; e.g. 1,2,4), dim (128), whiten, pca_samples, pca_images, "
+                   "scoring (ransac|rapid), model (homography|affine), threshold, iterations, weights, global_weight, "
+                   "cache (patch file; default beside --json). See docs/patch_rerank.md")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the intervals (0: none)")
     add_model_args(p)
     add_config_args(p, EvaluateConfig, "evaluate", required=("dataset",))
@@ -66,6 +71,10 @@ def run(args) -> int:
     res = main(conf_from_args(EvaluateConfig, args), args.json)
     variants = res["variants"] if "variants" in res else {res["variant"]: res}
     print(format_table(variants))
+    before = {f"{v} global": {**r, "recalls": r["global_recalls"], "intervals": r["global_intervals"]}
+              for v, r in variants.items() if "global_recalls" in r}
+    if before:
+        print("before re-ranking:\n" + format_table(before))
     if args.json:
         print(f"wrote {args.json}")
     return 0

@@ -86,15 +86,18 @@ def variant_entry(
     predictions_file: str | None,
     config: dict,
     fingerprint: str | None = None,
+    rerank: dict | None = None,
 ) -> dict:
     """The results entry of one variant (the keys of ``docs/results.md``, in that order).
 
     ``intervals`` maps N to ``[low, high]`` (empty without bootstrap); ``predictions_file`` is
     the ``.npz``'s path relative to the JSON's folder (``None``: not written); ``fingerprint``
     the model identity of this variant (``model_fingerprint(model, variant)``; ``None`` for
-    methods that are not a mrnetvlad model).
+    methods that are not a mrnetvlad model). ``rerank``: a re-ranked run's fields (recalls and
+    intervals are then those after re-ranking): ``global_recalls``, ``global_intervals``,
+    ``global_predictions_file``, ``rerank`` (settings and costs), placed before ``config``.
     """
-    return {
+    entry = {
         "dataset": str(dataset),
         "variant": str(variant),
         "method": str(method),
@@ -106,7 +109,22 @@ def variant_entry(
         "fingerprint": None if fingerprint is None else str(fingerprint),
         "index": index,
         "predictions_file": predictions_file,
-        "config": config,
+    }
+    if rerank is not None:
+        entry.update(rerank_fields(**rerank))
+    entry["config"] = config
+    return entry
+
+
+def rerank_fields(global_recalls: dict[str, float], global_intervals: dict[str, list[float]], rerank: dict,
+                  global_predictions_file: str | None = None) -> dict:
+    """The entry keys of a re-ranked run: the global run's recalls, intervals and predictions
+    file, and the re-ranking's settings and costs."""
+    return {
+        "global_recalls": {str(n): float(r) for n, r in global_recalls.items()},
+        "global_intervals": {str(n): [float(b) for b in iv] for n, iv in global_intervals.items()},
+        "global_predictions_file": global_predictions_file,
+        "rerank": rerank,
     }
 
 

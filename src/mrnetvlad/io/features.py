@@ -236,3 +236,101 @@ def load_features(path: str | Path) -> FeatureFile:
     if not names:
         raise MRNetVLADError(f"feature file {path}: holds no '{DATASET}' datasets")
     return FeatureFile(path, names, read_descriptors(path, names), read_fingerprint(path), read_config(path))
+
+
+# -- patch descriptors ------------------------------------------------------------------------
+#: Per-image datasets of a patch file, beside ``global_descriptor``: descriptors (N, dim)
+#: float16, centres (N, 2) float32 (x, y pixels of the base resolution), window size and pyramid
+#: level (N,) int16 of each patch.
+PATCH_DATASETS = ("patch_descriptors", "patch_centres", "patch_sizes", "patch_levels")
+PATCH_DTYPES = {"patch_descriptors": np.float16, "patch_centres": np.float32, "patch_sizes": np.int16,
+                "patch_levels": np.int16}
+#: File attribute: the patch settings (JSON), beside ``mrnetvlad_config`` and the fingerprint.
+PATCH_CONFIG_ATTR = "mrnetvlad_patch_config"
+#: Group holding file-wide arrays (the patch PCA); it has no ``global_descriptor``, so it is no image.
+PATCH_ARRAYS_GROUP = "_patch_arrays"
+
+
+@dataclass
+class PatchFile:
+    """A patch file read whole: per image name its global descriptor (or None) and patch arrays
+    (``PATCH_DATASETS``), the model fingerprint, the patch settings and the file-wide arrays."""
+
+    path: Path
+    images: dict[str, dict[str, np.ndarray]]
+    fingerprint: str | None
+    config: dict | None
+    arrays: dict[str, np.ndarray]
+
+
+def write_patch_file(path: str | Path, images: dict[str, dict[str, np.ndarray]], fingerprint: str,
+                     config: dict, arrays: dict[str, np.ndarray], global_config: dict | None = None) -> Path:
+    """Write (atomically, replacing ``path``) one group per image name holding its
+    ``global_descriptor`` (when given) and the ``PATCH_DATASETS`` in their stored types, the
+    fingerprint and patch settings as file attributes, and ``arrays`` under
+    ``PATCH_ARRAYS_GROUP``. ``global_config`` (the global descriptors' ``variant`` ...) becomes
+    ``mrnetvlad_config``, so the file is also a feature file (``evaluate --features F,F``)."""
+    path = Path(path)
+    with atomic_path(path, ".h5.tmp") as tmp:
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs[FINGERPRINT_ATTR] = fingerprint
+            if global_config is not None:
+                fh.attrs[CONFIG_ATTR] = json.dumps(global_config, sort_keys=True)
+            fh.attrs[PATCH_CONFIG_ATTR] = json.dumps(config, sort_keys=True)
+            grp = fh.create_group(PATCH_ARRAYS_GROUP)
+            for key, arr in arrays.items():
+                grp.create_dataset(key, data=arr)
+            for name, data in images.items():
+                g = fh.create_group(name)
+                if data.get(DATASET) is not None:
+                    g.create_dataset(DATASET, data=np.asarray(data[DATASET], dtype=np.float32))
+                for key in PATCH_DATASETS:
+                    g.create_dataset(key, data=np.asarray(data[key], dtype=PATCH_DTYPES[key]))
+    return path
+
+
+def patch_names(path: str | Path) -> set[str]:
+    """Names of the images a patch file holds patches of (nothing is read but the layout)."""
+    names: set[str] = set()
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Group) and PATCH_DATASETS[0] in obj:
+            names.add(name)
+
+    try:
+        with h5py.File(path, "r") as fh:
+            fh.visititems(visit)
+    except (OSError, RuntimeError, KeyError, ValueError) as err:  # corrupt file
+        raise MRNetVLADError(f"patch file {path}: not a readable h5 file ({err})") from None
+    return names
+
+
+def read_patch_file(path: str | Path) -> PatchFile:
+    """Read a whole patch file (one error line naming it when it is missing, corrupt or holds no patches)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MRNetVLADError(f"patch file {path}: no such file")
+    images: dict[str, dict[str, np.ndarray]] = {}
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Group) and PATCH_DATASETS[0] in obj:
+            images[name] = {k: obj[k][()] for k in (DATASET, *PATCH_DATASETS) if k in obj}
+
+    try:
+        with h5py.File(path, "r") as fh:
+            fh.visititems(visit)
+            raw = fh.attrs.get(PATCH_CONFIG_ATTR)
+            fp = fh.attrs.get(FINGERPRINT_ATTR)
+            arrays = {k: v[()] for k, v in fh[PATCH_ARRAYS_GROUP].items()} if PATCH_ARRAYS_GROUP in fh else {}
+        config = json.loads(raw) if raw is not None else None
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:  # corrupt file or attributes
+        raise MRNetVLADError(f"patch file {path}: not a readable patch file ({type(err).__name__}: {err})") from None
+    if not images or not isinstance(config, dict):
+        raise MRNetVLADError(f"patch file {path}: holds no '{PATCH_DATASETS[0]}' datasets and patch settings")
+    for name, data in images.items():
+        missing = [k for k in PATCH_DATASETS if k not in data]
+        n = {len(data[k]) for k in PATCH_DATASETS if k in data}
+        if missing or len(n) != 1:
+            raise MRNetVLADError(f"patch file {path}: image {name!r} has incomplete patch datasets")
+    fingerprint = None if fp is None else (fp.decode() if isinstance(fp, bytes) else str(fp))
+    return PatchFile(path, images, fingerprint, config, arrays)

@@ -31,8 +31,10 @@ from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
+from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
+from mrnetvlad.pipelines.rerank import Reranker, make_reranker, model_of_settings
 from mrnetvlad.pipelines.score import VariantRun, score_variant
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
@@ -63,16 +65,19 @@ class EvaluateConfig:
     # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
     precision: str = "fp32"
     features: str | None = None  # "Q.h5,DB.h5": score these extracted descriptors instead
+    rerank: str | None = None  # "patches[:KEY=VALUE,...]": re-rank the top K by patches (pipelines.rerank)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
 default_conf = to_dict(EvaluateConfig())
 
 
-def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> tuple[dict, dict, dict]:
+def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = True,
+                     on_model: Callable[[MRNetVLAD], None] | None = None) -> tuple[dict, dict, dict]:
     """Query and database descriptors of every variant asked, and model information.
 
-    ``conf.method`` ``netvlad`` is the same model with one resolution (L=1).
+    ``conf.method`` ``netvlad`` is the same model with one resolution (L=1). ``on_model`` is
+    handed the model once described (the patch re-ranking describes with it too).
     """
     scales = "1" if conf.method == "netvlad" else conf.scales
     seed_everything(conf.seed)  # random weights (--weights random) are drawn from the seed too
@@ -88,18 +93,21 @@ def describe_dataset(dataset: Dataset, conf: EvaluateConfig, progress: bool = Tr
         kept = ensure_vocabulary(model, dataset.database, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")
     q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc="queries")
+    if on_model is not None:
+        on_model(model)
     return q, db, {"model": to_dict(model.config), "precision": model.precision, "vocabulary": source,
                    "skipped_levels": dict(model.skipped_levels),
                    "fingerprints": {v: model_fingerprint(model, v) for v in conf.variants}}
 
 
-def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True) -> dict[str, MethodOutput]:
+def describe_with_method(dataset: Dataset, conf: EvaluateConfig, progress: bool = True,
+                         on_model: Callable[[MRNetVLAD], None] | None = None) -> dict[str, MethodOutput]:
     """Descriptors of every variant of ``conf.method`` (one encoder pass for model methods)."""
     check_method(conf.method, conf.variants)
     if conf.method in BASELINE_METHODS:
         return {"BR": run_baseline(conf.method, dataset, conf, conf.top_k, progress)}
     t0 = time.perf_counter()
-    q, db, extra = describe_dataset(dataset, conf, progress)
+    q, db, extra = describe_dataset(dataset, conf, progress, on_model)
     extra["describe_seconds"] = round(time.perf_counter() - t0, 2)
     return {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
 
@@ -121,8 +129,10 @@ def write_predictions(path: Path, run: VariantRun, dataset: Dataset) -> Path:
     )
 
 
-def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | None, conf: EvaluateConfig, extra: dict) -> dict:
-    """The results entry of one variant (``predictions_file`` lies beside the results JSON)."""
+def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | None, conf: EvaluateConfig, extra: dict,
+                    rerank: dict | None = None) -> dict:
+    """The results entry of one variant (``predictions_file`` lies beside the results JSON;
+    ``rerank``: the re-ranking's fields, see ``pipelines.rerank``)."""
     extra = dict(extra)
     fingerprint = (extra.pop("fingerprints", None) or {}).get(run.variant)
     return writer.variant_entry(
@@ -130,20 +140,42 @@ def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | 
         intervals=run.intervals, num_queries=dataset.num_queries, num_database=dataset.num_database,
         descriptor_dim=run.dim, index=run.index_info,
         predictions_file=predictions_file.name if predictions_file else None, config={**to_dict(conf), **extra},
-        fingerprint=fingerprint,
+        fingerprint=fingerprint, rerank=rerank,
     )
 
 
 def score_outputs(dataset: Dataset, outputs: dict[str, MethodOutput], conf: EvaluateConfig,
-                  predictions_path: Callable[[str], Path] | None = None) -> tuple[dict[str, dict], dict[str, VariantRun]]:
+                  predictions_path: Callable[[str], Path] | None = None,
+                  reranker: Reranker | None = None) -> tuple[dict[str, dict], dict[str, VariantRun]]:
     """Score each variant's descriptors (or ranking) and write its predictions to
-    ``predictions_path(variant)`` when given. Returns the results entries and the runs."""
+    ``predictions_path(variant)`` when given. Returns the results entries and the runs.
+    With ``reranker`` the runs are re-ranked ones; the global run's predictions go beside."""
     entries, runs = {}, {}
     for v, out in outputs.items():
         runs[v] = run = score_variant(dataset, v, out.queries, out.database, conf, out.ranked)
-        pred_file = None if predictions_path is None else write_predictions(predictions_path(v), run, dataset)
-        entries[v] = variant_results(run, dataset, pred_file, conf, out.info)
+        fields = None
+        if reranker is not None:
+            runs[v], fields = rerank_variant(reranker, dataset, run, out, conf, predictions_path)
+        pred_file = None if predictions_path is None else write_predictions(predictions_path(v), runs[v], dataset)
+        entries[v] = variant_results(runs[v], dataset, pred_file, conf, out.info, fields)
     return entries, runs
+
+
+def rerank_variant(reranker: Reranker, dataset: Dataset, run: VariantRun, out: MethodOutput, conf: EvaluateConfig,
+                   predictions_path: Callable[[str], Path] | None) -> tuple[VariantRun, dict]:
+    """The re-ranked run of ``run`` and its results fields; the global predictions are written
+    to ``predictions_path("VARIANT.global")``."""
+    q_names, db_names = dataset_names(dataset)
+    fingerprint = (out.info.get("fingerprints") or {}).get(run.variant)
+    new, fields = reranker.apply(dataset, run, fingerprint, q_names, db_names, conf.bootstrap,
+                                 build_model=lambda: model_of_settings(conf, run.variant, fingerprint),
+                                 global_descriptors=(out.queries, out.database))
+    pred = None
+    if predictions_path is not None:
+        pred = write_predictions(predictions_path(f"{run.variant}.global"), run, dataset)
+        fields["global_predictions_file"] = pred.name
+    reranker.global_entries[run.variant] = variant_results(run, dataset, pred, conf, out.info)
+    return new, fields
 
 
 def predictions_beside(json_path: Path) -> Callable[[str], Path]:
@@ -153,13 +185,24 @@ def predictions_beside(json_path: Path) -> Callable[[str], Path]:
 
 
 def score_and_write(dataset: Dataset, outputs: dict[str, MethodOutput], conf: EvaluateConfig,
-                    json_path: Path | None = None) -> dict:
+                    json_path: Path | None = None, reranker: Reranker | None = None) -> dict:
     """The results document of described ``outputs``; written to ``json_path`` (with the
     predictions beside it) when given. One variant: its entry at the top level; several:
     ``{"variants": {...}, "config": ...}`` (``docs/results.md``)."""
-    entries, _ = score_outputs(dataset, outputs, conf, None if json_path is None else predictions_beside(json_path))
+    entries, _ = score_outputs(dataset, outputs, conf, None if json_path is None else predictions_beside(json_path),
+                               reranker)
     body = next(iter(entries.values())) if len(entries) == 1 else {"variants": entries, "config": to_dict(conf)}
+    if json_path is not None and reranker is not None:  # the global run alone, for `mrnetvlad compare`
+        glob = reranker.global_entries
+        writer.write_results(global_results_path(json_path),
+                             next(iter(glob.values())) if len(glob) == 1 else {"variants": glob, "config": to_dict(conf)})
     return writer.results_document(body) if json_path is None else writer.write_results(json_path, body)
+
+
+def global_results_path(json_path: Path) -> Path:
+    """``r.json`` -> ``r.global.json``: a re-ranked run's global run, as its own results file."""
+    json_path = Path(json_path)
+    return json_path.with_name(f"{json_path.stem}.global{json_path.suffix or '.json'}")
 
 
 def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: bool = True) -> dict:
@@ -172,9 +215,11 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     check_method(conf.method, conf.variants)
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
+    reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
-    outputs = describe_features(dataset, conf) if conf.features else describe_with_method(dataset, conf, progress)
-    return score_and_write(dataset, outputs, conf, json_path)
+    outputs = (describe_features(dataset, conf) if conf.features else
+               describe_with_method(dataset, conf, progress, reranker.keep_model if reranker else None))
+    return score_and_write(dataset, outputs, conf, json_path, reranker)
 
 
 def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None) -> list[int]:

@@ -1,0 +1,203 @@
+"""Patch matching and re-ranking: mutual nearest neighbours, spatial scoring on synthetic matches
+with a known homography, score fusion, the ``--rerank`` settings, the patch file, and
+``evaluate --rerank`` end to end on tiny images."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.models.patches import PatchSet
+from mrnetvlad.pipelines.rerank_settings import parse_rerank
+from mrnetvlad.retrieval.rerank import (
+    MatchSettings,
+    fuse,
+    mutual_matches,
+    ransac_inliers,
+    rapid_score,
+    rerank_query,
+    size_groups,
+    standardise,
+)
+
+H = np.array([[0.9, 0.08, 30.0], [-0.05, 1.1, -12.0], [2e-4, -1e-4, 1.0]])
+
+
+def _apply(h: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    p = np.c_[xy, np.ones(len(xy))] @ h.T
+    return p[:, :2] / p[:, 2:]
+
+
+def test_mutual_matches() -> None:
+    sims = torch.tensor([[0.9, 0.1, 0.0],
+                         [0.8, 0.2, 0.1],   # best is 0, but 0's best is query 0: not mutual
+                         [0.0, 0.3, 0.7]])
+    q, c = mutual_matches(sims)
+    assert q.tolist() == [0, 2] and c.tolist() == [0, 2]
+    assert mutual_matches(torch.zeros(0, 3))[0].size == 0
+
+
+@pytest.mark.parametrize("model", ["homography", "affine"])
+def test_ransac_finds_the_inliers_of_a_known_map(model: str) -> None:
+    rng = np.random.default_rng(1)
+    cand = rng.uniform(0, 640, (120, 2))
+    h = H if model == "homography" else np.vstack([H[:2], [0, 0, 1]])
+    query = _apply(h, cand)
+    outliers = rng.choice(120, 48, replace=False)  # 40% of the matches are wrong
+    query[outliers] = rng.uniform(0, 640, (48, 2))
+    truth = np.ones(120, dtype=bool)
+    truth[outliers] = np.abs(query[outliers] - _apply(h, cand[outliers])).max(1) < 2.0  # lucky outliers
+    inl = ransac_inliers(query, cand, 2.0, model=model, iterations=512)
+    assert (inl == truth).all()
+    assert not ransac_inliers(query[:3], cand[:3], 2.0, model="homography").any()  # fewer than 4 matches
+
+
+def test_rapid_scoring_prefers_a_consistent_shift() -> None:
+    rng = np.random.default_rng(2)
+    q = rng.uniform(0, 600, (50, 2))
+    steps, extent = np.full(50, 16.0), np.array([38.0, 28.0])
+    shifted = rapid_score(q, q + [48.0, -16.0], steps, extent, 100)
+    scattered = rapid_score(q, rng.uniform(0, 600, (50, 2)), steps, extent, 100)
+    assert shifted == pytest.approx(50 * (38.0**2 + 28.0**2) / 100)  # every residual 0
+    assert scattered < shifted and rapid_score(q[:0], q[:0], steps[:0], extent, 100) == 0.0
+
+
+def test_fusion_standardises_each_size() -> None:
+    scores = np.array([[1.0, 5.0], [3.0, 5.0], [2.0, 5.0]])
+    z = standardise(scores)
+    assert np.allclose(z[:, 1], 0) and np.allclose(z[:, 0].mean(), 0) and np.allclose(z[:, 0].std(), 1)
+    fused = fuse(scores, [0.5, 0.5], global_sims=np.array([0.0, 0.0, 9.0]), global_weight=1.0)
+    assert np.argmax(fused) == 2 and np.argmin(fused) == 0
+
+
+def _patches(xy: np.ndarray, desc: np.ndarray, size: int = 2) -> PatchSet:
+    n = len(xy)
+    return PatchSet(desc.astype(np.float32), xy.astype(np.float32), np.full(n, size, np.int16), np.ones(n, np.int16))
+
+
+@pytest.mark.parametrize("scoring", ["ransac", "rapid"])
+def test_rerank_puts_the_geometrically_consistent_candidate_first(scoring: str) -> None:
+    rng = np.random.default_rng(3)
+    grid = np.stack(np.meshgrid(np.arange(10) * 16.0 + 15.5, np.arange(8) * 16.0 + 15.5), -1).reshape(-1, 2)
+    desc = rng.standard_normal((80, 16))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    query = _patches(grid, desc)
+    # the true place: the same patches seen shifted by two cells (its descriptors, slightly noisy)
+    shift = np.array([32.0, 16.0])
+    true = _patches(grid + shift, desc + 0.05 * rng.standard_normal(desc.shape))
+    # distractors: the same descriptors at shuffled places (appearance alone cannot tell them apart)
+    wrong = [_patches(grid[rng.permutation(80)], desc + 0.05 * rng.standard_normal(desc.shape)) for _ in range(3)]
+    steps = {(2, 1): 16.0}
+    groups = [size_groups(p, [2], steps) for p in [*wrong, true]]
+    order, scores = rerank_query(size_groups(query, [2], steps), groups, MatchSettings(scoring=scoring), [2])
+    assert order[0] == 3 and scores[0] > scores[1]
+
+
+def test_rerank_settings_parse_lists_over_commas() -> None:
+    s = parse_rerank("patches:sizes=2,5,8,levels=1,2,4,k=20,scoring=rapid,whiten=false,weights=1,1,2")
+    assert (s.sizes, s.levels, s.k, s.scoring, s.whiten, s.weights) == ([2, 5, 8], [1, 2, 4], 20, "rapid", False,
+                                                                         [1.0, 1.0, 2.0])
+    assert s.spec().strides == (1, 1, 1)
+    assert parse_rerank("patches").k == 100
+
+
+@pytest.mark.parametrize(("spec", "msg"), [
+    ("patches:k=0", "k=0: expected at least 1"),
+    ("patches:sizes=0,2", "patch sizes"),
+    ("patches:levels=1,0", "patch levels"),
+    ("patches:sizes=2,x", "sizes=x: expected an integer"),
+    ("patches:size=2", "size: unknown key"),
+    ("patches:weights=1,2", "weights: expected one per size"),
+    ("patches:scoring=best", "scoring=best"),
+    ("patches:model=projective", "model=projective"),
+    ("patches:strides=1,1", "strides=1,1: expected one stride or one per size"),
+    ("sift:k=3", "unknown re-ranking 'sift'"),
+])
+def test_bad_rerank_settings(spec: str, msg: str) -> None:
+    with pytest.raises(MRNetVLADError, match=msg):
+        parse_rerank(spec)
+
+
+# -- end to end ---------------------------------------------------------------------------------
+def _scenes(root: Path, n: int = 6) -> str:
+    """Two traverses of the same ``n`` random 64x64 scenes, the queries shifted and noisy."""
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        scene = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
+        for side, (x0, noise) in {"db": (0, 0), "q": (12, 10)}.items():
+            (root / side).mkdir(parents=True, exist_ok=True)
+            img = scene[:, x0:x0 + 64].astype(int) + rng.integers(-noise, noise + 1, (64, 64, 3))
+            Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(root / side / f"{i:02d}.png")
+    return f"traverses:{root / 'q'},{root / 'db'},0"
+
+
+TINY = ["--weights", "random", "--resize", "64x64", "--scales", "1", "--bootstrap", "20"]
+PATCHES = "patches:sizes=2,3,k=4,dim=6,pca_samples=40,pca_images=6"
+
+
+def test_evaluate_rerank_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from mrnetvlad.cli.main import main
+    from mrnetvlad.io.features import read_patch_file
+
+    spec = _scenes(tmp_path / "data")
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES, "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["global_recalls"]) == set(doc["recalls"]) and doc["rerank"]["k"] == 4
+    assert doc["rerank"]["patches_per_image"] == 9 + 4  # 4x4 map: 3x3 windows of 2, 2x2 of 3
+    glob = json.loads((tmp_path / "r.global.json").read_text())
+    assert glob["recalls"] == doc["global_recalls"] and "rerank" not in glob
+    pf = read_patch_file(tmp_path / doc["rerank"]["patch_file"])
+    assert pf.fingerprint == doc["fingerprint"] and len(pf.images) == 12
+    first = next(iter(pf.images.values()))
+    assert first["patch_descriptors"].dtype == np.float16 and first["patch_descriptors"].shape == (13, 6)
+    # predictions: the top 4 re-ordered, every other column as the global run's
+    rr = np.load(tmp_path / doc["predictions_file"])["indices"]
+    gl = np.load(tmp_path / doc["global_predictions_file"])["indices"]
+    assert (np.sort(rr[:, :4], 1) == np.sort(gl[:, :4], 1)).all() and (rr[:, 4:] == gl[:, 4:]).all()
+    assert "before re-ranking" in capsys.readouterr().out
+    # the patch file as features and patches: nothing described again, same re-ranked recalls
+    pfile = str(tmp_path / doc["rerank"]["patch_file"])
+    again = tmp_path / "again.json"
+    assert main(["evaluate", "--dataset", spec, "--features", f"{pfile},{pfile}", "--bootstrap", "20", "--rerank",
+                 f"patches:sizes=2,k=4,dim=6,pca_samples=40,pca_images=6,cache={pfile}", "--json", str(again)]) == 0
+    doc2 = json.loads(again.read_text())
+    assert doc2["global_recalls"] == doc["global_recalls"] and doc2["rerank"]["patches_per_image"] == 9
+
+
+def _error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err, err
+    return err
+
+
+def test_evaluate_rerank_bad_inputs_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from mrnetvlad.cli.main import main
+
+    spec = _scenes(tmp_path / "data", n=4)
+    base = ["evaluate", "--dataset", spec, *TINY]
+    assert main([*base, "--rerank", "patches:k=0"]) == 2
+    assert "k=0: expected at least 1 candidate" in _error(capsys)
+    assert main([*base, "--rerank", "patches:sizes=5,k=2,dim=4,pca_samples=20", "--json", str(tmp_path / "x.json")]) == 2
+    assert "patch size 5: larger than the 4x4" in _error(capsys)
+    assert not (tmp_path / "x.json").exists()
+    assert main([*base, "--method", "hog", "--rerank", "patches"]) == 2
+    assert "method 'hog' has none" in _error(capsys)
+    # a patch file of another model (another seed's random weights) is refused
+    tiny = "patches:sizes=2,k=2,dim=4,pca_samples=20,pca_images=4"
+    cache = tmp_path / "p.h5"
+    assert main([*base, "--rerank", f"{tiny},cache={cache}"]) == 0
+    capsys.readouterr()
+    assert main([*base, "--seed", "1", "--rerank", f"{tiny},cache={cache}"]) == 2
+    assert "made by different models" in _error(capsys)
+    assert main([*base, "--rerank", f"{tiny},cache={cache},levels=2"]) == 2
+    assert "level 2 is not in patch file" in _error(capsys)
+    assert main([*base, "--rerank", f"patches:sizes=3,k=2,dim=4,pca_samples=20,pca_images=4,cache={cache}"]) == 2
+    assert "patch size 3 is not in patch file" in _error(capsys)
