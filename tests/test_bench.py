@@ -18,7 +18,8 @@ from mrnetvlad.models.netvlad import MultiResNetVLAD
 from mrnetvlad.models.reference import reference_mrnetvlad
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-EXPECTED_IDS = {"P1-speedup", "P1-floor", "P1-memory", "P1-diff", "P2", "P3", "P4", "P5-qps", "P5-recall", "P6"}
+EXPECTED_IDS = {"P1-speedup", "P1-floor", "P1-memory", "P1-diff", "P2", "P3", "P4", "P5-qps", "P5-recall", "P6", "P12",
+                "P12-bytes"}
 
 
 @pytest.mark.realdata

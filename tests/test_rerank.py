@@ -170,6 +170,14 @@ def test_evaluate_rerank_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
                  f"patches:sizes=2,k=4,dim=6,pca_samples=40,pca_images=6,cache={pfile}", "--json", str(again)]) == 0
     doc2 = json.loads(again.read_text())
     assert doc2["global_recalls"] == doc["global_recalls"] and doc2["rerank"]["patches_per_image"] == 9
+    # the matched patches of a query and its re-ranked top candidate
+    png = tmp_path / "m.png"
+    assert main(["plot", "matches", str(out), "--query", "1", "--out", str(png)]) == 0
+    from PIL import Image
+
+    assert Image.open(png).size[0] > 300
+    assert main(["plot", "matches", str(tmp_path / "r.global.json"), "--out", str(png)]) == 2  # not re-ranked
+    assert "not a re-ranked run" in capsys.readouterr().err
 
 
 def _error(capsys: pytest.CaptureFixture[str]) -> str:
@@ -190,14 +198,23 @@ def test_evaluate_rerank_bad_inputs_are_one_line(tmp_path: Path, capsys: pytest.
     assert not (tmp_path / "x.json").exists()
     assert main([*base, "--method", "hog", "--rerank", "patches"]) == 2
     assert "method 'hog' has none" in _error(capsys)
-    # a patch file of another model (another seed's random weights) is refused
+    # a patch file of another model is refused; so are sizes and levels it does not hold
+    import h5py
+
     tiny = "patches:sizes=2,k=2,dim=4,pca_samples=20,pca_images=4"
     cache = tmp_path / "p.h5"
     assert main([*base, "--rerank", f"{tiny},cache={cache}"]) == 0
     capsys.readouterr()
-    assert main([*base, "--seed", "1", "--rerank", f"{tiny},cache={cache}"]) == 2
+    feats = ["evaluate", "--dataset", spec, "--features", f"{cache},{cache}", "--bootstrap", "0"]
+    other = tmp_path / "other.h5"
+    other.write_bytes(cache.read_bytes())
+    with h5py.File(other, "a") as fh:
+        fh.attrs["mrnetvlad_fingerprint"] = "0123456789abcdef"
+    assert main([*feats, "--rerank", f"{tiny},cache={other}"]) == 2
     assert "made by different models" in _error(capsys)
-    assert main([*base, "--rerank", f"{tiny},cache={cache},levels=2"]) == 2
+    assert main([*feats, "--rerank", f"{tiny},cache={cache},levels=2"]) == 2
     assert "level 2 is not in patch file" in _error(capsys)
-    assert main([*base, "--rerank", f"patches:sizes=3,k=2,dim=4,pca_samples=20,pca_images=4,cache={cache}"]) == 2
+    assert main([*feats, "--rerank", f"patches:sizes=3,k=2,dim=4,pca_samples=20,pca_images=4,cache={cache}"]) == 2
     assert "patch size 3 is not in patch file" in _error(capsys)
+    assert main([*feats, "--rerank", f"patches:sizes=2,k=2,dim=8,pca_samples=20,pca_images=4,cache={cache}"]) == 2
+    assert "dim=8: patch file" in _error(capsys)

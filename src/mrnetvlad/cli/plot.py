@@ -1,4 +1,4 @@
-"""``mrnetvlad plot recall|resolution|clusters ... --out FILE.png``."""
+"""``mrnetvlad plot recall|resolution|clusters|matches ... --out FILE.png``."""
 
 from __future__ import annotations
 
@@ -47,6 +47,16 @@ def register(sub) -> None:
     add_model_args(c, resize_default="320x240")
     c.set_defaults(func=run_clusters)
 
+    m = kinds.add_parser(
+        "matches", help="matched patch pairs of a query and its top candidate in a re-ranked run",
+        description="Draws a query of an `evaluate --rerank patches` run beside its re-ranked top-1, with "
+        "lines joining their mutually nearest patches (RANSAC inliers in colour), from the run's patch file.",
+    )
+    m.add_argument("results", help="results JSON of the re-ranked run (FILE#VARIANT picks one variant)")
+    m.add_argument("--query", type=int, default=0, help="query index")
+    m.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    m.set_defaults(func=run_matches)
+
 
 def run_resolution(args) -> int:
     from mrnetvlad.errors import MRNetVLADError
@@ -80,4 +90,11 @@ def run_recall(args) -> int:
 
     out = plot_recall_files(args.files, args.out, title=args.title, max_n=args.max_n)
     print(f"wrote {out}")
+    return 0
+
+
+def run_matches(args) -> int:
+    from mrnetvlad.pipelines.match_figure import plot_matches
+
+    print(f"wrote {plot_matches(args.results, args.out, args.query)}")
     return 0

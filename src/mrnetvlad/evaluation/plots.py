@@ -1,5 +1,5 @@
 """Figures as PNG files: recall curves, qualitative grids, base-resolution sensitivity,
-cluster-assignment maps.
+cluster-assignment maps, matched patch pairs.
 
 Every function takes plain arrays / dicts (no model objects), draws on a standalone
 :class:`matplotlib.figure.Figure` with the Agg canvas (no pyplot state, no display needed) and
@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
@@ -270,4 +271,47 @@ def plot_cluster_assignments(
         ax.set_xlabel("VLAD centre")
         ax.set_ylabel("features per level")
         ax.legend(fontsize=7, ncol=min(len(maps), 5))
+    return _save(fig, out)
+
+
+def plot_patch_matches(
+    query: ImageLike,
+    candidate: ImageLike,
+    matches: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray]],
+    out: str | Path,
+    title: str | None = None,
+    candidate_correct: bool | None = None,
+) -> Path:
+    """A query and a candidate side by side, with lines joining their matched patch centres.
+
+    Args:
+        query, candidate: the two images at the resolution the centres are in (pixels, x right,
+            y down).
+        matches: per patch size, ``(label, query_xy (n, 2), candidate_xy (n, 2), inlier (n,) bool)``;
+            inliers are drawn in colour, other mutual matches thin and grey.
+        candidate_correct: frames the candidate green / red (None: grey).
+    """
+    q, c = _load_image(query), _load_image(candidate)
+    h = max(q.shape[0], c.shape[0])
+    fig = _new_figure(8.0, 8.0 * h / (q.shape[1] + c.shape[1]) + 0.8)
+    ax = fig.add_axes((0, 0, 1, 0.92))
+    canvas = np.zeros((h, q.shape[1] + c.shape[1], 3), dtype=np.uint8)
+    for img, x0 in ((q, 0), (c, q.shape[1])):
+        rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
+        canvas[: rgb.shape[0], x0 : x0 + rgb.shape[1]] = rgb[..., :3]
+    ax.imshow(canvas)
+    colours = ("#ffbf00", "#00c0ff", "#ff40c0", "#40ff40", "#ff6020")
+    counts = []
+    for i, (label, qxy, cxy, inl) in enumerate(matches):
+        colour = colours[i % len(colours)]
+        for (x1, y1), (x2, y2), ok in zip(np.asarray(qxy), np.asarray(cxy), np.asarray(inl, dtype=bool), strict=True):
+            ax.plot([x1, x2 + q.shape[1]], [y1, y2], color=colour if ok else UNKNOWN_COLOUR,
+                    linewidth=0.9 if ok else 0.3, alpha=0.9 if ok else 0.35)
+        counts.append(f"{label}: {int(np.sum(inl))}/{len(qxy)}")
+    frame = UNKNOWN_COLOUR if candidate_correct is None else CORRECT_COLOUR if candidate_correct else WRONG_COLOUR
+    ax.add_patch(Rectangle((q.shape[1], 0), c.shape[1] - 1, c.shape[0] - 1, fill=False, edgecolor=frame, linewidth=3))
+    ax.set_xlim(0, canvas.shape[1])
+    ax.set_ylim(h, 0)
+    ax.axis("off")
+    fig.suptitle(((title + "\n") if title else "") + "inliers / mutual matches: " + ", ".join(counts), fontsize=8)
     return _save(fig, out)

@@ -162,12 +162,14 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
     t0 = time.perf_counter()
     stored: dict[str, PatchSet] = {}
     pca_arrays: dict[str, np.ndarray] = {}
+    cell = model.encoder.stride if model is not None else 16  # the backbone's output stride in pixels
     if cache is not None and cache.is_file():
         pf = read_patch_file(cache)
         check_same_model(pf.fingerprint, fingerprint, f"patch file {cache}", what)
         _compatible(cache, pf.config or {}, settings)
         stored = {n: from_arrays(d) for n, d in pf.images.items()}
         pca_arrays = pf.arrays
+        cell = int((pf.config or {}).get("cell", cell))
     missing = [n for n in names if n not in stored]
     if missing:
         if model is None:
@@ -191,11 +193,11 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
         if cache is not None:
             g = global_descriptors or {}
             write_patch_file(cache, {n: to_arrays(p, g.get(n)) for n, p in stored.items()}, fingerprint or "",
-                             settings.patch_config(), pca_arrays, {"variant": variant} if variant and g else None)
+                             {**settings.patch_config(), "cell": cell}, pca_arrays,
+                             {"variant": variant} if variant and g else None)
             log.info("wrote patch file %s (%d images)", cache, len(stored))
     spec = settings.spec()
     selected = {n: stored[n].select(spec.sizes, spec.levels) for n in names}
-    cell = model.encoder.stride if model is not None else 16
     return PatchStore(selected, pca_arrays, cell, time.perf_counter() - t0)
 
 

@@ -20,11 +20,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from mrnetvlad.config import parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.scoring import score_ranking
+from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.models.pyramid import PyramidSpec, level_size
 from mrnetvlad.pipelines.patch_files import PatchStore, covers, load_or_describe
 from mrnetvlad.pipelines.rerank_settings import RerankSettings, parse_rerank
 from mrnetvlad.pipelines.score import VariantRun
@@ -70,7 +73,7 @@ def rerank_run(dataset: Dataset, run: VariantRun, store: PatchStore, q_names: Se
     new = dataclasses.replace(run, recalls=scores.recalls, intervals=scores.intervals, predictions=preds,
                               similarities=sims)
     info = {"method": "patches", "settings": dataclasses.asdict(settings), "k": int(min(settings.k, preds.shape[1])),
-            "seconds_per_query": round(per_query, 4), "patch_seconds": round(store.seconds, 2),
+            "cell": store.cell, "seconds_per_query": round(per_query, 4), "patch_seconds": round(store.seconds, 2),
             "patches_per_image": round(float(np.mean([len(p) for p in store.patches.values()])), 1),
             "patch_bytes_per_image": round(store.bytes_per_image(), 1)}
     return new, {"global_recalls": run.recalls, "global_intervals": run.intervals, "rerank": info}
@@ -154,4 +157,21 @@ def make_reranker(conf, json_path: Path | None, progress: bool = True) -> Rerank
                              "has none (use mrnetvlad or netvlad)")
     if not conf.features and len(conf.variants) != 1:
         raise MRNetVLADError(f"--rerank: one --variant per run (got {', '.join(conf.variants)})")
+    _check_map_sizes(reranker.settings, conf)
     return reranker
+
+
+def _check_map_sizes(settings: RerankSettings, conf) -> None:
+    """Refuse, before anything is described, patch sizes larger than the map of a level at the
+    run's ``--resize`` (VGG-16's map is floor(size / 16); each image is checked again anyway)."""
+    size = parse_resize(conf.resize)
+    if size is None or (conf.backbone or "vgg16") != "vgg16" or conf.checkpoint:
+        return
+    spec = settings.spec()
+    stride = backbone_class("vgg16").stride
+    pyramid = PyramidSpec("stride", spec.levels)
+    maps = {}
+    for i, lv in enumerate(spec.levels):
+        h, w = level_size(size[1], size[0], pyramid, i)
+        maps[lv] = (h // stride, w // stride)
+    spec.check_fits(maps, f"{size[0]}x{size[1]} images")

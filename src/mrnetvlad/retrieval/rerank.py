@@ -79,11 +79,18 @@ def mutual_matches(sims: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours of a (Nq, Nc) similarity matrix: query and candidate indices."""
     if sims.shape[0] == 0 or sims.shape[1] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    fw = sims.argmax(1)  # best candidate patch of each query patch
-    bw = sims.argmax(0)  # best query patch of each candidate patch
-    q = torch.arange(sims.shape[0])
-    keep = bw[fw] == q
-    return q[keep].numpy(), fw[keep].numpy()
+    qi, ci = batch_mutual_matches(sims.unsqueeze(0))[0]
+    return qi, ci
+
+
+def batch_mutual_matches(sims: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Mutual nearest neighbours of each candidate of a (C, Nq, Nc) similarity block (C candidates
+    with Nc patches each), from two reductions over the whole block."""
+    fw = sims.max(2).indices  # (C, Nq): best candidate patch of each query patch
+    bw = sims.max(1).indices  # (C, Nc): best query patch of each candidate patch
+    q = torch.arange(sims.shape[1])
+    mutual = bw.gather(1, fw) == q  # (C, Nq)
+    return [(q[m].numpy(), f[m].numpy()) for m, f in zip(mutual, fw, strict=True)]
 
 
 def rapid_score(q_xy: np.ndarray, c_xy: np.ndarray, step: np.ndarray, extent: np.ndarray, num_query: int) -> float:
@@ -99,11 +106,17 @@ def rapid_score(q_xy: np.ndarray, c_xy: np.ndarray, step: np.ndarray, extent: np
     return float((((extent[0] - r[:, 0]) ** 2) + ((extent[1] - r[:, 1]) ** 2)).sum() / num_query)
 
 
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (M, 3) arrays (``np.cross`` costs more in checks than in work here)."""
+    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)
+
+
 def _inverse3(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverses of (M, 3, 3) matrices by their adjugates, and which were invertible."""
     a, b, c = m[..., 0], m[..., 1], m[..., 2]  # columns
-    rows = np.stack([np.cross(b, c), np.cross(c, a), np.cross(a, b)], axis=1)  # adj(m), row by row
-    det = np.einsum("mi,mi->m", a, rows[:, 0])
+    rows = np.stack([_cross(b, c), _cross(c, a), _cross(a, b)], axis=1)  # adj(m), row by row
+    det = (a * rows[:, 0]).sum(1)
     ok = np.abs(det) > 1e-12
     return rows / np.where(ok, det, 1.0)[:, None, None], ok
 
@@ -209,21 +222,29 @@ def fuse(per_size: np.ndarray, weights: Sequence[float], global_sims: np.ndarray
 
 
 def candidate_scores(query: list[SizeGroup], candidates: Sequence[list[SizeGroup]], settings: MatchSettings) -> np.ndarray:
-    """(K, S) spatial scores of each candidate, per patch size. The similarity matrices of a
-    chunk of candidates come from one matrix product per size."""
+    """(K, S) spatial scores of each candidate, per patch size. Candidates with as many patches
+    (images of one size) are matched a chunk at a time: their similarity matrices are written
+    into one reused (C, Nq, Nc) buffer, then two reductions find every mutual match."""
     k, s = len(candidates), len(query)
     out = np.zeros((k, s))
     for j, qg in enumerate(query):
-        for c0 in range(0, k, CANDIDATE_CHUNK):
-            chunk = [candidates[i][j] for i in range(c0, min(k, c0 + CANDIDATE_CHUNK))]
-            stacked = torch.cat([g.descriptors for g in chunk])
-            sims = qg.descriptors @ stacked.T  # (Nq, sum of Nc)
-            start = 0
-            for i, g in enumerate(chunk):
-                n = len(g.descriptors)
-                qi, ci = mutual_matches(sims[:, start:start + n])
-                out[c0 + i, j] = score_pair(qg, g, qi, ci, settings)
-                start += n
+        order = sorted(range(k), key=lambda i: len(candidates[i][j].descriptors))
+        buf = None
+        start = 0
+        while start < k:
+            n = len(candidates[order[start]][j].descriptors)
+            stop = start
+            while stop < k and stop - start < CANDIDATE_CHUNK and len(candidates[order[stop]][j].descriptors) == n:
+                stop += 1
+            ids = order[start:stop]
+            if n and len(qg.descriptors):
+                if buf is None or buf.shape[1:] != (len(qg.descriptors), n):
+                    buf = torch.empty(CANDIDATE_CHUNK, len(qg.descriptors), n)
+                for c, i in enumerate(ids):
+                    torch.mm(qg.descriptors, candidates[i][j].descriptors.T, out=buf[c])
+                for i, (qi, ci) in zip(ids, batch_mutual_matches(buf[: len(ids)]), strict=True):
+                    out[i, j] = score_pair(qg, candidates[i][j], qi, ci, settings)
+            start = stop
     return out
 
 
