@@ -70,7 +70,8 @@ def test_evaluate_file_reloads(tmp_path):
     assert doc["num_queries"] == 40 and doc["predictions_file"] == "run.BR.predictions.npz"
     assert doc["config"]["bootstrap"] == 300 and doc["config"]["dataset"] == "toy"
     assert set(doc) == {"format", "version", "dataset", "variant", "method", "recalls", "intervals", "num_queries",
-                        "num_database", "descriptor_dim", "fingerprint", "index", "predictions_file", "config"}
+                        "num_database", "descriptor_dim", "fingerprint", "index", "predictions_file", "config",
+                        "auc_pr", "recall_at_100_precision", "precision_at_recall", "pr_curve"}
     run = load_results(out)
     assert run.source == "mrnetvlad" and run.has_predictions and run.version == 1
     np.testing.assert_array_equal(run.predictions, preds)

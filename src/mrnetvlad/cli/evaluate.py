@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from mrnetvlad.cli.common import KeyValueAction, add_config_args, add_model_args, conf_from_args
+from mrnetvlad.cli.loop_args import add_loop_closure_args, parse_loop_closure_args
 from mrnetvlad.config import VARIANTS
 from mrnetvlad.data.registry import list_datasets, spec_forms
 from mrnetvlad.errors import MRNetVLADError
@@ -46,6 +47,7 @@ def register(sub) -> None:
                    "describing the images; each image is looked up by its path relative to its side's folder, after "
                    "the file's --prefix")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the intervals (0: none)")
+    add_loop_closure_args(p)
     add_model_args(p)
     add_config_args(p, EvaluateConfig, "evaluate", required=("dataset",))
     p.set_defaults(func=run)
@@ -60,12 +62,16 @@ def parse_index_param(text: str) -> tuple[str, int | float | str]:
 
 
 def run(args) -> int:
-    from mrnetvlad.evaluation.report import format_table
+    from mrnetvlad.evaluation.report import format_loop_closure, format_table
     from mrnetvlad.pipelines.evaluate import main
 
+    parse_loop_closure_args(args)
     res = main(conf_from_args(EvaluateConfig, args), args.json)
     variants = res["variants"] if "variants" in res else {res["variant"]: res}
     print(format_table(variants))
+    extra = format_loop_closure(variants)
+    if extra:
+        print(extra)
     if args.json:
         print(f"wrote {args.json}")
     return 0

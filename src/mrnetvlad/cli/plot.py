@@ -1,4 +1,4 @@
-"""``mrnetvlad plot recall|resolution|clusters ... --out FILE.png``."""
+"""``mrnetvlad plot recall|pr|resolution|clusters ... --out FILE.png``."""
 
 from __future__ import annotations
 
@@ -22,6 +22,16 @@ def register(sub) -> None:
     r.add_argument("--title", default=None, help="figure title")
     r.add_argument("--max-n", type=int, default=None, help="largest N drawn (default: all)")
     r.set_defaults(func=run_recall)
+
+    pr = kinds.add_parser(
+        "pr", help="precision-recall curves of several runs in one figure",
+        description="Precision over recall of every variant (and sequence-matching / multi-match curve) in "
+        "the results files, one colour each, AUC in the legend, the 100%%-precision point marked.",
+    )
+    pr.add_argument("files", nargs="+", help="results JSON files (FILE#VARIANT picks one variant)")
+    pr.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    pr.add_argument("--title", default=None, help="figure title")
+    pr.set_defaults(func=run_pr)
 
     s = kinds.add_parser(
         "resolution", help="Recall@1 of BR and BR+MLR as the test-time base resolution is scaled (paper Fig. 3)",
@@ -79,5 +89,13 @@ def run_recall(args) -> int:
     from mrnetvlad.pipelines.score import plot_recall_files
 
     out = plot_recall_files(args.files, args.out, title=args.title, max_n=args.max_n)
+    print(f"wrote {out}")
+    return 0
+
+
+def run_pr(args) -> int:
+    from mrnetvlad.pipelines.score import plot_pr_files
+
+    out = plot_pr_files(args.files, args.out, title=args.title)
     print(f"wrote {out}")
     return 0

@@ -26,7 +26,9 @@ def read_traverses(
     """Two aligned traverses: the ``i``-th image (sorted by name) of each folder is one place.
 
     Positives of query ``i`` are database frames ``i - tolerance .. i + tolerance``. Both folders
-    must hold the same number of images; frame indices are recorded as 1-D positions.
+    must hold the same number of images; frame indices are recorded as 1-D positions, and
+    ``meta["ordered_frames"]`` is True (both sides are traverses, frame ``i`` after ``i - 1``:
+    what sequence matching needs).
     """
     if tolerance < 0:
         raise MRNetVLADError(f"traverses: tolerance must be >= 0 frames, got {tolerance}")
@@ -54,6 +56,7 @@ def read_traverses(
             "query_dir": str(query_dir),
             "db_dir": str(db_dir),
             "tolerance_frames": int(tolerance),
+            "ordered_frames": True,
         },
     )
 

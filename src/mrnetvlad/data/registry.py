@@ -161,9 +161,16 @@ _VPRBENCH_OBTAIN = ("download the VPR-Bench dataset archive (https://github.com/
                     "and unpack it as {folder}/")
 
 
-def _vprbench_entry(name: str, folder: str, description: str, obtain: str = _VPRBENCH_OBTAIN) -> NamedDataset:
-    return NamedDataset(name, description, folder, _VPRBENCH_FILES, obtain.format(folder=folder),
-                        lambda path, radius, check: read_vprbench(path, name=name))
+def _vprbench_entry(name: str, folder: str, description: str, obtain: str = _VPRBENCH_OBTAIN,
+                    ordered_frames: bool = False) -> NamedDataset:
+    """``ordered_frames``: queries and references are both traverses in frame order (sequence
+    matching applies; ``Dataset.meta["ordered_frames"]``)."""
+    def load(path: Path, radius: float | None, check: bool) -> Dataset:
+        ds = read_vprbench(path, name=name)
+        ds.meta["ordered_frames"] = ordered_frames
+        return ds
+
+    return NamedDataset(name, description, folder, _VPRBENCH_FILES, obtain.format(folder=folder), load)
 
 
 def _pitts_entry(name: str, mat: str) -> NamedDataset:
@@ -196,7 +203,7 @@ register_dataset(_vprbench_entry(
     "corridor", "corridor", "VPR-Bench Corridor: 111 queries / 111 refs, +-2 frames",
     "shipped in the project's shared data folder (set MRNETVLAD_DATA to the folder holding {folder}/), "
     "or part of the VPR-Bench datasets (Zaffar et al., IJCV 2021, https://github.com/MubarizZaffar/VPR-Bench), "
-    "downloaded by hand on an offline machine",
+    "downloaded by hand on an offline machine", ordered_frames=True,
 ))
 register_dataset(NamedDataset(
     name="nordland64",
@@ -236,20 +243,20 @@ register_dataset(_csv_entry(
     "download Oxford RobotCar traverses (https://robotcar-dataset.robots.ox.ac.uk/) and write "
     "oxford/query.csv and database.csv as path,easting,northing",
 ))
-for _n, _f, _d in (
+for _n, _f, _d, *_ordered in (
     ("17places", "17places", "VPR-Bench 17 Places"),
     ("crossseason", "CrossSeason_CoHOG_Dataset", "VPR-Bench Cross-Season"),
     ("essex3in1", "ESSEX3IN1_dataset", "VPR-Bench ESSEX3IN1"),
     ("gardenspoint", "GardensPointWalking", "VPR-Bench Gardens Point Walking"),
     ("living", "Living", "VPR-Bench Living room"),
-    ("nordland-vprbench", "Nordland", "VPR-Bench Nordland"),
+    ("nordland-vprbench", "Nordland", "VPR-Bench Nordland", True),
     ("pittsburgh-vprbench", "Pittsburgh", "VPR-Bench Pittsburgh (1000 queries)"),
     ("spedtest", "SPEDTEST", "VPR-Bench SPEDTest"),
     ("synthia-nighttofall", "Synthia-NightToFall", "VPR-Bench Synthia night-to-fall"),
     ("tokyo247-vprbench", "Tokyo247", "VPR-Bench Tokyo 24/7 (315 queries)"),
     ("inria-holidays", "inria_holidays", "VPR-Bench INRIA Holidays"),
 ):
-    register_dataset(_vprbench_entry(_n, _f, _d))
+    register_dataset(_vprbench_entry(_n, _f, _d, ordered_frames=bool(_ordered)))
 
 
 def list_datasets() -> dict[str, str]:

@@ -1,4 +1,4 @@
-"""Figures as PNG files: recall curves, qualitative grids, base-resolution sensitivity,
+"""Figures as PNG files: recall curves, precision-recall curves, qualitative grids, base-resolution sensitivity,
 cluster-assignment maps.
 
 Every function takes plain arrays / dicts (no model objects), draws on a standalone
@@ -106,6 +106,40 @@ def plot_recall_curves(
     ax.set_ylabel("Recall@N (%)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
+    if title:
+        ax.set_title(title)
+    return _save(fig, out)
+
+
+def plot_pr_curves(
+    curves: Mapping[str, Mapping],
+    out: str | Path,
+    title: str | None = None,
+) -> Path:
+    """Precision over recall of several runs, one colour each, the area under each curve in the
+    legend and its 100%-precision point (the largest recall without a false accept) marked.
+
+    Args:
+        curves: label -> ``{"recall": [...], "precision": [...], "auc_pr": a,
+            "recall_at_100_precision": r}`` (a results entry's ``pr_curve`` with its numbers).
+    """
+    if not curves:
+        raise MRNetVLADError("precision-recall plot: no curves given")
+    fig = _new_figure(6.4, 4.8)
+    ax = fig.add_subplot(1, 1, 1)
+    for label, c in curves.items():
+        r, p = np.asarray(c["recall"], dtype=float), np.asarray(c["precision"], dtype=float)
+        (line,) = ax.plot(100 * r, 100 * p, label=f"{label} (AUC {c['auc_pr']:.3f})", linewidth=1.4)
+        r100 = float(c["recall_at_100_precision"])
+        ax.plot([100 * r100], [100.0], marker="o", markersize=6, color=line.get_color(), markeredgecolor="black",
+                markeredgewidth=0.6)
+    ax.plot([], [], linestyle="none", marker="o", color="grey", markeredgecolor="black", label="recall at 100% precision")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 102)
+    ax.set_xlabel("Recall (%)")
+    ax.set_ylabel("Precision (%)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
     if title:
         ax.set_title(title)
     return _save(fig, out)

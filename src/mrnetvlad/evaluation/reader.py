@@ -26,6 +26,10 @@ import numpy as np
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import RESULTS_FORMAT, RESULTS_VERSION
 
+#: The precision-recall keys of an entry kept in :attr:`RunResults.pr` (``docs/results.md``).
+PR_KEYS = ("auc_pr", "recall_at_100_precision", "precision_at_recall", "accept_threshold", "pr_curve",
+           "multi_match", "sequence")
+
 # (dataset spec, radius or None) -> (positives, query names, db_group_size)
 GroundTruthSource = Callable[[str, float | None], tuple[list[np.ndarray], list[str], int]]
 
@@ -54,6 +58,8 @@ class RunResults:
     intervals: dict | None = None
     dataset: str | None = None
     version: int | None = None  # None: the paper's file or an unversioned one of ours
+    # precision-recall fields of the entry (auc_pr, recall_at_100_precision, pr_curve, sequence, ...)
+    pr: dict = field(default_factory=dict)
 
     @property
     def has_predictions(self) -> bool:
@@ -168,6 +174,7 @@ def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
         dataset=None if dataset is None else str(dataset),
         version=version,
         fingerprint=None if doc.get("fingerprint") is None else str(doc["fingerprint"]),
+        pr={k: doc[k] for k in PR_KEYS if k in doc},
     )
     ref = doc.get("predictions_file")
     if not ref:

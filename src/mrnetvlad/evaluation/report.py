@@ -3,18 +3,49 @@
 from __future__ import annotations
 
 
+def _pr_text(r: dict) -> str:
+    auc, r100 = r.get("auc_pr"), r.get("recall_at_100_precision")
+    return f"  {auc:<6.3f} {100 * r100:<7.1f}" if auc is not None and r100 is not None else ""
+
+
 def format_table(variants: dict[str, dict]) -> str:
-    """Recall@N of results entries (``{variant: entry}``): percent, with the R@1 95% interval.
+    """Recall@N of results entries (``{variant: entry}``): percent, with the R@1 95% interval,
+    then the area under the precision-recall curve and the recall at 100% precision (percent)
+    when the entries have them.
 
     The N shown are those of 1, 5, 10, 20 that every entry has.
     """
     ns = [n for n in ("1", "5", "10", "20") if all(n in r["recalls"] for r in variants.values())]
-    head = f"{'variant':<8} " + " ".join(f"R@{n:<5}" for n in ns) + "  R@1 95% CI"
+    pr = all("auc_pr" in r for r in variants.values())
+    head = f"{'variant':<8} " + " ".join(f"R@{n:<5}" for n in ns) + "  R@1 95% CI" + ("    AUC    R@100P" if pr else "")
     lines = [head, "-" * len(head)]
     for v, r in variants.items():
         ci = (r.get("intervals") or {}).get("1")
         ci_txt = f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else ""
-        lines.append(f"{v:<8} " + " ".join(f"{100 * r['recalls'][n]:<7.1f}" for n in ns) + f" {ci_txt}")
+        lines.append(f"{v:<8} " + " ".join(f"{100 * r['recalls'][n]:<7.1f}" for n in ns) + f" {ci_txt:<13}"
+                     + (_pr_text(r) if pr else ""))
+    return "\n".join(lines)
+
+
+def format_loop_closure(variants: dict[str, dict]) -> str:
+    """Sequence-matching rows and accept thresholds of results entries ("" when none)."""
+    lines = []
+    for v, r in variants.items():
+        for length, s in (r.get("sequence") or {}).items():
+            ci = (s.get("intervals") or {}).get("1")
+            ci_txt = f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else ""
+            lines.append(f"{v} {s['method']} L={length}: R@1 {100 * s['recalls']['1']:.1f} {ci_txt}  AUC "
+                         f"{s['auc_pr']:.3f}  R@100P {100 * s['recall_at_100_precision']:.1f}"
+                         f"  ({s['search_seconds']:.2f} s)")
+        for what, e in (("single frame", r), *((f"{s['method']} L={n}", s) for n, s in (r.get("sequence") or {}).items())):
+            a = e.get("accept_threshold")
+            if a:
+                thr = "none reaches it" if a["threshold"] is None else f"accept similarity >= {a['threshold']:.6g}"
+                lines.append(f"{v} {what}: precision {a['target_precision']:g}: {thr} (recall {100 * a['recall']:.1f}%, "
+                             f"precision {100 * a['precision']:.1f}%)")
+        mm = r.get("multi_match")
+        if mm:
+            lines.append(f"{v} multi-match: AUC {mm['auc_pr']:.3f}  R@100P {100 * mm['recall_at_100_precision']:.1f}")
     return "\n".join(lines)
 
 

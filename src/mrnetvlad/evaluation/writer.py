@@ -86,13 +86,15 @@ def variant_entry(
     predictions_file: str | None,
     config: dict,
     fingerprint: str | None = None,
+    pr: dict | None = None,
 ) -> dict:
     """The results entry of one variant (the keys of ``docs/results.md``, in that order).
 
     ``intervals`` maps N to ``[low, high]`` (empty without bootstrap); ``predictions_file`` is
     the ``.npz``'s path relative to the JSON's folder (``None``: not written); ``fingerprint``
     the model identity of this variant (``model_fingerprint(model, variant)``; ``None`` for
-    methods that are not a mrnetvlad model).
+    methods that are not a mrnetvlad model); ``pr`` the precision-recall fields placed after
+    ``intervals`` (``evaluation.pr.pr_summary``: ``auc_pr``, ``recall_at_100_precision``, ...).
     """
     return {
         "dataset": str(dataset),
@@ -100,6 +102,7 @@ def variant_entry(
         "method": str(method),
         "recalls": {str(n): float(r) for n, r in recalls.items()},
         "intervals": {str(n): [float(b) for b in iv] for n, iv in intervals.items()},
+        **(pr or {}),
         "num_queries": int(num_queries),
         "num_database": int(num_database),
         "descriptor_dim": int(descriptor_dim),

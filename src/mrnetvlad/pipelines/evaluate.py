@@ -32,6 +32,11 @@ from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.loop_closure import (
+    LoopClosureConfig,
+    check_loop_closure,
+    loop_closure_fields,
+)
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.pipelines.score import VariantRun, score_variant
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
@@ -64,6 +69,8 @@ class EvaluateConfig:
     precision: str = "fp32"
     features: str | None = None  # "Q.h5,DB.h5": score these extracted descriptors instead
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    # precision-recall settings, accept threshold, similarity matrix, sequence matching
+    loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
 
 
 default_conf = to_dict(EvaluateConfig())
@@ -130,7 +137,7 @@ def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | 
         intervals=run.intervals, num_queries=dataset.num_queries, num_database=dataset.num_database,
         descriptor_dim=run.dim, index=run.index_info,
         predictions_file=predictions_file.name if predictions_file else None, config={**to_dict(conf), **extra},
-        fingerprint=fingerprint,
+        fingerprint=fingerprint, pr=run.pr,
     )
 
 
@@ -139,10 +146,14 @@ def score_outputs(dataset: Dataset, outputs: dict[str, MethodOutput], conf: Eval
     """Score each variant's descriptors (or ranking) and write its predictions to
     ``predictions_path(variant)`` when given. Returns the results entries and the runs."""
     entries, runs = {}, {}
+    for out in outputs.values():  # before any file is written
+        check_loop_closure(conf.loop, dataset, conf.method if out.ranked is not None else None)
     for v, out in outputs.items():
         runs[v] = run = score_variant(dataset, v, out.queries, out.database, conf, out.ranked)
         pred_file = None if predictions_path is None else write_predictions(predictions_path(v), run, dataset)
         entries[v] = variant_results(run, dataset, pred_file, conf, out.info)
+        entries[v].update(loop_closure_fields(dataset, v, out.queries, out.database, conf.loop, conf.top_k, conf.bootstrap,
+                                              conf.seed, predictions_path, len(outputs) > 1, dataset_names(dataset)))
     return entries, runs
 
 
@@ -170,9 +181,11 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
         check_variant(v)
     parse_resize(conf.resize)
     check_method(conf.method, conf.variants)
+    check_loop_closure(conf.loop)
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
     dataset = load_dataset(conf.dataset, radius=conf.radius)
+    check_loop_closure(conf.loop, dataset)
     outputs = describe_features(dataset, conf) if conf.features else describe_with_method(dataset, conf, progress)
     return score_and_write(dataset, outputs, conf, json_path)
 

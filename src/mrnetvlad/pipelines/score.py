@@ -27,7 +27,8 @@ from mrnetvlad.evaluation.intervals import (
     mcnemar_exact,
     paired_bootstrap_difference,
 )
-from mrnetvlad.evaluation.plots import plot_recall_curves
+from mrnetvlad.evaluation.plots import plot_pr_curves, plot_recall_curves
+from mrnetvlad.evaluation.pr import DEFAULT_PR_RECALLS, ranking_pr
 from mrnetvlad.evaluation.reader import RunResults, load_all_results, load_results
 from mrnetvlad.evaluation.recall import (
     DEFAULT_NS,
@@ -67,6 +68,7 @@ class VariantRun:
     similarities: np.ndarray
     index_info: dict
     dim: int
+    pr: dict | None = None  # single-best-match precision-recall (evaluation.pr.ranking_pr)
 
 
 def score_variant(
@@ -93,7 +95,11 @@ def score_variant(
         info = {"index": "method similarity", "k": int(preds.shape[1])}
     ns = ns_within(preds.shape[1]) if ns is None else tuple(int(n) for n in ns)
     scores = score_ranking(preds, dataset.positives, ns, dataset.db_group_size, n_boot=conf.bootstrap, seed=conf.seed)
-    return VariantRun(variant, scores.recalls, scores.intervals, preds, sims, info, int(q_desc.shape[1]))
+    loop = getattr(conf, "loop", None)
+    best = np.where(preds[:, 0] >= 0, sims[:, 0], np.nan) if preds.shape[1] else np.full(len(preds), np.nan)
+    pr = ranking_pr(scores.ranks, best, dataset.positives, getattr(loop, "precision_at_recalls", DEFAULT_PR_RECALLS),
+                    getattr(loop, "target_precision", None))
+    return VariantRun(variant, scores.recalls, scores.intervals, preds, sims, info, int(q_desc.shape[1]), pr)
 
 
 def dataset_ground_truth(spec: str, radius: float | None) -> tuple[list[np.ndarray], list[str], int]:
@@ -261,3 +267,34 @@ def plot_recall_files(
         if run.intervals and run.intervals.get("recalls"):
             bands[label] = run.intervals["recalls"]
     return plot_recall_curves(runs, out, title=title, max_n=max_n, intervals=bands)
+
+
+def pr_curves_of(run: RunResults, label: str) -> dict[str, dict]:
+    """The precision-recall curves a run carries: single frame, multi-match, each sequence."""
+    out = {}
+    for name, e in (("", run.pr), (" multi-match", run.pr.get("multi_match") or {}),
+                    *((f" {s.get('method', 'sequence')} L={n}", s) for n, s in (run.pr.get("sequence") or {}).items())):
+        if e.get("pr_curve"):
+            out[label + name] = {**e["pr_curve"], "auc_pr": e["auc_pr"], "recall_at_100_precision": e["recall_at_100_precision"]}
+    return out
+
+
+def plot_pr_files(paths: Sequence[str | Path], out: str | Path, title: str | None = None) -> Path:
+    """Precision-recall curves of several results files (every variant, sequence and
+    multi-match curve they hold) in one PNG."""
+    if not paths:
+        raise MRNetVLADError("plot pr: give at least one results file")
+    curves: dict[str, dict] = {}
+    for path in paths:
+        for run in load_all_results(path, dataset_ground_truth):
+            label = run.label if not run.dataset or run.dataset in run.label else f"{run.label} [{run.dataset}]"
+            found = pr_curves_of(run, label)
+            if not found:
+                raise MRNetVLADError(f"{run.path}: {run.label} has no precision-recall curve (written before "
+                                     "evaluate recorded one, or a paper file); re-run evaluate")
+            for lb, c in found.items():
+                base, i = lb, 2
+                while lb in curves:
+                    lb, i = f"{base} #{i}", i + 1
+                curves[lb] = c
+    return plot_pr_curves(curves, out, title=title)

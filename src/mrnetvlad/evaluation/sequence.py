@@ -1,0 +1,153 @@
+"""Sequence matching over ordered frames: SeqSLAM and SeqMatch on a similarity matrix.
+
+Queries and database are traverses (frame ``i`` follows frame ``i - 1``). The sequence ending at
+query ``j`` is queries ``j - L + 1 .. j`` (causal: what a robot has seen so far); it is matched
+to the database along straight trajectories ending at frame ``d``: query ``j - k`` meets
+database frame ``d - round(v * k)`` for ``k = 0 .. L - 1`` and each velocity ``v`` (database
+frames per query frame). A trajectory's cost is the mean of its cells' costs; the first
+``L - 1`` queries use the query frames they have, and a cell before the database's first frame
+costs the worst cost of the matrix. The score of ``(j, d)`` is minus the lowest cost over the velocities, so higher is better
+like a similarity and precision-recall sweeps it unchanged.
+
+Methods (:data:`SEQUENCE_METHODS`):
+
+* ``seqslam`` (Milford & Wyeth 2012): cell cost is the descriptor distance after local contrast
+  enhancement: each cell minus the mean, over the standard deviation, of the distances from the
+  same query to the ``2 * window + 1`` database frames around it (mirrored at the ends); velocities 0.8, 1, 1.25.
+* ``seqmatch`` (the SeqNet paper's baseline): the plain descriptor distance summed along
+  aligned sequences (velocity 1).
+
+Descriptor distance: ``sqrt(max(0, 2 - 2 s))`` of the similarity ``s`` (the Euclidean distance
+of L2-normalised descriptors). Everything is whole-matrix numpy: one shifted add per (velocity,
+offset), no loop over queries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+
+
+@dataclass(frozen=True)
+class SequenceMethod:
+    """A sequence matcher: whether it contrast-enhances, its default velocities, its help."""
+
+    name: str
+    enhance: bool
+    velocities: tuple[float, ...]
+    help: str
+
+
+SEQUENCE_METHODS: dict[str, SequenceMethod] = {
+    m.name: m for m in (
+        SequenceMethod("seqslam", True, (0.8, 1.0, 1.25),
+                       "SeqSLAM: contrast-enhanced distances, best straight trajectory over the velocities"),
+        SequenceMethod("seqmatch", False, (1.0,), "SeqMatch: summed descriptor distances along aligned sequences"),
+    )
+}
+DEFAULT_WINDOW = 10
+
+
+def get_sequence_method(name: str) -> SequenceMethod:
+    """The registered method ``name`` (one line naming the choices otherwise)."""
+    if name not in SEQUENCE_METHODS:
+        raise MRNetVLADError(f"seq_method: unknown {name!r}, expected one of {', '.join(SEQUENCE_METHODS)}")
+    return SEQUENCE_METHODS[name]
+
+
+def check_sequence_settings(lengths: Sequence[int], velocities: Sequence[float] | None, num_queries: int,
+                            num_database: int, window: int = DEFAULT_WINDOW) -> None:
+    """Refuse lengths outside ``1 .. min(traverse lengths)``, velocities <= 0 or an empty list."""
+    frames = min(num_queries, num_database)
+    for n in lengths:
+        if int(n) != n or n < 1:
+            raise MRNetVLADError(f"sequence: length {n} must be an integer >= 1")
+        if n > frames:
+            raise MRNetVLADError(f"sequence: length {n} is longer than the traverse ({num_queries} queries, "
+                                 f"{num_database} database frames)")
+    if velocities is not None:
+        if len(velocities) == 0:
+            raise MRNetVLADError("velocities: empty, expected e.g. 0.8,1,1.25")
+        bad = [v for v in velocities if not (float(v) > 0 and np.isfinite(float(v)))]
+        if bad:
+            raise MRNetVLADError(f"velocities: {bad[0]} is not > 0 (database frames per query frame)")
+    if window < 1:
+        raise MRNetVLADError(f"seq_window: {window} must be >= 1 frame")
+
+
+def distance_matrix(similarity: np.ndarray) -> np.ndarray:
+    """``sqrt(max(0, 2 - 2 s))`` in float32 (a new array)."""
+    d = np.asarray(similarity, dtype=np.float32) * np.float32(-2.0)
+    d += np.float32(2.0)
+    np.maximum(d, 0, out=d)
+    return np.sqrt(d, out=d)
+
+
+def contrast_enhance(dist: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarray:
+    """SeqSLAM's local contrast enhancement along the database axis: ``(d - mean) / std`` over
+    the ``2 * window + 1`` database frames around each cell (mirrored at the traverse's ends)."""
+    from scipy.ndimage import uniform_filter1d
+
+    # centred per query first: the z-scores are the same and E[x^2] - E[x]^2 cancels less
+    d = np.asarray(dist, dtype=np.float32) - np.asarray(dist, dtype=np.float32).mean(axis=1, keepdims=True)
+    size = 2 * int(window) + 1
+    mean = uniform_filter1d(d, size, axis=1, mode="reflect")
+    var = uniform_filter1d(np.square(d), size, axis=1, mode="reflect")
+    var -= np.square(mean)
+    np.maximum(var, 0, out=var)
+    std = np.sqrt(var, out=var)
+    std += np.float32(1e-6)  # a flat window (identical frames) must not divide by zero
+    d -= mean
+    d /= std
+    return d
+
+
+def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float]) -> np.ndarray:
+    """Mean cell cost of the best straight trajectory ending at each (query, database) cell.
+
+    A trajectory has ``min(j + 1, length)`` cells (the queries there are); a cell before the
+    database's first frame costs the matrix's worst cost, so a short database history never
+    wins by being short."""
+    nq, nd = cost.shape
+    worst = np.float32(cost.max())
+    best = np.full((nq, nd), np.inf, dtype=np.float32)
+    acc = np.empty((nq, nd), dtype=np.float32)
+    count = np.minimum(np.arange(nq) + 1, length).astype(np.float32)[:, None]
+    for v in velocities:
+        acc[...] = 0
+        for k in range(min(length, nq)):
+            s = int(np.rint(float(v) * k))
+            if s < nd:
+                acc[k:, s:] += cost[: nq - k, : nd - s]
+            acc[k:, : min(s, nd)] += worst
+        acc /= count
+        np.minimum(best, acc, out=best)
+    return best
+
+
+def sequence_scores(similarity: np.ndarray, length: int, method: str = "seqslam",
+                    velocities: Sequence[float] | None = None, window: int = DEFAULT_WINDOW) -> np.ndarray:
+    """(queries x database) sequence scores, higher is better (minus the trajectory cost)."""
+    m = get_sequence_method(method)
+    sim = np.asarray(similarity)
+    vel = tuple(m.velocities if velocities is None else velocities)
+    check_sequence_settings([length], vel, sim.shape[0], sim.shape[1], window)
+    cost = distance_matrix(sim)
+    if m.enhance:
+        cost = contrast_enhance(cost, window)
+    out = trajectory_cost(cost, int(length), vel)
+    np.negative(out, out=out)
+    return out
+
+
+def top_k(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` best database indices of every row (best first) and their scores."""
+    k = min(int(k), scores.shape[1])
+    part = np.argpartition(-scores, k - 1, axis=1)[:, :k]
+    vals = np.take_along_axis(scores, part, axis=1)
+    order = np.argsort(-vals, axis=1, kind="stable")
+    return np.take_along_axis(part, order, axis=1).astype(np.int64), np.take_along_axis(vals, order, axis=1)
