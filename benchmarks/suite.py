@@ -1,4 +1,4 @@
-"""The suite's command line and its run: the targets P1..P9, one module each."""
+"""The suite's command line and its run: the targets P1..P9 and P11, one module each."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from benchmarks import (
     p7_peak,
     p8_bf16,
     p9_int8,
+    p11_sequence,
     timing,
 )
 from benchmarks.timing import SIZES, Context, Sizes
@@ -30,7 +31,7 @@ from mrnetvlad.retrieval.search import parse_index_spec
 PROG = "python -m benchmarks"
 #: target id -> its module (each has ``ID``, ``TARGETS`` and ``run(sizes, ctx) -> list[dict]``)
 MODULES: dict[str, ModuleType] = {
-    m.ID: m for m in (p1_aggregation, p2_multires, p3_extract, p4_memory, p5_index, p6_cache, p7_peak, p8_bf16, p9_int8)
+    m.ID: m for m in (p1_aggregation, p2_multires, p3_extract, p4_memory, p5_index, p6_cache, p7_peak, p8_bf16, p9_int8, p11_sequence)
 }
 
 

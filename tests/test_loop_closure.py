@@ -20,7 +20,13 @@ from mrnetvlad.evaluation.pr import (
     single_match_curve,
     threshold_for_precision,
 )
-from mrnetvlad.evaluation.sequence import contrast_enhance, distance_matrix, sequence_scores, top_k
+from mrnetvlad.evaluation.sequence import (
+    contrast_enhance,
+    distance_matrix,
+    match_last_frames,
+    sequence_scores,
+    top_k,
+)
 from tests.conftest import write_random_images
 
 
@@ -124,7 +130,7 @@ def reference_scores(sim, length, velocities, enhance, window):
                 cells = []
                 for k in range(min(length, j + 1)):
                     i = d - int(np.rint(v * k))
-                    cells.append(cost[j - k, i] if i >= 0 else cost.max())
+                    cells.append(cost[j - k, i] if i >= 0 else cost[j - k].max())
                 out[j, d] = max(out[j, d], -np.mean(cells))
     return out
 
@@ -135,6 +141,15 @@ def test_vectorised_sequence_search_equals_per_cell_loops(method, velocities, en
     sim = rng.uniform(-0.2, 0.9, (14, 17)).astype(np.float32)
     got = sequence_scores(sim, 4, method, velocities, window=3)
     assert np.allclose(got, reference_scores(sim, 4, velocities, enhance, 3), atol=1e-5)
+
+
+def test_last_frames_of_a_stream_match_as_in_the_traverse():
+    rng = np.random.default_rng(6)
+    sim = rng.uniform(-0.2, 0.9, (30, 25)).astype(np.float32)
+    full = sequence_scores(sim, 5, "seqslam", window=4)
+    idx, val = match_last_frames(sim[12:17], "seqslam", window=4, k=3)
+    assert idx.tolist() == np.argsort(-full[16])[:3].tolist()
+    assert np.allclose(val, np.sort(full[16])[::-1][:3], atol=1e-5)
 
 
 def test_contrast_enhancement_is_a_local_z_score():

@@ -6,7 +6,7 @@ to the database along straight trajectories ending at frame ``d``: query ``j - k
 database frame ``d - round(v * k)`` for ``k = 0 .. L - 1`` and each velocity ``v`` (database
 frames per query frame). A trajectory's cost is the mean of its cells' costs; the first
 ``L - 1`` queries use the query frames they have, and a cell before the database's first frame
-costs the worst cost of the matrix. The score of ``(j, d)`` is minus the lowest cost over the velocities, so higher is better
+costs the worst cost of its query's row. The score of ``(j, d)`` is minus the lowest cost over the velocities, so higher is better
 like a similarity and precision-recall sweeps it unchanged.
 
 Methods (:data:`SEQUENCE_METHODS`):
@@ -110,10 +110,10 @@ def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float]) 
     """Mean cell cost of the best straight trajectory ending at each (query, database) cell.
 
     A trajectory has ``min(j + 1, length)`` cells (the queries there are); a cell before the
-    database's first frame costs the matrix's worst cost, so a short database history never
-    wins by being short."""
+    database's first frame costs the worst cost of its query's row, so a short database history
+    never wins by being short (and a row's scores depend on its own sequence only)."""
     nq, nd = cost.shape
-    worst = np.float32(cost.max())
+    worst = cost.max(axis=1).astype(np.float32)
     best = np.full((nq, nd), np.inf, dtype=np.float32)
     acc = np.empty((nq, nd), dtype=np.float32)
     count = np.minimum(np.arange(nq) + 1, length).astype(np.float32)[:, None]
@@ -123,7 +123,7 @@ def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float]) 
             s = int(np.rint(float(v) * k))
             if s < nd:
                 acc[k:, s:] += cost[: nq - k, : nd - s]
-            acc[k:, : min(s, nd)] += worst
+            acc[k:, : min(s, nd)] += worst[: nq - k, None]
         acc /= count
         np.minimum(best, acc, out=best)
     return best
@@ -151,3 +151,17 @@ def top_k(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     vals = np.take_along_axis(scores, part, axis=1)
     order = np.argsort(-vals, axis=1, kind="stable")
     return np.take_along_axis(part, order, axis=1).astype(np.int64), np.take_along_axis(vals, order, axis=1)
+
+
+def match_last_frames(similarity: np.ndarray, method: str = "seqslam", velocities: Sequence[float] | None = None,
+                      window: int = DEFAULT_WINDOW, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Sequence match of a stream's last frames: ``similarity`` is (L x database), row ``i`` the
+    ``i``-th of the last L query frames in time order (the newest last). Returns the ``k`` best
+    database frames ending the best sequences and their scores (higher is better), the same
+    numbers :func:`sequence_scores` gives that query in a whole traverse."""
+    sim = np.asarray(similarity)
+    if sim.ndim != 2 or sim.shape[0] < 1:
+        raise MRNetVLADError(f"sequence: expected (frames x database) similarities, got shape {sim.shape}")
+    scores = sequence_scores(sim, sim.shape[0], method, velocities, window)
+    idx, val = top_k(scores[-1:], k)
+    return idx[0], val[0]

@@ -149,12 +149,14 @@ def sequence_entry(dataset: Dataset, similarity: np.ndarray, length: int, loop: 
 
 def loop_closure_fields(dataset: Dataset, variant: str, queries: np.ndarray, database: np.ndarray, loop: LoopClosureConfig,
                         k: int, bootstrap: int, seed: int, predictions_path: Callable[[str], Path] | None,
-                        several: bool, names: tuple[list[str], list[str]] | None = None) -> dict:
+                        several: bool, names: tuple[list[str], list[str]] | None = None,
+                        similarity: np.ndarray | None = None) -> dict:
     """What the loop-closure settings add to a variant's entry (``multi_match``, ``sequence``),
-    writing the similarity matrix and the sequence predictions when asked."""
+    writing the similarity matrix and the sequence predictions when asked. ``similarity``: the
+    (queries x database) matrix when it exists already (``queries``/``database`` are then unused)."""
     if not needs_similarity(loop):
         return {}
-    sim = similarity_matrix(queries, database)
+    sim = similarity_matrix(queries, database) if similarity is None else similarity
     extra: dict = {}
     if loop.save_similarity:
         out = similarity_path(loop.save_similarity, variant, several)

@@ -2,7 +2,7 @@
 
 Writes ``OUT/table.md``, ``OUT/table.png`` and ``OUT/table.json`` (every cell a results entry,
 ``docs/results.md``): R@1/5/20 per dataset (best **bold**, second
-*italic*), the 95% bootstrap interval of R@1, descriptor size and wall time of each method. The
+*italic*), the 95% bootstrap interval of R@1, the precision-recall AUC and recall at 100% precision, descriptor size and wall time of each method. The
 paper's own numbers for the same datasets (its VPR-Bench supplementary table, R@1/5; models
 trained on Pittsburgh 30k) are printed beside ours, clearly labelled. Descriptors of each
 (dataset, method) are cached in ``OUT/cache`` and reused when the settings match.
@@ -191,8 +191,8 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
     ns = ("1", "5", "20")
     lines = []
     head = "| method | dim | " + " | ".join(
-        f"{ds} R@1 | R@5 | R@20 | R@1 95% CI | s" for ds in cells) + " |"
-    lines += [head, "|" + "---|" * (2 + 5 * len(cells))]
+        f"{ds} R@1 | R@5 | R@20 | R@1 95% CI | AUC | R@100P | s" for ds in cells) + " |"
+    lines += [head, "|" + "---|" * (2 + 7 * len(cells))]
     marks = {ds: {n: dict(zip(labels, _rank_marks([cells[ds].get(lb, {}).get("recalls", {}).get(n) for lb in labels])))
                   for n in ns} for ds in cells}
     for lb in labels:
@@ -201,17 +201,21 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
         for ds in cells:
             c = cells[ds].get(lb)
             if c is None:
-                row += ["–"] * 5
+                row += ["–"] * 7
                 continue
             row += [_fmt(c["recalls"][n], marks[ds][n][lb]) if n in c["recalls"] else "–" for n in ns]
             ci = (c.get("intervals") or {}).get("1")
             row.append(f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
+            # precision-recall of the best matches (evaluation.pr): area, recall at 100% precision (%)
+            row.append(f"{c['auc_pr']:.3f}" if c.get("auc_pr") is not None else "–")
+            row.append(f"{100 * c['recall_at_100_precision']:.1f}" if c.get("recall_at_100_precision") is not None else "–")
             row.append(f"{c['describe_seconds']:.0f}")
         lines.append("| " + " | ".join(row) + " |")
     sizes = ", ".join(f"{ds}: {next(iter(cells[ds].values()))['num_queries']} queries x "
                       f"{next(iter(cells[ds].values()))['num_database']} database at {conf.resize.get(ds, '640x480')}"
                       for ds in cells if cells[ds])
     lines += ["", f"Ours: untrained (ImageNet VGG-16, k-means vocabulary on each test database); {sizes}. "
+              "AUC = area under the single-best-match precision-recall curve, R@100P = recall at 100% precision (%). "
               "s = wall seconds to describe database + queries on this machine. Best **bold**, second *italic*."]
     paper = [ds for ds in cells if PAPER_KEY.get(ds.split("/")[0]) in PAPER_VPRBENCH]
     if paper:
