@@ -22,6 +22,7 @@ from benchmarks import (
     p8_bf16,
     p9_int8,
     p10_maps,
+    p11_sequence,
     p12_rerank,
     timing,
 )
@@ -33,7 +34,7 @@ PROG = "python -m benchmarks"
 #: target id -> its module (each has ``ID``, ``TARGETS`` and ``run(sizes, ctx) -> list[dict]``)
 MODULES: dict[str, ModuleType] = {
     m.ID: m for m in (p1_aggregation, p2_multires, p3_extract, p4_memory, p5_index, p6_cache, p7_peak, p8_bf16,
-                      p9_int8, p10_maps, p12_rerank)
+                      p9_int8, p10_maps, p11_sequence, p12_rerank)
 }
 
 

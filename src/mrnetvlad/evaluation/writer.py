@@ -87,6 +87,7 @@ def variant_entry(
     config: dict,
     fingerprint: str | None = None,
     rerank: dict | None = None,
+    pr: dict | None = None,
 ) -> dict:
     """The results entry of one variant (the keys of ``docs/results.md``, in that order).
 
@@ -96,6 +97,8 @@ def variant_entry(
     methods that are not a mrnetvlad model). ``rerank``: a re-ranked run's fields (recalls and
     intervals are then those after re-ranking): ``global_recalls``, ``global_intervals``,
     ``global_predictions_file``, ``rerank`` (settings and costs), placed before ``config``.
+    ``pr``: the precision-recall fields placed after
+    ``intervals`` (``evaluation.pr.pr_summary``: ``auc_pr``, ``recall_at_100_precision``, ...).
     """
     entry = {
         "dataset": str(dataset),
@@ -103,6 +106,7 @@ def variant_entry(
         "method": str(method),
         "recalls": {str(n): float(r) for n, r in recalls.items()},
         "intervals": {str(n): [float(b) for b in iv] for n, iv in intervals.items()},
+        **(pr or {}),
         "num_queries": int(num_queries),
         "num_database": int(num_database),
         "descriptor_dim": int(descriptor_dim),

@@ -33,6 +33,11 @@ from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.loop_closure import (
+    LoopClosureConfig,
+    check_loop_closure,
+    loop_closure_fields,
+)
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.pipelines.rerank import Reranker, make_reranker, model_of_settings
 from mrnetvlad.pipelines.score import VariantRun, score_variant
@@ -67,6 +72,8 @@ class EvaluateConfig:
     features: str | None = None  # "Q.h5,DB.h5": score these extracted descriptors instead
     rerank: str | None = None  # "patches[:KEY=VALUE,...]": re-rank the top K by patches (pipelines.rerank)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    # precision-recall settings, accept threshold, similarity matrix, sequence matching
+    loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
 
 
 default_conf = to_dict(EvaluateConfig())
@@ -140,7 +147,7 @@ def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | 
         intervals=run.intervals, num_queries=dataset.num_queries, num_database=dataset.num_database,
         descriptor_dim=run.dim, index=run.index_info,
         predictions_file=predictions_file.name if predictions_file else None, config={**to_dict(conf), **extra},
-        fingerprint=fingerprint, rerank=rerank,
+        fingerprint=fingerprint, rerank=rerank, pr=run.pr,
     )
 
 
@@ -151,6 +158,8 @@ def score_outputs(dataset: Dataset, outputs: dict[str, MethodOutput], conf: Eval
     ``predictions_path(variant)`` when given. Returns the results entries and the runs.
     With ``reranker`` the runs are re-ranked ones; the global run's predictions go beside."""
     entries, runs = {}, {}
+    for out in outputs.values():  # before any file is written
+        check_loop_closure(conf.loop, dataset, conf.method if out.ranked is not None else None)
     for v, out in outputs.items():
         runs[v] = run = score_variant(dataset, v, out.queries, out.database, conf, out.ranked)
         fields = None
@@ -158,6 +167,8 @@ def score_outputs(dataset: Dataset, outputs: dict[str, MethodOutput], conf: Eval
             runs[v], fields = rerank_variant(reranker, dataset, run, out, conf, predictions_path)
         pred_file = None if predictions_path is None else write_predictions(predictions_path(v), runs[v], dataset)
         entries[v] = variant_results(runs[v], dataset, pred_file, conf, out.info, fields)
+        entries[v].update(loop_closure_fields(dataset, v, out.queries, out.database, conf.loop, conf.top_k, conf.bootstrap,
+                                              conf.seed, predictions_path, len(outputs) > 1, dataset_names(dataset)))
     return entries, runs
 
 
@@ -213,10 +224,12 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
         check_variant(v)
     parse_resize(conf.resize)
     check_method(conf.method, conf.variants)
+    check_loop_closure(conf.loop)
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")
     reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
+    check_loop_closure(conf.loop, dataset)
     outputs = (feature_file_descriptors(dataset, conf) if conf.features else
                method_descriptors(dataset, conf, progress, reranker.keep_model if reranker else None))
     return score_and_write(dataset, outputs, conf, json_path, reranker)

@@ -23,6 +23,7 @@ from tqdm import tqdm
 from mrnetvlad.config import parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.pr import ranking_pr
 from mrnetvlad.evaluation.scoring import score_ranking
 from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.fingerprint import check_same_model
@@ -70,8 +71,11 @@ def rerank_run(dataset: Dataset, run: VariantRun, store: PatchStore, q_names: Se
                                                 settings, seed, progress)
     ns = [int(n) for n in run.recalls]
     scores = score_ranking(preds, dataset.positives, ns, dataset.db_group_size, n_boot=n_boot, seed=seed)
+    # precision-recall after re-ranking: the new top-1's (global) similarity is what a threshold sweeps
+    best = np.where(preds[:, 0] >= 0, sims[:, 0], np.nan) if preds.shape[1] else np.full(len(preds), np.nan)
+    pr = None if run.pr is None else ranking_pr(scores.ranks, best, dataset.positives)
     new = dataclasses.replace(run, recalls=scores.recalls, intervals=scores.intervals, predictions=preds,
-                              similarities=sims)
+                              similarities=sims, pr=pr)
     info = {"method": "patches", "settings": dataclasses.asdict(settings), "k": int(min(settings.k, preds.shape[1])),
             "cell": store.cell, "seconds_per_query": round(per_query, 4), "patch_seconds": round(store.seconds, 2),
             "patches_per_image": round(float(np.mean([len(p) for p in store.patches.values()])), 1),
