@@ -26,7 +26,7 @@ def register(sub) -> None:
     pr = kinds.add_parser(
         "pr", help="precision-recall curves of several runs in one figure",
         description="Precision over recall of every variant (and sequence-matching / multi-match curve) in "
-        "the results files, one colour each, AUC in the legend, the 100%%-precision point marked.",
+        "the results files, one colour each, AUC in the legend, the 100%-precision point marked.",
     )
     pr.add_argument("files", nargs="+", help="results JSON files (FILE#VARIANT picks one variant)")
     pr.add_argument("--out", type=Path, required=True, help="PNG file to write")
