@@ -19,7 +19,7 @@ Methods (:data:`SEQUENCE_METHODS`):
 
 Descriptor distance: ``sqrt(max(0, 2 - 2 s))`` of the similarity ``s`` (the Euclidean distance
 of L2-normalised descriptors). Everything is whole-matrix numpy: one shifted add per (velocity,
-offset), no loop over queries.
+offset), no loop over queries (blocks of query rows, for the cache).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from mrnetvlad.errors import MRNetVLADError
 
@@ -90,42 +91,56 @@ def distance_matrix(similarity: np.ndarray) -> np.ndarray:
 def contrast_enhance(dist: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarray:
     """SeqSLAM's local contrast enhancement along the database axis: ``(d - mean) / std`` over
     the ``2 * window + 1`` database frames around each cell (mirrored at the traverse's ends)."""
-    from scipy.ndimage import uniform_filter1d
+    from scipy.ndimage import uniform_filter1d  # a running-sum box filter: O(1) per cell
 
+    d = np.array(dist, dtype=np.float32)
     # centred per query first: the z-scores are the same and E[x^2] - E[x]^2 cancels less
-    d = np.asarray(dist, dtype=np.float32) - np.asarray(dist, dtype=np.float32).mean(axis=1, keepdims=True)
-    size = 2 * int(window) + 1
-    mean = uniform_filter1d(d, size, axis=1, mode="reflect")
-    var = uniform_filter1d(np.square(d), size, axis=1, mode="reflect")
+    d -= d.mean(axis=1, keepdims=True)
+    size = 2 * min(int(window), d.shape[1] - 1) + 1
+    mean = uniform_filter1d(d, size, axis=1, mode="mirror")
+    var = uniform_filter1d(np.square(d), size, axis=1, mode="mirror")
     var -= np.square(mean)
     np.maximum(var, 0, out=var)
-    std = np.sqrt(var, out=var)
-    std += np.float32(1e-6)  # a flat window (identical frames) must not divide by zero
+    np.sqrt(var, out=var)
+    var += np.float32(1e-6)  # a flat window (identical frames) must not divide by zero
     d -= mean
-    d /= std
+    d /= var
     return d
 
 
-def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float]) -> np.ndarray:
+def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float], block: int = 64) -> np.ndarray:
     """Mean cell cost of the best straight trajectory ending at each (query, database) cell.
 
     A trajectory has ``min(j + 1, length)`` cells (the queries there are); a cell before the
     database's first frame costs the worst cost of its query's row, so a short database history
-    never wins by being short (and a row's scores depend on its own sequence only)."""
+    never wins by being short (and a row's scores depend on its own sequence only).
+
+    Whole-matrix shifted adds, one per (velocity, offset), done ``block`` query rows at a time
+    so that the running sums and the ``block + length`` cost rows they read stay in cache."""
     nq, nd = cost.shape
     worst = cost.max(axis=1).astype(np.float32)
-    best = np.full((nq, nd), np.inf, dtype=np.float32)
-    acc = np.empty((nq, nd), dtype=np.float32)
     count = np.minimum(np.arange(nq) + 1, length).astype(np.float32)[:, None]
-    for v in velocities:
-        acc[...] = 0
-        for k in range(min(length, nq)):
-            s = int(np.rint(float(v) * k))
-            if s < nd:
-                acc[k:, s:] += cost[: nq - k, : nd - s]
-            acc[k:, : min(s, nd)] += worst[: nq - k, None]
-        acc /= count
-        np.minimum(best, acc, out=best)
+    shifts = {float(v): [int(np.rint(float(v) * k)) for k in range(min(length, nq))] for v in velocities}
+    best = np.empty((nq, nd), dtype=np.float32)
+    acc = np.empty((min(block, nq), nd), dtype=np.float32)
+    for a in range(0, nq, block):
+        b = min(a + block, nq)
+        out = best[a:b]
+        out[...] = np.inf
+        run = acc[: b - a]
+        for steps in shifts.values():
+            run[...] = 0
+            for k, s in enumerate(steps):
+                first = max(a, k)  # rows j >= k have a query k frames back
+                if first >= b:
+                    break
+                dst, src = run[first - a:], slice(first - k, b - k)
+                if s < nd:
+                    dst[:, s:] += cost[src, : nd - s]
+                if s > 0:
+                    dst[:, : min(s, nd)] += worst[src, None]
+            run /= count[a:b]
+            np.minimum(out, run, out=out)
     return best
 
 
@@ -147,10 +162,8 @@ def sequence_scores(similarity: np.ndarray, length: int, method: str = "seqslam"
 def top_k(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` best database indices of every row (best first) and their scores."""
     k = min(int(k), scores.shape[1])
-    part = np.argpartition(-scores, k - 1, axis=1)[:, :k]
-    vals = np.take_along_axis(scores, part, axis=1)
-    order = np.argsort(-vals, axis=1, kind="stable")
-    return np.take_along_axis(part, order, axis=1).astype(np.int64), np.take_along_axis(vals, order, axis=1)
+    vals, idx = torch.from_numpy(np.ascontiguousarray(scores)).topk(k, dim=1, largest=True, sorted=True)
+    return idx.numpy().astype(np.int64), vals.numpy()
 
 
 def match_last_frames(similarity: np.ndarray, method: str = "seqslam", velocities: Sequence[float] | None = None,
