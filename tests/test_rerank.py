@@ -98,6 +98,17 @@ def test_rerank_puts_the_geometrically_consistent_candidate_first(scoring: str) 
     assert order[0] == 3 and scores[0] > scores[1]
 
 
+def test_patch_pca_from_a_patch_file_projects_as_the_fitted_one() -> None:
+    from mrnetvlad.models.whitening import PCAWhitening
+    from mrnetvlad.pipelines.patch_files import pca_from_arrays
+
+    x = np.random.default_rng(4).standard_normal((30, 12)).astype(np.float32)
+    pca = PCAWhitening.fit(x, dim=5)
+    again = pca_from_arrays({"pca_weight": pca.proj.weight.detach().numpy(), "pca_bias": pca.proj.bias.detach().numpy()})
+    t = torch.from_numpy(x)
+    assert torch.allclose(pca(t), again(t))
+
+
 def test_rerank_settings_parse_lists_over_commas() -> None:
     s = parse_rerank("patches:sizes=2,5,8,levels=1,2,4,k=20,scoring=rapid,whiten=false,weights=1,1,2")
     assert (s.sizes, s.levels, s.k, s.scoring, s.whiten, s.weights) == ([2, 5, 8], [1, 2, 4], 20, "rapid", False,
@@ -170,6 +181,19 @@ def test_evaluate_rerank_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
                  f"patches:sizes=2,k=4,dim=6,pca_samples=40,pca_images=6,cache={pfile}", "--json", str(again)]) == 0
     doc2 = json.loads(again.read_text())
     assert doc2["global_recalls"] == doc["global_recalls"] and doc2["rerank"]["patches_per_image"] == 9
+    # an image missing from the patch file is described again with the file's PCA: same patches
+    import h5py
+
+    name = sorted(pf.images)[0]
+    with h5py.File(pfile, "a") as fh:
+        del fh[name]
+    assert main(["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES + f",cache={pfile}",
+                 "--json", str(tmp_path / "third.json")]) == 0
+    pf3 = read_patch_file(pfile)
+    assert set(pf3.images) == set(pf.images) and pf3.images[name]["patch_descriptors"].shape == (13, 6)
+    assert all(np.array_equal(pf3.arrays[k], pf.arrays[k]) for k in ("pca_weight", "pca_bias"))  # not refitted
+    other = sorted(pf.images)[1]  # images the file had are kept as they were
+    assert np.array_equal(pf3.images[other]["patch_descriptors"], pf.images[other]["patch_descriptors"])
     # the matched patches of a query and its re-ranked top candidate
     png = tmp_path / "m.png"
     assert main(["plot", "matches", str(out), "--query", "1", "--out", str(png)]) == 0

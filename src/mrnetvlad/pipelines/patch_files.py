@@ -126,6 +126,17 @@ def _compatible(path: Path, stored: dict, settings: RerankSettings) -> None:
                                  "use the same or another cache file")
 
 
+def pca_from_arrays(arrays: dict[str, np.ndarray]) -> PCAWhitening:
+    """The patch PCA of a patch file (``PatchStore.pca``), to describe new images with it (a
+    query answered online against a stored map)."""
+    weight, bias = np.asarray(arrays["pca_weight"]), np.asarray(arrays["pca_bias"])
+    pca = PCAWhitening(weight.shape[1], weight.shape[0])
+    with torch.no_grad():
+        pca.proj.weight.copy_(torch.from_numpy(weight))
+        pca.proj.bias.copy_(torch.from_numpy(bias))
+    return pca.eval()
+
+
 def to_arrays(p: PatchSet, global_descriptor: np.ndarray | None = None) -> dict[str, np.ndarray]:
     arrays = dict(zip(PATCH_DATASETS, (p.descriptors, p.centres, p.sizes, p.levels), strict=True))
     arrays[DATASET] = global_descriptor
@@ -178,10 +189,7 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
         check_model(model)
         kept: dict[int, list[torch.Tensor]] = {}
         if pca_arrays:
-            pca = PCAWhitening(pca_arrays["pca_weight"].shape[1], pca_arrays["pca_weight"].shape[0])
-            with torch.no_grad():
-                pca.proj.weight.copy_(torch.from_numpy(pca_arrays["pca_weight"]))
-                pca.proj.bias.copy_(torch.from_numpy(pca_arrays["pca_bias"]))
+            pca = pca_from_arrays(pca_arrays)
         else:
             db_paths = [names[n] for n in db_names]
             pca, kept_db = fit_patch_pca(model, db_paths, settings, batch_size, seed)
