@@ -127,7 +127,7 @@ def reference_scores(sim, length, velocities, enhance, window):
     for j in range(nq):
         for d in range(nd):
             for v in velocities:
-                cells = []
+                cells = [cost.mean()] * (length - min(length, j + 1))
                 for k in range(min(length, j + 1)):
                     i = d - int(np.rint(v * k))
                     cells.append(cost[j - k, i] if i >= 0 else cost[j - k].max())

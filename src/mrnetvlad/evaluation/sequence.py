@@ -4,9 +4,11 @@ Queries and database are traverses (frame ``i`` follows frame ``i - 1``). The se
 query ``j`` is queries ``j - L + 1 .. j`` (causal: what a robot has seen so far); it is matched
 to the database along straight trajectories ending at frame ``d``: query ``j - k`` meets
 database frame ``d - round(v * k)`` for ``k = 0 .. L - 1`` and each velocity ``v`` (database
-frames per query frame). A trajectory's cost is the mean of its cells' costs; the first
-``L - 1`` queries use the query frames they have, and a cell before the database's first frame
-costs the worst cost of its query's row. The score of ``(j, d)`` is minus the lowest cost over the velocities, so higher is better
+frames per query frame). A trajectory's cost is the mean of its L cells' costs; for the first
+``L - 1`` queries a cell before the first query frame costs the matrix's mean cost (an average
+cell: short histories are then not extreme by chance, which would put them at the top of the
+precision-recall sweep), and a cell before the database's first frame costs the worst cost of
+its query's row. The score of ``(j, d)`` is minus the lowest cost over the velocities, so higher is better
 like a similarity and precision-recall sweeps it unchanged.
 
 Methods (:data:`SEQUENCE_METHODS`):
@@ -111,15 +113,16 @@ def contrast_enhance(dist: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarr
 def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float], block: int = 64) -> np.ndarray:
     """Mean cell cost of the best straight trajectory ending at each (query, database) cell.
 
-    A trajectory has ``min(j + 1, length)`` cells (the queries there are); a cell before the
-    database's first frame costs the worst cost of its query's row, so a short database history
-    never wins by being short (and a row's scores depend on its own sequence only).
+    A trajectory has ``length`` cells: one before the first query frame (the first ``length - 1``
+    queries) costs the matrix's mean cost, an average cell, so that short histories are not
+    extreme by chance; one before the database's first frame costs the worst cost of its query's
+    row, so a short database history never wins by being short.
 
     Whole-matrix shifted adds, one per (velocity, offset), done ``block`` query rows at a time
     so that the running sums and the ``block + length`` cost rows they read stay in cache."""
     nq, nd = cost.shape
     worst = cost.max(axis=1).astype(np.float32)
-    count = np.minimum(np.arange(nq) + 1, length).astype(np.float32)[:, None]
+    missing = (length - np.minimum(np.arange(nq) + 1, length)).astype(np.float32)[:, None] * np.float32(cost.mean())
     shifts = {float(v): [int(np.rint(float(v) * k)) for k in range(min(length, nq))] for v in velocities}
     best = np.empty((nq, nd), dtype=np.float32)
     acc = np.empty((min(block, nq), nd), dtype=np.float32)
@@ -129,7 +132,7 @@ def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float], 
         out[...] = np.inf
         run = acc[: b - a]
         for steps in shifts.values():
-            run[...] = 0
+            run[...] = missing[a:b]
             for k, s in enumerate(steps):
                 first = max(a, k)  # rows j >= k have a query k frames back
                 if first >= b:
@@ -139,7 +142,7 @@ def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float], 
                     dst[:, s:] += cost[src, : nd - s]
                 if s > 0:
                     dst[:, : min(s, nd)] += worst[src, None]
-            run /= count[a:b]
+            run /= np.float32(length)
             np.minimum(out, run, out=out)
     return best
 
