@@ -37,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sequence", default="10,20")
     ap.add_argument("--seq-method", default="seqslam")
     ap.add_argument("--target-precision", type=float, default=None)
+    ap.add_argument("--velocities", default=None, help="comma-separated (default: the method's)")
+    ap.add_argument("--seq-centre", action="store_true", help="traverse centring before the sequence search")
     ap.add_argument("--bootstrap", type=int, default=1000)
     ap.add_argument("--json", type=Path, required=True)
     args = ap.parse_args(argv)
@@ -46,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         a, b = (int(x) for x in info["frames"].split(":"))
         ds = ds.subset(range(a, b), range(a, b), name=f"{ds.name}/frames{a}-{b}", meta={"frames": [a, b]})
     loop = LoopClosureConfig(sequence=[int(x) for x in args.sequence.split(",") if x], seq_method=args.seq_method,
-                             target_precision=args.target_precision)
+                             target_precision=args.target_precision, seq_centre=args.seq_centre,
+                             velocities=[float(v) for v in args.velocities.split(",")] if args.velocities else None)
     check_loop_closure(loop, ds)
     entries = {}
     for v in info["variants"]:

@@ -12,13 +12,21 @@ import sys
 from pathlib import Path
 
 
+def label(seq: dict) -> str:
+    """``seqslam L=20``, with the velocities when not the default three and ``centred`` when so."""
+    text = f"{seq['method']} L={seq['length']}"
+    if seq["method"] == "seqslam" and seq.get("velocities") not in (None, [0.8, 1.0, 1.25]):
+        text += " v=" + ",".join(f"{v:g}" for v in seq["velocities"])
+    return text + (", centred" if seq.get("centred") else "")
+
+
 def rows(path: Path) -> list[str]:
     doc = json.loads(path.read_text())
     entries = doc["variants"] if "variants" in doc else {doc["variant"]: doc}
     out = []
     for v, e in entries.items():
         name = "HOG" if e.get("method") == "hog" else v
-        modes = [("single frame", e), *((f"{s['method']} L={n}", s) for n, s in (e.get("sequence") or {}).items())]
+        modes = [("single frame", e), *((label(s), s) for s in (e.get("sequence") or {}).values())]
         for mode, s in modes:
             ci = s["intervals"].get("1")
             ci_txt = f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else ""

@@ -152,6 +152,16 @@ def test_last_frames_of_a_stream_match_as_in_the_traverse():
     assert np.allclose(val, np.sort(full[16])[::-1][:3], atol=1e-5)
 
 
+def test_traverse_centring_is_centring_the_query_descriptors():
+    rng = np.random.default_rng(8)
+    q, db = rng.normal(size=(20, 6)), rng.normal(size=(15, 6))
+    q[:, 0] += 3.0  # a condition every query shares
+    got = sequence_scores((q @ db.T).astype(np.float32), 4, "seqslam", window=3, centre=True)
+    want = sequence_scores(((q - q.mean(0)) @ db.T).astype(np.float32), 4, "seqslam", window=3)
+    assert np.allclose(got, want, atol=1e-4)
+    assert not np.allclose(got, sequence_scores((q @ db.T).astype(np.float32), 4, "seqslam", window=3), atol=1e-2)
+
+
 def test_contrast_enhancement_is_a_local_z_score():
     rng = np.random.default_rng(4)
     d = rng.uniform(0, 2, (3, 40)).astype(np.float32)
@@ -198,13 +208,13 @@ def _evaluate(traverse: Path, out: Path, *extra: str, dataset: str | None = None
 
 def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path):
     code, out, err = _evaluate(traverse, tmp_path, "--sequence", "3", "--seq-method", "seqmatch",
-                               "--target-precision", "0.5", "--multi-match")
+                               "--target-precision", "0.5", "--multi-match", "--seq-centre")
     assert code == 0, err
     doc = json.loads((tmp_path / "r.json").read_text())
     for key in ("auc_pr", "recall_at_100_precision", "precision_at_recall", "accept_threshold", "pr_curve", "multi_match"):
         assert key in doc
     seq = doc["sequence"]["3"]
-    assert seq["method"] == "seqmatch" and seq["velocities"] == [1.0]
+    assert seq["method"] == "seqmatch" and seq["velocities"] == [1.0] and seq["centred"] is True
     z = np.load(tmp_path / seq["predictions_file"])
     assert z["indices"].shape[0] == 8 and np.all(np.diff(z["similarities"], axis=1) <= 0)
     assert "seqmatch L=3" in out and "AUC" in out

@@ -28,6 +28,9 @@ def add_loop_closure_args(p: argparse.ArgumentParser) -> None:
                    help="database frames per query frame tried by the sequence search (default: the method's)")
     g.add_argument("--seq-window", type=int, default=None,
                    help="seqslam contrast enhancement: database frames on each side")
+    g.add_argument("--seq-centre", action="store_true", default=None,
+                   help="centre each database frame's similarities on their mean over the query traverse "
+                   "before the sequence search (= query descriptors centred on the traverse mean; offline)")
 
 
 def _numbers(text: str, kind: type, flag: str) -> list:

@@ -19,6 +19,13 @@ Methods (:data:`SEQUENCE_METHODS`):
 * ``seqmatch`` (the SeqNet paper's baseline): the plain descriptor distance summed along
   aligned sequences (velocity 1).
 
+Traverse centring (``centre=True``, off by default): before the search, every database frame's
+similarities are centred on their mean over the query traverse. That is exactly centring the query
+descriptors on the traverse's mean descriptor (``(q - mean q) . d = q . d - mean_q(q . d)``), the
+mean part of per-traverse descriptor standardisation (Schubert, Neubert & Protzel, ICRA 2020): a
+condition shared by every query frame (snow, night) stops pulling all of them towards the same
+database frames. It reads the whole query traverse, so it is an offline (batch) setting.
+
 Descriptor distance: ``sqrt(max(0, 2 - 2 s))`` of the similarity ``s`` (the Euclidean distance
 of L2-normalised descriptors). Everything is whole-matrix numpy: one shifted add per (velocity,
 offset), no loop over queries (blocks of query rows, for the cache).
@@ -147,13 +154,25 @@ def trajectory_cost(cost: np.ndarray, length: int, velocities: Sequence[float], 
     return best
 
 
+def centre_on_queries(similarity: np.ndarray) -> np.ndarray:
+    """Each database column minus its mean over the queries (float32, a new array): the similarities
+    of the query descriptors centred on their mean."""
+    sim = np.array(similarity, dtype=np.float32)
+    sim -= sim.mean(axis=0, dtype=np.float64).astype(np.float32)
+    return sim
+
+
 def sequence_scores(similarity: np.ndarray, length: int, method: str = "seqslam",
-                    velocities: Sequence[float] | None = None, window: int = DEFAULT_WINDOW) -> np.ndarray:
-    """(queries x database) sequence scores, higher is better (minus the trajectory cost)."""
+                    velocities: Sequence[float] | None = None, window: int = DEFAULT_WINDOW,
+                    centre: bool = False) -> np.ndarray:
+    """(queries x database) sequence scores, higher is better (minus the trajectory cost);
+    ``centre``: traverse centring first (module docstring)."""
     m = get_sequence_method(method)
     sim = np.asarray(similarity)
     vel = tuple(m.velocities if velocities is None else velocities)
     check_sequence_settings([length], vel, sim.shape[0], sim.shape[1], window)
+    if centre:
+        sim = centre_on_queries(sim)
     cost = distance_matrix(sim)
     if m.enhance:
         cost = contrast_enhance(cost, window)

@@ -59,6 +59,7 @@ class LoopClosureConfig:
     seq_method: str = "seqslam"
     velocities: list[float] | None = None  # None: the method's own (seqslam 0.8,1,1.25; seqmatch 1)
     seq_window: int = DEFAULT_WINDOW
+    seq_centre: bool = False  # centre each database frame's similarities on the query traverse first
 
 
 def needs_similarity(loop: LoopClosureConfig) -> bool:
@@ -132,7 +133,7 @@ def sequence_entry(dataset: Dataset, similarity: np.ndarray, length: int, loop: 
     method = get_sequence_method(loop.seq_method)
     velocities = tuple(float(v) for v in (loop.velocities if loop.velocities is not None else method.velocities))
     t0 = time.perf_counter()
-    scores = sequence_scores(similarity, length, method.name, velocities, loop.seq_window)
+    scores = sequence_scores(similarity, length, method.name, velocities, loop.seq_window, loop.seq_centre)
     preds, sims = top_k(scores, k)
     seconds = round(time.perf_counter() - t0, 3)
     ranked = score_ranking(preds, dataset.positives, ns_within(preds.shape[1]), dataset.db_group_size,
@@ -140,7 +141,7 @@ def sequence_entry(dataset: Dataset, similarity: np.ndarray, length: int, loop: 
     pr = ranking_pr(ranked.ranks, sims[:, 0], dataset.positives, loop.precision_at_recalls, loop.target_precision)
     entry = {
         "method": method.name, "length": int(length), "velocities": list(velocities),
-        **({"window": int(loop.seq_window)} if method.enhance else {}),
+        **({"window": int(loop.seq_window)} if method.enhance else {}), "centred": bool(loop.seq_centre),
         "recalls": ranked.recalls, "intervals": ranked.intervals, **pr,
         "predictions_file": predictions_file.name if predictions_file else None, "search_seconds": seconds,
     }
