@@ -12,8 +12,10 @@ from mrnetvlad.cli.common import (
     add_variant_arg,
     conf_from_args,
 )
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.sequence import DEFAULT_WINDOW, SEQUENCE_METHODS
 from mrnetvlad.models.precision import PRECISIONS
-from mrnetvlad.pipelines.maps import MapAddConfig, MapBuildConfig, MapQueryConfig
+from mrnetvlad.pipelines.maps import FRAME_ORDERS, MapAddConfig, MapBuildConfig, MapQueryConfig
 
 
 def _index_args(p) -> None:
@@ -45,6 +47,9 @@ def register(sub) -> None:
     b.add_argument("--threshold", type=float, default=None, help="accept threshold on the best match's similarity")
     b.add_argument("--shard", default=None, metavar="I/N", help="describe only part I of N (needs --checkpoint); "
                    "join the parts with `map merge`")
+    b.add_argument("--patches", nargs="?", const="", default=None, metavar="KEY=VALUE,...",
+                   help="also store patch descriptors for `map query --rerank` (keys: sizes, strides, levels, dim, "
+                   "whiten, pca_samples, pca_images; the patch PCA is fitted on the map's images)")
     add_config_args(b, MapBuildConfig, "map-build")
     b.set_defaults(func=run_build)
 
@@ -66,6 +71,11 @@ def register(sub) -> None:
     q.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
     q.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     q.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")
+    q.add_argument("--frame-order", default="given", metavar="|".join(FRAME_ORDERS),
+                   help="the query stream's order: as given (a folder: sorted by path) or by name, digits as numbers")
+    _sequence_args(q, "match each query's last L frames of the stream against the map's ordered frames")
+    q.add_argument("--rerank", default=None, metavar="patches[:KEY=VALUE,...]",
+                   help="re-rank the top k by the map's stored patches (map build --patches), as evaluate --rerank")
     q.set_defaults(func=run_query)
 
     i = cmds.add_parser("info", help="images, model, index and sizes of a map")
@@ -93,7 +103,38 @@ def register(sub) -> None:
     g = t.add_mutually_exclusive_group(required=True)
     g.add_argument("--similarity", type=float, help="accept a query when its best similarity is >= this")
     g.add_argument("--clear", action="store_true", help="remove the threshold (accepted is then null)")
+    g.add_argument("--score", type=float, help="with --sequence: accept a sequence match when its score is >= this "
+                   "(evaluate --sequence L --target-precision P reports one)")
+    _sequence_args(t, "the threshold is on the best sequence score of these settings (map query --sequence L ...)")
     t.set_defaults(func=run_threshold)
+
+
+def _sequence_args(p, what: str) -> None:
+    p.add_argument("--sequence", type=int, default=None, metavar="L", help=what)
+    p.add_argument("--seq-method", default="seqslam", metavar="|".join(SEQUENCE_METHODS),
+                   help="; ".join(f"{m.name}: {m.help}" for m in SEQUENCE_METHODS.values()))
+    p.add_argument("--velocities", default=None, metavar="V[,V2,...]",
+                   help="map frames per query frame tried by the sequence search (default: the method's)")
+    p.add_argument("--seq-window", type=int, default=DEFAULT_WINDOW,
+                   help="seqslam contrast enhancement: map frames on each side")
+
+
+def _velocities(text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise MRNetVLADError(f"--velocities: {text!r} is not a comma-separated list of numbers") from None
+
+
+def _sequence_settings(args):
+    from mrnetvlad.maps.sequence import SequenceSettings
+
+    if args.sequence is None:
+        return None
+    vel = _velocities(args.velocities)
+    return SequenceSettings(args.sequence, args.seq_method, None if vel is None else tuple(vel), args.seq_window)
 
 
 def run_build(args) -> int:
@@ -116,12 +157,15 @@ def run_add(args) -> int:
 def run_query(args) -> int:
     from mrnetvlad.pipelines.maps import query
 
-    conf = MapQueryConfig(top_k=args.top_k, batch_size=args.batch_size, features=args.features)
+    conf = MapQueryConfig(top_k=args.top_k, batch_size=args.batch_size, features=args.features,
+                          sequence=args.sequence, seq_method=args.seq_method, velocities=_velocities(args.velocities),
+                          seq_window=args.seq_window, frame_order=args.frame_order, rerank=args.rerank)
     doc = query(conf, args.map, args.images, args.json, args.pairs)
     if args.json is None:
         for q in doc["queries"]:
             best = q["matches"][0] if q["matches"] else {"name": "-", "similarity": float("nan")}
-            print(f"{q['name']}\t{best['name']}\t{best['similarity']:.4f}\taccepted={q['accepted']}")
+            score = f"\tscore={best['score']:.4f}" if "score" in best else ""
+            print(f"{q['name']}\t{best['name']}\t{best['similarity']:.4f}{score}\taccepted={q['accepted']}")
     else:
         print(f"wrote {args.json} ({len(doc['queries'])} queries)")
     return 0
@@ -172,6 +216,11 @@ def run_merge(args) -> int:
 def run_threshold(args) -> int:
     from mrnetvlad.pipelines.maps import threshold
 
-    value = threshold(args.map, None if args.clear else args.similarity)
-    print(f"map {args.map}: threshold {value}")
+    seq = _sequence_settings(args)
+    if (args.score is not None) != (seq is not None and not args.clear):
+        raise MRNetVLADError("map threshold: --score goes with --sequence L (a sequence threshold); --similarity is "
+                             "the single-frame threshold")
+    value = threshold(args.map, None if args.clear else (args.score if seq else args.similarity), seq)
+    what = f"sequence threshold ({seq.resolved().method}, L={seq.length})" if seq else "threshold"
+    print(f"map {args.map}: {what} {value}")
     return 0

@@ -305,8 +305,9 @@ def patch_names(path: str | Path) -> set[str]:
     return names
 
 
-def read_patch_file(path: str | Path) -> PatchFile:
-    """Read a whole patch file (one error line naming it when it is missing, corrupt or holds no patches)."""
+def read_patch_file(path: str | Path, names: Iterable[str] | None = None) -> PatchFile:
+    """Read a whole patch file (one error line naming it when it is missing, corrupt or holds no
+    patches); with ``names``, only the images of those names that it holds."""
     path = Path(path)
     if not path.is_file():
         raise MRNetVLADError(f"patch file {path}: no such file")
@@ -318,14 +319,18 @@ def read_patch_file(path: str | Path) -> PatchFile:
 
     try:
         with h5py.File(path, "r") as fh:
-            fh.visititems(visit)
+            if names is None:
+                fh.visititems(visit)
+            for name in names or ():
+                if name in fh:
+                    visit(name, fh[name])
             raw = fh.attrs.get(PATCH_CONFIG_ATTR)
             fp = fh.attrs.get(FINGERPRINT_ATTR)
             arrays = {k: v[()] for k, v in fh[PATCH_ARRAYS_GROUP].items()} if PATCH_ARRAYS_GROUP in fh else {}
         config = json.loads(raw) if raw is not None else None
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:  # corrupt file or attributes
         raise MRNetVLADError(f"patch file {path}: not a readable patch file ({type(err).__name__}: {err})") from None
-    if not images or not isinstance(config, dict):
+    if (not images and names is None) or not isinstance(config, dict):
         raise MRNetVLADError(f"patch file {path}: holds no '{PATCH_DATASETS[0]}' datasets and patch settings")
     for name, data in images.items():
         missing = [k for k in PATCH_DATASETS if k not in data]

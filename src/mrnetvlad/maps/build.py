@@ -7,6 +7,7 @@ end, so an interrupted build leaves no map (and no half of one) at ``out``.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import tempfile
@@ -21,11 +22,15 @@ from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import current_umask
-from mrnetvlad.maps.map import Map, load_map_model
+from mrnetvlad.maps.map import Map
 from mrnetvlad.maps.metadata import FIELDS, check_name
+from mrnetvlad.maps.model import load_map_model
+from mrnetvlad.maps.patches import PatchData, has_patches, initial_patches
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.retrieval.search import build_index, resolve_index_config
+
+log = logging.getLogger(__name__)
 
 
 def check_new_map(out: Path) -> None:
@@ -38,7 +43,7 @@ def check_new_map(out: Path) -> None:
 def create_map(out: str | Path, model, variant: str, names: Sequence[str], descriptors: np.ndarray,
                metadata: Sequence[dict] | None = None, index: str = "flat", index_params: dict | None = None,
                dtype: str = "float16", image_root: str | Path | None = None, shard: dict | None = None,
-               threshold: float | None = None, precision: str = "fp32") -> Map:
+               threshold: float | None = None, precision: str = "fp32", patches: PatchData | None = None) -> Map:
     """Write a new map at ``out`` (atomically) and return it opened (with ``model``).
 
     Args:
@@ -53,6 +58,8 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
         image_root: the folder the names are relative to (thumbnails in the service).
         shard: ``{"index": i, "count": n}`` for one part of a sharded build (``merge_maps``).
         threshold: accept threshold on the best match's similarity (None: none).
+        patches: the patch store's settings, PCA and one patch set per image
+            (:mod:`mrnetvlad.maps.patches`; None: the map stores no patches).
     """
     out = Path(out)
     check_variant(variant)
@@ -77,7 +84,7 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
     try:
         os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700 folders
         manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
-                                image_root, shard, threshold, precision)
+                                image_root, shard, threshold, precision, patches)
         with contextlib.suppress(FileNotFoundError):
             out.rmdir()  # an empty folder given as --out
         os.rename(tmp, out)
@@ -88,8 +95,10 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
 
 
 def _write_parts(root: Path, model, variant, names, descriptors, metadata, index, index_params, dtype, image_root,
-                 shard, threshold, precision) -> dict:
+                 shard, threshold, precision, patches) -> dict:
     save_checkpoint(model, root / store.MODEL)
+    fingerprint = model_fingerprint(model, variant)
+    patch_entry, patch_state = initial_patches(root, names, patches, fingerprint) if patches else (None, {})
     stored = np.ascontiguousarray(descriptors, dtype=store.DTYPES[dtype][0])
     desc_name = store.descriptor_file(dtype, 0)
     store.append_descriptors(root, desc_name, dtype, stored.shape[1], 0, stored)
@@ -104,14 +113,14 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
         con.execute("BEGIN IMMEDIATE")
         store.insert_rows(con, 0, names, metadata)
         store.write_state(con, count=len(names), generation=0, descriptors=desc_name, index=index_name,
-                          threshold=None if threshold is None else float(threshold))
+                          threshold=None if threshold is None else float(threshold), **patch_state)
         con.execute("COMMIT")
     finally:
         con.close()
     manifest = {
         "format": store.FORMAT,
         "version": store.VERSION,
-        "model_fingerprint": model_fingerprint(model, variant),
+        "model_fingerprint": fingerprint,
         "variant": variant,
         "dim": int(stored.shape[1]),
         "dtype": dtype,
@@ -123,6 +132,7 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
         "shard": shard,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "mrnetvlad": __version__,
+        **({"patches": patch_entry} if patch_entry else {}),
     }
     store.write_manifest(root, manifest)
     return manifest
@@ -169,6 +179,9 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
             if n in seen:
                 raise MRNetVLADError(f"name {n!r}: in both map {seen[n]} and map {m.root} (names must be unique)")
             seen[n] = m.root
+    if any(has_patches(m) for m in maps):
+        log.warning("map merge: the parts' patches are not merged (each part fitted its own patch PCA); the "
+                    "merged map %s stores none", out)
     model = load_map_model(first.root, first.manifest)
     descriptors = np.concatenate([np.asarray(m.descriptors()) for m in maps])
     rows = [r for m in maps for r in m.rows()]

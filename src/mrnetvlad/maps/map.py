@@ -13,7 +13,7 @@ import contextlib
 import logging
 import sqlite3
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,13 +22,17 @@ import numpy as np
 import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
-from mrnetvlad.models.fingerprint import model_fingerprint
+from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.retrieval.search import build_index, normalize_chunk, search_index
 
 log = logging.getLogger(__name__)
+
+#: ``hook(map, keep, generation) -> state keys``, run by :meth:`Map.rewrite` before its commit:
+#: stores kept beside the descriptors (a map's patches) write their new files there and name
+#: them in the state the commit writes.
+REWRITE_HOOKS: list[Callable[[Map, list[int], int], dict]] = []
 
 
 @dataclass
@@ -251,8 +255,15 @@ class Map:
             raise MRNetVLADError(f"name {dup[0]!r}: already in map {self.root} ({len(dup)} name(s) already there)")
         return names
 
-    def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None) -> int:
-        """Append described images (call inside :meth:`writer`); returns how many were added."""
+    def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None,
+            state: dict | None = None) -> int:
+        """Append described images (call inside :meth:`writer`); returns how many were added.
+
+        ``state``: more state keys committed with them (a map with patches needs its
+        ``patch_segments``: :func:`mrnetvlad.maps.patches.add_with_patches`)."""
+        if self.manifest.get("patches") and "patch_segments" not in (state or {}):
+            raise MRNetVLADError(f"map {self.root}: stores patches, so images are added with theirs: `mrnetvlad map add`"
+                                 " (mrnetvlad.pipelines.maps.add)")
         names = self.check_new_names(names)
         metadata = list(metadata) if metadata is not None else [{} for _ in names]
         descriptors = np.asarray(descriptors)
@@ -276,7 +287,8 @@ class Map:
                 try:
                     con.execute("BEGIN IMMEDIATE")
                     store.insert_rows(con, snap.count, names, metadata)
-                    store.write_state(con, count=snap.count + len(names), generation=gen, index=index_name)
+                    store.write_state(con, count=snap.count + len(names), generation=gen, index=index_name,
+                                      **(state or {}))
                     con.execute("COMMIT")
                 finally:
                     con.close()
@@ -322,13 +334,14 @@ class Map:
             index_name = store.index_file(gen)
             store.write_index_file(self.root, index_name, fidx)
         rows = [snap.rows[i] for i in keep]
+        extra = {k: v for hook in REWRITE_HOOKS for k, v in hook(self, keep, gen).items()}
         con = store.connect(self.root)
         try:
             con.execute("BEGIN IMMEDIATE")
             con.execute("DELETE FROM images")
             store.insert_rows(con, 0, [r["name"] for r in rows], rows)
             store.write_state(con, count=len(rows), generation=gen, descriptors=desc_name, index=index_name,
-                              threshold=threshold)
+                              threshold=threshold, **extra)
             con.execute("COMMIT")
         except sqlite3.DatabaseError as err:
             raise store.db_error(self.root, err) from None
@@ -364,21 +377,6 @@ class Map:
             finally:
                 con.close()
             self.refresh()
-
-
-def load_map_model(root: Path, manifest: dict, device: str = "cpu"):
-    """The map's own model, checked against the manifest's fingerprint."""
-    path = Path(root) / store.MODEL
-    if not path.is_file():
-        raise MRNetVLADError(f"map {root}: its model {store.MODEL} is missing")
-    model = load_checkpoint(path).to(device).eval()
-    have = model_fingerprint(model, manifest["variant"])
-    if have != manifest["model_fingerprint"]:
-        raise MRNetVLADError(
-            f"map {root}: its model {store.MODEL} has fingerprint {have}, but the manifest says "
-            f"{manifest['model_fingerprint']} (wrong fingerprint: the model file was replaced)"
-        )
-    return model
 
 
 def open_map(root: str | Path, device: str = "cpu", precision: str | None = None) -> Map:

@@ -174,11 +174,36 @@ def write_index_file(root: Path, name: str, fidx) -> None:
         faiss.write_index(fidx, str(tmp))
 
 
+#: Prefixes of the files a commit names (descriptors, index, patch segments); others are stale.
+GENERATION_FILES = ("descriptors.", "index.", "patches.")
+
+
+def committed_files(root: Path) -> set[str] | None:
+    """The files the committed state names (call as the writer: nothing changes it meanwhile);
+    None when the state cannot be read."""
+    try:
+        con = connect(root)
+    except MRNetVLADError:
+        return None
+    try:
+        state = read_state(con)
+    except sqlite3.DatabaseError:
+        return None
+    finally:
+        con.close()
+    return {str(f) for f in [state.get("descriptors"), state.get("index"), *(state.get("patch_segments") or [])] if f}
+
+
 def remove_stale(root: Path, keep: set[str]) -> None:
-    """Delete descriptor and index files (and temporary files) that no committed state names."""
+    """Delete descriptor, index and patch files (and temporary files) that neither ``keep`` nor
+    the committed state names."""
+    committed = committed_files(root)
+    if committed is None:
+        return  # without the committed state nothing is known to be stale
+    keep = set(keep) | committed
     for p in Path(root).iterdir():
-        stale = p.name.startswith((".descriptors.", ".index.")) or (
-            p.name.startswith(("descriptors.", "index.")) and p.name not in keep)
+        stale = p.name.startswith(tuple("." + g for g in GENERATION_FILES)) or (
+            p.name.startswith(GENERATION_FILES) and p.name not in keep)
         if stale and p.is_file():
             with contextlib.suppress(OSError):
                 p.unlink()

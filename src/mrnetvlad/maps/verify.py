@@ -9,8 +9,11 @@ import numpy as np
 
 import mrnetvlad.maps.store as store
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.maps.map import Map, load_map_model
+from mrnetvlad.maps.map import Map
 from mrnetvlad.maps.metadata import check_name
+from mrnetvlad.maps.model import load_map_model
+from mrnetvlad.maps.patches import has_patches, patch_bytes, verify_patches
+from mrnetvlad.maps.sequence import sequence_thresholds
 
 
 def verify_map(root: str | Path) -> dict:
@@ -48,7 +51,7 @@ def verify_map(root: str | Path) -> dict:
     itemsize = np.dtype(store.DTYPES[manifest["dtype"]][0]).itemsize
     size = (root / opened.snapshot_descriptor_file()).stat().st_size
     return {"map": str(root), "images": opened.count, "generation": opened.generation,
-            "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), "ok": True}
+            "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), **verify_patches(opened), "ok": True}
 
 
 def _size(path: Path) -> int:
@@ -63,9 +66,10 @@ def map_info(m: Map) -> dict:
         "index": _size(m.root / m.snapshot_index_file()) if m.snapshot_index_file() else 0,
         "metadata": sum(_size(m.root / (store.DATABASE + s)) for s in ("", "-wal", "-shm")),
         "model": _size(m.root / store.MODEL),
+        "patches": patch_bytes(m),
     }
     sizes["total"] = sum(sizes.values())
-    per_image = (sizes["descriptors"] + sizes["index"] + sizes["metadata"]) / max(1, m.count)
+    per_image = (sizes["descriptors"] + sizes["index"] + sizes["metadata"] + sizes["patches"]) / max(1, m.count)
     return {
         "map": str(m.root),
         "format": m.manifest["format"],
@@ -78,6 +82,8 @@ def map_info(m: Map) -> dict:
         "model": {k: conf.get(k) for k in ("backbone", "num_clusters", "scales", "resize", "weights", "weights_resolved")},
         "index": m.manifest["index"],
         "threshold": m.threshold,
+        "sequence_thresholds": sequence_thresholds(m),
+        "patches": m.manifest.get("patches", {}).get("config") if has_patches(m) else None,
         "image_root": m.manifest.get("image_root"),
         "shard": m.manifest.get("shard"),
         "generation": m.generation,

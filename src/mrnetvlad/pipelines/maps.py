@@ -8,7 +8,8 @@ map (:mod:`mrnetvlad.maps`). Every other command uses the map's own model.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from mrnetvlad.config import check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.sequence import DEFAULT_WINDOW
 from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
 from mrnetvlad.maps import (
     Map,
@@ -28,7 +30,22 @@ from mrnetvlad.maps import (
 )
 from mrnetvlad.maps.build import check_new_map
 from mrnetvlad.maps.metadata import read_metadata_csv
+from mrnetvlad.maps.patches import add_with_patches, has_patches
+from mrnetvlad.maps.sequence import (
+    SequenceSettings,
+    check_sequence,
+    sequence_match,
+    sequence_threshold,
+    set_sequence_threshold,
+)
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.map_patches import (
+    describe_map_patches,
+    new_image_patches,
+    parse_build_patches,
+    query_settings,
+    rerank_results,
+)
 from mrnetvlad.training.clustering import ClusterConfig
 
 log = logging.getLogger(__name__)
@@ -55,6 +72,7 @@ class MapBuildConfig:
     skip_small_levels: bool = False
     backbone: str | None = None
     precision: str = "fp32"  # the encoder's: fp32, bf16, auto (bf16 where native)
+    patches: str | None = None  # store patch descriptors ("KEY=VALUE,..." of the --rerank description keys)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
@@ -76,6 +94,25 @@ class MapQueryConfig:
     batch_size: int = 8
     features: str | None = None
     precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
+    sequence: int | None = None  # match the last L frames of the stream (None: single frames)
+    seq_method: str = "seqslam"
+    velocities: list[float] | None = None  # None: the method's own
+    seq_window: int = DEFAULT_WINDOW
+    frame_order: str = "given"  # the stream's order: given | name (FRAME_ORDERS)
+    rerank: str | None = None  # "patches[:KEY=VALUE,...]": re-rank the top K by the map's patches
+    seed: int = 0  # RANSAC's
+
+
+def _natural_key(name: str) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
+#: How the query images are ordered into a stream: as given (a folder's images sorted by path),
+#: or by name with digit runs compared as numbers (``f2`` before ``f10``).
+FRAME_ORDERS: dict[str, Callable[[Sequence[str]], list[int]]] = {
+    "given": lambda names: list(range(len(names))),
+    "name": lambda names: sorted(range(len(names)), key=lambda i: _natural_key(names[i])),
+}
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -135,6 +172,9 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
                              "`mrnetvlad cluster ... --checkpoint-out`)")
     if shard and conf.index != "flat":
         raise MRNetVLADError("shard: shards are exact maps; choose the index when merging (`map merge --index`)")
+    patch_settings = None if conf.patches is None else parse_build_patches(conf.patches)
+    if shard and patch_settings:
+        raise MRNetVLADError("patches: a sharded build cannot store patches (each shard would fit its own patch PCA)")
     images_dir, out = Path(images_dir), Path(out)
     check_new_map(out)
     check_writable_dir(out, "map")
@@ -153,9 +193,12 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     kept = ensure_vocabulary(model, paths, None, conf.cluster, keep_levels=True, progress=progress)
     model.eval()
     desc = describe_paths(model, paths, (conf.variant,), conf.batch_size, kept, progress=progress, desc="map")
+    del kept
+    patches = None if patch_settings is None else describe_map_patches(model, paths, patch_settings, conf.batch_size,
+                                                                       conf.seed, progress)
     m = create_map(out, model, conf.variant, names, desc[conf.variant], metadata, conf.index, conf.index_params,
                    conf.dtype, images_dir, {"index": shard[0], "count": shard[1]} if shard else None, conf.threshold,
-                   precision=model.precision)
+                   precision=model.precision, patches=patches)
     log.info("map build: %d images into %s", m.count, out)
     return m
 
@@ -168,13 +211,17 @@ def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]
         if conf.features:
             if inputs:
                 raise MRNetVLADError("map add: give images or --features, not both")
+            if has_patches(m):
+                raise MRNetVLADError(f"map add --features: map {map_path} stores patches, which are described from "
+                                     "images; add the images instead")
             names, desc = read_feature_file(Path(conf.features), m)
             metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
             return m.add(names, desc, metadata)
         paths, names = collect_images(inputs, m.image_root)
         names = m.check_new_names(names)
         metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
-        return m.add(names, m.describe(paths, conf.batch_size), metadata)
+        desc = m.describe(paths, conf.batch_size)
+        return add_with_patches(m, names, desc, metadata, new_image_patches(m, paths, conf.batch_size))
 
 
 def write_pairs(path: Path, results: list[dict]) -> Path:
@@ -192,15 +239,44 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     for p, what in ((json_path, "results file"), (pairs_path, "pairs file")):
         if p is not None:
             check_writable_dir(Path(p), what)
+    if conf.frame_order not in FRAME_ORDERS:
+        raise MRNetVLADError(f"frame_order: unknown {conf.frame_order!r}, expected one of {', '.join(FRAME_ORDERS)}")
+    if conf.sequence is not None and conf.rerank:
+        raise MRNetVLADError("map query: --sequence and --rerank do not combine (re-ranking orders single-frame "
+                             "matches); choose one")
+    if conf.rerank and conf.features:
+        raise MRNetVLADError("map query --rerank: needs the query images (their patches are described from them), "
+                             "not --features")
     m = open_map(map_path, precision=conf.precision)
+    seq = None
+    if conf.sequence is not None:
+        seq = check_sequence(m, SequenceSettings(conf.sequence, conf.seq_method,
+                                                 None if conf.velocities is None else tuple(conf.velocities),
+                                                 conf.seq_window))
+    rerank = query_settings(m, conf.rerank) if conf.rerank else None
     if conf.features:
         if inputs:
             raise MRNetVLADError("map query: give images or --features, not both")
         names, desc = read_feature_file(Path(conf.features), m)
+        order = FRAME_ORDERS[conf.frame_order](names)  # the stream's order
+        names, desc, paths = [names[i] for i in order], desc[order], []
     else:
         paths, names = collect_images(inputs)
+        order = FRAME_ORDERS[conf.frame_order](names)
+        paths, names = [paths[i] for i in order], [names[i] for i in order]
         desc = m.describe(paths, conf.batch_size)
-    doc = m.document(m.match(desc, names, int(conf.top_k)), int(conf.top_k))
+    top_k = int(conf.top_k)
+    if seq is not None:
+        results, entry = sequence_match(m, desc, names, seq, top_k)
+        doc = {**m.document(results, top_k), "sequence": {**entry, "frame_order": conf.frame_order}}
+    elif rerank is not None:
+        results = m.match(desc, names, max(top_k, rerank.k))
+        entry = rerank_results(m, results, paths, rerank, conf.batch_size, conf.seed)
+        for r in results:
+            r["matches"] = r["matches"][:top_k]
+        doc = {**m.document(results, top_k), "rerank": entry}
+    else:
+        doc = m.document(m.match(desc, names, top_k), top_k)
     if json_path is not None:
         write_json(json_path, doc)
     if pairs_path is not None:
@@ -225,9 +301,13 @@ def remove(map_path: Path, names: Sequence[str]) -> int:
     return open_map(map_path).remove(list(names))
 
 
-def threshold(map_path: Path, similarity: float | None) -> float | None:
-    """``map threshold``: store (None: clear) the accept threshold; returns it."""
+def threshold(map_path: Path, similarity: float | None, sequence: SequenceSettings | None = None) -> float | None:
+    """``map threshold``: store (None: clear) the accept threshold; returns it. With
+    ``sequence``, ``similarity`` is the threshold on the best sequence score of those settings."""
     m = open_map(map_path)
+    if sequence is not None:
+        set_sequence_threshold(m, sequence, similarity)
+        return sequence_threshold(m, sequence)
     m.set_threshold(similarity)
     return m.threshold
 
