@@ -153,3 +153,24 @@ def test_trainable_groups_freeze_the_rest():
     trains = {name for name, p in enc.named_parameters() if p.requires_grad}
     assert trains and all(n.startswith("features.layer3.") for n in trains)
     assert enc.first_trainable_index() == 6 == ResNet50.prefix_split
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_fused_conv_relu_equals_the_plain_layers(precision):
+    from mrnetvlad.models.backbones import base
+    from mrnetvlad.models.backbones.vgg16 import VGG16
+    from mrnetvlad.models.precision import encoder_precision
+
+    if base._CONV_RELU is None:
+        pytest.fail("this torch build has no fused oneDNN convolution: the fast path is never taken")
+    torch.manual_seed(0)
+    enc = VGG16().eval()
+    x = torch.rand(2, 3, 64, 48).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode(), encoder_precision(precision, torch.device("cpu")):
+        assert base.can_fuse(x)
+        plain = enc.features(x)
+        fused = enc(x)
+    assert fused.dtype == plain.dtype and fused.shape == plain.shape
+    assert torch.equal(fused, plain)
+    with torch.enable_grad():
+        assert not base.can_fuse(x)  # training keeps the autograd-visible layers

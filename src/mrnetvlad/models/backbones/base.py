@@ -21,6 +21,44 @@ from mrnetvlad.errors import MRNetVLADError
 
 _REGISTRY: dict[str, type[Backbone]] = {}
 
+#: oneDNN's convolution with a fused ReLU (the op PyTorch's own CPU compiler emits); None when
+#: this torch build has none. Measured on the 2-core AMX CPU: 64-channel 3x3 layer at 320x240,
+#: batch 8, bf16: 0.113 s fused vs 0.129 s conv + ReLU (the separate ReLU is a full memory pass);
+#: fp32: within 1%. The result is the same to the bit (``tests/test_backbones.py``).
+_CONV_RELU = getattr(getattr(torch.ops, "mkldnn", None), "_convolution_pointwise", None)
+
+
+def can_fuse(x: torch.Tensor) -> bool:
+    """Whether :func:`fused_forward` applies: eager inference on a CPU tensor with oneDNN present
+    (never while tracing or exporting: ONNX has no such op, the plain layers export)."""
+    return (_CONV_RELU is not None and x.device.type == "cpu" and not torch.is_grad_enabled()
+            and torch.backends.mkldnn.is_available() and not torch.jit.is_tracing()
+            and not torch.onnx.is_in_onnx_export() and not torch.compiler.is_compiling())
+
+
+def fused_forward(features: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``features(x)`` with every ``Conv2d`` directly followed by a ``ReLU`` run as one fused
+    oneDNN call, in the autocast dtype when autocast is on (as autocast would run the conv)."""
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else None
+    mods = list(features)
+    i = 0
+    while i < len(mods):
+        m = mods[i]
+        fuse = (isinstance(m, nn.Conv2d) and i + 1 < len(mods) and isinstance(mods[i + 1], nn.ReLU)
+                and m.padding_mode == "zeros" and not isinstance(m.padding, str))
+        if not fuse:
+            x = m(x)
+            i += 1
+            continue
+        w, b = m.weight, m.bias
+        if dtype is not None:
+            x, w = x.to(dtype), w.to(dtype)
+            b = None if b is None else b.to(dtype)
+        x = _CONV_RELU(x.contiguous(memory_format=torch.channels_last), w, b, list(m.padding), list(m.stride),
+                       list(m.dilation), m.groups, "relu", [], "")
+        i += 2
+    return x
+
 
 class Backbone(nn.Module):
     """Base class: subclasses fill ``features`` (an ``nn.Sequential``) and the class facts.
@@ -48,7 +86,7 @@ class Backbone(nn.Module):
     features: nn.Sequential
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.features(x)
+        out = fused_forward(self.features, x) if can_fuse(x) else self.features(x)
         if out.dim() != 4 or out.shape[1] != self.out_dim:
             raise MRNetVLADError(
                 f"backbone {self.name}: returned shape {tuple(out.shape)}, expected (B, {self.out_dim}, h, w)"
