@@ -14,13 +14,19 @@ import torch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.patches import PatchSet
 from mrnetvlad.pipelines.rerank_settings import parse_rerank
+from mrnetvlad.retrieval import rerank as rerank_module
 from mrnetvlad.retrieval.rerank import (
     MatchSettings,
+    SizeGroup,
+    candidate_scores,
     fuse,
+    matmul_precision,
     mutual_matches,
+    ransac_counts,
     ransac_inliers,
     rapid_score,
     rerank_query,
+    score_pair,
     size_groups,
     standardise,
 )
@@ -40,6 +46,95 @@ def test_mutual_matches() -> None:
     q, c = mutual_matches(sims)
     assert q.tolist() == [0, 2] and c.tolist() == [0, 2]
     assert mutual_matches(torch.zeros(0, 3))[0].size == 0
+
+
+def _reference_mutual(sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours the plain way: argmax both ways (first of equal maxima)."""
+    fw, bw = sims.argmax(1), sims.argmax(0)
+    q = np.flatnonzero(bw[fw] == np.arange(len(fw)))
+    return q, fw[q]
+
+
+def test_mutual_matches_equal_the_reference_also_with_equal_descriptors() -> None:
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        q = rng.standard_normal((int(rng.integers(1, 40)), 8)).astype(np.float32)
+        c = rng.standard_normal((int(rng.integers(1, 40)), 8)).astype(np.float32)
+        if trial % 2:  # repeated patches (dark image borders): exactly equal rows and columns
+            q[rng.integers(0, len(q), len(q) // 2)] = q[0]
+            c[rng.integers(0, len(c), len(c) // 2)] = c[-1]
+        sims = q @ c.T
+        got, want = mutual_matches(torch.from_numpy(sims)), _reference_mutual(sims)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+def _random_groups(rng: np.random.Generator, sizes: tuple[int, ...], k: int) -> tuple[list, list]:
+    """A query and ``k`` candidates, per size: some candidates see the query's patches shifted
+    (descriptors slightly noisy), the rest scattered; patch counts differ between candidates."""
+    grid = np.stack(np.meshgrid(np.arange(10) * 16.0, np.arange(7) * 16.0), -1).reshape(-1, 2)
+    query, cands = [], [[] for _ in range(k)]
+    for s in sizes:
+        desc = rng.standard_normal((len(grid), 32)).astype(np.float32)
+        desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+        desc[:5] = desc[5]  # equal patches
+        steps = np.full(len(grid), 16.0 * s)
+        query.append(SizeGroup(torch.from_numpy(desc), grid.copy(), steps))
+        for i in range(k):
+            keep = np.sort(rng.choice(len(grid), len(grid) - int(rng.integers(0, 3)) * 4, replace=False))
+            xy = grid[keep] + [16.0 * (i % 3), 16.0] if i % 2 else rng.permutation(grid)[keep]
+            d = desc[keep] + 0.3 * rng.standard_normal((len(keep), 32)).astype(np.float32)
+            cands[i].append(SizeGroup(torch.from_numpy(d), xy, steps[keep]))
+    return query, cands
+
+
+@pytest.mark.parametrize("scoring", ["ransac", "rapid"])
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_candidate_scores_equal_a_per_candidate_reference(scoring: str, dtype: str,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The chunked products, the block reductions and the batched RANSAC give what matching and
+    scoring each candidate alone gives (products of the descriptors rounded as ``dtype`` rounds)."""
+    monkeypatch.setattr(rerank_module, "CANDIDATE_CHUNK", 3)  # several chunks, and chunks cut by patch count
+    rng = np.random.default_rng(6)
+    query, cands = _random_groups(rng, (2, 5), 11)
+    settings = MatchSettings(scoring=scoring, iterations=64, matmul_dtype=dtype)
+    got = candidate_scores(query, cands, settings)
+    # torch takes bfloat16 only where the CPU has it and the product is large enough: probe the
+    # smallest product of the chunks (one candidate of 62 patches against 70)
+    a, b = torch.randn(62, 32), torch.randn(70, 32)
+    with matmul_precision(dtype):
+        rounds = torch.equal(a @ b.T, a.bfloat16().float() @ b.bfloat16().float().T)
+    cast = (lambda t: t.bfloat16().float()) if rounds else (lambda t: t)
+    want = np.zeros_like(got)
+    for i, cand in enumerate(cands):
+        for j, (qg, cg) in enumerate(zip(query, cand, strict=True)):
+            qi, ci = _reference_mutual(cast(qg.descriptors).numpy() @ cast(cg.descriptors).numpy().T)
+            want[i, j] = score_pair(qg, cg, qi, ci, settings)
+    assert np.array_equal(got, want) if scoring == "ransac" else np.allclose(got, want, rtol=1e-12)
+    assert (got[1::2, 0] > got[0::2, 0].max()).all() if scoring == "ransac" else got.std() > 0  # not vacuous
+
+
+def test_matmul_precision_is_restored_and_checked() -> None:
+    knob = torch.backends.mkldnn.matmul
+    before = knob.fp32_precision
+    with matmul_precision("bfloat16"):
+        assert knob.fp32_precision == "bf16"
+    assert knob.fp32_precision == before
+    with pytest.raises(MRNetVLADError, match="matmul_dtype 'half'"):
+        rerank_query([], [[]], MatchSettings(matmul_dtype="half"), [])
+
+
+def test_ransac_counts_equal_each_list_alone() -> None:
+    rng = np.random.default_rng(7)
+    pairs = []
+    for n in [0, 2, 3, 4, 9, 40, 41, 120, 40, 300]:
+        c = rng.uniform(0, 640, (n, 2))
+        q = _apply(H, c) + rng.normal(0, 1.0, (n, 2))
+        q[: n // 3] = rng.uniform(0, 640, (n // 3, 2))
+        pairs.append((q, c, rng.uniform(1.0, 4.0, n)))
+    for model in ("homography", "affine"):
+        alone = [int(ransac_inliers(*p, model=model, iterations=128).sum()) for p in pairs]
+        assert ransac_counts(pairs, model, iterations=128).tolist() == alone
+        assert alone[-1] > (120 if model == "homography" else 20) and alone[0] == alone[1] == 0  # found; too few: none
 
 
 @pytest.mark.parametrize("model", ["homography", "affine"])
@@ -126,6 +221,7 @@ def test_rerank_settings_parse_lists_over_commas() -> None:
     ("patches:weights=1,2", "weights: expected one per size"),
     ("patches:scoring=best", "scoring=best"),
     ("patches:model=projective", "model=projective"),
+    ("patches:matmul_dtype=half", "matmul_dtype=half"),
     ("patches:strides=1,1", "strides=1,1: expected one stride or one per size"),
     ("sift:k=3", "unknown re-ranking 'sift'"),
 ])

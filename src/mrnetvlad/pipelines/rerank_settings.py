@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.patches import PatchSpec
-from mrnetvlad.retrieval.rerank import GEOMETRIC_MODELS, SCORINGS, MatchSettings
+from mrnetvlad.retrieval.rerank import GEOMETRIC_MODELS, MATMUL_DTYPES, SCORINGS, MatchSettings
 
 METHODS = ("patches",)
 
@@ -36,6 +36,7 @@ class RerankSettings:
     iterations: int = 256
     weights: list[float] = field(default_factory=list)  # per size (default: Patch-NetVLAD's 0.45,0.15,0.4 or 1)
     global_weight: float = 0.0  # weight of the global similarity in the fused score
+    matmul_dtype: str = "bfloat16"  # patch similarity products: bfloat16 (AMX) or float32
     cache: str | None = None  # patch file (default: RESULTS.patches.h5 beside the results)
 
     def spec(self) -> PatchSpec:
@@ -44,7 +45,8 @@ class RerankSettings:
 
     def match(self, seed: int = 0) -> MatchSettings:
         weights = dict(zip(self.sizes, self.weights, strict=True)) if self.weights else {}
-        return MatchSettings(self.scoring, self.model, self.threshold, self.iterations, weights, self.global_weight, seed)
+        return MatchSettings(self.scoring, self.model, self.threshold, self.iterations, weights, self.global_weight, seed,
+                             matmul_dtype=self.matmul_dtype)
 
     def patch_config(self) -> dict:
         """What decides the stored patch descriptors (a patch file must match it)."""
@@ -55,7 +57,7 @@ class RerankSettings:
 
 _LISTS = {"sizes": int, "strides": int, "levels": int, "weights": float}
 _SCALARS = {"k": int, "dim": int, "pca_samples": int, "pca_images": int, "threshold": float, "iterations": int,
-            "global_weight": float, "scoring": str, "model": str, "cache": str, "whiten": bool}
+            "global_weight": float, "scoring": str, "model": str, "cache": str, "whiten": bool, "matmul_dtype": str}
 
 
 def _value(key: str, text: str, kind: type):
@@ -121,3 +123,5 @@ def check_settings(s: RerankSettings) -> None:
         raise MRNetVLADError(f"--rerank scoring={s.scoring}: expected one of {', '.join(SCORINGS)}")
     if s.model not in GEOMETRIC_MODELS:
         raise MRNetVLADError(f"--rerank model={s.model}: expected one of {', '.join(GEOMETRIC_MODELS)}")
+    if s.matmul_dtype not in MATMUL_DTYPES:
+        raise MRNetVLADError(f"--rerank matmul_dtype={s.matmul_dtype}: expected one of {', '.join(MATMUL_DTYPES)}")

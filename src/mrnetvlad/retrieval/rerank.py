@@ -17,11 +17,17 @@ Patch-NetVLAD does) and fused with per-size weights, optionally with the global 
 (``global_weight``), and the candidates sorted by the fused score. :func:`rerank_query` is the
 whole step for one query (used by ``evaluate --rerank`` and by anything that ranks a query
 online against cached patches).
+
+Cost (``docs/patch_rerank.md``): the similarity products of a chunk of candidates are one
+float32 product whose inputs oneDNN rounds to bfloat16 (``matmul_dtype``; AMX on CPUs that have
+it, float32 accumulation and output), the mutual nearest neighbours two NumPy reductions over
+that block, and the RANSAC of all candidates of a size one batch (:mod:`.ransac`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,11 +35,20 @@ import torch
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.patches import PatchSet
+from mrnetvlad.retrieval.ransac import GEOMETRIC_MODELS, ransac_counts, ransac_inliers
+
+__all__ = ["GEOMETRIC_MODELS", "MATMUL_DTYPES", "SCORINGS", "MatchSettings", "SizeGroup", "candidate_scores", "fuse",
+           "mutual_matches", "ransac_counts", "ransac_inliers", "rapid_score", "rerank_query", "size_groups",
+           "standardise"]
 
 #: Patch-NetVLAD's weights of its sizes 2, 5, 8 (``performance.ini``, ``patchweights2use``).
 PATCH_NETVLAD_WEIGHTS = {2: 0.45, 5: 0.15, 8: 0.4}
-#: Candidates whose similarity matrices are built in one product (memory: a few 100 MB at 640x480).
+#: Candidates whose similarity matrices are one product (memory: 16 x 1131^2 float32 = 82 MB at 640x480).
 CANDIDATE_CHUNK = 16
+#: ``matmul_dtype`` -> oneDNN's arithmetic for float32 products (``torch.backends.mkldnn.matmul.fp32_precision``):
+#: ``bfloat16`` rounds the descriptors to bfloat16 and accumulates and writes float32 (AMX where the
+#: CPU has it; elsewhere oneDNN keeps float32), ``float32`` is plain IEEE float32.
+MATMUL_DTYPES = {"bfloat16": "bf16", "float32": "ieee"}
 
 
 @dataclass(frozen=True)
@@ -47,6 +62,7 @@ class MatchSettings:
     weights: dict[int, float] = field(default_factory=dict)  # per patch size; missing: Patch-NetVLAD's, else 1
     global_weight: float = 0.0
     seed: int = 0
+    matmul_dtype: str = "bfloat16"  # the patch similarity products: bfloat16 or float32 (MATMUL_DTYPES)
 
     def weight(self, size: int) -> float:
         return float(self.weights.get(size, PATCH_NETVLAD_WEIGHTS.get(size, 1.0)))
@@ -75,22 +91,53 @@ def size_groups(patches: PatchSet, sizes: Sequence[int], steps: dict[tuple[int, 
     return out
 
 
+def _mutual(block: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Mutual nearest neighbours of each (Nc, Nq) matrix of a (C, Nc, Nq) block of candidate x
+    query similarities: (query indices ascending, candidate indices) of each candidate.
+
+    Two reductions over the block, both along contiguous memory: each candidate patch's best
+    query patch (``argmax``: the first of equal maxima) and each query patch's best value
+    (``max``). A candidate patch j with best query patch i is mutual when S[j, i] is i's best
+    value; of several such j for one i the first is kept, which is i's ``argmax``. This is
+    exactly "i = argmax_i' S[j, i'] and j = argmax_j' S[j', i]" with first-index ties, except
+    where distinct patch pairs have bit-identical similarities (equal descriptors give equal
+    rows and are handled exactly)."""
+    best_q = block.argmax(2)  # (C, Nc)
+    value = np.take_along_axis(block, best_q[:, :, None], 2)[:, :, 0]
+    q_best = block.max(1)  # (C, Nq)
+    mutual = value == np.take_along_axis(q_best, best_q, 1)
+    out = []
+    for m, bq in zip(mutual, best_q, strict=True):
+        cj = np.flatnonzero(m)
+        qi, first = np.unique(bq[cj], return_index=True)  # the first candidate patch of each query patch
+        out.append((qi, cj[first]))
+    return out
+
+
 def mutual_matches(sims: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours of a (Nq, Nc) similarity matrix: query and candidate indices."""
     if sims.shape[0] == 0 or sims.shape[1] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    qi, ci = batch_mutual_matches(sims.unsqueeze(0))[0]
-    return qi, ci
+    return _mutual(np.ascontiguousarray(torch.as_tensor(sims, dtype=torch.float32).numpy().T)[None])[0]
 
 
-def batch_mutual_matches(sims: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Mutual nearest neighbours of each candidate of a (C, Nq, Nc) similarity block (C candidates
-    with Nc patches each), from two reductions over the whole block."""
-    fw = sims.max(2).indices  # (C, Nq): best candidate patch of each query patch
-    bw = sims.max(1).indices  # (C, Nc): best query patch of each candidate patch
-    q = torch.arange(sims.shape[1])
-    mutual = bw.gather(1, fw) == q  # (C, Nq)
-    return [(q[m].numpy(), f[m].numpy()) for m, f in zip(mutual, fw, strict=True)]
+@contextmanager
+def matmul_precision(dtype: str) -> Iterator[None]:
+    """Float32 products inside run with ``dtype``'s arithmetic (``MATMUL_DTYPES``). The oneDNN
+    setting is process-wide: it is restored on leaving, and other threads' products in between
+    share it."""
+    if dtype not in MATMUL_DTYPES:
+        raise MRNetVLADError(f"rerank matmul_dtype {dtype!r}: expected one of {', '.join(MATMUL_DTYPES)}")
+    knob = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+    if knob is None or not hasattr(knob, "fp32_precision"):  # an older torch: float32 throughout
+        yield
+        return
+    old = knob.fp32_precision
+    knob.fp32_precision = MATMUL_DTYPES[dtype]
+    try:
+        yield
+    finally:
+        knob.fp32_precision = old
 
 
 def rapid_score(q_xy: np.ndarray, c_xy: np.ndarray, step: np.ndarray, extent: np.ndarray, num_query: int) -> float:
@@ -104,83 +151,6 @@ def rapid_score(q_xy: np.ndarray, c_xy: np.ndarray, step: np.ndarray, extent: np
     d = (c_xy - q_xy) / step[:, None]
     r = np.abs(d - d.mean(0))
     return float((((extent[0] - r[:, 0]) ** 2) + ((extent[1] - r[:, 1]) ** 2)).sum() / num_query)
-
-
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (M, 3) arrays (``np.cross`` costs more in checks than in work here)."""
-    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
-                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)
-
-
-def _inverse3(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverses of (M, 3, 3) matrices by their adjugates, and which were invertible."""
-    a, b, c = m[..., 0], m[..., 1], m[..., 2]  # columns
-    rows = np.stack([_cross(b, c), _cross(c, a), _cross(a, b)], axis=1)  # adj(m), row by row
-    det = (a * rows[:, 0]).sum(1)
-    ok = np.abs(det) > 1e-12
-    return rows / np.where(ok, det, 1.0)[:, None, None], ok
-
-
-def _basis(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3, 3) projective maps taking e1, e2, e3, e1+e2+e3 onto each (M, 4, 2) point sample."""
-    hom = np.concatenate([p, np.ones(p.shape[:2] + (1,))], axis=2)  # (M, 4, 3)
-    cols = hom[:, :3].transpose(0, 2, 1)  # (M, 3, 3): the first three points as columns
-    inv, ok = _inverse3(cols)
-    lam = np.einsum("mij,mj->mi", inv, hom[:, 3])  # p4 = sum_i lam_i p_i
-    return cols * lam[:, None, :], ok
-
-
-def _homographies(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3, 3) homographies mapping each (M, 4, 2) ``src`` sample exactly onto ``dst`` (closed
-    form: ``B A^-1`` with A, B the maps of the canonical frame), and which samples gave one."""
-    a, ok_a = _basis(src)
-    b, ok_b = _basis(dst)
-    a_inv, ok_i = _inverse3(a)
-    return b @ a_inv, ok_a & ok_b & ok_i
-
-
-def _affines(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3, 3) affine maps of each (M, 3, 2) sample (``[u v 1] = T [x y 1]``), and which samples
-    gave one."""
-    s = np.concatenate([src, np.ones(src.shape[:2] + (1,))], axis=2).transpose(0, 2, 1)  # (M, 3, 3)
-    d = np.concatenate([dst, np.ones(dst.shape[:2] + (1,))], axis=2).transpose(0, 2, 1)
-    inv, ok = _inverse3(s)
-    return d @ inv, ok
-
-
-#: geometric model -> (points per hypothesis, batched solver)
-GEOMETRIC_MODELS: dict[str, tuple[int, Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]]] = {
-    "homography": (4, _homographies),
-    "affine": (3, _affines),
-}
-
-
-def ransac_inliers(q_xy: np.ndarray, c_xy: np.ndarray, threshold: np.ndarray | float, model: str = "homography",
-                   iterations: int = 256, seed: int = 0) -> np.ndarray:
-    """Inlier mask of the best of ``iterations`` random minimal-sample fits of ``model`` mapping
-    the candidate's matched centres onto the query's (re-projection error <= ``threshold`` px,
-    per match or one value). Fewer matches than a minimal sample: no inliers.
-
-    Every hypothesis is solved in closed form and scored in a few batched array operations."""
-    if model not in GEOMETRIC_MODELS:
-        raise MRNetVLADError(f"rerank model {model!r}: expected one of {', '.join(GEOMETRIC_MODELS)}")
-    need, solve = GEOMETRIC_MODELS[model]
-    n = len(q_xy)
-    if n < need:
-        return np.zeros(n, dtype=bool)
-    samples = np.random.default_rng(seed).integers(0, n, (iterations, need))
-    distinct = (np.diff(np.sort(samples, axis=1), axis=1) > 0).all(1)  # a repeated point fits nothing
-    # normalised coordinates (Hartley) keep the solves well conditioned
-    c, q = np.asarray(c_xy, dtype=np.float64), np.asarray(q_xy, dtype=np.float64)
-    cm, qm = c.mean(0), q.mean(0)
-    cs, qs = max(float(np.abs(c - cm).mean()), 1e-9), max(float(np.abs(q - qm).mean()), 1e-9)
-    src, dst = (c - cm) / cs, (q - qm) / qs
-    with np.errstate(all="ignore"):
-        h, ok = solve(src[samples], dst[samples])
-        proj = h @ np.concatenate([src, np.ones((n, 1))], axis=1).T  # (M, 3, n)
-        err = np.hypot(proj[:, 0] / proj[:, 2] - dst[:, 0], proj[:, 1] / proj[:, 2] - dst[:, 1]) * qs
-    inl = (err <= np.asarray(threshold, dtype=np.float64)) & (ok & distinct)[:, None]  # NaN compares False
-    return inl[int(inl.sum(1).argmax())]
 
 
 def _extent(group: SizeGroup) -> np.ndarray:
@@ -221,30 +191,51 @@ def fuse(per_size: np.ndarray, weights: Sequence[float], global_sims: np.ndarray
     return fused
 
 
+def _size_matches(qg: SizeGroup, groups: Sequence[SizeGroup]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Mutual matches of one size's query patches with each candidate's. Candidates with as many
+    patches (images of one size) are matched a chunk at a time: one product writes their (Nc, Nq)
+    similarity matrices, one after the other, into a reused buffer, then two reductions find
+    every mutual match of the chunk."""
+    empty = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+    out: list[tuple[np.ndarray, np.ndarray]] = [empty] * len(groups)
+    qd, nq = qg.descriptors.float(), len(qg.descriptors)
+    order = sorted(range(len(groups)), key=lambda i: len(groups[i].descriptors))
+    buf = None
+    start = 0
+    while start < len(order):
+        n = len(groups[order[start]].descriptors)
+        stop = start
+        while stop < len(order) and stop - start < CANDIDATE_CHUNK and len(groups[order[stop]].descriptors) == n:
+            stop += 1
+        ids = order[start:stop]
+        start = stop
+        if not (n and nq):
+            continue
+        if buf is None or buf.numel() < CANDIDATE_CHUNK * n * nq:
+            buf = torch.empty(CANDIDATE_CHUNK * n * nq)
+        stacked = torch.from_numpy(np.concatenate([groups[i].descriptors.float().numpy() for i in ids]))
+        sims = torch.mm(stacked, qd.T, out=buf[: len(ids) * n * nq].view(len(ids) * n, nq))
+        for i, m in zip(ids, _mutual(sims.numpy().reshape(len(ids), n, nq)), strict=True):
+            out[i] = m
+    return out
+
+
 def candidate_scores(query: list[SizeGroup], candidates: Sequence[list[SizeGroup]], settings: MatchSettings) -> np.ndarray:
-    """(K, S) spatial scores of each candidate, per patch size. Candidates with as many patches
-    (images of one size) are matched a chunk at a time: their similarity matrices are written
-    into one reused (C, Nq, Nc) buffer, then two reductions find every mutual match."""
+    """(K, S) spatial scores of each candidate, per patch size: :func:`score_pair` of each
+    candidate's mutual matches, the RANSAC of all candidates of a size run together."""
     k, s = len(candidates), len(query)
     out = np.zeros((k, s))
-    for j, qg in enumerate(query):
-        order = sorted(range(k), key=lambda i: len(candidates[i][j].descriptors))
-        buf = None
-        start = 0
-        while start < k:
-            n = len(candidates[order[start]][j].descriptors)
-            stop = start
-            while stop < k and stop - start < CANDIDATE_CHUNK and len(candidates[order[stop]][j].descriptors) == n:
-                stop += 1
-            ids = order[start:stop]
-            if n and len(qg.descriptors):
-                if buf is None or buf.shape[1:] != (len(qg.descriptors), n):
-                    buf = torch.empty(CANDIDATE_CHUNK, len(qg.descriptors), n)
-                for c, i in enumerate(ids):
-                    torch.mm(qg.descriptors, candidates[i][j].descriptors.T, out=buf[c])
-                for i, (qi, ci) in zip(ids, batch_mutual_matches(buf[: len(ids)]), strict=True):
-                    out[i, j] = score_pair(qg, candidates[i][j], qi, ci, settings)
-            start = stop
+    with matmul_precision(settings.matmul_dtype):
+        for j, qg in enumerate(query):
+            groups = [c[j] for c in candidates]
+            matches = _size_matches(qg, groups)
+            nq = max(len(qg.centres), 1)
+            if settings.scoring == "rapid":
+                out[:, j] = [score_pair(qg, g, qi, ci, settings) for g, (qi, ci) in zip(groups, matches, strict=True)]
+                continue
+            pairs = [(qg.centres[qi], g.centres[ci], settings.threshold * qg.steps[qi])
+                     for g, (qi, ci) in zip(groups, matches, strict=True)]
+            out[:, j] = ransac_counts(pairs, settings.model, settings.iterations, settings.seed) / nq
     return out
 
 
@@ -254,6 +245,8 @@ def rerank_query(query: list[SizeGroup], candidates: Sequence[list[SizeGroup]], 
     ``candidates`` best first (stable: ties keep the global order)."""
     if settings.scoring not in SCORINGS:
         raise MRNetVLADError(f"rerank scoring {settings.scoring!r}: expected one of {', '.join(SCORINGS)}")
+    if settings.matmul_dtype not in MATMUL_DTYPES:
+        raise MRNetVLADError(f"rerank matmul_dtype {settings.matmul_dtype!r}: expected one of {', '.join(MATMUL_DTYPES)}")
     if not candidates:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
     per_size = candidate_scores(query, candidates, settings)
