@@ -134,6 +134,10 @@ def test_ransac_counts_equal_each_list_alone() -> None:
     for model in ("homography", "affine"):
         alone = [int(ransac_inliers(*p, model=model, iterations=128).sum()) for p in pairs]
         assert ransac_counts(pairs, model, iterations=128).tolist() == alone
+        masks = [ransac_inliers(*p, model=model, iterations=128) for p in pairs]
+        with matmul_precision("bfloat16"):  # the residual products stay float32 whatever the caller's setting
+            assert ransac_counts(pairs, model, iterations=128).tolist() == alone
+            assert all(np.array_equal(ransac_inliers(*p, model=model, iterations=128), m) for p, m in zip(pairs, masks))
         assert alone[-1] > (120 if model == "homography" else 20) and alone[0] == alone[1] == 0  # found; too few: none
 
 

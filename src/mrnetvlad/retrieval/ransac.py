@@ -12,8 +12,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import torch
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.retrieval.precision import matmul_precision
 
 #: Point-hypothesis pairs scored per block (float64 temporaries of ~8 MB each).
 BLOCK_ELEMENTS = 1 << 20
@@ -100,24 +102,24 @@ def _score_block(pairs: Sequence[Pair], model: str, iterations: int, seed: int) 
     rows = np.arange(b)[:, None, None]
     with np.errstate(all="ignore"):
         h, ok = solve(src[rows, samples].reshape(-1, need, 2), dst[rows, samples].reshape(-1, need, 2))
-    # Residuals without divisions, scored in float32 (decisions at the 1e-7 relative level):
-    # with (p0, p1, w) = h [x y 1]:  |(p0, p1) / w - (u, v)| <= t  <=>  (p0 - u w)^2 + (p1 - v w)^2 <= t^2 w^2
-    hom = np.stack([src[..., 0], src[..., 1], np.ones((b, n_max))], axis=1).astype(np.float32)  # (B, 3, n_max)
-    p = np.matmul(h.reshape(b, iterations * 3, 3).astype(np.float32), hom).reshape(b, iterations, 3, n_max)
-    u, v = dst[:, None, :, 0].astype(np.float32), dst[:, None, :, 1].astype(np.float32)  # (B, 1, n_max)
-    t2 = np.square(thr / scale[:, None]).astype(np.float32)[:, None, :]  # thresholds in normalised units
-    with np.errstate(all="ignore"):
-        w = p[:, :, 2]
-        e0 = p[:, :, 0] - u * w
-        e1 = p[:, :, 1] - v * w
-        e0 *= e0
-        e1 *= e1
-        e0 += e1
-        w *= w
-        w *= t2
-        inl = e0 <= w  # NaN compares False
+    # Residuals without divisions, in float32 (decisions at the 1e-7 relative level): with
+    # (p0, p1, w) = h [x y 1],  |(p0, p1) / w - (u, v)| <= t  <=>  (p0 - u w)^2 + (p1 - v w)^2 <= t^2 w^2,
+    # and p0 - u w = [h0 h1 h2 h6 h7 h8] . [x y 1 -ux -uy -u]: one product gives all three.
+    h = h.reshape(b, iterations, 9).astype(np.float32)
+    zero = np.zeros_like(h[..., :3])
+    g = np.concatenate([h[..., 0:3], h[..., 6:9], zero, h[..., 3:6], zero, h[..., 6:9], h[..., 6:9], zero, zero], -1)
+    x, y, u, v = src[..., 0], src[..., 1], dst[..., 0], dst[..., 1]
+    z = np.stack([x, y, np.ones_like(x), -u * x, -u * y, -u, -v * x, -v * y, -v], axis=1).astype(np.float32)
+    with matmul_precision("float32"):  # whatever the caller's setting: residuals need float32
+        e = torch.bmm(torch.from_numpy(g.reshape(b, iterations * 3, 9)), torch.from_numpy(z)).numpy()
+    e = e.reshape(b, iterations, 3, n_max)
+    np.square(e, out=e)
+    e0, e1, w2 = e[:, :, 0], e[:, :, 1], e[:, :, 2]
+    e0 += e1
+    w2 *= np.square(thr / scale[:, None]).astype(np.float32)[:, None, :]  # t^2 w^2, t in normalised units
+    inl = e0 <= w2  # NaN (padding) compares False
     inl &= (ok.reshape(b, iterations) & distinct)[:, :, None]
-    counts = inl.sum(2)
+    counts = np.count_nonzero(inl, axis=2)
     return counts, inl[np.arange(b), counts.argmax(1)]
 
 

@@ -26,8 +26,7 @@ that block, and the RANSAC of all candidates of a size one batch (:mod:`.ransac`
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,20 +34,17 @@ import torch
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.patches import PatchSet
+from mrnetvlad.retrieval.precision import MATMUL_DTYPES, matmul_precision
 from mrnetvlad.retrieval.ransac import GEOMETRIC_MODELS, ransac_counts, ransac_inliers
 
 __all__ = ["GEOMETRIC_MODELS", "MATMUL_DTYPES", "SCORINGS", "MatchSettings", "SizeGroup", "candidate_scores", "fuse",
-           "mutual_matches", "ransac_counts", "ransac_inliers", "rapid_score", "rerank_query", "size_groups",
-           "standardise"]
+           "matmul_precision", "mutual_matches", "ransac_counts", "ransac_inliers", "rapid_score", "rerank_query",
+           "size_groups", "standardise"]
 
 #: Patch-NetVLAD's weights of its sizes 2, 5, 8 (``performance.ini``, ``patchweights2use``).
 PATCH_NETVLAD_WEIGHTS = {2: 0.45, 5: 0.15, 8: 0.4}
 #: Candidates whose similarity matrices are one product (memory: 16 x 1131^2 float32 = 82 MB at 640x480).
 CANDIDATE_CHUNK = 16
-#: ``matmul_dtype`` -> oneDNN's arithmetic for float32 products (``torch.backends.mkldnn.matmul.fp32_precision``):
-#: ``bfloat16`` rounds the descriptors to bfloat16 and accumulates and writes float32 (AMX where the
-#: CPU has it; elsewhere oneDNN keeps float32), ``float32`` is plain IEEE float32.
-MATMUL_DTYPES = {"bfloat16": "bf16", "float32": "ieee"}
 
 
 @dataclass(frozen=True)
@@ -85,9 +81,10 @@ def size_groups(patches: PatchSet, sizes: Sequence[int], steps: dict[tuple[int, 
     for s in sizes:
         keep = patches.sizes == s
         lv = patches.levels[keep]
+        levels, where = np.unique(lv, return_inverse=True)  # a look-up per level, not per patch
         out.append(SizeGroup(torch.from_numpy(np.ascontiguousarray(patches.descriptors[keep], dtype=np.float32)),
                              patches.centres[keep].astype(np.float64),
-                             np.array([steps[(s, int(v))] for v in lv], dtype=np.float64)))
+                             np.array([steps[(s, int(v))] for v in levels], dtype=np.float64)[where.reshape(-1)]))
     return out
 
 
@@ -119,25 +116,6 @@ def mutual_matches(sims: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     if sims.shape[0] == 0 or sims.shape[1] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     return _mutual(np.ascontiguousarray(torch.as_tensor(sims, dtype=torch.float32).numpy().T)[None])[0]
-
-
-@contextmanager
-def matmul_precision(dtype: str) -> Iterator[None]:
-    """Float32 products inside run with ``dtype``'s arithmetic (``MATMUL_DTYPES``). The oneDNN
-    setting is process-wide: it is restored on leaving, and other threads' products in between
-    share it."""
-    if dtype not in MATMUL_DTYPES:
-        raise MRNetVLADError(f"rerank matmul_dtype {dtype!r}: expected one of {', '.join(MATMUL_DTYPES)}")
-    knob = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
-    if knob is None or not hasattr(knob, "fp32_precision"):  # an older torch: float32 throughout
-        yield
-        return
-    old = knob.fp32_precision
-    knob.fp32_precision = MATMUL_DTYPES[dtype]
-    try:
-        yield
-    finally:
-        knob.fp32_precision = old
 
 
 def rapid_score(q_xy: np.ndarray, c_xy: np.ndarray, step: np.ndarray, extent: np.ndarray, num_query: int) -> float:
@@ -225,17 +203,16 @@ def candidate_scores(query: list[SizeGroup], candidates: Sequence[list[SizeGroup
     candidate's mutual matches, the RANSAC of all candidates of a size run together."""
     k, s = len(candidates), len(query)
     out = np.zeros((k, s))
-    with matmul_precision(settings.matmul_dtype):
-        for j, qg in enumerate(query):
-            groups = [c[j] for c in candidates]
+    for j, qg in enumerate(query):
+        groups = [c[j] for c in candidates]
+        with matmul_precision(settings.matmul_dtype):
             matches = _size_matches(qg, groups)
-            nq = max(len(qg.centres), 1)
-            if settings.scoring == "rapid":
-                out[:, j] = [score_pair(qg, g, qi, ci, settings) for g, (qi, ci) in zip(groups, matches, strict=True)]
-                continue
-            pairs = [(qg.centres[qi], g.centres[ci], settings.threshold * qg.steps[qi])
-                     for g, (qi, ci) in zip(groups, matches, strict=True)]
-            out[:, j] = ransac_counts(pairs, settings.model, settings.iterations, settings.seed) / nq
+        if settings.scoring == "rapid":
+            out[:, j] = [score_pair(qg, g, qi, ci, settings) for g, (qi, ci) in zip(groups, matches, strict=True)]
+            continue
+        pairs = [(qg.centres[qi], g.centres[ci], settings.threshold * qg.steps[qi])
+                 for g, (qi, ci) in zip(groups, matches, strict=True)]
+        out[:, j] = ransac_counts(pairs, settings.model, settings.iterations, settings.seed) / max(len(qg.centres), 1)
     return out
 
 
