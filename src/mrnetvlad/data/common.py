@@ -6,7 +6,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mrnetvlad.data.images import list_images
 from mrnetvlad.errors import MRNetVLADError
@@ -52,6 +51,8 @@ def positives_within_radius(
         raise MRNetVLADError("positions: non-finite coordinates (NaN or inf)")
     if radius is None or not radius > 0:
         raise MRNetVLADError(f"radius must be > 0, got {radius}")
+    from scipy.spatial import cKDTree  # imported on use: 0.3 s of every command's start
+
     tree = cKDTree(d)
     hits = tree.query_ball_point(q, r=float(radius))
     return [np.sort(np.asarray(h, dtype=np.int64)) for h in hits]

@@ -19,7 +19,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import scipy.io
 
 from mrnetvlad.data.common import (
     DEFAULT_RADII,
@@ -93,6 +92,8 @@ def parse_dbstruct(path: str | Path) -> dict:
 
 def _parse_dbstruct(path: Path) -> dict:
     try:
+        import scipy.io  # imported on use: half a second of every command's start
+
         mat = scipy.io.loadmat(str(path))
     except FileNotFoundError as err:
         raise MRNetVLADError(f"{path}: no such .mat file") from err

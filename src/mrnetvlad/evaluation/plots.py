@@ -10,14 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.patches import Rectangle
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 ImageLike = np.ndarray | str | Path
 
@@ -27,6 +28,10 @@ UNKNOWN_COLOUR = "#808080"  # no ground truth (``mrnetvlad rank``)
 
 
 def _new_figure(width: float, height: float) -> Figure:
+    # matplotlib is imported on first use: it is a third of a second of every command's start
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width, height), dpi=100)
     FigureCanvasAgg(fig)
     return fig
@@ -343,6 +348,8 @@ def plot_patch_matches(
                     linewidth=0.9 if ok else 0.3, alpha=0.9 if ok else 0.35)
         counts.append(f"{label}: {int(np.sum(inl))}/{len(qxy)}")
     frame = UNKNOWN_COLOUR if candidate_correct is None else CORRECT_COLOUR if candidate_correct else WRONG_COLOUR
+    from matplotlib.patches import Rectangle
+
     ax.add_patch(Rectangle((q.shape[1], 0), c.shape[1] - 1, c.shape[0] - 1, fill=False, edgecolor=frame, linewidth=3))
     ax.set_xlim(0, canvas.shape[1])
     ax.set_ylim(h, 0)
