@@ -34,7 +34,8 @@ def format_loop_closure(variants: dict[str, dict]) -> str:
         for length, s in (r.get("sequence") or {}).items():
             ci = (s.get("intervals") or {}).get("1")
             ci_txt = f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else ""
-            lines.append(f"{v} {s['method']} L={length}: R@1 {100 * s['recalls']['1']:.1f} {ci_txt}  AUC "
+            centred = ", centred" if s.get("centred") else ""
+            lines.append(f"{v} {s['method']} L={length}{centred}: R@1 {100 * s['recalls']['1']:.1f} {ci_txt}  AUC "
                          f"{s['auc_pr']:.3f}  R@100P {100 * s['recall_at_100_precision']:.1f}"
                          f"  ({s['search_seconds']:.2f} s)")
         for what, e in (("single frame", r), *((f"{s['method']} L={n}", s) for n, s in (r.get("sequence") or {}).items())):
