@@ -43,6 +43,21 @@ def write_random_images(folder: Path, n: int, size: tuple[int, int] = (64, 48), 
     return paths
 
 
+def write_scene_traverses(root: Path, n: int = 6) -> None:
+    """Two traverses ``root/db`` and ``root/q`` of the same ``n`` random 64x64 scenes
+    (``00.png`` ...), the queries shifted by 12 px and noisy (re-ranking and map fixtures)."""
+    import numpy as np
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        scene = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
+        for side, (x0, noise) in {"db": (0, 0), "q": (12, 10)}.items():
+            (root / side).mkdir(parents=True, exist_ok=True)
+            img = scene[:, x0:x0 + 64].astype(int) + rng.integers(-noise, noise + 1, (64, 64, 3))
+            Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(root / side / f"{i:02d}.png")
+
+
 @pytest.fixture(autouse=True)
 def _deterministic_threads():
     torch.manual_seed(0)

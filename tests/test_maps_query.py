@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import write_scene_traverses
 from mrnetvlad.cli.main import main
 from mrnetvlad.evaluation.sequence import match_last_frames, sequence_scores, top_k
 from mrnetvlad.maps import open_map, store, verify_map
@@ -183,17 +184,6 @@ def test_sequence_refused_on_maps_too_large_or_half_ordered(frames, tmp_path: Pa
 
 
 # -- patches ---------------------------------------------------------------------------------------
-def _scenes(root: Path, n: int = 6) -> None:
-    """Two traverses of the same ``n`` random 64x64 scenes, the queries shifted and noisy."""
-    rng = np.random.default_rng(0)
-    for i in range(n):
-        scene = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
-        for side, (x0, noise) in {"db": (0, 0), "q": (12, 10)}.items():
-            (root / side).mkdir(parents=True, exist_ok=True)
-            img = scene[:, x0:x0 + 64].astype(int) + rng.integers(-noise, noise + 1, (64, 64, 3))
-            Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(root / side / f"{i:02d}.png")
-
-
 TINY = ["--weights", "random", "--resize", "64x64", "--scales", "1"]
 PATCH_KEYS = "sizes=2,3,dim=6,pca_samples=40,pca_images=6"
 
@@ -201,7 +191,7 @@ PATCH_KEYS = "sizes=2,3,dim=6,pca_samples=40,pca_images=6"
 @pytest.fixture(scope="module")
 def patch_map(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("patchmap")
-    _scenes(root / "data")
+    write_scene_traverses(root / "data")
     m_dir = root / "map"
     assert main(["map", "build", str(root / "data" / "db"), "--out", str(m_dir), *TINY, "--patches", PATCH_KEYS]) == 0
     return {"root": root, "map": m_dir, "q": root / "data" / "q", "db": root / "data" / "db"}

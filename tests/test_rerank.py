@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import write_scene_traverses
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.patches import PatchSet
 from mrnetvlad.pipelines.rerank_settings import parse_rerank
@@ -236,16 +237,8 @@ def test_bad_rerank_settings(spec: str, msg: str) -> None:
 
 # -- end to end ---------------------------------------------------------------------------------
 def _scenes(root: Path, n: int = 6) -> str:
-    """Two traverses of the same ``n`` random 64x64 scenes, the queries shifted and noisy."""
-    from PIL import Image
-
-    rng = np.random.default_rng(0)
-    for i in range(n):
-        scene = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
-        for side, (x0, noise) in {"db": (0, 0), "q": (12, 10)}.items():
-            (root / side).mkdir(parents=True, exist_ok=True)
-            img = scene[:, x0:x0 + 64].astype(int) + rng.integers(-noise, noise + 1, (64, 64, 3))
-            Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(root / side / f"{i:02d}.png")
+    """The scene traverses of ``write_scene_traverses`` and their dataset spec."""
+    write_scene_traverses(root, n)
     return f"traverses:{root / 'q'},{root / 'db'},0"
 
 

@@ -18,8 +18,6 @@ readers ignore and the next writer deletes. ``remove`` writes one segment of the
 
 from __future__ import annotations
 
-import json
-import sqlite3
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,14 +116,7 @@ def read_pca(m: Map) -> dict[str, np.ndarray]:
 
 def committed_segments(m: Map) -> list[str]:
     """The patch segments the committed state names (oldest first)."""
-    con = store.connect(m.root)
-    try:
-        row = con.execute("SELECT value FROM state WHERE key = ?", (STATE_KEY,)).fetchone()
-    except sqlite3.DatabaseError as err:
-        raise store.db_error(m.root, err) from None
-    finally:
-        con.close()
-    return list(json.loads(row[0])) if row else []
+    return list(store.read_committed(m.root, STATE_KEY, []))
 
 
 def read_patches(m: Map, names: Sequence[str], segments: Sequence[str] | None = None) -> dict[str, PatchSet]:

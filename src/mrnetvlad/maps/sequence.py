@@ -19,7 +19,6 @@ null, and a query with fewer than L frames seen is never accepted (false).
 
 from __future__ import annotations
 
-import json
 import math
 import sqlite3
 from collections.abc import Sequence
@@ -162,14 +161,7 @@ def sequence_match(m: Map, descriptors: np.ndarray, names: Sequence[str], settin
 # -- stored sequence thresholds -------------------------------------------------------------------
 def sequence_thresholds(m: Map) -> list[dict]:
     """The stored sequence thresholds: ``{"method", "length", "velocities", "window", "score"}`` each."""
-    con = store.connect(m.root)
-    try:
-        row = con.execute("SELECT value FROM state WHERE key = ?", (STATE_KEY,)).fetchone()
-    except sqlite3.DatabaseError as err:
-        raise store.db_error(m.root, err) from None
-    finally:
-        con.close()
-    return list(json.loads(row[0])) if row else []
+    return list(store.read_committed(m.root, STATE_KEY, []))
 
 
 def sequence_threshold(m: Map, settings: SequenceSettings) -> float | None:

@@ -102,6 +102,19 @@ def read_state(con: sqlite3.Connection) -> dict:
     return {k: json.loads(v) for k, v in con.execute("SELECT key, value FROM state")}
 
 
+def read_committed(root: Path, key: str, default: object = None) -> object:
+    """One decoded key of the committed state of map ``root`` (``default`` when it is unset),
+    on a connection of its own; an unreadable database is one error line."""
+    con = connect(root)
+    try:
+        row = con.execute("SELECT value FROM state WHERE key = ?", (key,)).fetchone()
+    except sqlite3.DatabaseError as err:
+        raise db_error(root, err) from None
+    finally:
+        con.close()
+    return json.loads(row[0]) if row else default
+
+
 def write_state(con: sqlite3.Connection, **values) -> None:
     """Set state keys (inside the caller's transaction)."""
     con.executemany("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)",
