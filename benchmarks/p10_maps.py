@@ -21,6 +21,7 @@ from benchmarks.inputs import corridor_paths, timing_model
 from benchmarks.timing import Context, Sizes, entry, ratio, time_side_by_side
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.maps import create_map, map_info, open_map
+from mrnetvlad.pipelines.maps import add_images
 
 ID = "P10"
 TARGETS = {"P10-query": ("<=", 1.1), "P10-add": ("<=", 50.0)}
@@ -111,7 +112,8 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
             m.document(m.match(m.describe([one], 1), [one.name], 5), 5)
 
         def add() -> None:
-            m.add_images([one], [f"added/{next(counter)}.jpg"], batch_size=1)
+            with m.writer():
+                add_images(m, [one], [f"added/{next(counter)}.jpg"], batch_size=1)
 
         times = time_side_by_side({"query": query, "bare": bare, "add": add}, sizes.repeats + 2, ctx.device,
                                   warmup=ctx.warmup)

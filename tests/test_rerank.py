@@ -94,7 +94,7 @@ def test_candidate_scores_equal_a_per_candidate_reference(scoring: str, dtype: s
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """The chunked products, the block reductions and the batched RANSAC give what matching and
     scoring each candidate alone gives (products of the descriptors rounded as ``dtype`` rounds)."""
-    monkeypatch.setattr(rerank_module, "CANDIDATE_CHUNK", 3)  # several chunks, and chunks cut by patch count
+    monkeypatch.setattr(rerank_module, "BLOCK_ELEMENTS", 3 * 70 * 70)  # blocks of ~3, and blocks cut by patch count
     rng = np.random.default_rng(6)
     query, cands = _random_groups(rng, (2, 5), 11)
     settings = MatchSettings(scoring=scoring, iterations=64, matmul_dtype=dtype)

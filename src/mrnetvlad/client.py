@@ -73,9 +73,11 @@ class Client:
         """Images, model, index and latency percentiles."""
         return self._request("/stats")
 
-    def query(self, images: Sequence[Image], top_k: int = 5) -> dict:
-        """Top-``top_k`` matches of each image, as ``mrnetvlad map query`` writes them."""
-        body, kind = encode_multipart(images, {"top_k": str(int(top_k))})
+    def query(self, images: Sequence[Image], top_k: int = 5, rerank: str | None = None) -> dict:
+        """Top-``top_k`` matches of each image, as ``mrnetvlad map query`` writes them; ``rerank``
+        (``"patches[:KEY=VALUE,...]"``, a map built with ``--patches``) as its ``--rerank``."""
+        fields = {"top_k": str(int(top_k)), **({"rerank": rerank} if rerank else {})}
+        body, kind = encode_multipart(images, fields)
         return self._request("/query", body, kind)
 
     def add(self, images: Sequence[Image], metadata: Sequence[dict] | None = None) -> dict:

@@ -16,6 +16,8 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=8000, help="TCP port")
     p.add_argument("--max-upload-mb", type=float, default=20.0, help="largest request body accepted (413 above it)")
     p.add_argument("--max-top-k", type=int, default=100, help="largest top_k a query may ask for")
+    p.add_argument("--max-rerank-k", type=int, default=100, help="most candidates a query may re-rank by patches "
+                   "(form field rerank=patches:k=...; a map built with --patches)")
     p.add_argument("--image-root", type=Path, default=None, help="folder of the map's images for thumbnails "
                    "(default: the folder the map was built from)")
     p.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
@@ -37,8 +39,12 @@ def run(args) -> int:
 
     if args.max_upload_mb <= 0:
         raise MRNetVLADError(f"--max-upload-mb: expected > 0, got {args.max_upload_mb}")
+    for flag, value in (("--max-top-k", args.max_top_k), ("--max-rerank-k", args.max_rerank_k)):
+        if value < 1:
+            raise MRNetVLADError(f"{flag}: expected >= 1, got {value}")
     m = open_map(args.map, precision=args.precision)
     settings = ServiceSettings(max_upload_bytes=int(args.max_upload_mb * 1024 * 1024), max_top_k=args.max_top_k,
+                               max_rerank_k=args.max_rerank_k,
                                image_root=str(args.image_root) if args.image_root else None, batch_size=args.batch_size)
     app = create_app(m, settings)
     print(f"serving map {args.map} ({m.count} images) on http://{args.host}:{args.port} (API docs at /docs)", flush=True)

@@ -25,7 +25,14 @@ from mrnetvlad.io import current_umask
 from mrnetvlad.maps.map import Map
 from mrnetvlad.maps.metadata import FIELDS, check_name
 from mrnetvlad.maps.model import load_map_model
-from mrnetvlad.maps.patches import PatchData, has_patches, initial_patches
+from mrnetvlad.maps.patches import (
+    PatchData,
+    has_patches,
+    initial_patches,
+    patch_config,
+    read_patches,
+    read_pca,
+)
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.retrieval.search import build_index, resolve_index_config
@@ -179,9 +186,7 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
             if n in seen:
                 raise MRNetVLADError(f"name {n!r}: in both map {seen[n]} and map {m.root} (names must be unique)")
             seen[n] = m.root
-    if any(has_patches(m) for m in maps):
-        log.warning("map merge: the parts' patches are not merged (each part fitted its own patch PCA); the "
-                    "merged map %s stores none", out)
+    patches = merged_patches(maps, Path(out))
     model = load_map_model(first.root, first.manifest)
     descriptors = np.concatenate([np.asarray(m.descriptors()) for m in maps])
     rows = [r for m in maps for r in m.rows()]
@@ -189,4 +194,33 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
     return create_map(out, model, first.variant, [r["name"] for r in rows], descriptors,
                       [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, first.manifest["dtype"],
                       first.manifest.get("image_root"), None, thresholds.pop() if len(thresholds) == 1 else None,
-                      precision=first.manifest.get("precision", "fp32"))
+                      precision=first.manifest.get("precision", "fp32"), patches=patches)
+
+
+def merged_patches(maps: Sequence[Map], out: Path) -> PatchData | None:
+    """The merged map's patch store: every part's patches when all parts store them with the same
+    settings and the same patch PCA (e.g. copies of one map, each added to); otherwise none, with
+    a warning saying why (patches under another PCA are not comparable, and re-describing them
+    needs the images)."""
+    if not any(has_patches(m) for m in maps):
+        return None
+    why = None
+    if not all(has_patches(m) for m in maps):
+        why = "not every part stores patches"
+    else:
+        config, pca = patch_config(maps[0]), read_pca(maps[0])
+        for m in maps[1:]:
+            other = read_pca(m)
+            if patch_config(m) != config or not all(np.array_equal(pca[k], other[k]) for k in pca):
+                why = f"map {m.root} stores patches of other settings or another patch PCA than map {maps[0].root}"
+                break
+    if why:
+        log.warning("map merge: %s, so the merged map %s stores no patches (rebuild it with `map build --patches` "
+                    "to re-rank)", why, out)
+        return None
+    sets = []
+    for m in maps:
+        names = m.names()
+        found = read_patches(m, names)
+        sets += [found[n] for n in names]
+    return PatchData(config, pca, sets)

@@ -308,13 +308,6 @@ class Map:
         return Snapshot(gen, snap.count + len(names), rows, snap.index, snap.descriptors,
                         index_name or snap.index_file, snap.threshold)
 
-    def add_images(self, paths: Sequence[str | Path], names: Sequence[str], metadata: Sequence[dict] | None = None,
-                   batch_size: int = 8) -> int:
-        """Describe image files with the map's model and append them (one writer at a time)."""
-        with self.writer():
-            self.check_new_names(names)
-            return self.add(names, self.describe(paths, batch_size), metadata)
-
     def rewrite(self, keep: Sequence[int], threshold: float | None) -> None:
         """Keep only rows ``keep`` (in that order) under a new generation (call inside :meth:`writer`)."""
         import faiss

@@ -220,8 +220,31 @@ def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]
         paths, names = collect_images(inputs, m.image_root)
         names = m.check_new_names(names)
         metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
-        desc = m.describe(paths, conf.batch_size)
-        return add_with_patches(m, names, desc, metadata, new_image_patches(m, paths, conf.batch_size))
+        return add_images(m, paths, names, metadata, conf.batch_size)
+
+
+def add_images(m: Map, paths: Sequence[Path], names: Sequence[str], metadata: Sequence[dict] | None = None,
+               batch_size: int = 8) -> int:
+    """Describe image files with the map's model, and their patches when the map stores them, and
+    append them (call inside :meth:`Map.writer`): ``map add`` and the service's ``/add``."""
+    names = m.check_new_names(names)
+    desc = m.describe(paths, batch_size)
+    return add_with_patches(m, names, desc, metadata, new_image_patches(m, paths, batch_size))
+
+
+def match_document(m: Map, desc, names: Sequence[str], paths: Sequence[Path], top_k: int, rerank: str | None = None,
+                   batch_size: int = 8, seed: int = 0) -> dict:
+    """The single-frame query document of ``map query`` and the service's ``/query``: each
+    query's top ``top_k``, first re-ranked by the map's patches when ``rerank`` is
+    ``patches[:KEY=VALUE,...]`` (then ``paths`` are the query images their patches come from)."""
+    if not rerank:
+        return m.document(m.match(desc, names, top_k), top_k)
+    settings = query_settings(m, rerank)
+    results = m.match(desc, names, max(top_k, settings.k))
+    entry = rerank_results(m, results, paths, settings, batch_size, seed)
+    for r in results:
+        r["matches"] = r["matches"][:top_k]
+    return {**m.document(results, top_k), "rerank": entry}
 
 
 def write_pairs(path: Path, results: list[dict]) -> Path:
@@ -253,7 +276,8 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         seq = check_sequence(m, SequenceSettings(conf.sequence, conf.seq_method,
                                                  None if conf.velocities is None else tuple(conf.velocities),
                                                  conf.seq_window))
-    rerank = query_settings(m, conf.rerank) if conf.rerank else None
+    if conf.rerank:
+        query_settings(m, conf.rerank)  # bad settings are refused before anything is described
     if conf.features:
         if inputs:
             raise MRNetVLADError("map query: give images or --features, not both")
@@ -269,14 +293,8 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     if seq is not None:
         results, entry = sequence_match(m, desc, names, seq, top_k)
         doc = {**m.document(results, top_k), "sequence": {**entry, "frame_order": conf.frame_order}}
-    elif rerank is not None:
-        results = m.match(desc, names, max(top_k, rerank.k))
-        entry = rerank_results(m, results, paths, rerank, conf.batch_size, conf.seed)
-        for r in results:
-            r["matches"] = r["matches"][:top_k]
-        doc = {**m.document(results, top_k), "rerank": entry}
     else:
-        doc = m.document(m.match(desc, names, top_k), top_k)
+        doc = match_document(m, desc, names, paths, top_k, conf.rerank, conf.batch_size, conf.seed)
     if json_path is not None:
         write_json(json_path, doc)
     if pairs_path is not None:

@@ -18,7 +18,7 @@ Patch-NetVLAD does) and fused with per-size weights, optionally with the global 
 whole step for one query (used by ``evaluate --rerank`` and by anything that ranks a query
 online against cached patches).
 
-Cost (``docs/patch_rerank.md``): the similarity products of a chunk of candidates are one
+Cost (``docs/patch_rerank.md``): the similarity products of a block of candidates (as many as fit ``BLOCK_ELEMENTS``) are one
 float32 product whose inputs oneDNN rounds to bfloat16 (``matmul_dtype``; AMX on CPUs that have
 it, float32 accumulation and output), the mutual nearest neighbours two NumPy reductions over
 that block, and the RANSAC of all candidates of a size one batch (:mod:`.ransac`).
@@ -43,8 +43,10 @@ __all__ = ["GEOMETRIC_MODELS", "MATMUL_DTYPES", "SCORINGS", "MatchSettings", "Si
 
 #: Patch-NetVLAD's weights of its sizes 2, 5, 8 (``performance.ini``, ``patchweights2use``).
 PATCH_NETVLAD_WEIGHTS = {2: 0.45, 5: 0.15, 8: 0.4}
-#: Candidates whose similarity matrices are one product (memory: 16 x 1131^2 float32 = 82 MB at 640x480).
-CANDIDATE_CHUNK = 16
+#: Similarities per product block (float32: 12 MB). Candidates are stacked into one product until
+#: their (Nc, Nq) matrices fill it: a block that stays in cache is read back by the two reductions
+#: about twice as fast as one of 16 candidates (82 MB at 640x480; docs/patch_rerank.md, "Cost").
+BLOCK_ELEMENTS = 3_000_000
 
 
 @dataclass(frozen=True)
@@ -182,15 +184,16 @@ def _size_matches(qg: SizeGroup, groups: Sequence[SizeGroup]) -> list[tuple[np.n
     start = 0
     while start < len(order):
         n = len(groups[order[start]].descriptors)
+        chunk = max(1, BLOCK_ELEMENTS // max(n * nq, 1))
         stop = start
-        while stop < len(order) and stop - start < CANDIDATE_CHUNK and len(groups[order[stop]].descriptors) == n:
+        while stop < len(order) and stop - start < chunk and len(groups[order[stop]].descriptors) == n:
             stop += 1
         ids = order[start:stop]
         start = stop
         if not (n and nq):
             continue
-        if buf is None or buf.numel() < CANDIDATE_CHUNK * n * nq:
-            buf = torch.empty(CANDIDATE_CHUNK * n * nq)
+        if buf is None or buf.numel() < len(ids) * n * nq:
+            buf = torch.empty(len(ids) * n * nq)
         stacked = torch.from_numpy(np.concatenate([groups[i].descriptors.float().numpy() for i in ids]))
         sims = torch.mm(stacked, qd.T, out=buf[: len(ids) * n * nq].view(len(ids) * n, nq))
         for i, m in zip(ids, _mutual(sims.numpy().reshape(len(ids), n, nq)), strict=True):

@@ -1,7 +1,9 @@
 """The FastAPI app over one map: /health, /query, /add, /stats, the page and its thumbnails.
 
 The map (and its model) is opened once. Queries run concurrently (FastAPI runs these handlers
-in its thread pool); adds are one at a time (the map's writer thread lock and file lock).
+in its thread pool); adds are one at a time (the map's writer thread lock and file lock). Both
+do what ``map query`` and ``map add`` do (:mod:`mrnetvlad.pipelines.maps`): a query may re-rank
+by the map's patches (``rerank``), and images added to a map with patches get theirs.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
 from mrnetvlad.maps import Map, map_info
 from mrnetvlad.maps.metadata import check_name, parse_metadata_json
+from mrnetvlad.pipelines.map_patches import query_settings
+from mrnetvlad.pipelines.maps import add_images, match_document
 from mrnetvlad.service.uploads import ServiceError, SizeLimit, save_uploads, upload_folder
 
 UPLOADS = "uploads"  # where images added through the service are kept inside the map
@@ -36,6 +40,7 @@ class ServiceSettings:
 
     max_upload_bytes: int = 20 * 1024 * 1024
     max_top_k: int = 100
+    max_rerank_k: int = 100  # the most candidates a query may re-rank by patches
     image_root: str | None = None  # thumbnails; default: the map's image root
     batch_size: int = 8
 
@@ -88,17 +93,28 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
         return {"status": "ok", "images": m.count}
 
     @app.post("/query")
-    def query(images: Annotated[list[UploadFile] | None, File()] = None, top_k: Annotated[int, Form()] = 5) -> dict:
-        """Top matches of each uploaded image (multipart field ``images``), as ``map query``."""
+    def query(images: Annotated[list[UploadFile] | None, File()] = None, top_k: Annotated[int, Form()] = 5,
+              rerank: Annotated[str | None, Form()] = None) -> dict:
+        """Top matches of each uploaded image (multipart field ``images``), as ``map query``;
+        ``rerank`` (``patches[:KEY=VALUE,...]``) re-ranks the top K by the map's patches."""
         if not 1 <= top_k <= settings.max_top_k:
             raise ServiceError(422, "top_k", f"top_k: expected 1..{settings.max_top_k}, got {top_k}")
+        if rerank:
+            try:
+                k = query_settings(m, rerank).k
+            except MRNetVLADError as err:
+                raise ServiceError(400, "rerank", str(err)) from None
+            if k > settings.max_rerank_k:
+                raise ServiceError(422, "rerank", f"rerank k: expected 1..{settings.max_rerank_k}, got {k}")
         start = time.perf_counter()
         with upload_folder() as tmp:
             files = save_uploads(images, Path(tmp))
             m.refresh()  # another process may have added images
-            desc = m.describe([f.path for f in files], settings.batch_size)
-        doc = m.document(m.match(desc, [Path(f.filename).name for f in files], top_k), top_k)
-        latencies.record("query", time.perf_counter() - start, len(files))
+            paths = [f.path for f in files]
+            desc = m.describe(paths, settings.batch_size)
+            doc = match_document(m, desc, [Path(f.filename).name for f in files], paths, top_k, rerank,
+                                 settings.batch_size)
+        latencies.record("query+rerank" if rerank else "query", time.perf_counter() - start, len(files))
         return doc
 
     @app.post("/add")
@@ -118,8 +134,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
                 raise ServiceError(400, "metadata", str(err)) from None
             try:
                 with m.writer():
-                    m.check_new_names(names)
-                    added = m.add(names, m.describe([f.path for f in files], settings.batch_size), records)
+                    added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
             except MRNetVLADError as err:
                 status = 409 if "already in map" in str(err) or "given twice" in str(err) or "locked" in str(err) else 400
                 raise ServiceError(status, "images", str(err)) from None
