@@ -335,3 +335,41 @@ def test_evaluate_rerank_bad_inputs_are_one_line(tmp_path: Path, capsys: pytest.
     assert "patch size 3 is not in patch file" in _error(capsys)
     assert main([*feats, "--rerank", f"patches:sizes=2,k=2,dim=8,pca_samples=20,pca_images=4,cache={cache}"]) == 2
     assert "dim=8: patch file" in _error(capsys)
+
+
+def test_patch_description_resumes_after_a_kill(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run killed while describing patches keeps the parts it finished (``CACHE.parts/``); the
+    re-run describes only the rest, fits no PCA again, and writes what an uninterrupted run writes."""
+    import mrnetvlad.pipelines.patch_files as pfiles
+    from mrnetvlad.cli.main import main
+    from mrnetvlad.io.features import read_patch_file
+
+    spec = _scenes(tmp_path / "data")
+    monkeypatch.setattr(pfiles, "PART_IMAGES", 4)  # 12 images: 3 parts
+    real, calls = pfiles.describe_patches, []
+
+    def describe(model, paths, *a, **k):
+        calls.append(len(paths))
+        if len(calls) == 3 and k.get("desc") is None:
+            raise KeyboardInterrupt  # killed while describing the last part
+        return real(model, paths, *a, **k)
+
+    monkeypatch.setattr(pfiles, "describe_patches", describe)
+    cache = tmp_path / "c.h5"
+    run = ["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES + f",cache={cache}"]
+    assert main([*run, "--json", str(tmp_path / "a.json")]) not in (0, 2)  # interrupted
+    assert not cache.exists() and len(list((tmp_path / "c.h5.parts").glob("part_*.h5"))) == 2
+    calls.clear()
+    monkeypatch.setattr(pfiles, "fit_patch_pca", lambda *a, **k: pytest.fail("the PCA was fitted again"))
+    assert main([*run, "--json", str(tmp_path / "b.json")]) == 0
+    assert calls == [4] and not (tmp_path / "c.h5.parts").exists()
+    monkeypatch.undo()
+    whole = tmp_path / "whole.h5"
+    assert main(["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES + f",cache={whole}",
+                 "--json", str(tmp_path / "w.json")]) == 0
+    got, want = read_patch_file(cache), read_patch_file(whole)
+    assert set(got.images) == set(want.images) and len(got.images) == 12
+    assert all(np.array_equal(got.arrays[k], want.arrays[k]) for k in want.arrays)
+    for n, d in want.images.items():
+        assert all(np.array_equal(got.images[n][k], d[k]) for k in d), n
+    assert json.loads((tmp_path / "b.json").read_text())["recalls"] == json.loads((tmp_path / "w.json").read_text())["recalls"]

@@ -5,12 +5,15 @@ NetVLADs (:mod:`mrnetvlad.models.patches`) are PCA-reduced with a projection fit
 database patches. A patch file (``mrnetvlad.io.features.write_patch_file``: per image its global
 descriptor beside its patches, the model fingerprint, the settings and the PCA) is read back
 instead of describing again when its model and settings fit; images it lacks are described with
-its PCA and the file rewritten.
+its PCA and the file rewritten. Describing is kill-safe: every ``PART_IMAGES`` images are written
+as a part file (``CACHE.parts/``, with the PCA) before the next, a re-run reads them back and
+describes only the rest, and the parts go once the patch file holds them.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,6 +40,9 @@ from mrnetvlad.models.whitening import PCAWhitening
 from mrnetvlad.pipelines.rerank_settings import RerankSettings
 
 log = logging.getLogger(__name__)
+
+#: Images described between two part files (``CACHE.parts/``): a killed run loses at most these.
+PART_IMAGES = 256
 
 
 # -- patch descriptors of image files -------------------------------------------------------------
@@ -174,12 +180,18 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
     stored: dict[str, PatchSet] = {}
     pca_arrays: dict[str, np.ndarray] = {}
     cell = model.encoder.stride if model is not None else 16  # the backbone's output stride in pixels
-    if cache is not None and cache.is_file():
-        pf = read_patch_file(cache)
-        check_same_model(pf.fingerprint, fingerprint, f"patch file {cache}", what)
-        _compatible(cache, pf.config or {}, settings)
-        stored = {n: from_arrays(d) for n, d in pf.images.items()}
-        pca_arrays = pf.arrays
+    parts = None if cache is None else cache.with_name(cache.name + ".parts")
+    # the patch file, then the parts an interrupted run wrote (the first new one holds the PCA)
+    part_files = _part_files(parts)
+    for source in ([cache] if cache is not None and cache.is_file() else []) + part_files:
+        pf = read_patch_file(source)
+        check_same_model(pf.fingerprint, fingerprint, f"patch file {source}", what)
+        _compatible(source, pf.config or {}, settings)
+        if pca_arrays and pf.arrays and not all(np.array_equal(pca_arrays[k], pf.arrays[k]) for k in pca_arrays):
+            raise MRNetVLADError(f"patch file {source}: made with another patch PCA than {cache}; delete {parts} "
+                                 "to describe those images again")
+        stored.update((n, from_arrays(d)) for n, d in pf.images.items())
+        pca_arrays = pca_arrays or pf.arrays
         cell = int((pf.config or {}).get("cell", cell))
     missing = [n for n in names if n not in stored]
     if missing:
@@ -196,17 +208,36 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
             index = {n: i for i, n in enumerate(missing)}
             kept = {index[db_names[i]]: maps for i, maps in kept_db.items() if db_names[i] in index}
             pca_arrays = {"pca_weight": pca.proj.weight.detach().numpy(), "pca_bias": pca.proj.bias.detach().numpy()}
-        new = describe_patches(model, [names[n] for n in missing], settings, pca, batch_size, kept, progress)
-        stored.update(zip(missing, new, strict=True))
-        if cache is not None:
-            g = global_descriptors or {}
-            write_patch_file(cache, {n: to_arrays(p, g.get(n)) for n, p in stored.items()}, fingerprint or "",
-                             {**settings.patch_config(), "cell": cell}, pca_arrays,
-                             {"variant": variant} if variant and g else None)
-            log.info("wrote patch file %s (%d images)", cache, len(stored))
+        pca_on_disk = bool((cache is not None and cache.is_file()) or part_files)
+        for start in range(0, len(missing), PART_IMAGES):  # kill-safe: each chunk is kept as a part file
+            chunk = missing[start:start + PART_IMAGES]
+            chunk_kept = {i - start: maps for i, maps in kept.items() if start <= i < start + PART_IMAGES}
+            new = describe_patches(model, [names[n] for n in chunk], settings, pca, batch_size, chunk_kept, progress)
+            stored.update(zip(chunk, new, strict=True))
+            if parts is not None:
+                parts.mkdir(parents=True, exist_ok=True)
+                write_patch_file(parts / f"part_{time.time_ns()}.h5", {n: to_arrays(stored[n]) for n in chunk},
+                                 fingerprint or "", {**settings.patch_config(), "cell": cell},
+                                 {} if pca_on_disk else pca_arrays)
+                pca_on_disk = True
+    if cache is not None and (missing or part_files):
+        g = global_descriptors or {}
+        write_patch_file(cache, {n: to_arrays(p, g.get(n)) for n, p in stored.items()}, fingerprint or "",
+                         {**settings.patch_config(), "cell": cell}, pca_arrays,
+                         {"variant": variant} if variant and g else None)
+        log.info("wrote patch file %s (%d images)", cache, len(stored))
+    if parts is not None and parts.is_dir():
+        shutil.rmtree(parts, ignore_errors=True)  # everything they held is in the patch file now
     spec = settings.spec()
     selected = {n: stored[n].select(spec.sizes, spec.levels) for n in names}
     return PatchStore(selected, pca_arrays, cell, time.perf_counter() - t0)
+
+
+def _part_files(parts: Path | None) -> list[Path]:
+    """The part files an interrupted description left (oldest first)."""
+    if parts is None or not parts.is_dir():
+        return []
+    return sorted(parts.glob("part_*.h5"), key=lambda p: int(p.stem.split("_")[1]))
 
 
 def covers(cache: Path | None, names: Sequence[str]) -> bool:
