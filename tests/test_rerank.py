@@ -258,6 +258,8 @@ def test_evaluate_rerank_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert doc["rerank"]["patches_per_image"] == 9 + 4  # 4x4 map: 3x3 windows of 2, 2x2 of 3
     glob = json.loads((tmp_path / "r.global.json").read_text())
     assert glob["recalls"] == doc["global_recalls"] and "rerank" not in glob
+    for key in ("auc_pr", "recall_at_100_precision", "precision_at_recall", "pr_curve"):  # the global run's PR
+        assert doc[f"global_{key}"] == glob[key], key
     pf = read_patch_file(tmp_path / doc["rerank"]["patch_file"])
     assert pf.fingerprint == doc["fingerprint"] and len(pf.images) == 12
     first = next(iter(pf.images.values()))

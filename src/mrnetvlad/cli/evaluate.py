@@ -74,7 +74,8 @@ def run(args) -> int:
     res = main(conf_from_args(EvaluateConfig, args), args.json)
     variants = res["variants"] if "variants" in res else {res["variant"]: res}
     print(format_table(variants))
-    before = {f"{v} global": {**r, "recalls": r["global_recalls"], "intervals": r["global_intervals"]}
+    # the global run's row: every field with a global_ twin (recalls, intervals, auc_pr, ...) replaced by it
+    before = {f"{v} global": {**r, **{k[len("global_"):]: r[k] for k in r if k.startswith("global_")}}
               for v, r in variants.items() if "global_recalls" in r}
     if before:
         print("before re-ranking:\n" + format_table(before))

@@ -121,12 +121,14 @@ def variant_entry(
 
 
 def rerank_fields(global_recalls: dict[str, float], global_intervals: dict[str, list[float]], rerank: dict,
-                  global_predictions_file: str | None = None) -> dict:
-    """The entry keys of a re-ranked run: the global run's recalls, intervals and predictions
-    file, and the re-ranking's settings and costs."""
+                  global_predictions_file: str | None = None, global_pr: dict | None = None) -> dict:
+    """The entry keys of a re-ranked run: the global run's recalls, intervals, precision-recall
+    fields (``global_auc_pr``, ``global_recall_at_100_precision``, ... : each PR key prefixed)
+    and predictions file, and the re-ranking's settings and costs."""
     return {
         "global_recalls": {str(n): float(r) for n, r in global_recalls.items()},
         "global_intervals": {str(n): [float(b) for b in iv] for n, iv in global_intervals.items()},
+        **{f"global_{k}": v for k, v in (global_pr or {}).items()},
         "global_predictions_file": global_predictions_file,
         "rerank": rerank,
     }

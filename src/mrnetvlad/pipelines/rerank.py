@@ -66,7 +66,7 @@ def rerank_predictions(store: PatchStore, q_names: Sequence[str], db_names: Sequ
 def rerank_run(dataset: Dataset, run: VariantRun, store: PatchStore, q_names: Sequence[str], db_names: Sequence[str],
                settings: RerankSettings, n_boot: int, seed: int, progress: bool = True) -> tuple[VariantRun, dict]:
     """The re-ranked run of a scored global ``run`` and the results fields of the re-ranking
-    (``global_recalls``, ``global_intervals``, ``rerank``)."""
+    (``global_recalls``, ``global_intervals``, ``global_pr``, ``rerank``)."""
     preds, sims, per_query = rerank_predictions(store, q_names, db_names, run.predictions, run.similarities,
                                                 settings, seed, progress)
     ns = [int(n) for n in run.recalls]
@@ -80,7 +80,7 @@ def rerank_run(dataset: Dataset, run: VariantRun, store: PatchStore, q_names: Se
             "cell": store.cell, "seconds_per_query": round(per_query, 4), "patch_seconds": round(store.seconds, 2),
             "patches_per_image": round(float(np.mean([len(p) for p in store.patches.values()])), 1),
             "patch_bytes_per_image": round(store.bytes_per_image(), 1)}
-    return new, {"global_recalls": run.recalls, "global_intervals": run.intervals, "rerank": info}
+    return new, {"global_recalls": run.recalls, "global_intervals": run.intervals, "global_pr": run.pr, "rerank": info}
 
 
 class Reranker:
