@@ -165,7 +165,7 @@ def test_fused_conv_relu_equals_the_plain_layers(precision):
         pytest.fail("this torch build has no fused oneDNN convolution: the fast path is never taken")
     torch.manual_seed(0)
     enc = VGG16().eval()
-    x = torch.rand(2, 3, 64, 48).contiguous(memory_format=torch.channels_last)
+    x = torch.rand(2, 3, 70, 50).contiguous(memory_format=torch.channels_last)  # odd maps: 35x25, 17x12
     with torch.inference_mode(), encoder_precision(precision, torch.device("cpu")):
         assert base.can_fuse(x)
         plain = enc.features(x)
@@ -174,3 +174,23 @@ def test_fused_conv_relu_equals_the_plain_layers(precision):
     assert torch.equal(fused, plain)
     with torch.enable_grad():
         assert not base.can_fuse(x)  # training keeps the autograd-visible layers
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_max_pool_2x2_equals_max_pool2d(dtype, channels_last):
+    from mrnetvlad.models.backbones.base import _is_pool_2x2, max_pool_2x2
+
+    torch.manual_seed(1)
+    for h, w in ((8, 6), (7, 9), (3, 5), (2, 2)):
+        x = torch.randn(2, 5, h, w).to(dtype)
+        x[0, 1, 0, 0] = float("nan")
+        x[1, 2, :, :] = float("-inf")
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        want, got = torch.nn.functional.max_pool2d(x, 2, 2), max_pool_2x2(x)
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert torch.equal(torch.nan_to_num(got, nan=7.0), torch.nan_to_num(want, nan=7.0)), (h, w)
+        assert torch.equal(got.isnan(), want.isnan())
+    assert _is_pool_2x2(torch.nn.MaxPool2d(2, 2)) and not _is_pool_2x2(torch.nn.MaxPool2d(2, 2, ceil_mode=True))
+    assert not _is_pool_2x2(torch.nn.MaxPool2d(3, 2)) and not _is_pool_2x2(torch.nn.MaxPool2d(2, 1))

@@ -36,9 +36,31 @@ def can_fuse(x: torch.Tensor) -> bool:
             and not torch.onnx.is_in_onnx_export() and not torch.compiler.is_compiling())
 
 
+def _is_pool_2x2(m: nn.Module) -> bool:
+    """A plain 2x2 / stride-2 max pooling (VGG's), which :func:`max_pool_2x2` computes."""
+    def pair(v):
+        return tuple(v) if isinstance(v, (tuple, list)) else (v, v)
+
+    return (isinstance(m, nn.MaxPool2d) and pair(m.kernel_size) == (2, 2) and pair(m.stride) == (2, 2)
+            and pair(m.padding) == (0, 0) and pair(m.dilation) == (1, 1) and not m.ceil_mode
+            and not m.return_indices)
+
+
+def max_pool_2x2(x: torch.Tensor) -> torch.Tensor:
+    """``F.max_pool2d(x, 2, 2)`` (odd sizes floored) as two elementwise maxima over the NHWC
+    layout; the same values to the bit, NaN propagated, output channels-last. Measured on the
+    2-core AMX CPU, batch 8 at 320x240, VGG-16's four pools: bf16 86 ms with ``max_pool2d`` on
+    channels-last input against 26 ms (the first pool 63.5 vs 14.2 ms); fp32 112 vs 99 ms."""
+    b, c, h, w = x.shape
+    v = x[:, :, : h - h % 2, : w - w % 2].permute(0, 2, 3, 1).reshape(b, h // 2, 2, w // 2, 2, c)
+    rows = torch.maximum(v[:, :, 0], v[:, :, 1])  # (b, h/2, w/2, 2, c)
+    return torch.maximum(rows[:, :, :, 0], rows[:, :, :, 1]).permute(0, 3, 1, 2)
+
+
 def fused_forward(features: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     """``features(x)`` with every ``Conv2d`` directly followed by a ``ReLU`` run as one fused
-    oneDNN call, in the autocast dtype when autocast is on (as autocast would run the conv)."""
+    oneDNN call, in the autocast dtype when autocast is on (as autocast would run the conv), and
+    VGG's 2x2 max pooling as :func:`max_pool_2x2`."""
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else None
     mods = list(features)
     i = 0
@@ -46,6 +68,10 @@ def fused_forward(features: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         m = mods[i]
         fuse = (isinstance(m, nn.Conv2d) and i + 1 < len(mods) and isinstance(mods[i + 1], nn.ReLU)
                 and m.padding_mode == "zeros" and not isinstance(m.padding, str))
+        if _is_pool_2x2(m):
+            x = max_pool_2x2(x)
+            i += 1
+            continue
         if not fuse:
             x = m(x)
             i += 1
