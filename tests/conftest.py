@@ -58,6 +58,25 @@ def write_scene_traverses(root: Path, n: int = 6) -> None:
             Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(root / side / f"{i:02d}.png")
 
 
+#: A tiny untrained model and the patch settings of the map with patches (``patch_map``).
+TINY_MAP = ["--weights", "random", "--resize", "64x64", "--scales", "1"]
+PATCH_KEYS = "sizes=2,3,dim=6,pca_samples=40,pca_images=6"
+
+
+@pytest.fixture(scope="session")
+def patch_map(tmp_path_factory) -> dict:
+    """A map built with ``--patches`` from the database of ``write_scene_traverses`` (tests copy
+    it before changing it): ``root``, ``map``, ``q`` and ``db`` folders."""
+    from mrnetvlad.cli.main import main
+
+    root = tmp_path_factory.mktemp("patchmap")
+    write_scene_traverses(root / "data")
+    m_dir = root / "map"
+    assert main(["map", "build", str(root / "data" / "db"), "--out", str(m_dir), *TINY_MAP, "--patches",
+                 PATCH_KEYS]) == 0
+    return {"root": root, "map": m_dir, "q": root / "data" / "q", "db": root / "data" / "db"}
+
+
 @pytest.fixture(autouse=True)
 def _deterministic_threads():
     torch.manual_seed(0)

@@ -44,6 +44,16 @@ def tiny_checkpoint(path: Path, images: list[Path]) -> Path:
     return save_checkpoint(model, path)
 
 
+def query_json(m_dir: Path, q: Path, out: Path, *extra: str) -> dict:
+    """``mrnetvlad map query M_DIR Q --json OUT EXTRA...`` (must succeed) and its document."""
+    import json
+
+    from mrnetvlad.cli.main import main
+
+    assert main(["map", "query", str(m_dir), str(q), "--json", str(out), *extra]) == 0
+    return json.loads(out.read_text())
+
+
 def digest(root: Path) -> dict[str, str]:
     """sha256 of every file of a map (the lock file and SQLite's transient -wal/-shm left out)."""
     out = {}

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 from pathlib import Path
@@ -11,29 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import write_scene_traverses
 from mrnetvlad.cli.main import main
 from mrnetvlad.client import Client, ServiceError
 from mrnetvlad.maps import open_map, verify_map
 from mrnetvlad.maps.patches import has_patches
-from tests.maps_fixtures import Server, digest
-
-TINY = ["--weights", "random", "--resize", "64x64", "--scales", "1"]
-PATCH_KEYS = "sizes=2,3,dim=6,pca_samples=40,pca_images=6"
-
-
-@pytest.fixture(scope="module")
-def patch_map(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("patchmap")
-    write_scene_traverses(root / "data")
-    m_dir = root / "map"
-    assert main(["map", "build", str(root / "data" / "db"), "--out", str(m_dir), *TINY, "--patches", PATCH_KEYS]) == 0
-    return {"root": root, "map": m_dir, "q": root / "data" / "q", "db": root / "data" / "db"}
-
-
-def _query(m_dir: Path, q: Path, out: Path, *extra: str) -> dict:
-    assert main(["map", "query", str(m_dir), str(q), "--json", str(out), *extra]) == 0
-    return json.loads(out.read_text())
+from tests.maps_fixtures import Server, digest, query_json
 
 
 def _names(doc: dict) -> list[list[str]]:
@@ -45,13 +26,13 @@ def test_service_reranks_and_adds_with_patches(patch_map, tmp_path: Path) -> Non
     m_dir = tmp_path / "map"
     shutil.copytree(patch_map["map"], m_dir)
     queries = sorted(patch_map["q"].iterdir())
-    want = _query(m_dir, patch_map["q"], tmp_path / "w.json", "--rerank", "patches:k=4", "--top-k", "3")
+    want = query_json(m_dir, patch_map["q"], tmp_path / "w.json", "--rerank", "patches:k=4", "--top-k", "3")
     with Server(m_dir, "--max-rerank-k", "4") as server:
         c = Client(server.url, timeout=60)
         got = c.query(queries, top_k=3, rerank="patches:k=4")
         assert _names(got) == _names(want)
         assert got["rerank"]["k"] == 4 and got["rerank"]["sizes"] == [2, 3]
-        assert _names(c.query(queries, top_k=3)) == _names(_query(m_dir, patch_map["q"], tmp_path / "g.json",
+        assert _names(c.query(queries, top_k=3)) == _names(query_json(m_dir, patch_map["q"], tmp_path / "g.json",
                                                                   "--top-k", "3"))
         before = digest(m_dir)
         for spec, status, msg in [("patches:sizes=5", 400, "patch size 5 is not stored"),
@@ -82,8 +63,8 @@ def test_merge_keeps_patches_of_one_pca(patch_map, tmp_path: Path, caplog) -> No
     assert info["images"] == 6 and info["patch_images"] == 6
     # the merged map re-ranks as the map it was split from
     args = ("--rerank", "patches:k=4", "--top-k", "4")
-    assert _names(_query(tmp_path / "ab", patch_map["q"], tmp_path / "m.json", *args)) == \
-        _names(_query(patch_map["map"], patch_map["q"], tmp_path / "o.json", *args))
+    assert _names(query_json(tmp_path / "ab", patch_map["q"], tmp_path / "m.json", *args)) == \
+        _names(query_json(patch_map["map"], patch_map["q"], tmp_path / "o.json", *args))
     # parts whose patch PCAs differ: the merge keeps the descriptors, says why the patches go
     with np.load(b / "patch_pca.npz") as z:
         arrays = {k: z[k] for k in z.files}

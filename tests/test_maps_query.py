@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import write_scene_traverses
+from conftest import PATCH_KEYS, TINY_MAP
 from mrnetvlad.cli.main import main
 from mrnetvlad.evaluation.sequence import match_last_frames, sequence_scores, top_k
 from mrnetvlad.maps import open_map, store, verify_map
 from mrnetvlad.maps.sequence import similarity_rows
-from tests.maps_fixtures import tiny_checkpoint, write_place_images
+from tests.maps_fixtures import query_json, tiny_checkpoint, write_place_images
 
 L = 4
 
@@ -47,13 +47,8 @@ def frames(tmp_path_factory) -> dict:
     return {"root": root, "map": m_dir, "perm": perm, "ckpt": ckpt, "refs": refs}
 
 
-def _query(m_dir: Path, q: Path, out: Path, *extra: str) -> dict:
-    assert main(["map", "query", str(m_dir), str(q), "--json", str(out), *extra]) == 0
-    return json.loads(out.read_text())
-
-
 def test_sequence_query_is_the_whole_traverse_search_of_its_last_frames(frames, tmp_path: Path) -> None:
-    doc = _query(frames["map"], frames["root"] / "q", tmp_path / "s.json", "--sequence", str(L), "--frame-order",
+    doc = query_json(frames["map"], frames["root"] / "q", tmp_path / "s.json", "--sequence", str(L), "--frame-order",
                  "name", "--top-k", "3")
     names = [q["name"] for q in doc["queries"]]
     assert names == [f"f{t}.png" for t in range(12)]  # the stream by name, digits as numbers
@@ -78,7 +73,7 @@ def test_sequence_query_is_the_whole_traverse_search_of_its_last_frames(frames, 
         np.testing.assert_allclose(q["matches"][0]["similarity"], sims[j, order.tolist().index(best["row"])],
                                    atol=1e-5)
     # seqmatch and explicit velocities go through the same search
-    doc2 = _query(frames["map"], frames["root"] / "q", tmp_path / "s2.json", "--sequence", "3", "--frame-order",
+    doc2 = query_json(frames["map"], frames["root"] / "q", tmp_path / "s2.json", "--sequence", "3", "--frame-order",
                   "name", "--seq-method", "seqmatch", "--velocities", "1", "--top-k", "1")
     idx2, val2 = top_k(sequence_scores(sims, 3, "seqmatch", [1.0]), 1)
     assert [q["matches"][0]["name"] for q in doc2["queries"][2:]] == [map_names[i] for i in idx2[2:, 0]]
@@ -121,7 +116,7 @@ def test_sequence_threshold_is_stored_per_settings(frames, tmp_path: Path, capsy
     m_dir = tmp_path / "map"
     shutil.copytree(frames["map"], m_dir)
     q = frames["root"] / "q"
-    base = _query(m_dir, q, tmp_path / "a.json", "--sequence", str(L), "--frame-order", "name")
+    base = query_json(m_dir, q, tmp_path / "a.json", "--sequence", str(L), "--frame-order", "name")
     scores = sorted(r["matches"][0]["score"] for r in base["queries"][L - 1:])
     cut = scores[len(scores) // 2]
     assert main(["map", "threshold", str(m_dir), "--sequence", str(L), "--score", str(cut)]) == 0
@@ -130,20 +125,20 @@ def test_sequence_threshold_is_stored_per_settings(frames, tmp_path: Path, capsy
     info = json.loads(capsys.readouterr().out)
     assert info["sequence_thresholds"] == [{"method": "seqslam", "length": L, "velocities": [0.8, 1.0, 1.25],
                                             "window": 10, "score": cut}]
-    doc = _query(m_dir, q, tmp_path / "b.json", "--sequence", str(L), "--frame-order", "name")
+    doc = query_json(m_dir, q, tmp_path / "b.json", "--sequence", str(L), "--frame-order", "name")
     assert doc["sequence"]["threshold"] == cut
     for r in doc["queries"]:
         full = r["frames"] == L
         assert r["accepted"] is (full and r["matches"][0]["score"] >= cut)  # fewer than L frames: never
     assert sum(r["accepted"] for r in doc["queries"]) >= 4
     # other settings have no threshold; the single-frame threshold is another one
-    other = _query(m_dir, q, tmp_path / "c.json", "--sequence", "3", "--frame-order", "name")
+    other = query_json(m_dir, q, tmp_path / "c.json", "--sequence", "3", "--frame-order", "name")
     assert all(r["accepted"] is None for r in other["queries"])
     assert open_map(m_dir).threshold is None
     assert main(["map", "threshold", str(m_dir), "--score", "1"]) == 2  # --score needs --sequence
     assert "--score goes with --sequence" in _error(capsys)
     assert main(["map", "threshold", str(m_dir), "--sequence", str(L), "--clear"]) == 0
-    doc = _query(m_dir, q, tmp_path / "d.json", "--sequence", str(L))
+    doc = query_json(m_dir, q, tmp_path / "d.json", "--sequence", str(L))
     assert all(r["accepted"] is None for r in doc["queries"])
     assert verify_map(m_dir)["ok"]
 
@@ -184,31 +179,18 @@ def test_sequence_refused_on_maps_too_large_or_half_ordered(frames, tmp_path: Pa
 
 
 # -- patches ---------------------------------------------------------------------------------------
-TINY = ["--weights", "random", "--resize", "64x64", "--scales", "1"]
-PATCH_KEYS = "sizes=2,3,dim=6,pca_samples=40,pca_images=6"
-
-
-@pytest.fixture(scope="module")
-def patch_map(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("patchmap")
-    write_scene_traverses(root / "data")
-    m_dir = root / "map"
-    assert main(["map", "build", str(root / "data" / "db"), "--out", str(m_dir), *TINY, "--patches", PATCH_KEYS]) == 0
-    return {"root": root, "map": m_dir, "q": root / "data" / "q", "db": root / "data" / "db"}
-
-
 def test_rerank_query_gives_evaluates_reranked_order(patch_map, tmp_path: Path) -> None:
     root = patch_map["root"]
     out = tmp_path / "r.json"
     spec = f"traverses:{root / 'data' / 'q'},{root / 'data' / 'db'},0"
-    assert main(["evaluate", "--dataset", spec, *TINY, "--bootstrap", "20", "--rerank", f"patches:{PATCH_KEYS},k=4",
+    assert main(["evaluate", "--dataset", spec, *TINY_MAP, "--bootstrap", "20", "--rerank", f"patches:{PATCH_KEYS},k=4",
                  "--json", str(out)]) == 0
     ev = json.loads(out.read_text())
     rr = np.load(tmp_path / ev["predictions_file"])["indices"]
     gl = np.load(tmp_path / ev["global_predictions_file"])["indices"]
     db = sorted(p.name for p in patch_map["db"].iterdir())
-    doc = _query(patch_map["map"], patch_map["q"], tmp_path / "q.json", "--rerank", "patches:k=4", "--top-k", "5")
-    glob = _query(patch_map["map"], patch_map["q"], tmp_path / "g.json", "--top-k", "5")
+    doc = query_json(patch_map["map"], patch_map["q"], tmp_path / "q.json", "--rerank", "patches:k=4", "--top-k", "5")
+    glob = query_json(patch_map["map"], patch_map["q"], tmp_path / "g.json", "--top-k", "5")
     assert doc["rerank"]["k"] == 4 and doc["rerank"]["sizes"] == [2, 3]
     for i, (q, g) in enumerate(zip(doc["queries"], glob["queries"])):
         assert [h["name"] for h in g["matches"]] == [db[c] for c in gl[i, :5]]  # the same global ranking
@@ -217,7 +199,7 @@ def test_rerank_query_gives_evaluates_reranked_order(patch_map, tmp_path: Path) 
     assert any(q["matches"][0]["name"] != g["matches"][0]["name"] for q, g in zip(doc["queries"], glob["queries"])) \
         or ev["recalls"] == ev["global_recalls"]
     # a subset of the stored sizes re-ranks with those only
-    one = _query(patch_map["map"], patch_map["q"], tmp_path / "o.json", "--rerank", "patches:k=4,sizes=3,scoring=rapid")
+    one = query_json(patch_map["map"], patch_map["q"], tmp_path / "o.json", "--rerank", "patches:k=4,sizes=3,scoring=rapid")
     assert one["rerank"]["sizes"] == [3] and one["rerank"]["scoring"] == "rapid"
 
 
@@ -250,7 +232,7 @@ def test_patches_follow_the_maps_commits(patch_map, tmp_path: Path, capsys, monk
     info = verify_map(m_dir)
     assert info["images"] == 7 and info["patch_images"] == 7 and info["patch_segments"] == 2
     assert info["uncommitted_patch_files"] == 0
-    doc = _query(m_dir, new / "n02.png", tmp_path / "q.json", "--rerank", "patches:k=4", "--top-k", "2")
+    doc = query_json(m_dir, new / "n02.png", tmp_path / "q.json", "--rerank", "patches:k=4", "--top-k", "2")
     assert doc["queries"][0]["matches"][0]["name"] == "n02.png"
     # remove rewrites the patches of the kept images into one segment
     assert main(["map", "remove", str(m_dir), "00.png"]) == 0
@@ -284,9 +266,9 @@ def test_bad_patch_inputs_are_one_line(patch_map, frames, tmp_path: Path, capsys
         (["map", "query", str(patch_map["map"]), q, "--rerank", "patches:levels=2"], "level 2 is not stored"),
         (["map", "query", str(patch_map["map"]), q, "--rerank", "patches:k=0"], "k=0: expected at least 1"),
         (["map", "query", str(patch_map["map"]), q, "--rerank", "patches:cache=x.h5"], "keeps its patches itself"),
-        (["map", "build", str(patch_map["db"]), "--out", str(tmp_path / "b"), *TINY, "--patches", "k=3"],
+        (["map", "build", str(patch_map["db"]), "--out", str(tmp_path / "b"), *TINY_MAP, "--patches", "k=3"],
          "--patches k: a query setting"),
-        (["map", "build", str(patch_map["db"]), "--out", str(tmp_path / "b"), *TINY, "--patches", "sizes=9"],
+        (["map", "build", str(patch_map["db"]), "--out", str(tmp_path / "b"), *TINY_MAP, "--patches", "sizes=9"],
          "patch size 9: larger than the 4x4"),
         (["map", "add", str(patch_map["map"]), "--features", str(tmp_path / "f.h5")], "stores patches"),
     ]
