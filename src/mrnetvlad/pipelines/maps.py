@@ -46,6 +46,7 @@ from mrnetvlad.pipelines.map_patches import (
     query_settings,
     rerank_results,
 )
+from mrnetvlad.pipelines.rerank_settings import RerankSettings
 from mrnetvlad.training.clustering import ClusterConfig
 
 log = logging.getLogger(__name__)
@@ -232,16 +233,16 @@ def add_images(m: Map, paths: Sequence[Path], names: Sequence[str], metadata: Se
     return add_with_patches(m, names, desc, metadata, new_image_patches(m, paths, batch_size))
 
 
-def match_document(m: Map, desc, names: Sequence[str], paths: Sequence[Path], top_k: int, rerank: str | None = None,
-                   batch_size: int = 8, seed: int = 0) -> dict:
+def match_document(m: Map, desc, names: Sequence[str], paths: Sequence[Path], top_k: int,
+                   rerank: RerankSettings | None = None, batch_size: int = 8, seed: int = 0) -> dict:
     """The single-frame query document of ``map query`` and the service's ``/query``: each
-    query's top ``top_k``, first re-ranked by the map's patches when ``rerank`` is
-    ``patches[:KEY=VALUE,...]`` (then ``paths`` are the query images their patches come from)."""
-    if not rerank:
+    query's top ``top_k``, first re-ranked by the map's patches when ``rerank`` is given
+    (:func:`query_settings` of ``patches[:KEY=VALUE,...]``; then ``paths`` are the query images
+    their patches come from)."""
+    if rerank is None:
         return m.document(m.match(desc, names, top_k), top_k)
-    settings = query_settings(m, rerank)
-    results = m.match(desc, names, max(top_k, settings.k))
-    entry = rerank_results(m, results, paths, settings, batch_size, seed)
+    results = m.match(desc, names, max(top_k, rerank.k))
+    entry = rerank_results(m, results, paths, rerank, batch_size, seed)
     for r in results:
         r["matches"] = r["matches"][:top_k]
     return {**m.document(results, top_k), "rerank": entry}
@@ -276,8 +277,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         seq = check_sequence(m, SequenceSettings(conf.sequence, conf.seq_method,
                                                  None if conf.velocities is None else tuple(conf.velocities),
                                                  conf.seq_window))
-    if conf.rerank:
-        query_settings(m, conf.rerank)  # bad settings are refused before anything is described
+    rerank = query_settings(m, conf.rerank) if conf.rerank else None  # refused before anything is described
     if conf.features:
         if inputs:
             raise MRNetVLADError("map query: give images or --features, not both")
@@ -294,7 +294,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         results, entry = sequence_match(m, desc, names, seq, top_k)
         doc = {**m.document(results, top_k), "sequence": {**entry, "frame_order": conf.frame_order}}
     else:
-        doc = match_document(m, desc, names, paths, top_k, conf.rerank, conf.batch_size, conf.seed)
+        doc = match_document(m, desc, names, paths, top_k, rerank, conf.batch_size, conf.seed)
     if json_path is not None:
         write_json(json_path, doc)
     if pairs_path is not None:

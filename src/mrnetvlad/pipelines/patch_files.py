@@ -194,6 +194,7 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
         pca_arrays = pca_arrays or pf.arrays
         cell = int((pf.config or {}).get("cell", cell))
     missing = [n for n in names if n not in stored]
+    config = {**settings.patch_config(), "cell": cell}
     if missing:
         if model is None:
             raise MRNetVLADError(f"patch file {cache}: has no patches of {missing[0]!r} ({len(missing)} images); "
@@ -217,14 +218,12 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
             if parts is not None:
                 parts.mkdir(parents=True, exist_ok=True)
                 write_patch_file(parts / f"part_{time.time_ns()}.h5", {n: to_arrays(stored[n]) for n in chunk},
-                                 fingerprint or "", {**settings.patch_config(), "cell": cell},
-                                 {} if pca_on_disk else pca_arrays)
+                                 fingerprint or "", config, {} if pca_on_disk else pca_arrays)
                 pca_on_disk = True
     if cache is not None and (missing or part_files):
         g = global_descriptors or {}
         write_patch_file(cache, {n: to_arrays(p, g.get(n)) for n, p in stored.items()}, fingerprint or "",
-                         {**settings.patch_config(), "cell": cell}, pca_arrays,
-                         {"variant": variant} if variant and g else None)
+                         config, pca_arrays, {"variant": variant} if variant and g else None)
         log.info("wrote patch file %s (%d images)", cache, len(stored))
     if parts is not None and parts.is_dir():
         shutil.rmtree(parts, ignore_errors=True)  # everything they held is in the patch file now

@@ -99,20 +99,22 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
         ``rerank`` (``patches[:KEY=VALUE,...]``) re-ranks the top K by the map's patches."""
         if not 1 <= top_k <= settings.max_top_k:
             raise ServiceError(422, "top_k", f"top_k: expected 1..{settings.max_top_k}, got {top_k}")
+        rerank_settings = None
         if rerank:
             try:
-                k = query_settings(m, rerank).k
+                rerank_settings = query_settings(m, rerank)
             except MRNetVLADError as err:
                 raise ServiceError(400, "rerank", str(err)) from None
-            if k > settings.max_rerank_k:
-                raise ServiceError(422, "rerank", f"rerank k: expected 1..{settings.max_rerank_k}, got {k}")
+            if rerank_settings.k > settings.max_rerank_k:
+                raise ServiceError(422, "rerank", f"rerank k: expected 1..{settings.max_rerank_k}, "
+                                                  f"got {rerank_settings.k}")
         start = time.perf_counter()
         with upload_folder() as tmp:
             files = save_uploads(images, Path(tmp))
             m.refresh()  # another process may have added images
             paths = [f.path for f in files]
             desc = m.describe(paths, settings.batch_size)
-            doc = match_document(m, desc, [Path(f.filename).name for f in files], paths, top_k, rerank,
+            doc = match_document(m, desc, [Path(f.filename).name for f in files], paths, top_k, rerank_settings,
                                  settings.batch_size)
         latencies.record("query+rerank" if rerank else "query", time.perf_counter() - start, len(files))
         return doc
