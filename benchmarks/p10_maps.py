@@ -26,7 +26,7 @@ from mrnetvlad.pipelines.maps import add_images
 ID = "P10"
 TARGETS = {"P10-query": ("<=", 1.1), "P10-add": ("<=", 50.0)}
 #: per mode: (input size, map images (0: all 111), latency samples, images of the memory measurement)
-P10_SIZES = {"full": ((640, 480), 0, 60, 20_000), "quick": ((320, 240), 0, 30, 5_000),
+P10_SIZES = {"full": ((640, 480), 0, 30, 10_000), "quick": ((320, 240), 0, 20, 5_000),
              "smoke": ((160, 120), 8, 4, 500)}
 
 
@@ -99,7 +99,11 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     model = timing_model(resize, ctx.device)
     tmp = Path(tempfile.mkdtemp(prefix="mrnetvlad-bench-"))
     try:
+        # the map's descriptors are described in `auto` precision (their values do not change
+        # the timings; in fp32 at 640x480 this alone took ~85 s); the map and its timings are fp32
+        model.set_precision("auto")
         desc = describe_paths(model, refs, ("BR",), sizes.batch_size, progress=False)["BR"]
+        model.set_precision("fp32")
         create_map(tmp / "map", model, "BR", [p.name for p in refs], desc, image_root=refs[0].parent)
         m = open_map(tmp / "map", device=str(ctx.device))
         one = queries[0]

@@ -24,7 +24,7 @@ import numpy as np
 
 from benchmarks.inputs import corridor_paths, timing_model
 from benchmarks.timing import Context, Sizes, entry
-from mrnetvlad.pipelines.patch_files import describe_patches, fit_patch_pca, load_or_describe
+from mrnetvlad.pipelines.patch_files import load_or_describe
 from mrnetvlad.pipelines.rerank import rerank_predictions
 from mrnetvlad.pipelines.rerank_settings import RerankSettings
 
@@ -44,17 +44,15 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     q, db = corridor_paths()
     paths = (db + q)[:: max(1, len(db + q) // n_img)][:n_img]
     model = timing_model(resize, ctx.device, weights=ctx.weights)
+    model.set_precision("auto")  # describing the patches is not what P12 times
     settings = replace(RerankSettings(k=k), **over)
-    pca, kept = fit_patch_pca(model, paths, settings, batch_size=2)
-    patches = describe_patches(model, paths, settings, pca, batch_size=2, kept=kept, progress=False)
     with tempfile.TemporaryDirectory(prefix="mrnetvlad-p12-") as tmp:
         cache = Path(tmp) / "patches.h5"
         names = {f"img{i}": p for i, p in enumerate(paths)}
         # write the patch file as evaluate does (describe with the model), then read it back
-        load_or_describe(settings, "bench", names, list(names), model, cache, "bench", progress=False)
+        load_or_describe(settings, "bench", names, list(names), model, cache, "bench", batch_size=2, progress=False)
         file_bytes = cache.stat().st_size
         store = load_or_describe(settings, "bench", names, list(names), None, cache, "bench", progress=False)
-    del patches
     img_names = list(names)
     # queries are never among their candidates (as in retrieval): an image matched with itself has
     # every patch a mutual match, ~10x the RANSAC work of two different places

@@ -50,7 +50,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
 
     Real database: Corridor refs (native 160x120) and Nordland summer frames (upsampled to
     ``p5_nordland_resize``); queries: Corridor queries and Nordland winter frames. One ImageNet
-    VGG-16 + k-means vocabulary (Corridor database) describes both; PCA (``p5_pca`` dims) is fitted
+    VGG-16 + k-means vocabulary (Corridor database), its encoder in ``auto`` precision, describes both; PCA (``p5_pca`` dims) is fitted
     on the real database; distractors are drawn from a Gaussian with the real descriptors' mean
     and covariance. The exact baseline is the faster of the library's streamed exact search and a
     faiss ``IndexFlatIP`` holding the database. The R@1 loss reported is the worse of the two
@@ -66,6 +66,9 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     step = sizes.p5_nordland_step
     nordland = nordland.subset(range(0, nordland.num_queries, step), range(0, nordland.num_database, step))
     model = load_model(weights=weights, config={"resize": None, "scales": "1"}, device=device)
+    # the encoder in bf16 where it is native (what `auto` and the demo use): P5 times search, and
+    # describing the 7374 images in fp32 was most of its run
+    model.set_precision("auto")
     t0 = time.perf_counter()
     kept = ensure_vocabulary(model, c_db, conf=ClusterConfig(), keep_levels=True, progress=False)
     described = {
@@ -92,17 +95,18 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
         return {name: 100 * recall_at_n(idx[sl], pos, ns=(1,))["1"] for name, (sl, pos) in sets.items()}
 
     # exact: the library's streamed search and a faiss flat index; the faster is the baseline
+    # (the streamed search, ~1.4x the flat index's time here, is timed once: its call also gives
+    # the exact neighbours; the flat index, usually the baseline, gets the repeats)
     cpu = torch.device("cpu")
+    t = time.perf_counter()
     _, exact_idx, _ = search_with_info(full_db, q_p, k, index="flat")
+    streamed_s = time.perf_counter() - t
     flat_index = faiss.IndexFlatIP(dim)
     flat_index.add(full_db)
-    exact_times = time_side_by_side(
-        {"streamed": lambda: search_with_info(full_db, q_p, k, index="flat"),
-         "faiss_flat": lambda index=flat_index: index.search(q_p, k)},
-        max(1, min(2, sizes.repeats)), cpu, warmup=False,
-    )
+    exact_times = time_side_by_side({"faiss_flat": lambda index=flat_index: index.search(q_p, k)},
+                                    max(1, min(2, sizes.repeats)), cpu, warmup=False)
     del flat_index
-    streamed_s, flat_s = min(exact_times["streamed"]), min(exact_times["faiss_flat"])
+    flat_s = min(exact_times["faiss_flat"])
     exact_qps = len(q_p) / min(streamed_s, flat_s)
     exact_r1 = score(exact_idx)
     tiled = np.tile(q_p, (sizes.p5_query_repeat, 1))

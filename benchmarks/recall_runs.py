@@ -41,14 +41,15 @@ def _datasets(step: int, corridor_images: int) -> dict:
 
 @functools.cache
 def _models(step: int, corridor_images: int, weights: str, device: str, scales: str, sizes: tuple) -> dict:
-    """One model per dataset (vocabulary fitted on its database), saved as a checkpoint."""
+    """One model per dataset (vocabulary fitted on its database), saved as a checkpoint, and the
+    database's fp32 feature maps of that fitting pass: ``{dataset: (checkpoint, kept maps)}``."""
     tmp = Path(_SCRATCH.name)
     out = {}
     for name, ds in _datasets(step, corridor_images).items():
         seed_everything(0)
         model = make_model(weights, None, scales, "{}x{}".format(*dict(sizes)[name]))
-        ensure_vocabulary(model, ds.database, progress=False)
-        out[name] = save_checkpoint(model.to(device), tmp / f"{name}.pth")
+        kept = ensure_vocabulary(model, ds.database, keep_levels=True, progress=False)
+        out[name] = (save_checkpoint(model.to(device), tmp / f"{name}.pth"), kept)
     return out
 
 
@@ -58,16 +59,16 @@ def recalls(step: int, corridor_images: int, weights: str, device: str, scales: 
     """``{(dataset, variant): R@1}`` in ``precision`` (``sizes``: ((dataset, (W, H)), ...))."""
     out = {}
     for name, ds in _datasets(step, corridor_images).items():
-        ckpt = _models(step, corridor_images, weights, device, scales, sizes)[name]
+        ckpt, kept = _models(step, corridor_images, weights, device, scales, sizes)[name]
         size = dict(sizes)[name]
-        if precision == "int8":
-            for v in VARIANTS:
-                if not export.int8_path(export.default_out(ckpt, v, size)).is_file():
-                    export.main({"checkpoint": str(ckpt), "variant": v, "resize": "{}x{}".format(*size),
-                                 "int8_calibration": str(Path(ds.database[0]).parent), "calibration_images": calibration})
+        # int8: the BR+MLR graph, which outputs BR too (one pass per image for both variants)
+        if precision == "int8" and not export.int8_path(export.default_out(ckpt, "BR+MLR", size)).is_file():
+            export.main({"checkpoint": str(ckpt), "variant": "BR+MLR", "resize": "{}x{}".format(*size),
+                         "int8_calibration": str(Path(ds.database[0]).parent), "calibration_images": calibration})
         model = make_model(None, ckpt, None, "{}x{}".format(*size), precision=precision).to(device)
         q = describe_paths(model, ds.queries, VARIANTS, progress=False)
-        db = describe_paths(model, ds.database, VARIANTS, progress=False)
+        # one encoder pass per image: fp32 reuses the vocabulary pass's maps (what extract does)
+        db = describe_paths(model, ds.database, VARIANTS, encoded=kept if precision == "fp32" else None, progress=False)
         ev = EvaluateConfig(top_k=20, bootstrap=0)
         for v in VARIANTS:
             out[(name, v)] = score_variant(ds, v, q[v], db[v], ev).recalls["1"]

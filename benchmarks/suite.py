@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--p5-whiten", action="store_true", help="P5 on PCA-whitened descriptors (default: plain PCA)")
     parser.add_argument("--p5-index", action="append", default=None, metavar="NAME[@KEY=VALUE;...]",
                         help="P5 index to time against exact search, repeatable; the first is scored "
-                        "(default: ivfpq-refine, then ivfpq), e.g. 'ivfpq-refine@nprobe=48;refine=SQ8'")
+                        "(default: ivfpq-refine), e.g. 'ivfpq-refine@nprobe=48;refine=SQ8'")
     return parser
 
 

@@ -33,7 +33,7 @@ class Sizes:
     p1_batch: int = 4
     p1_image: tuple[int, int] = (640, 480)  # (W, H) whose L=10 pyramid gives the positions
     p2_sizes: list[tuple[int, int]] = field(default_factory=lambda: [(640, 480), (320, 240)])
-    p2_images: int = 8  # one batch of the default extraction batch size (describe_many, extract)
+    p2_images: int = 4  # 4 and 8 images gave the same ratio (1.52 at 640x480); 8 doubled P2's 210 s
     p3_images: int = 32
     p3_resize: tuple[int, int] = (320, 240)
     p4_database: int = 100_000
@@ -45,9 +45,10 @@ class Sizes:
     p5_distractors: int = 200_000
     p5_pca: int = 1024
     p5_whiten: bool = False
-    p5_indices: list[str] = field(default_factory=lambda: ["ivfpq-refine", "ivfpq"])  # the first is P5's
+    # the first is P5's; others (e.g. plain "ivfpq", whose build alone took 95 s) only when asked
+    p5_indices: list[str] = field(default_factory=lambda: ["ivfpq-refine"])
     p5_query_repeat: int = 10  # the queries are tiled to time the compressed search stably
-    p6_images: int = 16
+    p6_images: int = 8  # 16 took 127 s of the suite's 15 min
     p6_extra_repeats: int = 4
     p6_resize: tuple[int, int] = (320, 240)
     p7_image: tuple[int, int] = (640, 480)

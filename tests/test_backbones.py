@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from conftest import write_random_images
@@ -168,12 +169,39 @@ def test_fused_conv_relu_equals_the_plain_layers(precision):
     x = torch.rand(2, 3, 70, 50).contiguous(memory_format=torch.channels_last)  # odd maps: 35x25, 17x12
     with torch.inference_mode(), encoder_precision(precision, torch.device("cpu")):
         assert base.can_fuse(x)
-        plain = enc.features(x)
+        if precision == "fp32":
+            plain = enc.features(x)
+        else:  # the first conv on the split image (see the next test), the rest as autocast runs it
+            first = enc.features[0]
+            x3, w3 = base._split_first_conv(x, first.weight, torch.bfloat16)
+            plain = enc.features[1:](F.conv2d(x3, w3, first.bias.bfloat16(), padding=1))
         fused = enc(x)
     assert fused.dtype == plain.dtype and fused.shape == plain.shape
     assert torch.equal(fused, plain)
     with torch.enable_grad():
         assert not base.can_fuse(x)  # training keeps the autograd-visible layers
+
+
+def test_first_conv_split_keeps_fp32_accuracy():
+    """bf16 products of the split image and kernel, summed in fp32, are the fp32 conv to ~2^-16;
+    plain bf16 rounding of both is ~2^-9 off; the plain (unfused) path runs that layer in fp32."""
+    from mrnetvlad.models.backbones import base
+    from mrnetvlad.models.backbones.vgg16 import VGG16
+    from mrnetvlad.models.precision import encoder_precision
+
+    torch.manual_seed(0)
+    enc = VGG16().eval()
+    w, b = enc.features[0].weight.detach(), enc.features[0].bias.detach()
+    x = torch.rand(2, 3, 20, 16) * 4 - 2  # a normalised image's range
+    ref = F.conv2d(x, w, b, padding=1)
+    x3, w3 = base._split_first_conv(x, w, torch.bfloat16)
+    assert x3.dtype == w3.dtype == torch.bfloat16 and x3.shape[1] == w3.shape[1] == 9
+    split = F.conv2d(x3.float(), w3.float(), b, padding=1)  # bf16 products, fp32 sums
+    naive = F.conv2d(x.bfloat16().float(), w.bfloat16().float(), b, padding=1)
+    assert (split - ref).abs().max() < (naive - ref).abs().max() / 50
+    with torch.no_grad(), encoder_precision("bf16", torch.device("cpu")):
+        first = base.plain_forward(enc.features[:1], x)
+    assert first.dtype == torch.float32 and torch.allclose(first, ref, atol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

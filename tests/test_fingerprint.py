@@ -42,3 +42,24 @@ def test_check_same_model_messages():
         check_same_model("a", "b", "q.h5", "db.h5")
     with pytest.raises(MRNetVLADError, match="db.h5: carries no model fingerprint"):
         check_same_model("a", None, "q.h5", "db.h5")
+
+
+def test_remembered_fingerprint_follows_every_change():
+    """The fingerprint is remembered on the model, never past a change of its tensors."""
+    model = _model()
+    first = model_fingerprint(model, "BR")
+    assert model_fingerprint(model, "BR") == first
+    with torch.no_grad():
+        model.encoder.features[0].weight[0, 0, 0, 0] += 1.0  # in place
+    changed = model_fingerprint(model, "BR")
+    assert changed != first
+    model.encoder.features[0].weight.data = model.encoder.features[0].weight.data * 2  # data replaced
+    assert model_fingerprint(model, "BR") not in (first, changed)
+    fits = []
+    for seed in range(3):  # replaced modules, old ones freed: memory may be reused
+        model.set_whitening("BR", PCAWhitening(model.pool.output_dim, 3))
+        with torch.no_grad():
+            model.whitening["BR"].proj.weight.normal_(generator=torch.Generator().manual_seed(seed))
+        fits.append(model_fingerprint(model, "BR"))
+    assert len(set(fits)) == 3
+    assert [model_fingerprint(model, "BR") for _ in range(2)] == [fits[-1]] * 2

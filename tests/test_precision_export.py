@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
 
 import h5py
 import numpy as np
@@ -13,6 +14,7 @@ import torch
 
 from conftest import write_random_images
 from mrnetvlad.cli.main import main as cli
+from mrnetvlad.data.images import load_tensor
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_model
 from mrnetvlad.models import precision as precision_module
@@ -107,3 +109,35 @@ def test_int8_graph_runs_where_present(tiny_checkpoint, tmp_path):
     _, d8, c8 = _read(tmp_path / "int8.h5")
     assert c8["precision"] == "int8"
     assert (d32 * d8).sum(1).min() > 0.9 and not np.allclose(d32, d8, atol=1e-6)
+    assert any((ckpt.parent / "m.BR.64x48.int8.cache").iterdir())  # compiled once by export
+
+
+@pytest.mark.skipif(not HAVE_INT8 and not os.environ.get("CI"), reason="OpenVINO/NNCF not installed (pip install 'mrnetvlad[int8]')")
+def test_int8_graph_of_another_model_is_refused(tiny_checkpoint, tmp_path, capsys):
+    """A checkpoint re-fitted after its int8 export (or other --scales) is never silently
+    described by the old graph."""
+    ckpt, db = tiny_checkpoint
+    own = tmp_path / "m.pth"
+    shutil.copy(ckpt, own)
+    cli(["export", "--checkpoint", str(own), "--variant", "BR+MLR", "--resize", "64x48", "--int8-calibration", str(db)])
+    args = ["extract", str(db), "--checkpoint", str(own), "--variant", "BR+MLR", "--resize", "64x48", "--precision", "int8"]
+    assert cli([*args, "--out", str(tmp_path / "a.h5")]) == 0
+    # the BR+MLR graph also outputs BR: both variants from one pass, no BR graph needed
+    images = torch.stack([load_tensor(p, (64, 48)) for p in sorted(db.iterdir())])
+    model = load_model(checkpoint=own, config={"resize": [64, 48]})
+    exact = model.describe_batch(images, ("BR", "BR+MLR"))
+    model.set_precision("int8", own)
+    both = model.describe_batch(images, ("BR", "BR+MLR"))
+    assert not (tmp_path / "m.BR.64x48.int8.xml").exists() and len(model.int8.compiled) == 1
+    for v in ("BR", "BR+MLR"):
+        assert both[v].shape == exact[v].shape and (both[v] * exact[v]).sum(1).min() > 0.9
+    assert cli([*args, "--scales", "1", "--out", str(tmp_path / "b.h5")]) == 2
+    assert "was exported from another model" in capsys.readouterr().err
+    model = load_model(checkpoint=own)
+    with torch.no_grad():
+        model.pool.centroids.mul_(1.01)  # "trained further", saved over the same file
+    save_checkpoint(model, own)
+    assert cli([*args, "--out", str(tmp_path / "c.h5")]) == 2
+    err = capsys.readouterr().err
+    assert "was exported from another model" in err and "export it again" in err
+    assert not (tmp_path / "b.h5").exists() and not (tmp_path / "c.h5").exists()

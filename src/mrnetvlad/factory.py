@@ -42,8 +42,20 @@ def _check_overrides(conf: ModelConfig, over: dict, source: str | Path) -> None:
         )
 
 
-def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelConfig | dict | None = None) -> MRNetVLAD:
-    """Rebuild a model from checkpoint content; ``overrides`` may change run-time settings only."""
+def _has_non_finite(t: torch.Tensor) -> bool:
+    # A finite sum proves every value finite (one cheap pass, no boolean copy); a non-finite one
+    # may be an overflow of huge finite values, which the exact test then tells apart.
+    return not bool(torch.isfinite(t.sum())) and not bool(torch.isfinite(t).all())
+
+
+def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelConfig | dict | None = None,
+                               own_tensors: bool = False) -> MRNetVLAD:
+    """Rebuild a model from checkpoint content; ``overrides`` may change run-time settings only.
+
+    The model's parameters become the checkpoint's tensors (``own_tensors``: ``data`` is the
+    caller's to give away, as a freshly read file is) or copies of them; nothing is randomly
+    initialised first (measured: VGG-16's random init and copy were 0.09 s of a 0.13 s load).
+    """
     conf = from_dict(ModelConfig, data.get("config"), prefix="config.")
     if overrides is not None:
         over = to_dict(overrides) if isinstance(overrides, ModelConfig) else dict(overrides)
@@ -51,29 +63,40 @@ def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelC
         for key in RUNTIME_SETTINGS:
             if key in over and (over[key] is not None or key == "resize"):
                 setattr(conf, key, over[key])
-    model = MRNetVLAD(conf)
-    for key, (in_dim, out_dim) in (data.get("whitening") or {}).items():
-        model.whitening[key] = PCAWhitening(int(in_dim), int(out_dim))
+    model = MRNetVLAD(conf, empty=True)
+    with torch.device("meta"):
+        for key, (in_dim, out_dim) in (data.get("whitening") or {}).items():
+            model.whitening[key] = PCAWhitening(int(in_dim), int(out_dim))
     state = data.get("state_dict")
     if not isinstance(state, dict):
         raise MRNetVLADError(f"checkpoint {source}: has no state_dict")
+    expected = model.state_dict()
+    tensors = {}
     for k, v in state.items():
-        if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all():
+        if torch.is_tensor(v) and v.is_floating_point() and _has_non_finite(v):
             raise MRNetVLADError(f"checkpoint {source}: '{k}' contains NaN or inf")
+        want = expected.get(k)
+        if torch.is_tensor(v) and want is not None:
+            v = v.to(want.dtype, copy=not own_tensors and v.dtype == want.dtype)
+        tensors[k] = v
     try:
-        missing, unexpected = model.load_state_dict(state, strict=False)
+        missing, unexpected = model.load_state_dict(tensors, strict=False, assign=True)
     except RuntimeError as err:  # shape mismatch: K or D differ from the config
         first = str(err).split("size mismatch for ")[-1].splitlines()[0].strip()
         raise MRNetVLADError(f"checkpoint {source}: tensors do not fit its config ({first})") from None
     if missing or unexpected:
         what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
         raise MRNetVLADError(f"checkpoint {source}: does not fit the model ({what})")
+    left = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if left:  # a non-persistent buffer of a backbone: not in any checkpoint
+        raise MRNetVLADError(f"checkpoint {source}: the model's {left[:3]} are not filled by a checkpoint")
+    model.encoder.finish()  # channels-last kernels (a no-op for the checkpoints mrnetvlad writes)
     return model
 
 
 def load_checkpoint(path: str | Path, overrides: ModelConfig | dict | None = None) -> MRNetVLAD:
     """Load a model from a mrnetvlad checkpoint file."""
-    return model_from_checkpoint_dict(read_checkpoint(path), path, overrides)
+    return model_from_checkpoint_dict(read_checkpoint(path), path, overrides, own_tensors=True)
 
 
 def load_model(

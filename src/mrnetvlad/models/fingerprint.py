@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import weakref
 
-import numpy as np
 import torch
 
 from mrnetvlad.config import check_variant
@@ -34,30 +34,62 @@ def _tensor_digest(state: dict[str, torch.Tensor]) -> str:
             continue
         h.update(key.encode())
         h.update(str(tuple(t.shape)).encode())
-        h.update(np.ascontiguousarray(t.detach().cpu().float().numpy()).tobytes())
+        # the float32 values in C order (torch's copy into that order is multi-threaded and the
+        # hash reads the array's buffer directly; the same bytes as the array's ``tobytes()``)
+        h.update(t.detach().cpu().float().contiguous().numpy())
     return h.hexdigest()
+
+
+def _state_snapshot(model, keys) -> tuple | None:
+    """The parameter and buffer objects named ``keys`` (weakly), where their data lives and how
+    often each was changed in place; None when some keep no version counter (tensors made under
+    ``torch.inference_mode``) or a key names no such object."""
+    objects = dict(model.named_parameters())
+    objects.update(model.named_buffers())
+    try:
+        return tuple((k, weakref.ref(objects[k]), objects[k].data_ptr(), objects[k]._version) for k in keys)
+    except (KeyError, RuntimeError, TypeError):
+        return None
+
+
+def _same_snapshot(a: tuple, b: tuple) -> bool:
+    # weak references compare equal when both are alive and refer to the same object
+    return len(a) == len(b) and all(x[0] == y[0] and x[1]() is not None and x[1]() is y[1]() and x[2:] == y[2:]
+                                    for x, y in zip(a, b))
 
 
 def model_fingerprint(model, variant: str | None = None) -> str:
     """A 16-hex-digit hash of ``model``'s descriptor-deciding state (and of ``variant``).
 
     With ``variant`` the PCA of that variant is included (and only it); without, every part.
+    The result is remembered on the model until a tensor of it is replaced or changed in place
+    (hashing VGG-16 takes ~0.06 s; ``extract`` and the int8 graph check both ask).
     """
     from dataclasses import asdict
 
     conf = asdict(model.config)
     settings = {k: conf.get(k) for k in DESCRIPTOR_FIELDS}
-    state = {k: v for k, v in model.state_dict().items() if not k.startswith("whitening.")}
+    full = model.state_dict()
+    state = {k: v for k, v in full.items() if not k.startswith("whitening.")}
     if variant is not None:
         check_variant(variant)
         settings["variant"] = variant
         key = f"whitening.{variant.replace('+', '_')}."
-        state.update({k: v for k, v in model.state_dict().items() if k.startswith(key)})
+        state.update({k: v for k, v in full.items() if k.startswith(key)})
     else:
-        state.update({k: v for k, v in model.state_dict().items() if k.startswith("whitening.")})
-    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+        state.update({k: v for k, v in full.items() if k.startswith("whitening.")})
+    text = json.dumps(settings, sort_keys=True, default=str)
+    snapshot = _state_snapshot(model, sorted(k for k, v in state.items() if torch.is_tensor(v)))
+    memo = model.__dict__.setdefault("_fingerprint_memo", {})
+    known = memo.get((text, variant))
+    if snapshot is not None and known is not None and _same_snapshot(known[0], snapshot):
+        return known[1]
+    h = hashlib.sha256(text.encode())
     h.update(_tensor_digest(state).encode())
-    return h.hexdigest()[:16]
+    fingerprint = h.hexdigest()[:16]
+    if snapshot is not None:
+        memo[(text, variant)] = (snapshot, fingerprint)
+    return fingerprint
 
 
 def check_same_model(a: str | None, b: str | None, what_a: str, what_b: str) -> None:

@@ -21,6 +21,7 @@ from mrnetvlad.config import check_variant, from_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import build_backbone
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.int8 import Int8Graphs
 from mrnetvlad.models.netvlad import (
     SPC_SCALE_SPECIFIC,
@@ -66,22 +67,28 @@ class MRNetVLAD(nn.Module):
     """MultiRes-NetVLAD: a backbone and a shared-vocabulary multi-resolution VLAD layer
     (or, with ``config.scale_clusters``, one vocabulary per pyramid level: the ablation)."""
 
-    def __init__(self, config: ModelConfig | dict | None = None) -> None:
+    def __init__(self, config: ModelConfig | dict | None = None, empty: bool = False) -> None:
+        """``empty``: encoder and vocabulary parameters on the meta device (no memory, no random
+        init) for a checkpoint to fill with ``load_state_dict(assign=True)``
+        (:func:`mrnetvlad.factory.model_from_checkpoint_dict`)."""
         super().__init__()
         config = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else config
         config.validate()
         self.config = config
+        # non-persistent buffers (computed from the config, never loaded): always built for real
         self.normalize_input = Normalize(config.preprocessing)
-        self.encoder = build_backbone(config.backbone)
-        self.encoder.set_trainable(config.trainable)
         self.pyramid: PyramidSpec = parse_scales(config.scales)
-        dim = self.encoder.out_dim
         self.pool: MultiResNetVLAD | ScaleSpecificNetVLAD
-        if config.scale_clusters is not None:
-            # one vocabulary per level (supplementary ablation); BR uses the base level's block
-            self.pool = ScaleSpecificNetVLAD(config.scale_clusters, dim, self.pyramid.factors.index(1), bias=config.vlad_bias)
-        else:
-            self.pool = MultiResNetVLAD(config.num_clusters, dim, bias=config.vlad_bias)
+        with torch.device("meta") if empty else contextlib.nullcontext():
+            self.encoder = build_backbone(config.backbone)
+            dim = self.encoder.out_dim
+            if config.scale_clusters is not None:
+                # one vocabulary per level (supplementary ablation); BR uses the base level's block
+                self.pool = ScaleSpecificNetVLAD(config.scale_clusters, dim, self.pyramid.factors.index(1),
+                                                 bias=config.vlad_bias)
+            else:
+                self.pool = MultiResNetVLAD(config.num_clusters, dim, bias=config.vlad_bias)
+        self.encoder.set_trainable(config.trainable)
         self.whitening = nn.ModuleDict()
         # Run-time, not part of the model's identity: the encoder's numeric precision (and, for
         # int8, the exported graphs that replace the whole forward).
@@ -107,7 +114,7 @@ class MRNetVLAD(nn.Module):
         if precision == "int8":
             if checkpoint is None:
                 raise MRNetVLADError("precision int8: runs graphs exported from a checkpoint; give --checkpoint")
-            self.precision, self.int8 = "int8", Int8Graphs(checkpoint)
+            self.precision, self.int8 = "int8", Int8Graphs(checkpoint, lambda variant: model_fingerprint(self, variant))
             return self.precision
         self.precision, self.int8 = resolve_precision(precision, self.device), None
         return self.precision
@@ -265,7 +272,7 @@ class MRNetVLAD(nn.Module):
         if self.scale_specific and "BR+SPC" in variants:
             raise MRNetVLADError(SPC_SCALE_SPECIFIC)
         if self.int8 is not None:
-            return {v: self.int8.descriptors(images, v) for v in variants}
+            return self.int8.describe(images, variants)
         multires = "BR+MLR" in variants
         levels = self.encode_levels(images, multires=multires, source=source)
         base = None

@@ -23,13 +23,21 @@ from mrnetvlad.config import check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import iter_batches, list_images
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path, check_writable_dir
-from mrnetvlad.models.int8 import int8_graph_path
+from mrnetvlad.models.fingerprint import model_fingerprint
+from mrnetvlad.models.int8 import (
+    EXTRA_OUTPUTS,
+    MAIN_OUTPUT,
+    compile_cache_dir,
+    compile_graph,
+    fingerprint_key,
+    int8_graph_path,
+)
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.pipelines.common import make_model
 
 log = logging.getLogger(__name__)
 
-INPUT, OUTPUT = "images", "descriptor"
+INPUT, OUTPUT = "images", MAIN_OUTPUT
 
 
 @dataclass
@@ -49,15 +57,17 @@ class ExportConfig:
 
 
 class DescriptorGraph(nn.Module):
-    """One variant of a model as a plain ``images -> descriptor`` module (for tracing)."""
+    """One variant of a model (and its :data:`EXTRA_OUTPUTS`) as a plain ``images -> descriptor``
+    module (for tracing)."""
 
     def __init__(self, model: MRNetVLAD, variant: str) -> None:
         super().__init__()
         self.model = model
-        self.variant = variant
+        self.variants = (variant, *EXTRA_OUTPUTS.get(variant, ()))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.model.describe_batch(images, (self.variant,))[self.variant]
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model.describe_batch(images, self.variants)
+        return tuple(out[v] for v in self.variants)
 
 
 def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path, opset: int = 17) -> Path:
@@ -71,15 +81,21 @@ def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path
     model.set_precision("fp32")
     example = torch.rand(2, 3, size[1], size[0])
     graph = DescriptorGraph(model, variant).eval()
+    outputs = [OUTPUT, *EXTRA_OUTPUTS.get(variant, ())]
     with atomic_path(out, ".onnx") as tmp, torch.no_grad():
-        torch.onnx.export(graph, (example,), str(tmp), input_names=[INPUT], output_names=[OUTPUT],
-                          dynamic_axes={INPUT: {0: "batch"}, OUTPUT: {0: "batch"}}, opset_version=opset, dynamo=False)
+        torch.onnx.export(graph, (example,), str(tmp), input_names=[INPUT], output_names=outputs,
+                          dynamic_axes={INPUT: {0: "batch"}, **{o: {0: "batch"} for o in outputs}}, opset_version=opset,
+                          dynamo=False)
     return Path(out)
 
 
-def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], out: Path) -> Path:
+def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], out: Path,
+                  fingerprints: dict[str, str]) -> Path:
     """Static int8 quantisation of the convolutions (NNCF, OpenVINO IR ``out``: .xml + .bin),
-    calibrated on ``images``; the VLAD products, softmax and normalisations stay fp32.
+    calibrated on ``images``; the VLAD products, softmax and normalisations stay fp32 (stored
+    as float32: OpenVINO would otherwise halve them to float16 on disk). The graph records the
+    model's fingerprint of each variant it outputs (``fingerprints``; checked by ``--precision
+    int8``) and is compiled once into its cache folder, so that the first extraction does not pay.
 
     OpenVINO runs int8 convolutions on AMX/VNNI; ONNX Runtime's int8 graph was slower than
     torch's bf16 here and quantising the VLAD products cost accuracy (docs/performance.md).
@@ -97,14 +113,20 @@ def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], ou
     batches = [b.numpy() for _, b in iter_batches(images, size, 1, prefetch=False)]
     quantised = nncf.quantize(model, nncf.Dataset(batches), subset_size=len(batches),
                               ignored_scope=nncf.IgnoredScope(types=keep_fp32))
+    for variant, fingerprint in fingerprints.items():
+        quantised.set_rt_info(fingerprint, fingerprint_key(variant))
     out = Path(out)
     tmp_dir = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
     try:
-        ov.save_model(quantised, str(tmp_dir / out.name))
+        ov.save_model(quantised, str(tmp_dir / out.name), compress_to_fp16=False)
         for suffix in (".bin", ".xml"):  # the .xml names its .bin: it lands last
             os.replace(tmp_dir / out.with_suffix(suffix).name, out.with_suffix(suffix))
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
+    cache = compile_cache_dir(out)
+    shutil.rmtree(cache, ignore_errors=True)  # blobs of a graph this export replaced
+    cache.mkdir(exist_ok=True)
+    compile_graph(out, fingerprints)
     return out
 
 
@@ -139,7 +161,8 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
     result = {"onnx": str(out), "variant": conf.variant, "size": list(size), "dim": model.descriptor_dim(conf.variant)}
     if conf.int8_calibration is not None:
         images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]
-        int8 = quantise_int8(out, images, size, int8_path(out))
+        variants = (conf.variant, *EXTRA_OUTPUTS.get(conf.variant, ()))
+        int8 = quantise_int8(out, images, size, int8_path(out), {v: model_fingerprint(model, v) for v in variants})
         result["int8"] = str(int8)
     log.info("export: %s", result)
     return result
