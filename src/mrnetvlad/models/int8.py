@@ -64,7 +64,10 @@ def compile_graph(path: Path, fingerprints: dict[str, str]):
     cache = compile_cache_dir(path)
     if cache.is_dir() and os.access(cache, os.W_OK):
         core.set_property({"CACHE_DIR": str(cache)})
-    return core.compile_model(str(path), "CPU", {"PERFORMANCE_HINT": "LATENCY"})
+    # OpenVINO runs what is not quantised in bf16 on CPUs with AMX unless told otherwise: the VLAD
+    # products and normalisations in bf16 cost 0.9 points of Corridor BR+MLR R@1 (f32: no
+    # measurable time, 0.161 vs 0.179 s for 8 images at 320x240)
+    return core.compile_model(str(path), "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"})
 
 
 class Int8Graphs:

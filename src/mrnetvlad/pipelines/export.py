@@ -91,9 +91,10 @@ def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path
 
 def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], out: Path,
                   fingerprints: dict[str, str]) -> Path:
-    """Static int8 quantisation of the convolutions (NNCF, OpenVINO IR ``out``: .xml + .bin),
-    calibrated on ``images``; the VLAD products, softmax and normalisations stay fp32 (stored
-    as float32: OpenVINO would otherwise halve them to float16 on disk). The graph records the
+    """Static int8 quantisation of the convolutions but those of the image (NNCF, OpenVINO IR
+    ``out``: .xml + .bin), calibrated on ``images``; the VLAD products, softmax and
+    normalisations stay fp32 (stored as float32: OpenVINO would otherwise halve them to float16
+    on disk; run in fp32, see :func:`mrnetvlad.models.int8.compile_graph`). The graph records the
     model's fingerprint of each variant it outputs (``fingerprints``; checked by ``--precision
     int8``) and is compiled once into its cache folder, so that the first extraction does not pay.
 
@@ -110,9 +111,13 @@ def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], ou
     core = ov.Core()
     model = core.read_model(str(fp32_path))
     keep_fp32 = sorted({op.get_type_name() for op in model.get_ops()} - {"Convolution"})
+    # the convolutions of the image itself (3 input channels; one per pyramid level) stay fp32:
+    # quantising them was most of int8's error (Corridor BR+MLR R@1 -1.8 -> -0.9 points)
+    on_image = [op.get_friendly_name() for op in model.get_ops()
+                if op.get_type_name() == "Convolution" and op.input(1).get_partial_shape()[1].get_length() <= 4]
     batches = [b.numpy() for _, b in iter_batches(images, size, 1, prefetch=False)]
     quantised = nncf.quantize(model, nncf.Dataset(batches), subset_size=len(batches),
-                              ignored_scope=nncf.IgnoredScope(types=keep_fp32))
+                              ignored_scope=nncf.IgnoredScope(types=keep_fp32, names=on_image))
     for variant, fingerprint in fingerprints.items():
         quantised.set_rt_info(fingerprint, fingerprint_key(variant))
     out = Path(out)
