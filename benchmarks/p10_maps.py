@@ -26,7 +26,9 @@ from mrnetvlad.pipelines.maps import add_images
 ID = "P10"
 TARGETS = {"P10-query": ("<=", 1.1), "P10-add": ("<=", 50.0)}
 #: per mode: (input size, map images (0: all 111), latency samples, images of the memory measurement)
-P10_SIZES = {"full": ((640, 480), 0, 30, 10_000), "quick": ((320, 240), 0, 20, 5_000),
+# (the bytes-per-image figures are information, not a target: building the ivfpq-refine map of
+# 5000 descriptors took 123 s, of 2000 17 s)
+P10_SIZES = {"full": ((640, 480), 0, 20, 2_000), "quick": ((320, 240), 0, 20, 2_000),
              "smoke": ((160, 120), 8, 4, 500)}
 
 

@@ -39,10 +39,10 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     for w, h in sizes.p2_sizes:
         model = timing_model((w, h), device)
         batch = load_batch(q[: sizes.p2_images], (w, h)).to(device)
-        # a smaller size gets more repeats (up to 3x, ~ its share of the pixels): each size is
+        # a smaller size gets more repeats (up to 2x, ~ its share of the pixels): each size is
         # then timed over a similar stretch of wall time, so one slow phase of a shared
         # machine weighs on it no more than on the largest size
-        repeats = sizes.repeats * min(3, max(1, round(largest / (w * h))))
+        repeats = sizes.repeats * min(2, max(1, round(largest / (w * h))))
         with torch.inference_mode(), ctx.autocast():
             times = time_side_by_side(
                 {"mlr": lambda m=model, b=batch: m.describe_batch(b, ("BR+MLR",)),

@@ -20,7 +20,7 @@ from mrnetvlad.evaluation.recall import recall_at_n
 from mrnetvlad.factory import load_model
 from mrnetvlad.models.whitening import PCAWhitening
 from mrnetvlad.pipelines.common import ensure_vocabulary
-from mrnetvlad.retrieval.search import build_index, parse_index_spec, search_index, search_with_info
+from mrnetvlad.retrieval.search import build_index, parse_index_spec, search_index
 from mrnetvlad.training.clustering import ClusterConfig
 
 ID = "P5"
@@ -52,8 +52,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     ``p5_nordland_resize``); queries: Corridor queries and Nordland winter frames. One ImageNet
     VGG-16 + k-means vocabulary (Corridor database), its encoder in ``auto`` precision, describes both; PCA (``p5_pca`` dims) is fitted
     on the real database; distractors are drawn from a Gaussian with the real descriptors' mean
-    and covariance. The exact baseline is the faster of the library's streamed exact search and a
-    faiss ``IndexFlatIP`` holding the database. The R@1 loss reported is the worse of the two
+    and covariance. The exact baseline is a faiss ``IndexFlatIP`` holding the database. The R@1 loss reported is the worse of the two
     query sets.
     """
     device, weights = ctx.device, ctx.weights
@@ -77,7 +76,8 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     }
     model.config.resize = list(sizes.p5_nordland_resize) if sizes.p5_nordland_resize else None
     for name, ds_paths in (("nordland_db", nordland.database), ("nordland_q", nordland.queries)):
-        described[name] = describe_paths(model, ds_paths, ["BR"], batch_size=sizes.batch_size * 2, progress=False)["BR"]
+        # 64 frames of 128x64 per batch: batches of 8 such small images left the encoder idle on overheads
+        described[name] = describe_paths(model, ds_paths, ["BR"], batch_size=64, progress=False)["BR"]
     describe_s = time.perf_counter() - t0
     real_db = np.concatenate([described["corridor_db"], described["nordland_db"]])
     queries_raw = np.concatenate([described["corridor_q"], described["nordland_q"]])
@@ -94,20 +94,20 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     def score(idx: np.ndarray) -> dict[str, float]:
         return {name: 100 * recall_at_n(idx[sl], pos, ns=(1,))["1"] for name, (sl, pos) in sets.items()}
 
-    # exact: the library's streamed search and a faiss flat index; the faster is the baseline
-    # (the streamed search, ~1.4x the flat index's time here, is timed once: its call also gives
-    # the exact neighbours; the flat index, usually the baseline, gets the repeats)
+    # exact baseline: a faiss flat index holding the database (one BLAS pass). The library's
+    # streamed exact search (P4's subject, no second copy of the database) was 1.4-2.3x slower
+    # in every run (13.1 / 9.2 s, 21.4 / 9.5 s) and is no longer timed here.
     cpu = torch.device("cpu")
-    t = time.perf_counter()
-    _, exact_idx, _ = search_with_info(full_db, q_p, k, index="flat")
-    streamed_s = time.perf_counter() - t
     flat_index = faiss.IndexFlatIP(dim)
     flat_index.add(full_db)
-    exact_times = time_side_by_side({"faiss_flat": lambda index=flat_index: index.search(q_p, k)},
-                                    max(1, min(2, sizes.repeats)), cpu, warmup=False)
+    flat_times = []
+    for _ in range(max(1, min(2, sizes.repeats))):  # the first call also gives the exact neighbours
+        t = time.perf_counter()
+        _, exact_idx = flat_index.search(q_p, k)
+        flat_times.append(time.perf_counter() - t)
     del flat_index
-    flat_s = min(exact_times["faiss_flat"])
-    exact_qps = len(q_p) / min(streamed_s, flat_s)
+    flat_s = min(flat_times)
+    exact_qps = len(q_p) / flat_s
     exact_r1 = score(exact_idx)
     tiled = np.tile(q_p, (sizes.p5_query_repeat, 1))
     compressed: dict[str, dict] = {}
@@ -134,7 +134,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
         "dim": dim, "pca": "whitening" if sizes.p5_whiten else "projection", "k": k, "weights": weights,
         "resize": {"corridor": "native 160x120", "nordland": "{}x{}".format(*sizes.p5_nordland_resize)},
         "nordland_step": sizes.p5_nordland_step, "describe_s": describe_s,
-        "exact": {"qps": exact_qps, "streamed_s": streamed_s, "faiss_flat_s": flat_s, "r1": exact_r1,
+        "exact": {"qps": exact_qps, "faiss_flat_s": flat_s, "r1": exact_r1,
                   "bytes_per_vector": 4 * dim},
         "compressed": compressed,
     }

@@ -47,14 +47,14 @@ class Sizes:
     p5_whiten: bool = False
     # the first is P5's; others (e.g. plain "ivfpq", whose build alone took 95 s) only when asked
     p5_indices: list[str] = field(default_factory=lambda: ["ivfpq-refine"])
-    p5_query_repeat: int = 10  # the queries are tiled to time the compressed search stably
+    p5_query_repeat: int = 5  # the queries are tiled to time the compressed search stably
     p6_images: int = 8  # 16 took 127 s of the suite's 15 min
-    p6_extra_repeats: int = 4
+    p6_extra_repeats: int = 2
     p6_resize: tuple[int, int] = (320, 240)
     p7_image: tuple[int, int] = (640, 480)
     p7_batch: int = 4
     p7_gemm: list[int] = field(default_factory=lambda: [1024, 2048, 4096])
-    p8_nordland_step: int = 12  # Nordland64 every n-th frame for the precision recall checks
+    p8_nordland_step: int = 16  # Nordland64 every n-th frame (224 + 224) for the precision recall checks
     p8_corridor_images: int = 0  # Corridor queries / refs for them (0: all 111)
     p8_corridor_resize: tuple[int, int] = (320, 240)
     p8_nordland_resize: tuple[int, int] = (320, 160)
