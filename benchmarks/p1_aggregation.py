@@ -166,7 +166,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
 
         times = time_side_by_side(
             {"optimised": optimised, "floor": floor, "aggregate": aggregate_step, "layer_floor": assign_floor},
-            max(5, 4 * sizes.repeats), device, warmup=ctx.warmup,
+            max(5, 12 * sizes.repeats), device, warmup=ctx.warmup,  # ms-long calls: many repeats, ~1 s
         )
         # each repeat interleaved with the optimised path. The oracle's time varies 3x between
         # repeats (0.12-0.5 s at full size: its 64 x 15 MB temporaries page-fault or not,

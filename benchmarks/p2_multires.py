@@ -36,9 +36,9 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     out = []
     spec = parse_scales("1-10")
     largest = max(w * h for w, h in sizes.p2_sizes)
-    for w, h in sizes.p2_sizes:
+    for (w, h), images in zip(sizes.p2_sizes, sizes.p2_images, strict=True):
         model = timing_model((w, h), device)
-        batch = load_batch(q[: sizes.p2_images], (w, h)).to(device)
+        batch = load_batch(q[:images], (w, h)).to(device)
         # a smaller size gets more repeats (up to 2x, ~ its share of the pixels): each size is
         # then timed over a similar stretch of wall time, so one slow phase of a shared
         # machine weighs on it no more than on the largest size
@@ -52,6 +52,6 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
         flops = [vgg_flops(*level_size(h, w, spec, i)) for i in range(spec.num_levels)]
         r = ratio(times, "mlr", "br")
         out.append(entry("P2", TARGETS["P2"], f"BR+MLR(L=10) / BR extraction time at {w}x{h}", r["min_ratio"], "x",
-                         size=f"{w}x{h}", images=sizes.p2_images, repeats=repeats,
+                         size=f"{w}x{h}", images=images, repeats=repeats,
                          flop_floor=sum(flops) / flops[0], **r))
     return out

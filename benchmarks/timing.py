@@ -33,7 +33,9 @@ class Sizes:
     p1_batch: int = 4
     p1_image: tuple[int, int] = (640, 480)  # (W, H) whose L=10 pyramid gives the positions
     p2_sizes: list[tuple[int, int]] = field(default_factory=lambda: [(640, 480), (320, 240)])
-    p2_images: int = 4  # 4 and 8 images gave the same ratio (1.52 at 640x480); 8 doubled P2's 210 s
+    # images per batch at each size: 4 at 640x480 (8 doubled P2's 210 s), 8 at 320x240 (with 4
+    # the small levels' share rose: 1.65-1.66 against 1.54 with 8)
+    p2_images: list[int] = field(default_factory=lambda: [4, 8])
     p3_images: int = 32
     p3_resize: tuple[int, int] = (320, 240)
     p4_database: int = 100_000
@@ -66,12 +68,12 @@ class Sizes:
 SIZES = {
     "full": Sizes("full"),
     "quick": Sizes(
-        "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=4, p3_images=8, p4_database=20_000,
+        "quick", repeats=3, p2_sizes=[(640, 480), (320, 240)], p2_images=[4, 4], p3_images=8, p4_database=20_000,
         p4_queries=2_000, p5_nordland_step=8, p5_distractors=50_000, p5_pca=512, p5_indices=["ivfpq-refine"],
         p5_query_repeat=10, p6_images=8, p6_extra_repeats=2, p7_gemm=[2048], p8_nordland_step=48,
     ),
     "smoke": Sizes(
-        "smoke", repeats=1, p1_batch=1, p1_image=(320, 240), p2_sizes=[(160, 160)], p2_images=1, p3_images=2,
+        "smoke", repeats=1, p1_batch=1, p1_image=(320, 240), p2_sizes=[(160, 160)], p2_images=[1], p3_images=2,
         p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
         p5_nordland_resize=(64, 32), p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2,
         p6_extra_repeats=0, p6_resize=(160, 160), p7_image=(160, 128), p7_batch=1, p7_gemm=[256],
