@@ -131,6 +131,8 @@ def test_int8_graph_of_another_model_is_refused(tiny_checkpoint, tmp_path, capsy
     assert not (tmp_path / "m.BR.64x48.int8.xml").exists() and len(model.int8.compiled) == 1
     for v in ("BR", "BR+MLR"):
         assert both[v].shape == exact[v].shape and (both[v] * exact[v]).sum(1).min() > 0.9
+    # BR alone, with only the BR+MLR graph exported: its BR output
+    assert torch.equal(model.describe_batch(images, ("BR",))["BR"], both["BR"])
     assert cli([*args, "--scales", "1", "--out", str(tmp_path / "b.h5")]) == 2
     assert "was exported from another model" in capsys.readouterr().err
     model = load_model(checkpoint=own)

@@ -84,16 +84,28 @@ class Int8Graphs:
         whose extra outputs hold other asked variants gives them from the same pass."""
         out: dict[str, torch.Tensor] = {}
         x = images.detach().cpu().float().numpy()
+        w, h = images.shape[-1], images.shape[-2]
         for variant in sorted(variants, key=lambda v: v not in EXTRA_OUTPUTS):  # graphs with extras first
             if variant in out:
                 continue
-            graph = self._graph(variant, images.shape[-1], images.shape[-2])
+            source = self._source(variant, w, h)
+            graph = self._graph(source, w, h)
             result = graph(x)
             for port in graph.outputs:
-                name = variant if port.get_any_name() == MAIN_OUTPUT else port.get_any_name()
+                name = source if port.get_any_name() == MAIN_OUTPUT else port.get_any_name()
                 if name in variants and name not in out:
                     out[name] = torch.from_numpy(result[port].copy())
         return out
+
+    def _source(self, variant: str, w: int, h: int) -> str:
+        """The variant whose graph gives ``variant``: its own, else one carrying it as an extra
+        output (BR from the BR+MLR graph when only that one was exported)."""
+        if int8_graph_path(self.checkpoint, variant, w, h).is_file():
+            return variant
+        for other, extras in EXTRA_OUTPUTS.items():
+            if variant in extras and int8_graph_path(self.checkpoint, other, w, h).is_file():
+                return other
+        return variant  # missing: _graph names the export command
 
     def _graph(self, variant: str, w: int, h: int):
         path = int8_graph_path(self.checkpoint, variant, w, h)
