@@ -9,6 +9,19 @@ import pytest
 import torch
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _own_digest_cache(tmp_path_factory):
+    """The tests (and the commands they start) keep checkpoint digests (``io.file_cache``) in a
+    folder of their own, never in the user's ~/.cache."""
+    old = os.environ.get("MRNETVLAD_CACHE_DIR")
+    os.environ["MRNETVLAD_CACHE_DIR"] = str(tmp_path_factory.mktemp("digest-cache"))
+    yield
+    if old is None:
+        os.environ.pop("MRNETVLAD_CACHE_DIR", None)
+    else:
+        os.environ["MRNETVLAD_CACHE_DIR"] = old
+
+
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     """The real data folder ($MRNETVLAD_DATA); tests needing it skip only when it is unset."""

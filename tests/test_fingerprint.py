@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 import torch
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.factory import load_checkpoint
+from mrnetvlad.io import file_cache
+from mrnetvlad.models import fingerprint
+from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.whitening import PCAWhitening
@@ -63,3 +69,58 @@ def test_remembered_fingerprint_follows_every_change():
         fits.append(model_fingerprint(model, "BR"))
     assert len(set(fits)) == 3
     assert [model_fingerprint(model, "BR") for _ in range(2)] == [fits[-1]] * 2
+
+
+def _counting_digest(monkeypatch) -> list:
+    calls: list = []
+    real = fingerprint._tensor_digest
+    monkeypatch.setattr(fingerprint, "_tensor_digest", lambda state: calls.append(1) or real(state))
+    return calls
+
+
+def test_checkpoint_digest_is_cached_across_loads_until_the_file_changes(tmp_path, monkeypatch):
+    monkeypatch.setenv(file_cache.ENV, str(tmp_path / "cache"))
+    models = [_model(), _model(seed=1)]
+    for m in models:
+        m.set_whitening("BR+MLR", PCAWhitening(m.pool.output_dim, 3))
+    path, other = (save_checkpoint(m, tmp_path / f"{i}.pth") for i, m in enumerate(models))
+    calls = _counting_digest(monkeypatch)
+    first = model_fingerprint(load_checkpoint(path), "BR")
+    assert len(calls) == 1
+    assert model_fingerprint(load_checkpoint(path), "BR") == first and len(calls) == 1  # a new model: from the cache
+    assert model_fingerprint(load_checkpoint(path, {"resize": [32, 24]}), "BR") not in (first,)  # settings still count
+    assert len(calls) == 1
+    model_fingerprint(load_checkpoint(path), "BR+MLR")  # another set of tensors (its PCA): hashed
+    assert len(calls) == 2
+    changed = load_checkpoint(path)
+    with torch.no_grad():
+        changed.pool.centroids.add_(1e-3)
+    assert model_fingerprint(changed, "BR") != first and len(calls) == 3
+    assert model_fingerprint(load_checkpoint(path), "BR") == first and len(calls) == 3  # the cache kept the file's
+    # the same file overwritten in place by another model of the same size (same inode)
+    before = file_cache.file_identity(path)
+    assert path.stat().st_size == other.stat().st_size
+    time.sleep(0.05)  # past the file system's timestamp granularity
+    with open(path, "r+b") as fh:
+        fh.write(other.read_bytes())
+    assert file_cache.file_identity(path) != before
+    rewritten = model_fingerprint(load_checkpoint(path), "BR")
+    assert len(calls) == 4
+    monkeypatch.setenv(file_cache.ENV, "off")
+    assert rewritten == model_fingerprint(load_checkpoint(other), "BR") != first
+    assert len(calls) == 5 and not (tmp_path / "off").exists()
+
+
+@pytest.mark.parametrize("broken", ["a file in the way", "not a database"])
+def test_unusable_digest_cache_is_skipped(tmp_path, monkeypatch, broken):
+    path = save_checkpoint(_model(), tmp_path / "m.pth")
+    truth = model_fingerprint(_model(), "BR")
+    folder = tmp_path / "cache"
+    if broken == "a file in the way":
+        folder.write_text("x")
+    else:
+        folder.mkdir()
+        (folder / file_cache.FILE).write_bytes(b"garbage" * 100)
+    monkeypatch.setenv(file_cache.ENV, str(folder))
+    assert model_fingerprint(load_checkpoint(path), "BR") == truth
+    assert model_fingerprint(load_checkpoint(path), "BR") == truth

@@ -13,8 +13,10 @@ import torch
 
 from mrnetvlad.config import from_dict, to_dict
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.file_cache import file_identity
 from mrnetvlad.models.checkpoint import read_checkpoint
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.fingerprint import note_file_source
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.models.whitening import PCAWhitening
@@ -96,7 +98,11 @@ def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelC
 
 def load_checkpoint(path: str | Path, overrides: ModelConfig | dict | None = None) -> MRNetVLAD:
     """Load a model from a mrnetvlad checkpoint file."""
-    return model_from_checkpoint_dict(read_checkpoint(path), path, overrides, own_tensors=True)
+    before = file_identity(path)
+    model = model_from_checkpoint_dict(read_checkpoint(path), path, overrides, own_tensors=True)
+    if before is not None and file_identity(path) == before:  # the file did not change while read
+        note_file_source(model, path, before)
+    return model
 
 
 def load_model(

@@ -14,16 +14,21 @@ from __future__ import annotations
 import hashlib
 import json
 import weakref
+from pathlib import Path
 
 import torch
 
 from mrnetvlad.config import check_variant
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import file_cache
 
 #: The configuration fields that change descriptors (``weights`` names are left out: the
 #: tensors themselves are hashed).
 DESCRIPTOR_FIELDS = ("backbone", "num_clusters", "scales", "resize", "preprocessing", "vlad_bias",
                      "scale_clusters", "spc_regions")
+#: Names the cached tensor digests (:mod:`mrnetvlad.io.file_cache`): bump it when
+#: :func:`_tensor_digest` changes what it hashes, so that older digests are not used.
+DIGEST_VERSION = 1
 
 
 def _tensor_digest(state: dict[str, torch.Tensor]) -> str:
@@ -58,12 +63,41 @@ def _same_snapshot(a: tuple, b: tuple) -> bool:
                                     for x, y in zip(a, b))
 
 
+def note_file_source(model, path: str | Path, identity: str) -> None:
+    """Record that ``model``'s tensors are, now, exactly those read from the file ``path``, whose
+    identity (:func:`mrnetvlad.io.file_cache.file_identity`) was ``identity`` before and after
+    the read. While no tensor is replaced or changed in place, the hash of them is then taken
+    from, or kept in, the digest cache, so the next process loading that file does not hash it."""
+    snapshot = _state_snapshot(model, sorted(k for k, v in model.state_dict().items() if torch.is_tensor(v)))
+    if snapshot is not None:
+        model.__dict__["_fingerprint_source"] = (Path(path), identity, snapshot)
+
+
+def _digest(model, state: dict[str, torch.Tensor]) -> str:
+    """:func:`_tensor_digest` of ``state``, through the digest cache when the model's tensors are
+    still those of the file it was loaded from."""
+    source = model.__dict__.get("_fingerprint_source")
+    now = None if source is None else _state_snapshot(model, [entry[0] for entry in source[2]])
+    unchanged = now is not None and _same_snapshot(source[2], now)
+    layout = json.dumps([[k, list(state[k].shape)] for k in sorted(state) if torch.is_tensor(state[k])])
+    name = f"tensor-digest/v{DIGEST_VERSION}/{hashlib.sha256(layout.encode()).hexdigest()[:16]}"
+    if unchanged:
+        known = file_cache.lookup(source[0], source[1], name)
+        if known is not None:
+            return known
+    digest = _tensor_digest(state)
+    if unchanged:
+        file_cache.store(source[0], source[1], name, digest)
+    return digest
+
+
 def model_fingerprint(model, variant: str | None = None) -> str:
     """A 16-hex-digit hash of ``model``'s descriptor-deciding state (and of ``variant``).
 
     With ``variant`` the PCA of that variant is included (and only it); without, every part.
     The result is remembered on the model until a tensor of it is replaced or changed in place
-    (hashing VGG-16 takes ~0.06 s; ``extract`` and the int8 graph check both ask).
+    (hashing VGG-16 takes 0.05-0.1 s; ``extract`` and the int8 graph check both ask); for a model
+    loaded from a checkpoint whose tensors are unchanged, across processes too (:func:`note_file_source`).
     """
     from dataclasses import asdict
 
@@ -85,7 +119,7 @@ def model_fingerprint(model, variant: str | None = None) -> str:
     if snapshot is not None and known is not None and _same_snapshot(known[0], snapshot):
         return known[1]
     h = hashlib.sha256(text.encode())
-    h.update(_tensor_digest(state).encode())
+    h.update(_digest(model, state).encode())
     fingerprint = h.hexdigest()[:16]
     if snapshot is not None:
         memo[(text, variant)] = (snapshot, fingerprint)
