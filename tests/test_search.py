@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 import mrnetvlad.retrieval.search as search_mod
 from mrnetvlad.errors import MRNetVLADError
@@ -38,22 +39,46 @@ def test_exact_matches_brute_force():
 def test_chunking_and_float16_never_expand_whole_database(monkeypatch):
     db, q = _data(n_db=300, n_q=40)
     calls = []
-    real = search_mod.normalize_chunk
+    real_blocks, real_norm = search_mod.database_blocks, search_mod.normalize_chunk
 
-    def spy(x, label="descriptors"):
-        calls.append((label, x.shape[0], x.dtype))
-        out = real(x, label)
-        assert out.dtype == np.float32
-        return out
+    def spy_blocks(database, inverses):
+        for s, xb, inverse in real_blocks(database, inverses):
+            calls.append(("database", len(xb), database.dtype, xb.dtype))
+            yield s, xb, inverse
 
-    monkeypatch.setattr(search_mod, "normalize_chunk", spy)
-    s16, i16 = search(db.astype(np.float16), q.astype(np.float16), 5, chunk_size=64)
-    assert max(n for _, n, _ in calls) <= 64
-    assert sum(n for lbl, n, _ in calls if lbl == "database") == 300
-    assert all(dt == np.float16 for _, _, dt in calls)
+    def spy_norm(x, label="descriptors"):
+        calls.append((label, x.shape[0], x.dtype, np.float32))
+        return real_norm(x, label)
+
+    monkeypatch.setattr(search_mod, "database_blocks", spy_blocks)
+    monkeypatch.setattr(search_mod, "normalize_chunk", spy_norm)
+    monkeypatch.setattr(search_mod, "BLOCK_ROWS", (8, 16384))
+    monkeypatch.setattr(search_mod, "BLOCK_BYTES", 50 * 32 * 4)  # 50 rows of 32 float32
+    s16, i16 = search(db.astype(np.float16), q.astype(np.float16), 5, chunk_size=16)
+    assert max(n for lbl, n, *_ in calls if lbl == "database") == 50
+    assert max(n for lbl, n, *_ in calls if lbl == "query") == 16
+    assert sum(n for lbl, n, *_ in calls if lbl == "database") == 300 * 3  # once per query chunk
+    assert all(src == np.float16 and dst == torch.float32 for lbl, _, src, dst in calls if lbl == "database")
     s32, i32 = search(db, q, 5, chunk_size=1000)
     assert (i16[:, 0] == i32[:, 0]).mean() > 0.95
     np.testing.assert_allclose(s16, s32, atol=5e-3)
+    ref_s, ref_i = _brute(db, q, 5)
+    np.testing.assert_allclose(s32, ref_s, atol=1e-5)
+    assert (i32 == ref_i).mean() > 0.99
+
+
+def test_exact_search_ties_huge_norms_and_zero_rows():
+    db, q = _data(n_db=40, n_q=6, dim=16)
+    db[7] = db[3]  # an exact duplicate: the lower index first
+    db[11] = 0.0
+    db[20] *= 1e18  # normalised before the product (no float32 overflow)
+    q[0] = db[3]
+    q[1] = db[20] / 1e18
+    sims, idx = search_mod.exact_search(db, q, 40)
+    assert idx[0, :2].tolist() == [3, 7] and sims[0, 0] == sims[0, 1]
+    assert idx[1, 0] == 20 and abs(sims[1, 0] - 1.0) < 1e-5
+    assert np.isfinite(sims).all() and set(idx[2].tolist()) == set(range(40))
+    assert all(sims[r, list(idx[r]).index(11)] == 0.0 for r in range(6))
 
 
 def test_k_is_clamped_to_database():

@@ -1,10 +1,10 @@
 """Nearest-neighbour search of query descriptors in a database with faiss.
 
 Exact search (``index="flat"``) is inner product on L2-normalised float32 vectors, i.e. cosine
-similarity, which for unit descriptors ranks exactly like Euclidean distance. The database is
-added and the queries searched in chunks of ``chunk_size`` rows, each chunk converted to float32
-and normalised on its own: a float16 descriptor file is never expanded whole, and no float64
-matrix of the database is ever made.
+similarity, which for unit descriptors ranks exactly like Euclidean distance. The queries are
+searched in chunks of ``chunk_size`` rows and the database is read in blocks of at most 64 MiB,
+each converted to float32 on its own: a float16 descriptor file is never expanded whole, and no
+float64 matrix of the database is ever made.
 
 For databases too large for float32 in memory, or to search many times faster, ``index`` may
 name a compressed faiss index, always with the inner-product metric, trained on (a seeded sample
@@ -31,7 +31,7 @@ those slots hold index ``-1`` and similarity ``-inf`` (scoring ignores them).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import faiss
 import numpy as np
@@ -56,19 +56,24 @@ def _as_2d(x: np.ndarray, label: str) -> np.ndarray:
     return x
 
 
-def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
-    """A float32, row-L2-normalised copy of ``x`` (zero rows stay zero)."""
-    x = np.ascontiguousarray(x, dtype=np.float32)
+def _row_norms(x: np.ndarray, label: str) -> np.ndarray:
+    """(N, 1) float32 L2 norms of the float32 rows ``x``; a NaN or inf entry is an error."""
     # the norms find NaN / inf too (a NaN or inf entry makes its row's norm non-finite), so the
-    # whole array is scanned once; numpy's masked divide is replaced by torch's (8x faster in
-    # all on 688128-D rows). float32 norms overflow only past ~1e19: float64 then decides.
+    # whole array is scanned once. float32 norms overflow only past ~1e19: float64 then decides.
     with np.errstate(over="ignore"):
         norms = np.linalg.norm(x, axis=1, keepdims=True)
     if not np.isfinite(norms).all():
         if not np.isfinite(x).all():
             raise MRNetVLADError(f"{label}: non-finite values (NaN or inf)")
         norms = np.linalg.norm(x.astype(np.float64), axis=1, keepdims=True).astype(np.float32)
-    n = torch.from_numpy(norms)
+    return norms
+
+
+def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
+    """A float32, row-L2-normalised copy of ``x`` (zero rows stay zero)."""
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    # numpy's masked divide is replaced by torch's (8x faster in all on 688128-D rows)
+    n = torch.from_numpy(_row_norms(x, label))
     return (torch.from_numpy(x) / torch.where(n > 0, n, torch.ones_like(n))).numpy()
 
 
@@ -249,15 +254,56 @@ def search_index(
     return sims, idx
 
 
-def exact_search(database: np.ndarray, queries: np.ndarray, k: int, chunk_size: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """Exact top-``k`` inner product, streaming both sides in chunks.
+#: Database rows of one exact-search block: as many as fit in this many bytes of float32, within
+#: these bounds (measured, 2 cores: 8192-row blocks searched 1.6-1.9x faster than 1024-row ones at
+#: 1024-D and 4096-D, the products nearer the GEMM rate and fewer top-k merges).
+BLOCK_BYTES = 64 << 20
+BLOCK_ROWS = (64, 16384)
+#: Rows whose norm exceeds this are normalised before the product (no float32 overflow in it).
+_SCALE_AFTER_MAX_NORM = 1e15
 
-    No copy of the whole database (or of the queries) is made: for each chunk of ``chunk_size``
-    queries, each block of ``chunk_size`` database rows is converted to float32, normalised,
-    multiplied with the queries (one MKL product) and merged into the chunk's running top-k.
-    Measured on the 2-core CPU, 111 x 111 descriptors: 0.55 s at 688128-D and 0.05 s at 32768-D,
-    against 2.8 s / 0.24 s for ``faiss.knn`` on the same blocks (whose small-batch path does not
-    reach the GEMM rate) and 9.0 s / 0.89 s for the former faiss-heap version of this function.
+
+def _block_rows(dim: int) -> int:
+    return max(BLOCK_ROWS[0], min(BLOCK_ROWS[1], BLOCK_BYTES // (4 * dim)))
+
+
+def block_inverse_norms(database: np.ndarray) -> list[torch.Tensor | None]:
+    """``1 / row norm`` of each block of :func:`database_blocks` as a (1, rows) tensor (one pass;
+    zero rows get 1), or None for a block holding a norm past 1e15 (normalised when read)."""
+    n, dim = database.shape
+    rows = _block_rows(dim)
+    out: list[torch.Tensor | None] = []
+    for s in range(0, n, rows):
+        norms = _row_norms(np.ascontiguousarray(database[s : s + rows], dtype=np.float32), "database")
+        inverse = np.divide(1.0, norms, out=np.ones_like(norms), where=norms > 0)
+        out.append(None if float(norms.max(initial=0.0)) > _SCALE_AFTER_MAX_NORM else torch.from_numpy(inverse.reshape(1, -1)))
+    return out
+
+
+def database_blocks(database: np.ndarray, inverses: list[torch.Tensor | None]) -> Iterator[tuple[int, torch.Tensor, torch.Tensor | None]]:
+    """``(start, float32 rows, inverse norms)`` over ``database`` in blocks of at most
+    :data:`BLOCK_BYTES` of float32 (a float32 array is not copied). Rows with ``inverses`` (of
+    :func:`block_inverse_norms`) are raw, the product is scaled after; None: normalised rows."""
+    rows = _block_rows(database.shape[1])
+    for b, s in enumerate(range(0, database.shape[0], rows)):
+        block = np.ascontiguousarray(database[s : s + rows], dtype=np.float32)
+        if inverses[b] is None:
+            yield s, torch.from_numpy(normalize_chunk(block, "database")), None
+        else:
+            yield s, torch.from_numpy(block), inverses[b]
+
+
+def exact_search(database: np.ndarray, queries: np.ndarray, k: int, chunk_size: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """Exact top-``k`` cosine similarity, streaming both sides.
+
+    No copy of the whole database (or of the queries) is made: the queries are normalised
+    ``chunk_size`` at a time, and the database is read in blocks (:func:`database_blocks`; the
+    rows' norms are found once, in a first pass), each multiplied with the query chunk (one MKL
+    product, scaled by the rows' inverse norms) and merged
+    into the chunk's running top-k; ties keep the lower database index first.
+    Measured on the 2-core CPU: 30000 x 3000 at 4096-D in 3.5 s and 60000 x 4000 at 1024-D in
+    4.1 s (5.8 s / 7.7 s with normalised 1024-row blocks, 7.3 s for a faiss flat index built and
+    searched); 111 x 111 at 688128-D in 0.55 s.
     """
     database = _as_2d(database, "database")
     queries = _as_2d(queries, "query")
@@ -273,14 +319,16 @@ def exact_search(database: np.ndarray, queries: np.ndarray, k: int, chunk_size: 
     sims = np.empty((nq, k), dtype=np.float32)
     idx = np.empty((nq, k), dtype=np.int64)
     q_starts = range(0, nq, chunk_size)
-    for qs in tqdm(q_starts, desc="search", unit="chunk", disable=len(q_starts) * -(-n // chunk_size) < 64 or None):
+    inverses = block_inverse_norms(database)
+    for qs in tqdm(q_starts, desc="search", unit="chunk", disable=len(q_starts) * len(inverses) < 64 or None):
         xq = torch.from_numpy(normalize_chunk(queries[qs : qs + chunk_size], "query"))
         best_d = torch.empty(len(xq), 0)
         best_i = torch.empty(len(xq), 0, dtype=torch.int64)
-        for s in range(0, n, chunk_size):
-            xb = torch.from_numpy(normalize_chunk(database[s : s + chunk_size], "database"))
-            d, i = torch.topk(xq @ xb.T, min(k, len(xb)), dim=1)
-            # merge with the running top-k; ties keep the lower database index first
+        for s, xb, inverse in database_blocks(database, inverses):
+            products = xq @ xb.T
+            if inverse is not None:
+                products.mul_(inverse)
+            d, i = torch.topk(products, min(k, len(xb)), dim=1)
             d, i = torch.cat([best_d, d], 1), torch.cat([best_i, i + s], 1)
             order = torch.from_numpy(np.lexsort((i.numpy(), -d.numpy()), axis=1)[:, :k])
             best_d, best_i = d.gather(1, order), i.gather(1, order)
