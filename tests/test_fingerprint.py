@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sqlite3
 import time
 
 import pytest
@@ -106,9 +107,17 @@ def test_checkpoint_digest_is_cached_across_loads_until_the_file_changes(tmp_pat
     assert file_cache.file_identity(path) != before
     rewritten = model_fingerprint(load_checkpoint(path), "BR")
     assert len(calls) == 4
+    # entries of deleted files are dropped at the next write
+    gone = save_checkpoint(_model(seed=2), tmp_path / "gone.pth")
+    model_fingerprint(load_checkpoint(gone), "BR")
+    gone.unlink()
+    model_fingerprint(load_checkpoint(other), "BR")
+    paths = {p for (p,) in sqlite3.connect(tmp_path / "cache" / file_cache.FILE).execute("SELECT path FROM digests")}
+    assert paths == {str(path.resolve()), str(other.resolve())}
+    assert len(calls) == 7  # save_checkpoint hashes the new model, its load and the other file are hashed
     monkeypatch.setenv(file_cache.ENV, "off")
     assert rewritten == model_fingerprint(load_checkpoint(other), "BR") != first
-    assert len(calls) == 5 and not (tmp_path / "off").exists()
+    assert len(calls) == 8 and not (tmp_path / "off").exists()
 
 
 @pytest.mark.parametrize("broken", ["a file in the way", "not a database"])

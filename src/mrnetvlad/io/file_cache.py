@@ -11,7 +11,7 @@ Stored in SQLite (``digests.sqlite3``) in ``$MRNETVLAD_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/mrnetvlad``, else ``~/.cache/mrnetvlad``; ``MRNETVLAD_CACHE_DIR=off`` turns it
 off. The cache only saves time: one that cannot be created, read or written is skipped without
 a word, and a value is never used for a file whose identity differs from the one it was computed
-for.
+for. Entries of files that no longer exist are dropped at each write.
 """
 
 from __future__ import annotations
@@ -79,5 +79,8 @@ def store(path: str | Path, identity: str, name: str, value: str) -> None:
         with contextlib.closing(con), con:
             con.execute("INSERT OR REPLACE INTO digests VALUES (?, ?, ?, ?)",
                         (str(Path(path).resolve()), name, identity, value))
+            # forget files that are gone (temporary checkpoints), so the table stays small
+            gone = [(p,) for (p,) in con.execute("SELECT DISTINCT path FROM digests") if not os.path.exists(p)]
+            con.executemany("DELETE FROM digests WHERE path = ?", gone)
     except (OSError, sqlite3.Error):
         return
