@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from benchmarks.p2_multires import vgg_flops
-from benchmarks.timing import Context, Sizes, entry, time_side_by_side
+from benchmarks.timing import Context, Sizes, bf16_speed_not_applicable, entry, time_side_by_side
 from mrnetvlad.models.backbones.vgg16 import VGG16
 from mrnetvlad.models.precision import encoder_precision
 
@@ -45,5 +45,6 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
                          f"{precision} VGG-16 encoder FLOP/s / {precision} GEMM peak (same run)", achieved / peak, "",
                          encoder_gflops=round(achieved / 1e9, 1), gemm_peak_gflops=round(peak / 1e9, 1),
                          gemm_gflops={str(n): round(g / 1e9, 1) for n, g in gemm.items()},
-                         image=f"{w}x{h}", batch=batch))
+                         image=f"{w}x{h}", batch=batch,
+                         not_applicable=bf16_speed_not_applicable(device) if precision == "bf16" else None))
     return out

@@ -5,14 +5,15 @@ plus P3 at bf16: end-to-end ``extract`` / bare bf16 encoder (>= 0.85).
 Throughput: the same ``extract`` command (checkpoint with vocabulary and PCA, Corridor images)
 in each precision, timed interleaved (:mod:`benchmarks.extract_timing`). Recall: ImageNet VGG-16
 with a k-means vocabulary on each database, both variants from one encoder pass per image and
-precision (:mod:`benchmarks.recall_runs`).
+precision (:mod:`benchmarks.recall_runs`). Where bf16 is not native (an AVX2 CPU) the speed
+targets are measured but marked not applicable; the recall change holds everywhere.
 """
 
 from __future__ import annotations
 
 from benchmarks import recall_runs
 from benchmarks.extract_timing import extract_times
-from benchmarks.timing import Context, Sizes, entry, ratio
+from benchmarks.timing import Context, Sizes, bf16_speed_not_applicable, entry, ratio
 
 ID = "P8"
 TARGETS = {"P8": (">=", 4.0), "P8-recall": ("<=", 0.5), "P3-bf16": (">=", 0.85)}
@@ -23,11 +24,12 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     done = extract_times(sizes, ctx)
     times = done["times"]
     r = ratio(times, "fp32", "bf16")
-    out = [entry("P8", TARGETS["P8"], "bf16 / fp32 extract throughput", r["min_ratio"], "x",
+    emulated = bf16_speed_not_applicable(ctx.device)
+    out = [entry("P8", TARGETS["P8"], "bf16 / fp32 extract throughput", r["min_ratio"], "x", not_applicable=emulated,
                  images=done["images"], resize=done["resize"], **r)]
     r3 = ratio(times, "bare_bf16", "bf16")
     out.append(entry("P3-bf16", TARGETS["P3-bf16"], "end-to-end extract throughput / bare encoder throughput, bf16",
-                     r3["min_ratio"], "", **r3))
+                     r3["min_ratio"], "", not_applicable=emulated, **r3))
     changes = recall_runs.recall_changes(sizes, ctx, "bf16")
     worst = max(abs(c["change_points"]) for c in changes)
     out.append(entry("P8-recall", TARGETS["P8-recall"], "R@1 change bf16 vs fp32, worst of Corridor/Nordland64 x BR/BR+MLR",

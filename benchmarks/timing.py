@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from mrnetvlad.io import write_json
+from mrnetvlad.models.precision import native_bf16
 
 Target = tuple[str, float]  # (">=" or "<=", value)
 
@@ -115,6 +116,7 @@ def machine_info(device: torch.device) -> dict:
         "torch": torch.__version__,
         "python": platform.python_version(),
         "device": str(device),
+        "native_bf16": native_bf16(device),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
     try:
@@ -166,12 +168,26 @@ def ratio(times: dict[str, list[float]], num: str, den: str) -> dict[str, float]
     }
 
 
-def entry(tid: str, target: Target, measure: str, measured: float, unit: str = "", **details) -> dict:
-    """One JSON result: measured figure, target, pass/fail and details."""
+def entry(tid: str, target: Target, measure: str, measured: float, unit: str = "", not_applicable: str | None = None,
+          **details) -> dict:
+    """One JSON result: measured figure, target, pass/fail and details. ``not_applicable``: why
+    the target does not hold on this machine (measured all the same; ``pass`` is then None)."""
     op, value = target
     ok = measured >= value if op == ">=" else measured <= value
-    return {"id": tid, "measure": measure, "measured": float(measured), "unit": unit,
-            "target": f"{op} {value:g}", "target_value": value, "pass": bool(ok), "details": details}
+    out = {"id": tid, "measure": measure, "measured": float(measured), "unit": unit,
+           "target": f"{op} {value:g}", "target_value": value, "pass": None if not_applicable else bool(ok),
+           "details": details}
+    if not_applicable:
+        out["not_applicable"] = not_applicable
+    return out
+
+
+def bf16_speed_not_applicable(device: torch.device) -> str | None:
+    """Why a target on bf16 *speed* (P3-bf16, P7-bf16, P8) does not hold on ``device``: None
+    where bf16 is native; elsewhere bf16 is emulated (an AVX2 CPU: ~7x slower than fp32)."""
+    if native_bf16(device):
+        return None
+    return f"no native bf16 on this {device.type} (AMX-BF16, AVX512-BF16 or a bf16 GPU): bf16 runs emulated"
 
 
 def format_table(results: list[dict]) -> str:
@@ -179,8 +195,9 @@ def format_table(results: list[dict]) -> str:
     lines = ["| id | measure | measured | target | pass |", "|---|---|---|---|---|"]
     for r in results:
         val = f"{r['measured']:.3g}" if abs(r["measured"]) >= 1e-3 or r["measured"] == 0 else f"{r['measured']:.2e}"
-        lines.append(f"| {r['id']} | {r['measure']} | {val} {r['unit']} | {r['target']} | "
-                     f"{'yes' if r['pass'] else 'NO'} |")
+        verdict = "n/a" if r["pass"] is None else "yes" if r["pass"] else "NO"
+        lines.append(f"| {r['id']} | {r['measure']} | {val} {r['unit']} | {r['target']} | {verdict} |")
+    lines += sorted({f"n/a: {r['not_applicable']}" for r in results if r.get("not_applicable")})
     return "\n".join(lines)
 
 

@@ -167,6 +167,16 @@ def test_fused_conv_relu_equals_the_plain_layers(precision):
     torch.manual_seed(0)
     enc = VGG16().eval()
     x = torch.rand(2, 3, 70, 50).contiguous(memory_format=torch.channels_last)  # odd maps: 35x25, 17x12
+    if not base.onednn_computes(torch.bfloat16 if precision == "bf16" else torch.float32):
+        # e.g. an AVX2-only CPU: the fused op would raise, so the plain layers run (ATen's bf16)
+        with torch.inference_mode():
+            ref = enc(x)
+            with encoder_precision(precision, torch.device("cpu")):
+                assert not base.can_fuse(x)
+                out = enc(x)
+        assert out.dtype == torch.bfloat16 and out.shape == ref.shape
+        assert (out.float() - ref).norm() / ref.norm() < 2e-2
+        return
     with torch.inference_mode(), encoder_precision(precision, torch.device("cpu")):
         assert base.can_fuse(x)
         if precision == "fp32":

@@ -31,13 +31,33 @@ def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
         assert key in doc["machine"]
     assert doc["mode"] == "smoke" and doc["reduced_sizes"] is True
     assert {r["id"] for r in doc["results"]} == EXPECTED_IDS
+    # bf16's speed targets hold where bf16 is native; elsewhere they are measured and marked n/a
+    bf16_speed = {"P3-bf16", "P7-bf16", "P8"}
     for r in doc["results"]:
         for key in ("measured", "target", "pass"):
             assert key in r, (r["id"], key)
-        assert isinstance(r["pass"], bool)
         assert isinstance(r["measured"], float)
+        if r["id"] in bf16_speed and not doc["machine"]["native_bf16"]:
+            assert r["pass"] is None and "no native bf16" in r["not_applicable"], r
+        else:
+            assert isinstance(r["pass"], bool) and "not_applicable" not in r, r
     speed = next(r for r in doc["results"] if r["id"] == "P1-speedup")
     assert speed["details"]["vs_loop_reusing_buffer"]["max_abs_diff_to_oracle"] < 1e-5
+
+
+def test_a_target_that_does_not_apply_is_measured_and_marked(monkeypatch: pytest.MonkeyPatch) -> None:
+    from benchmarks import timing
+
+    monkeypatch.setattr(timing, "native_bf16", lambda device: False)
+    why = timing.bf16_speed_not_applicable(torch.device("cpu"))
+    na = timing.entry("P8", (">=", 4.0), "bf16 / fp32", 0.2, "x", not_applicable=why)
+    ok = timing.entry("P9", (">=", 6.0), "int8 / fp32", 6.5, "x")
+    assert na["pass"] is None and na["measured"] == 0.2 and "no native bf16" in na["not_applicable"]
+    assert ok["pass"] is True and "not_applicable" not in ok
+    table = timing.format_table([na, ok]).splitlines()
+    assert table[2].endswith("| n/a |") and table[3].endswith("| yes |") and table[-1] == f"n/a: {why}"
+    monkeypatch.setattr(timing, "native_bf16", lambda device: True)
+    assert timing.bf16_speed_not_applicable(torch.device("cpu")) is None
 
 
 def test_bad_only_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:

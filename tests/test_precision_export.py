@@ -52,6 +52,22 @@ def test_auto_follows_the_hardware(monkeypatch):
         precision_module.resolve_precision("fp8")
 
 
+def test_bf16_without_native_support_runs_and_says_so_once(monkeypatch, caplog):
+    monkeypatch.setattr(precision_module, "_said", set())
+    monkeypatch.setattr(precision_module, "cpu_has_native_bf16", lambda: False)
+    with caplog.at_level("WARNING", logger="mrnetvlad"):
+        assert precision_module.resolve_precision("bf16", "cpu") == "bf16"
+        assert precision_module.resolve_precision("bf16", "cpu") == "bf16"
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(said) == 1 and "no native bf16" in said[0] and "auto picks fp32" in said[0]
+    monkeypatch.setattr(precision_module, "_said", set())
+    monkeypatch.setattr(precision_module, "cpu_has_native_bf16", lambda: True)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="mrnetvlad"):
+        assert precision_module.resolve_precision("bf16", "cpu") == "bf16"
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+
+
 def test_bf16_encoder_keeps_descriptors_close_and_is_recorded(tiny_checkpoint, tmp_path):
     ckpt, db = tiny_checkpoint
     for prec in ("fp32", "bf16"):

@@ -4,7 +4,8 @@ The backbone's convolutions are ~99% of the work; on CPUs with AMX-BF16 or AVX51
 Sapphire Rapids and later, AMD Zen 4) and on GPUs with bf16 units they run several times faster
 under ``torch.autocast(dtype=torch.bfloat16)``. The NetVLAD aggregation and normalisations stay
 fp32 (their inputs are converted back): they are cheap, and the soft-assignment and residual
-sums are where rounding would move descriptors. ``auto`` picks bf16 exactly where it is native.
+sums are where rounding would move descriptors. ``auto`` picks bf16 exactly where it is native;
+``bf16`` asked for elsewhere still runs (emulated, slower than fp32) and says so once.
 """
 
 from __future__ import annotations
@@ -69,6 +70,12 @@ def resolve_precision(name: str | None, device: torch.device | str = "cpu") -> s
         if name == "auto" and chosen == "fp32":
             why = " (no native bf16 on this device)"
         log.info("precision: %s%s", chosen, why)
+        if chosen == "bf16" and not native_bf16(device):
+            # still bf16's numbers (a map built in bf16 elsewhere is queried alike), but oneDNN
+            # emulates it or ATen's reference kernels run it: 7x slower than fp32 on an AVX2 CPU
+            log.warning("precision bf16: this %s has no native bf16 (AMX-BF16, AVX512-BF16 or a bf16 GPU): "
+                        "emulated, several times slower than fp32; --precision auto picks fp32 here",
+                        device.type.upper())
     return chosen
 
 

@@ -28,12 +28,25 @@ _REGISTRY: dict[str, type[Backbone]] = {}
 _CONV_RELU = getattr(getattr(torch.ops, "mkldnn", None), "_convolution_pointwise", None)
 
 
+def onednn_computes(dtype: torch.dtype) -> bool:
+    """Whether oneDNN's CPU convolutions take ``dtype`` here. Its bf16 kernels need AVX512-BW/VL/DQ
+    or AVX-NE-CONVERT (an AVX2-only CPU, e.g. AMD Zen 1-3, has neither: the fused op raises, while
+    ``F.conv2d`` falls back to ATen's slower reference kernels)."""
+    if dtype == torch.float32:
+        return True
+    checks = {torch.bfloat16: "_is_mkldnn_bf16_supported", torch.float16: "_is_mkldnn_fp16_supported"}
+    check = getattr(getattr(torch.ops, "mkldnn", None), checks.get(dtype, ""), None)
+    return bool(check is not None and check())
+
+
 def can_fuse(x: torch.Tensor) -> bool:
     """Whether :func:`fused_forward` applies: eager inference on a CPU tensor with oneDNN present
-    (never while tracing or exporting: ONNX has no such op, the plain layers export)."""
+    and computing the autocast dtype (never while tracing or exporting: ONNX has no such op, the
+    plain layers export)."""
     return (_CONV_RELU is not None and x.device.type == "cpu" and not torch.is_grad_enabled()
             and torch.backends.mkldnn.is_available() and not torch.jit.is_tracing()
-            and not torch.onnx.is_in_onnx_export() and not torch.compiler.is_compiling())
+            and not torch.onnx.is_in_onnx_export() and not torch.compiler.is_compiling()
+            and onednn_computes(_autocast_dtype(x) or torch.float32))
 
 
 def _is_pool_2x2(m: nn.Module) -> bool:
