@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from benchmarks.inputs import corridor_paths, load_batch, timing_model
-from benchmarks.timing import Context, Sizes, time_side_by_side
+from benchmarks.timing import Context, Sizes, bf16_left_out, time_side_by_side
 from benchmarks.workdir import extract_setup
 from mrnetvlad.models.whitening import PCAWhitening
 from mrnetvlad.pipelines import export
@@ -55,12 +55,10 @@ def _measure(sizes: Sizes, ctx: Context) -> dict:
                 for s in range(0, len(batch), bs):
                     model.encode_levels(batch[s : s + bs], multires=False)
 
-        sides = {
-            "fp32": lambda: run_extract(conf),
-            "bare_fp32": lambda: bare("fp32"),
-            "bf16": lambda: run_extract(dataclasses.replace(conf, precision="bf16")),
-            "bare_bf16": lambda: bare("bf16"),
-        }
+        sides = {"fp32": lambda: run_extract(conf), "bare_fp32": lambda: bare("fp32")}
+        if not bf16_left_out(sizes, ctx):
+            sides["bf16"] = lambda: run_extract(dataclasses.replace(conf, precision="bf16"))
+            sides["bare_bf16"] = lambda: bare("bf16")
         if int8_available():
             export.main({"checkpoint": conf.checkpoint, "variant": conf.variant, "resize": conf.resize,
                          "int8_calibration": str(paths[0].parent), "calibration_images": sizes.p9_calibration})

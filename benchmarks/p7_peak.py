@@ -11,12 +11,21 @@ from __future__ import annotations
 import torch
 
 from benchmarks.p2_multires import vgg_flops
-from benchmarks.timing import Context, Sizes, bf16_speed_not_applicable, entry, time_side_by_side
+from benchmarks.timing import (
+    Context,
+    Sizes,
+    bf16_left_out,
+    bf16_speed_not_applicable,
+    entry,
+    not_measured,
+    time_side_by_side,
+)
 from mrnetvlad.models.backbones.vgg16 import VGG16
 from mrnetvlad.models.precision import encoder_precision
 
 ID = "P7"
 TARGETS = {"P7-fp32": (">=", 0.5), "P7-bf16": (">=", 0.4)}
+MEASURE = "{p} VGG-16 encoder FLOP/s / {p} GEMM peak (same run)"
 
 
 def run(sizes: Sizes, ctx: Context) -> list[dict]:
@@ -28,7 +37,11 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     x = torch.rand(batch, 3, h, w, device=device).contiguous(memory_format=torch.channels_last)
     enc_flops = batch * vgg_flops(h, w)
     out = []
+    left_out = bf16_left_out(sizes, ctx)
     for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        if precision == "bf16" and left_out:
+            out.append(not_measured("P7-bf16", TARGETS["P7-bf16"], MEASURE.format(p="bf16"), "", left_out))
+            continue
         mats = {n: (torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype))
                 for n in sizes.p7_gemm}
 
@@ -42,7 +55,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
         peak = max(gemm.values())
         achieved = enc_flops / min(times["encoder"])
         out.append(entry(f"P7-{precision}", TARGETS[f"P7-{precision}"],
-                         f"{precision} VGG-16 encoder FLOP/s / {precision} GEMM peak (same run)", achieved / peak, "",
+                         MEASURE.format(p=precision), achieved / peak, "",
                          encoder_gflops=round(achieved / 1e9, 1), gemm_peak_gflops=round(peak / 1e9, 1),
                          gemm_gflops={str(n): round(g / 1e9, 1) for n, g in gemm.items()},
                          image=f"{w}x{h}", batch=batch,

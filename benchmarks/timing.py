@@ -182,6 +182,23 @@ def entry(tid: str, target: Target, measure: str, measured: float, unit: str = "
     return out
 
 
+def not_measured(tid: str, target: Target, measure: str, unit: str, why: str) -> dict:
+    """A result that was not run here (``measured`` and ``pass`` None), with the reason."""
+    op, value = target
+    return {"id": tid, "measure": measure, "measured": None, "unit": unit, "target": f"{op} {value:g}",
+            "target_value": value, "pass": None, "details": {}, "not_applicable": why}
+
+
+def bf16_left_out(sizes: Sizes, ctx: Context) -> str | None:
+    """Why bf16 is not run at all: emulated (no native bf16) at full or quick sizes, where it
+    would take hours (an AVX2 CPU: 16.6 s for VGG-16 on 4 images at 320x240 against 2.35 s in
+    fp32, and the bf16 GEMMs slower still); ``--smoke`` runs its code paths, ``--bf16`` asks for it."""
+    why = bf16_speed_not_applicable(ctx.device)
+    if why is None or sizes.mode == "smoke" or ctx.bf16:
+        return None
+    return f"{why}; not run at {sizes.mode} sizes (--smoke runs its code)"
+
+
 def bf16_speed_not_applicable(device: torch.device) -> str | None:
     """Why a target on bf16 *speed* (P3-bf16, P7-bf16, P8) does not hold on ``device``: None
     where bf16 is native; elsewhere bf16 is emulated (an AVX2 CPU: ~7x slower than fp32)."""
@@ -194,7 +211,8 @@ def format_table(results: list[dict]) -> str:
     """A Markdown table of the results."""
     lines = ["| id | measure | measured | target | pass |", "|---|---|---|---|---|"]
     for r in results:
-        val = f"{r['measured']:.3g}" if abs(r["measured"]) >= 1e-3 or r["measured"] == 0 else f"{r['measured']:.2e}"
+        m = r["measured"]
+        val = "-" if m is None else f"{m:.3g}" if abs(m) >= 1e-3 or m == 0 else f"{m:.2e}"
         verdict = "n/a" if r["pass"] is None else "yes" if r["pass"] else "NO"
         lines.append(f"| {r['id']} | {r['measure']} | {val} {r['unit']} | {r['target']} | {verdict} |")
     lines += sorted({f"n/a: {r['not_applicable']}" for r in results if r.get("not_applicable")})

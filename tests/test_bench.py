@@ -60,6 +60,28 @@ def test_a_target_that_does_not_apply_is_measured_and_marked(monkeypatch: pytest
     assert timing.bf16_speed_not_applicable(torch.device("cpu")) is None
 
 
+def test_emulated_bf16_is_left_out_at_timed_sizes(monkeypatch: pytest.MonkeyPatch) -> None:
+    import dataclasses
+
+    from benchmarks import extract_timing, p7_peak, p8_bf16, timing
+
+    monkeypatch.setattr(timing, "native_bf16", lambda device: False)
+    monkeypatch.setattr(extract_timing, "_measure", lambda *a: pytest.fail("P8 timed emulated bf16"))
+    cpu = timing.Context(device=torch.device("cpu"), warmup=False)
+    timed = dataclasses.replace(timing.SIZES["smoke"], mode="quick")  # smoke's sizes, a timed mode's rules
+    assert "not run at quick sizes" in timing.bf16_left_out(timed, cpu)
+    assert timing.bf16_left_out(timing.SIZES["smoke"], cpu) is None
+    assert timing.bf16_left_out(timed, dataclasses.replace(cpu, bf16=True)) is None  # asked for
+    p8 = p8_bf16.run(timed, cpu)
+    assert [r["id"] for r in p8] == ["P8", "P3-bf16", "P8-recall"]
+    assert all(r["measured"] is None and r["pass"] is None and "not run" in r["not_applicable"] for r in p8)
+    p7 = {r["id"]: r for r in p7_peak.run(timed, cpu)}
+    assert isinstance(p7["P7-fp32"]["pass"], bool) and p7["P7-fp32"]["measured"] > 0
+    assert p7["P7-bf16"]["measured"] is None and "no native bf16" in p7["P7-bf16"]["not_applicable"]
+    row = timing.format_table([p7["P7-bf16"]]).splitlines()[2]
+    assert row.startswith("| P7-bf16 |") and "| - " in row and row.endswith("| n/a |")
+
+
 def test_bad_only_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert suite.main(["--only", "P1,P99"]) == 2
     err = capsys.readouterr().err.strip()
