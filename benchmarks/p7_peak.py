@@ -17,7 +17,6 @@ from benchmarks.timing import (
     bf16_left_out,
     bf16_speed_not_applicable,
     entry,
-    not_measured,
     time_side_by_side,
 )
 from mrnetvlad.models.backbones.vgg16 import VGG16
@@ -40,7 +39,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     left_out = bf16_left_out(sizes, ctx)
     for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         if precision == "bf16" and left_out:
-            out.append(not_measured("P7-bf16", TARGETS["P7-bf16"], MEASURE.format(p="bf16"), "", left_out))
+            out.append(entry("P7-bf16", TARGETS["P7-bf16"], MEASURE.format(p="bf16"), None, not_applicable=left_out))
             continue
         mats = {n: (torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype))
                 for n in sizes.p7_gemm}

@@ -14,15 +14,7 @@ from __future__ import annotations
 
 from benchmarks import recall_runs
 from benchmarks.extract_timing import extract_times
-from benchmarks.timing import (
-    Context,
-    Sizes,
-    bf16_left_out,
-    bf16_speed_not_applicable,
-    entry,
-    not_measured,
-    ratio,
-)
+from benchmarks.timing import Context, Sizes, bf16_left_out, bf16_speed_not_applicable, entry, ratio
 
 ID = "P8"
 TARGETS = {"P8": (">=", 4.0), "P8-recall": ("<=", 0.5), "P3-bf16": (">=", 0.85)}
@@ -35,7 +27,7 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     """P8 throughput and recall, and P3 at bf16."""
     left_out = bf16_left_out(sizes, ctx)
     if left_out:
-        return [not_measured(tid, TARGETS[tid], MEASURES[tid], unit, left_out)
+        return [entry(tid, TARGETS[tid], MEASURES[tid], None, unit, not_applicable=left_out)
                 for tid, unit in (("P8", "x"), ("P3-bf16", ""), ("P8-recall", "pt"))]
     done = extract_times(sizes, ctx)
     times = done["times"]

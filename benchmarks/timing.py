@@ -168,25 +168,21 @@ def ratio(times: dict[str, list[float]], num: str, den: str) -> dict[str, float]
     }
 
 
-def entry(tid: str, target: Target, measure: str, measured: float, unit: str = "", not_applicable: str | None = None,
-          **details) -> dict:
+def entry(tid: str, target: Target, measure: str, measured: float | None, unit: str = "",
+          not_applicable: str | None = None, **details) -> dict:
     """One JSON result: measured figure, target, pass/fail and details. ``not_applicable``: why
-    the target does not hold on this machine (measured all the same; ``pass`` is then None)."""
+    the target does not hold on this machine (``pass`` is then None); ``measured`` None: it was
+    not run here (``not_applicable`` then says why)."""
+    if measured is None and not not_applicable:
+        raise ValueError(f"{tid}: a result not measured needs the reason (not_applicable)")
     op, value = target
-    ok = measured >= value if op == ">=" else measured <= value
-    out = {"id": tid, "measure": measure, "measured": float(measured), "unit": unit,
+    ok = measured is not None and (measured >= value if op == ">=" else measured <= value)
+    out = {"id": tid, "measure": measure, "measured": None if measured is None else float(measured), "unit": unit,
            "target": f"{op} {value:g}", "target_value": value, "pass": None if not_applicable else bool(ok),
            "details": details}
     if not_applicable:
         out["not_applicable"] = not_applicable
     return out
-
-
-def not_measured(tid: str, target: Target, measure: str, unit: str, why: str) -> dict:
-    """A result that was not run here (``measured`` and ``pass`` None), with the reason."""
-    op, value = target
-    return {"id": tid, "measure": measure, "measured": None, "unit": unit, "target": f"{op} {value:g}",
-            "target_value": value, "pass": None, "details": {}, "not_applicable": why}
 
 
 def bf16_left_out(sizes: Sizes, ctx: Context) -> str | None:

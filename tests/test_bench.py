@@ -56,6 +56,8 @@ def test_a_target_that_does_not_apply_is_measured_and_marked(monkeypatch: pytest
     assert ok["pass"] is True and "not_applicable" not in ok
     table = timing.format_table([na, ok]).splitlines()
     assert table[2].endswith("| n/a |") and table[3].endswith("| yes |") and table[-1] == f"n/a: {why}"
+    with pytest.raises(ValueError, match="P8: a result not measured needs the reason"):
+        timing.entry("P8", (">=", 4.0), "bf16 / fp32", None, "x")
     monkeypatch.setattr(timing, "native_bf16", lambda device: True)
     assert timing.bf16_speed_not_applicable(torch.device("cpu")) is None
 

@@ -9,6 +9,7 @@ frozen-prefix cache its ``prefix_split``. Adding one is one file in this package
 
 from __future__ import annotations
 
+import functools
 import importlib
 import pkgutil
 from collections.abc import Callable
@@ -28,8 +29,9 @@ _REGISTRY: dict[str, type[Backbone]] = {}
 _CONV_RELU = getattr(getattr(torch.ops, "mkldnn", None), "_convolution_pointwise", None)
 
 
+@functools.cache
 def onednn_computes(dtype: torch.dtype) -> bool:
-    """Whether oneDNN's CPU convolutions take ``dtype`` here. Its bf16 kernels need AVX512-BW/VL/DQ
+    """Whether oneDNN's CPU convolutions take ``dtype`` here (asked once per dtype: it is the CPU's). Its bf16 kernels need AVX512-BW/VL/DQ
     or AVX-NE-CONVERT (an AVX2-only CPU, e.g. AMD Zen 1-3, has neither: the fused op raises, while
     ``F.conv2d`` falls back to ATen's slower reference kernels)."""
     if dtype == torch.float32:
