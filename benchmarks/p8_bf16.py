@@ -38,6 +38,6 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     r3 = ratio(times, "bare_bf16", "bf16")
     out.append(entry("P3-bf16", TARGETS["P3-bf16"], MEASURES["P3-bf16"], r3["min_ratio"], "", not_applicable=emulated, **r3))
     changes = recall_runs.recall_changes(sizes, ctx, "bf16")
-    worst = max(abs(c["change_points"]) for c in changes)
-    out.append(entry("P8-recall", TARGETS["P8-recall"], MEASURES["P8-recall"], worst, "pt", runs=changes))
+    worst, how = recall_runs.worst_change(changes)
+    out.append(entry("P8-recall", TARGETS["P8-recall"], MEASURES["P8-recall"], worst, "pt", note=how, runs=changes))
     return out

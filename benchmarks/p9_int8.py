@@ -24,8 +24,8 @@ def run(sizes: Sizes, ctx: Context) -> list[dict]:
     done = extract_times(sizes, ctx)
     r = ratio(done["times"], "fp32", "int8")
     changes = recall_runs.recall_changes(sizes, ctx, "int8")
-    worst = max(abs(c["change_points"]) for c in changes)
+    worst, how = recall_runs.worst_change(changes)
     return [entry("P9", TARGETS["P9"], "int8 (OpenVINO) / fp32 extract throughput", r["min_ratio"], "x",
                   images=done["images"], resize=done["resize"], **r),
             entry("P9-recall", TARGETS["P9-recall"], "R@1 change int8 vs fp32, worst of Corridor/Nordland64 x BR/BR+MLR",
-                  worst, "pt", runs=changes)]
+                  worst, "pt", note=how, runs=changes)]

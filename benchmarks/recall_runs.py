@@ -5,6 +5,12 @@ the same for every precision), Corridor at 320x240 and Nordland64 (every n-th fr
 the L=10 pyramid (full sizes; ``Sizes.p8_*``); BR and BR+MLR come from one encoder pass per image and precision. int8 runs
 the graphs ``mrnetvlad export --int8-calibration`` makes (calibrated on the database images).
 Results are kept for the process, so P8 and P9 share the fp32 runs.
+
+A change of R@1 is a handful of queries (one Corridor query is 0.9 points, one Nordland64 query
+0.45 at every 16th frame), so each run also says which way the queries went: gained and lost at
+R@1, the exact McNemar p-value of those discordant queries and the paired bootstrap 95% interval
+of the change (``mrnetvlad compare``'s statistics), to tell a real change from a few borderline
+queries swapping places.
 """
 
 from __future__ import annotations
@@ -13,9 +19,13 @@ import functools
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks.timing import Context, Sizes
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
+from mrnetvlad.evaluation.intervals import mcnemar_exact, paired_bootstrap_difference
+from mrnetvlad.evaluation.recall import first_correct_rank
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.pipelines import export
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
@@ -55,8 +65,9 @@ def _models(step: int, corridor_images: int, weights: str, device: str, scales: 
 
 @functools.cache
 def recalls(step: int, corridor_images: int, weights: str, device: str, scales: str, sizes: tuple, calibration: int,
-            precision: str) -> dict[tuple[str, str], float]:
-    """``{(dataset, variant): R@1}`` in ``precision`` (``sizes``: ((dataset, (W, H)), ...))."""
+            precision: str) -> dict[tuple[str, str], np.ndarray]:
+    """``{(dataset, variant): first-correct rank of each query}`` in ``precision`` (0: right at
+    R@1, -1: never; ``sizes``: ((dataset, (W, H)), ...))."""
     out = {}
     for name, ds in _datasets(step, corridor_images).items():
         ckpt, kept = _models(step, corridor_images, weights, device, scales, sizes)[name]
@@ -71,15 +82,35 @@ def recalls(step: int, corridor_images: int, weights: str, device: str, scales: 
         db = describe_paths(model, ds.database, VARIANTS, encoded=kept if precision == "fp32" else None, progress=False)
         ev = EvaluateConfig(top_k=20, bootstrap=0)
         for v in VARIANTS:
-            out[(name, v)] = score_variant(ds, v, q[v], db[v], ev).recalls["1"]
+            run = score_variant(ds, v, q[v], db[v], ev)
+            out[(name, v)] = first_correct_rank(run.predictions, ds.positives, ds.db_group_size)
     return out
 
 
 def recall_changes(sizes: Sizes, ctx: Context, precision: str) -> list[dict]:
-    """R@1 of fp32 and of ``precision`` per dataset and variant, and the change in points."""
+    """R@1 of fp32 and of ``precision`` per dataset and variant, the change in points, and how
+    the queries went: ``gained``/``lost`` at R@1, ``mcnemar_p``, ``interval_points`` (95%)."""
     key = (sizes.p8_nordland_step, sizes.p8_corridor_images, ctx.weights, str(ctx.device), sizes.p8_scales,
            (("corridor", sizes.p8_corridor_resize), ("nordland64", sizes.p8_nordland_resize)), sizes.p9_calibration)
     base, other = recalls(*key, "fp32"), recalls(*key, precision)
-    return [{"dataset": d, "variant": v, "fp32": round(100 * base[(d, v)], 2), precision: round(100 * other[(d, v)], 2),
-             "change_points": round(100 * (other[(d, v)] - base[(d, v)]), 2)} for (d, v) in base]
+    out = []
+    for (d, v), ranks in base.items():
+        before, after = ranks == 0, other[(d, v)] == 0
+        test = mcnemar_exact(after, before)
+        diff = paired_bootstrap_difference(other[(d, v)], ranks, ns=(1,), seed=0)["1"]
+        out.append({"dataset": d, "variant": v, "queries": len(ranks), "fp32": round(100 * before.mean(), 2),
+                    precision: round(100 * after.mean(), 2), "change_points": round(100 * diff["difference"], 2),
+                    "gained": test["a_only"], "lost": test["b_only"], "mcnemar_p": round(test["p_value"], 4),
+                    "interval_points": [round(100 * diff["low"], 2), round(100 * diff["high"], 2)]})
+    return out
+
+
+def worst_change(changes: list[dict]) -> tuple[float, str]:
+    """The largest absolute R@1 change of ``changes`` and one line on how its queries went."""
+    worst = max(changes, key=lambda c: abs(c["change_points"]))
+    lo, hi = worst["interval_points"]
+    return abs(worst["change_points"]), (
+        f"{worst['dataset']} {worst['variant']} {worst['change_points']:+.2f} pt: {worst['gained']} queries gained, "
+        f"{worst['lost']} lost of {worst['queries']} (exact McNemar p {worst['mcnemar_p']:.2g}; paired bootstrap 95% "
+        f"interval {lo:+.2f} .. {hi:+.2f} pt)")
 

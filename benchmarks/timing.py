@@ -169,10 +169,10 @@ def ratio(times: dict[str, list[float]], num: str, den: str) -> dict[str, float]
 
 
 def entry(tid: str, target: Target, measure: str, measured: float | None, unit: str = "",
-          not_applicable: str | None = None, **details) -> dict:
+          not_applicable: str | None = None, note: str | None = None, **details) -> dict:
     """One JSON result: measured figure, target, pass/fail and details. ``not_applicable``: why
     the target does not hold on this machine (``pass`` is then None); ``measured`` None: it was
-    not run here (``not_applicable`` then says why)."""
+    not run here (``not_applicable`` then says why); ``note``: one line the table prints below."""
     if measured is None and not not_applicable:
         raise ValueError(f"{tid}: a result not measured needs the reason (not_applicable)")
     op, value = target
@@ -182,6 +182,8 @@ def entry(tid: str, target: Target, measure: str, measured: float | None, unit: 
            "details": details}
     if not_applicable:
         out["not_applicable"] = not_applicable
+    if note:
+        out["note"] = note
     return out
 
 
@@ -212,6 +214,7 @@ def format_table(results: list[dict]) -> str:
         verdict = "n/a" if r["pass"] is None else "yes" if r["pass"] else "NO"
         lines.append(f"| {r['id']} | {r['measure']} | {val} {r['unit']} | {r['target']} | {verdict} |")
     lines += sorted({f"n/a: {r['not_applicable']}" for r in results if r.get("not_applicable")})
+    lines += [f"{r['id']}: {r['note']}" for r in results if r.get("note")]
     return "\n".join(lines)
 
 

@@ -43,6 +43,33 @@ def test_bench_smoke_json_complete(tmp_path: Path, data_dir: Path) -> None:
             assert isinstance(r["pass"], bool) and "not_applicable" not in r, r
     speed = next(r for r in doc["results"] if r["id"] == "P1-speedup")
     assert speed["details"]["vs_loop_reusing_buffer"]["max_abs_diff_to_oracle"] < 1e-5
+    for r in (r for r in doc["results"] if r["id"] in ("P8-recall", "P9-recall")):
+        for run in r["details"]["runs"]:  # the change is the queries gained less those lost
+            assert run["change_points"] == pytest.approx(100 * (run["gained"] - run["lost"]) / run["queries"], abs=0.01)
+        assert r["note"].split(" pt:")[0].endswith(f"{r['measured']:.2f}")
+
+
+def test_recall_change_says_how_the_queries_went(monkeypatch: pytest.MonkeyPatch) -> None:
+    import numpy as np
+
+    from benchmarks import recall_runs, timing
+
+    # 20 queries: fp32 right on 0-9; the other precision loses 0-2 and gains 10
+    fp32 = np.array([0] * 10 + [3] * 5 + [-1] * 5)
+    other = fp32.copy()
+    other[:3], other[10] = 1, 0
+    runs = {("corridor", "BR"): fp32}
+    monkeypatch.setattr(recall_runs, "recalls", lambda *key: runs if key[-1] == "fp32" else {("corridor", "BR"): other})
+    (c,) = recall_runs.recall_changes(timing.SIZES["smoke"], timing.Context(device=torch.device("cpu")), "bf16")
+    assert (c["fp32"], c["bf16"], c["change_points"]) == (50.0, 40.0, -10.0)
+    assert (c["gained"], c["lost"], c["queries"]) == (1, 3, 20)
+    assert c["mcnemar_p"] == 0.625  # 2 * P(X <= 1), X ~ Binomial(4, 1/2)
+    lo, hi = c["interval_points"]
+    assert lo < -10.0 < hi
+    worst, how = recall_runs.worst_change([c, dict(c, change_points=5.0, dataset="nordland64")])
+    assert worst == 10.0 and how.startswith("corridor BR -10.00 pt: 1 queries gained, 3 lost of 20 (exact McNemar p 0.62")
+    row = timing.format_table([timing.entry("P8-recall", ("<=", 0.5), "R@1 change", worst, "pt", note=how)])
+    assert row.splitlines()[-1] == f"P8-recall: {how}"
 
 
 def test_a_target_that_does_not_apply_is_measured_and_marked(monkeypatch: pytest.MonkeyPatch) -> None:
