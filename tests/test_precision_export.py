@@ -6,6 +6,7 @@ import importlib.util
 import json
 import os
 import shutil
+import warnings
 
 import h5py
 import numpy as np
@@ -116,9 +117,13 @@ def test_int8_missing_graph_names_the_command(tiny_checkpoint, tmp_path, capsys)
 @pytest.mark.skipif(not HAVE_INT8 and not os.environ.get("CI"), reason="OpenVINO/NNCF not installed (pip install 'mrnetvlad[int8]')")
 def test_int8_graph_runs_where_present(tiny_checkpoint, tmp_path, capfd):
     ckpt, db = tiny_checkpoint
-    cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "64x48", "--int8-calibration", str(db)])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "64x48", "--int8-calibration", str(db)])
     out, err = capfd.readouterr()
     assert "INFO:nncf" not in out + err  # NNCF's line per unquantised op is not the user's business
+    # the tracer's shape-check warnings: constant at the exported size
+    assert not [w for w in caught if issubclass(w.category, torch.jit.TracerWarning)]
     assert (ckpt.parent / "m.BR.64x48.int8.xml").is_file() and (ckpt.parent / "m.BR.64x48.int8.bin").is_file()
     for prec in ("fp32", "int8"):
         cli(["extract", str(db), "--checkpoint", str(ckpt), "--resize", "64x48", "--precision", prec,

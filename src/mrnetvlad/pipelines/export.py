@@ -13,6 +13,7 @@ import logging
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,7 +83,10 @@ def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path
     example = torch.rand(2, 3, size[1], size[0])
     graph = DescriptorGraph(model, variant).eval()
     outputs = [OUTPUT, *EXTRA_OUTPUTS.get(variant, ())]
-    with atomic_path(out, ".onnx") as tmp, torch.no_grad():
+    with atomic_path(out, ".onnx") as tmp, torch.no_grad(), warnings.catch_warnings():
+        # the tracer warns at each shape check (input, levels, feature maps); at a fixed input
+        # size they are constant by design, and the dynamic batch axis never enters them
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         torch.onnx.export(graph, (example,), str(tmp), input_names=[INPUT], output_names=outputs,
                           dynamic_axes={INPUT: {0: "batch"}, **{o: {0: "batch"} for o in outputs}}, opset_version=opset,
                           dynamo=False)
