@@ -120,7 +120,7 @@ def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], ou
     on_image = [op.get_friendly_name() for op in model.get_ops()
                 if op.get_type_name() == "Convolution" and op.input(1).get_partial_shape()[1].get_length() <= 4]
     batches = [b.numpy() for _, b in iter_batches(images, size, 1, prefetch=False)]
-    # NNCF logs each op it leaves unquantised at INFO, to stdout: over a thousand lines for the
+    # NNCF logs each op it leaves unquantised at INFO, to stdout: ~190 lines for the
     # 10-level graph; its warnings and its progress bar stay
     nncf_log = logging.getLogger("nncf")
     level = nncf_log.level
