@@ -25,7 +25,6 @@ from benchmarks.timing import Context, Sizes
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.evaluation.intervals import mcnemar_exact, paired_bootstrap_difference
-from mrnetvlad.evaluation.recall import first_correct_rank
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.pipelines import export
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
@@ -82,8 +81,7 @@ def recalls(step: int, corridor_images: int, weights: str, device: str, scales: 
         db = describe_paths(model, ds.database, VARIANTS, encoded=kept if precision == "fp32" else None, progress=False)
         ev = EvaluateConfig(top_k=20, bootstrap=0)
         for v in VARIANTS:
-            run = score_variant(ds, v, q[v], db[v], ev)
-            out[(name, v)] = first_correct_rank(run.predictions, ds.positives, ds.db_group_size)
+            out[(name, v)] = score_variant(ds, v, q[v], db[v], ev).ranks
     return out
 
 

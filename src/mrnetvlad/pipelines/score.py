@@ -69,6 +69,7 @@ class VariantRun:
     index_info: dict
     dim: int
     pr: dict | None = None  # single-best-match precision-recall (evaluation.pr.ranking_pr)
+    ranks: np.ndarray | None = None  # first-correct rank of each query (-1: never), as scored
 
 
 def score_variant(
@@ -99,7 +100,8 @@ def score_variant(
     best = np.where(preds[:, 0] >= 0, sims[:, 0], np.nan) if preds.shape[1] else np.full(len(preds), np.nan)
     pr = ranking_pr(scores.ranks, best, dataset.positives, getattr(loop, "precision_at_recalls", DEFAULT_PR_RECALLS),
                     getattr(loop, "target_precision", None))
-    return VariantRun(variant, scores.recalls, scores.intervals, preds, sims, info, int(q_desc.shape[1]), pr)
+    return VariantRun(variant, scores.recalls, scores.intervals, preds, sims, info, int(q_desc.shape[1]), pr,
+                      scores.ranks)
 
 
 def dataset_ground_truth(spec: str, radius: float | None) -> tuple[list[np.ndarray], list[str], int]:
