@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
 from mrnetvlad.cli.common import (
     EXPLICIT,
+    _target,
     command_presets,
     conf_from_args,
     explicit_dests,
@@ -136,3 +139,69 @@ def test_help_lists_the_registries():
     for item in [*method_names(), *spec_forms(), *list_datasets(), *index_types()]:
         assert item in text, item
     assert "(default: mrnetvlad)" in text and "(default: flat)" in text
+
+
+#: options of each config-driven command that are no config field: the command's run() reads them
+RUN_OPTIONS = {
+    "demo": {"data", "out", "config"}, "extract": {"out", "config", "preset"}, "evaluate": {"json", "config", "preset"},
+    "pairs": {"queries", "db", "out", "config"}, "rank": {"out", "config"}, "table": {"dataset_specs", "out", "config"},
+    "cluster": {"out", "checkpoint_out", "config"}, "fit-pca": {"checkpoint", "out", "config"},
+    "export": {"out", "config"}, "map build": {"out", "config"}, "plot resolution": {"out", "config"},
+}
+
+
+def test_every_option_reaches_the_config():
+    """An option that maps to no config field is dropped without a word (rank's and cluster's
+    --precision once were): each command's options are config fields or read by its run()."""
+    from mrnetvlad.pipelines.cluster import ClusterRunConfig
+    from mrnetvlad.pipelines.demo import DemoConfig
+    from mrnetvlad.pipelines.export import ExportConfig
+    from mrnetvlad.pipelines.figures import SensitivityConfig
+    from mrnetvlad.pipelines.fit_pca import FitPCAConfig
+    from mrnetvlad.pipelines.maps import MapBuildConfig
+    from mrnetvlad.pipelines.pairs import PairsConfig
+    from mrnetvlad.pipelines.rank import RankConfig
+    from mrnetvlad.pipelines.table import TableConfig
+
+    classes = {"demo": DemoConfig, "extract": ExtractConfig, "evaluate": EvaluateConfig, "pairs": PairsConfig,
+               "rank": RankConfig, "table": TableConfig, "cluster": ClusterRunConfig, "fit-pca": FitPCAConfig,
+               "export": ExportConfig, "map build": MapBuildConfig, "plot resolution": SensitivityConfig}
+    parsers = dict(subparsers())
+    map_sub = next(a for a in parsers["map"]._actions if isinstance(a, argparse._SubParsersAction))
+    parsers["map build"] = map_sub.choices["build"]
+    for command, cls in classes.items():
+        dropped = {a.dest for a in parsers[command]._actions
+                   if a.option_strings and a.dest != "help" and _target(cls, a.dest) is None}
+        assert dropped == RUN_OPTIONS[command], command
+
+
+def test_vocabulary_seed_is_its_own_option():
+    from mrnetvlad.pipelines.cluster import ClusterRunConfig
+    from mrnetvlad.pipelines.demo import DemoConfig
+    from mrnetvlad.training.clustering import ClusterConfig
+
+    default = ClusterConfig().seed
+    base = ["--dataset", "nordland64"]
+    assert conf_from_args(EvaluateConfig, parse(["evaluate", *base, "--seed", "4"])).cluster.seed == default
+    assert conf_from_args(EvaluateConfig, parse(["evaluate", *base, "--vocabulary-seed", "5"])).cluster.seed == 5
+    assert conf_from_args(DemoConfig, parse(["demo", "--vocabulary-seed", "6"])).vocabulary_seed == 6
+    assert DemoConfig().vocabulary_seed == default
+
+    def cluster(*extra):
+        args = parse(["cluster", *base, "--out", "v.npz", *extra])
+        args.resize = [640, 480]  # as cluster's run() gives it to ModelConfig
+        return conf_from_args(ClusterRunConfig, args).cluster.seed
+
+    assert cluster() == default  # as evaluate's (was 0)
+    assert cluster("--seed", "3") == 3 and cluster("--vocabulary-seed", "2") == 2  # --seed: the old spelling
+
+
+@pytest.mark.parametrize("argv", [["cluster", "--dataset", "x", "--out", "v.npz", "--checkpoint", "m.pth"],
+                                  ["plot", "clusters", "i.png", "--out", "o.png", "--batch-size", "2"]])
+def test_options_a_command_cannot_use_are_refused(argv, capsys):
+    """Left out, and no prefix of another option either (``cluster --checkpoint`` was once taken
+    as ``--checkpoint-out``: the file named would have been overwritten)."""
+    with pytest.raises(SystemExit) as exc:
+        parse(argv)
+    assert exc.value.code == 2
+    assert "unrecognized arguments" in capsys.readouterr().err

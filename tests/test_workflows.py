@@ -206,6 +206,7 @@ def test_rank_without_labels_and_exports(places, tmp_path):
     assert code == 0, err
     doc = json.loads((out / "predictions.json").read_text())
     assert doc["format"] == "mrnetvlad-ranking" and doc["num_queries"] == N and len(doc["fingerprint"]) == 16
+    assert doc["precision"] == "fp32"
     first = doc["queries"][0]
     assert first["name"] == "query/00.png" and len(first["matches"]) == 3
     sims = [m["similarity"] for m in first["matches"]]
@@ -221,11 +222,12 @@ def test_rank_without_labels_and_exports(places, tmp_path):
         lines = f.read_text().splitlines()
         assert len(lines) == header + 2 * N
         assert read_pairs(f, fmt)[0][:2] == ("query/00.png", first["matches"][0]["name"])
-    # one folder ranked against itself: no query is its own match
+    # one folder ranked against itself: no query is its own match; --precision reaches the encoder
     code, _, err = run_cli(["rank", str(places / "db"), str(places / "db"), "--out", str(tmp_path / "self"),
-                            "--grid-queries", "0", *MODEL])
+                            "--grid-queries", "0", "--precision", "bf16", *MODEL])
     assert code == 0, err
     doc = json.loads((tmp_path / "self" / "predictions.json").read_text())
+    assert doc["precision"] == "bf16" and doc["config"]["precision"] == "bf16"
     assert not any(m["name"] == q["name"] for q in doc["queries"] for m in q["matches"])
     assert not (tmp_path / "self" / "matches.png").exists()
 
@@ -275,3 +277,33 @@ def test_files_respect_the_umask(umask, mode, places, tmp_path):
         os.umask(old)
     for name in ("a.txt", "b.json", "c.h5", "d.npz", "e.h5", "e.h5.vocabulary.npz"):
         assert (tmp_path / name).stat().st_mode & 0o777 == mode, name
+
+
+def test_cluster_records_its_precision_and_seeds_like_evaluate(places, tmp_path, caplog):
+    """`cluster --precision` reaches the encoder (it was once dropped without a word) and is recorded
+    in the vocabulary and the checkpoint; its k-means seed defaults to evaluate's; a vocabulary
+    used in another precision is said."""
+    from mrnetvlad.training.clustering import ClusterConfig
+
+    vocab, ckpt = tmp_path / "v.npz", tmp_path / "m.pth"
+    spec = f"traverses:{places / 'query'},{places / 'db'},0"
+    code, out, err = run_cli(["cluster", "--dataset", spec, "--out", str(vocab), "--checkpoint-out", str(ckpt),
+                              "--precision", "bf16", *MODEL])
+    assert code == 0, err
+    assert "bf16 features" in out
+    with np.load(vocab) as data:
+        assert str(data["precision"]) == "bf16"
+        assert json.loads(str(data["key"]))["conf"]["seed"] == ClusterConfig().seed
+    assert read_checkpoint(ckpt)["vocabulary_precision"] == "bf16"
+    caplog.set_level("INFO", logger="mrnetvlad")
+    code, _, err = run_cli(["extract", str(places / "db"), "--out", str(tmp_path / "f.h5"), "--vocabulary", str(vocab),
+                            *MODEL])
+    assert code == 0, err
+    assert f"vocabulary {vocab}: fitted on bf16 features, describing in fp32" in caplog.text
+    # int8 graphs give descriptors, not the features these commands need: refused, nothing written
+    for argv, what in ((["cluster", "--dataset", spec, "--out", str(tmp_path / "v8.npz")], "cluster samples encoder"),
+                       (["plot", "clusters", str(places / "db" / "00.png"), "--out", str(tmp_path / "c.png")],
+                        "the cluster plot draws encoder")):
+        code, _, err = run_cli([*argv, "--precision", "int8"])
+        assert code == 2 and what in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "v8.npz").exists() and not (tmp_path / "c.png").exists()

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_config_args, add_model_args, conf_from_args, parse_frames
+from mrnetvlad.cli.common import (
+    add_config_args,
+    add_model_args,
+    add_vocabulary_seed_arg,
+    conf_from_args,
+    parse_frames,
+)
 from mrnetvlad.pipelines.cluster import ClusterRunConfig
 
 
@@ -20,7 +26,9 @@ def register(sub) -> None:
     p.add_argument("--num-clusters", type=int, default=64, help="K")
     p.add_argument("--max-descriptors", type=int, default=50000, help="features clustered")
     p.add_argument("--niter", type=int, default=100, help="k-means iterations")
-    add_model_args(p)
+    # no --checkpoint: cluster fits the vocabulary of --weights' encoder (a checkpoint's PCA would not fit it)
+    add_model_args(p, without=("checkpoint", "seed"))
+    add_vocabulary_seed_arg(p, aliases=("--seed",))
     add_config_args(p, ClusterRunConfig, "cluster", required=("dataset",))
     p.set_defaults(func=run)
 
@@ -32,5 +40,6 @@ def run(args) -> int:
     size = parse_resize(args.resize)
     args.resize = list(size) if size else None  # ModelConfig keeps [width, height]
     res = main(conf_from_args(ClusterRunConfig, args), args.out, args.checkpoint_out)
-    print(f"wrote {res['vocabulary']} (alpha {res['alpha']:.2f}, {res['num_images']} database images)")
+    print(f"wrote {res['vocabulary']} (alpha {res['alpha']:.2f}, {res['num_images']} database images, "
+          f"{res['precision']} features)")
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_config_args, conf_from_args
+from mrnetvlad.cli.common import add_config_args, add_vocabulary_seed_arg, conf_from_args
 from mrnetvlad.config import VARIANTS
 from mrnetvlad.models.backbones import backbone_names
 from mrnetvlad.models.precision import COMMAND_PRECISIONS
@@ -24,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--grid-variant", choices=list(VARIANTS),
                    help="variant drawn in matches.png (default: BR+MLR)")
     p.add_argument("--precision", choices=list(COMMAND_PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto")
+    add_vocabulary_seed_arg(p, dest="vocabulary_seed")
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
 

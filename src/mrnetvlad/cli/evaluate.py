@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mrnetvlad.cli.common import KeyValueAction, add_config_args, add_model_args, conf_from_args
+from mrnetvlad.cli.common import (
+    KeyValueAction,
+    add_config_args,
+    add_model_args,
+    add_vocabulary_seed_arg,
+    conf_from_args,
+)
 from mrnetvlad.cli.loop_args import add_loop_closure_args, parse_loop_closure_args
 from mrnetvlad.config import VARIANTS
 from mrnetvlad.data.registry import list_datasets, spec_forms
@@ -54,6 +60,7 @@ def register(sub) -> None:
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the intervals (0: none)")
     add_loop_closure_args(p)
     add_model_args(p)
+    add_vocabulary_seed_arg(p)
     add_config_args(p, EvaluateConfig, "evaluate", required=("dataset",))
     p.set_defaults(func=run)
 

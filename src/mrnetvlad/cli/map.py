@@ -10,6 +10,7 @@ from mrnetvlad.cli.common import (
     add_config_args,
     add_model_args,
     add_variant_arg,
+    add_vocabulary_seed_arg,
     conf_from_args,
 )
 from mrnetvlad.errors import MRNetVLADError
@@ -39,6 +40,7 @@ def register(sub) -> None:
     b.add_argument("--out", type=Path, required=True, help="the map directory to create")
     add_variant_arg(b)
     add_model_args(b)
+    add_vocabulary_seed_arg(b)
     b.add_argument("--num-clusters", type=int, help="vocabulary size K when fitting (no --checkpoint)")
     _index_args(b)
     b.add_argument("--float32", dest="dtype", action="store_const", const="float32", default="float16",

@@ -54,7 +54,7 @@ def register(sub) -> None:
     c.add_argument("image", type=Path, help="the image")
     c.add_argument("--database", type=Path, default=None, help="image folder to fit a k-means vocabulary (no checkpoint)")
     c.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    add_model_args(c, resize_default="320x240")
+    add_model_args(c, resize_default="320x240", without=("batch_size", "seed"))  # one image; k-means has its own seed
     c.set_defaults(func=run_clusters)
 
     m = kinds.add_parser(
@@ -90,7 +90,8 @@ def run_clusters(args) -> int:
     from mrnetvlad.pipelines.figures import cluster_assignments
 
     database = list_images(args.database) if args.database else None
-    out = cluster_assignments(args.image, database, args.out, args.resize, args.scales, args.weights, args.checkpoint)
+    out = cluster_assignments(args.image, database, args.out, args.resize, args.scales, args.weights, args.checkpoint,
+                              backbone=args.backbone, precision=args.precision, skip_small_levels=args.skip_small_levels)
     print(f"wrote {out}")
     return 0
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mrnetvlad.config import from_dict
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_model
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.config import ModelConfig
@@ -26,6 +27,8 @@ class ClusterRunConfig:
     frames: list[int] | None = None  # [start, stop] or [start, stop, step] of the database rows
     model: ModelConfig = field(default_factory=ModelConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    # the encoder's arithmetic while its features are sampled: fp32, bf16 or auto (None: fp32)
+    precision: str | None = None
 
 
 def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | Path | None = None,
@@ -34,11 +37,15 @@ def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | P
     npz cache (and the initialised model to ``checkpoint_out``)."""
     conf = from_dict(ClusterRunConfig, conf)
     dataset, frames, model_conf, cluster = conf.dataset, conf.frames, conf.model, conf.cluster
+    if conf.precision == "int8":  # int8 graphs give descriptors, not the features k-means needs
+        raise MRNetVLADError("precision: cluster samples encoder features; expected fp32, bf16 or auto, got int8")
     from mrnetvlad.pipelines.train import load_split
 
     ds = load_split(dataset, frames)
     model = load_model(weights=model_conf.weights, config=model_conf)
+    model.set_precision(conf.precision)
     alpha, _ = build_vocabulary(model, ds.database, cluster or ClusterConfig(), cache_file=out, progress=progress)
     if checkpoint_out is not None:
-        save_checkpoint(model, checkpoint_out)
-    return {"vocabulary": str(out), "alpha": alpha, "num_images": ds.num_database, "checkpoint": str(checkpoint_out) if checkpoint_out else None}
+        save_checkpoint(model, checkpoint_out, vocabulary_precision=model.precision)
+    return {"vocabulary": str(out), "alpha": alpha, "num_images": ds.num_database, "precision": model.precision,
+            "checkpoint": str(checkpoint_out) if checkpoint_out else None}

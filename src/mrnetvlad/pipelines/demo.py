@@ -26,6 +26,7 @@ from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, model_descriptors, score_outputs
 from mrnetvlad.pipelines.methods import MethodOutput
+from mrnetvlad.training.clustering import ClusterConfig
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,8 @@ class DemoConfig:
     # Pyramid levels too small at the chosen size are left out of BR+MLR (warned, recorded).
     skip_small_levels: bool = True
     seed: int = 0
+    # the k-means vocabulary's seed (its sampled features and start); R@1 moves with it (docs/performance.md)
+    vocabulary_seed: int = field(default_factory=lambda: ClusterConfig().seed)
 
     def validate(self) -> None:
         for v in self.variants:
@@ -83,7 +86,7 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     ev = EvaluateConfig(
         dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
         weights=conf.weights, backbone=conf.backbone, precision=conf.precision, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
-        skip_small_levels=conf.skip_small_levels,
+        skip_small_levels=conf.skip_small_levels, cluster=ClusterConfig(seed=conf.vocabulary_seed),
     )
     from mrnetvlad.data.registry import load_dataset
 

@@ -92,12 +92,16 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
 @torch.inference_mode()
 def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path, resize: str = "320x240",
                         scales: str | None = None, weights: str = "auto", checkpoint: str | None = None,
-                        progress: bool = True) -> Path:
+                        progress: bool = True, backbone: str | None = None, precision: str | None = None,
+                        skip_small_levels: bool = False) -> Path:
     """Draw the hard centre assignment of each level's features of ``image`` (vocabulary from the
     checkpoint, or k-means on ``database`` images)."""
+    if precision == "int8":  # int8 graphs give descriptors, not the level features drawn here
+        raise MRNetVLADError("precision: the cluster plot draws encoder features; expected fp32, bf16 or auto, got int8")
     out = Path(out)
     check_writable_dir(out, "figure")
-    model = make_model(weights, checkpoint, scales, resize).eval()
+    model = make_model(weights, checkpoint, scales, resize, skip_small_levels=skip_small_levels, backbone=backbone,
+                       precision=precision).eval()
     if not bool(model.pool.initialised):
         if not database:
             raise MRNetVLADError("cluster plot: no trained vocabulary; give --checkpoint or --database DIR to fit one")

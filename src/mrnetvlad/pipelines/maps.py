@@ -187,7 +187,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
         if not paths:
             raise MRNetVLADError(f"shard {conf.shard}: holds no images (only {len(names)} in {images_dir})")
     metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
-    seed_everything(conf.seed)  # as evaluate: random weights and k-means sampling from the seed
+    seed_everything(conf.seed)  # as evaluate: random weights from the seed (the vocabulary has conf.cluster.seed)
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, num_clusters=conf.num_clusters,
                        skip_small_levels=conf.skip_small_levels, backbone=conf.backbone, precision=conf.precision)
     seed_everything(conf.seed)

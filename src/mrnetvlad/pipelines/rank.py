@@ -56,11 +56,13 @@ class RankConfig:
     seed: int = 0
     skip_small_levels: bool = False
     backbone: str | None = None
+    # encoder precision: fp32, bf16, auto or int8 (see mrnetvlad.models.precision); None: fp32
+    precision: str | None = None
     grid_queries: int = 8
 
 
 def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], variant: str, fingerprint: str,
-                     config: dict) -> dict:
+                     config: dict, precision: str = "fp32") -> dict:
     """The ``predictions.json`` content of a ranking (documented in ``docs/results.md``)."""
     queries = []
     for i, name in enumerate(q_names):
@@ -68,7 +70,7 @@ def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], 
                    for j, s in zip(ranking.indices[i], ranking.similarities[i], strict=True) if int(j) >= 0]
         queries.append({"name": name, "matches": matches})
     return {"format": RANKING_FORMAT, "version": RANKING_VERSION, "variant": variant, "fingerprint": fingerprint,
-            "num_queries": len(q_names), "num_database": len(db_names), "index": ranking.index_info,
+            "num_queries": len(q_names), "num_database": len(db_names), "index": ranking.index_info, "precision": precision,
             "config": config, "queries": queries}
 
 
@@ -85,7 +87,7 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     check_writable_dir(out / "predictions.json", "rank output")
     seed_everything(conf.seed)
     model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone)
+                       backbone=conf.backbone, precision=conf.precision)
     seed_everything(conf.seed)
     kept = None
     vocab = Path(conf.vocabulary) if conf.vocabulary else None
@@ -104,7 +106,7 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     fingerprint = model_fingerprint(model, v)
     doc = ranking_document(ranking, q_names, db_names, v, fingerprint,
                            {**to_dict(conf), "queries_dir": str(queries_dir), "database_dir": str(database_dir),
-                            "model": to_dict(model.config)})
+                            "model": to_dict(model.config)}, model.precision)
     write_pairs(out / "pairs.txt", ranking.rows, "hloc")
     if conf.grid_queries > 0:
         _draw_grid(q_paths, db_paths, q_names, db_names, ranking, out / "matches.png", conf.grid_queries, v)

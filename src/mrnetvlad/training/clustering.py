@@ -183,6 +183,14 @@ def _init_from_file(model, data, source: str | Path) -> float | list[float]:
     return model.pool.init_from_clusters(data["centroids"], alpha=float(data["alpha"]))
 
 
+def _say_precision(model, data, source: str | Path) -> None:
+    """Say when a vocabulary fitted on features of another encoder precision is used (allowed:
+    the features differ in their last bits, the centres are as good)."""
+    fitted = str(data["precision"]) if "precision" in data else None  # absent: written before it was recorded
+    if fitted is not None and fitted != model.precision:
+        log.info("vocabulary %s: fitted on %s features, describing in %s", source, fitted, model.precision)
+
+
 def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | list[float] | None:
     """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no file).
 
@@ -202,6 +210,7 @@ def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> fl
                     "replaced: pass it as --vocabulary to describe these images with it, or delete it to fit a new one"
                 )
             alpha = _init_from_file(model, data, cache_file)
+            _say_precision(model, data, cache_file)
     except MRNetVLADError:
         raise
     except (OSError, KeyError, ValueError) as err:
@@ -230,6 +239,7 @@ def load_vocabulary_file(model, path: str | Path) -> float | list[float]:
                                      f"{model.config.backbone} (pass --backbone {backbone})")
             stored_fp = str(data["fingerprint"]) if "fingerprint" in data else None
             alpha = _init_from_file(model, data, path)
+            _say_precision(model, data, path)
     except MRNetVLADError as err:  # name the file in the layer's own "vocabulary: ..." messages
         text = str(err)
         raise MRNetVLADError(text if text.startswith(f"vocabulary {path}") else
@@ -246,7 +256,8 @@ def load_vocabulary_file(model, path: str | Path) -> float | list[float]:
 def _save_cache(model, cache_file: str | Path, key: str, n_img: int, arrays: dict[str, np.ndarray]) -> None:
     """Write a vocabulary cache atomically, with the model's fingerprint and what it fits."""
     meta = {"key": np.array(key), "fingerprint": np.array(model_fingerprint(model)),
-            "backbone": np.array(str(model.config.backbone)), "num_images": np.int64(n_img)}
+            "backbone": np.array(str(model.config.backbone)), "num_images": np.int64(n_img),
+            "precision": np.array(str(model.precision))}  # the encoder's while the features were sampled
     with atomic_path(cache_file, ".npz") as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **meta, **arrays)
