@@ -147,6 +147,7 @@ RUN_OPTIONS = {
     "pairs": {"queries", "db", "out", "config"}, "rank": {"out", "config"}, "table": {"dataset_specs", "out", "config"},
     "cluster": {"out", "checkpoint_out", "config"}, "fit-pca": {"checkpoint", "out", "config"},
     "export": {"out", "config"}, "map build": {"out", "config"}, "plot resolution": {"out", "config"},
+    "train": {"config", "preset", "out", "resume", "no_progress"},
 }
 
 
@@ -162,10 +163,12 @@ def test_every_option_reaches_the_config():
     from mrnetvlad.pipelines.pairs import PairsConfig
     from mrnetvlad.pipelines.rank import RankConfig
     from mrnetvlad.pipelines.table import TableConfig
+    from mrnetvlad.pipelines.train import TrainConfig
 
     classes = {"demo": DemoConfig, "extract": ExtractConfig, "evaluate": EvaluateConfig, "pairs": PairsConfig,
                "rank": RankConfig, "table": TableConfig, "cluster": ClusterRunConfig, "fit-pca": FitPCAConfig,
-               "export": ExportConfig, "map build": MapBuildConfig, "plot resolution": SensitivityConfig}
+               "export": ExportConfig, "map build": MapBuildConfig, "plot resolution": SensitivityConfig,
+               "train": TrainConfig}
     parsers = dict(subparsers())
     map_sub = next(a for a in parsers["map"]._actions if isinstance(a, argparse._SubParsersAction))
     parsers["map build"] = map_sub.choices["build"]
