@@ -148,6 +148,7 @@ RUN_OPTIONS = {
     "cluster": {"out", "checkpoint_out", "config"}, "fit-pca": {"checkpoint", "out", "config"},
     "export": {"out", "config"}, "map build": {"out", "config"}, "plot resolution": {"out", "config"},
     "train": {"config", "preset", "out", "resume", "no_progress"},
+    "map add": set(), "map query": {"json", "pairs"},
 }
 
 
@@ -159,7 +160,7 @@ def test_every_option_reaches_the_config():
     from mrnetvlad.pipelines.export import ExportConfig
     from mrnetvlad.pipelines.figures import SensitivityConfig
     from mrnetvlad.pipelines.fit_pca import FitPCAConfig
-    from mrnetvlad.pipelines.maps import MapBuildConfig
+    from mrnetvlad.pipelines.maps import MapAddConfig, MapBuildConfig, MapQueryConfig
     from mrnetvlad.pipelines.pairs import PairsConfig
     from mrnetvlad.pipelines.rank import RankConfig
     from mrnetvlad.pipelines.table import TableConfig
@@ -168,10 +169,11 @@ def test_every_option_reaches_the_config():
     classes = {"demo": DemoConfig, "extract": ExtractConfig, "evaluate": EvaluateConfig, "pairs": PairsConfig,
                "rank": RankConfig, "table": TableConfig, "cluster": ClusterRunConfig, "fit-pca": FitPCAConfig,
                "export": ExportConfig, "map build": MapBuildConfig, "plot resolution": SensitivityConfig,
-               "train": TrainConfig}
+               "train": TrainConfig, "map add": MapAddConfig, "map query": MapQueryConfig}
     parsers = dict(subparsers())
     map_sub = next(a for a in parsers["map"]._actions if isinstance(a, argparse._SubParsersAction))
-    parsers["map build"] = map_sub.choices["build"]
+    for name in ("build", "add", "query"):
+        parsers[f"map {name}"] = map_sub.choices[name]
     for command, cls in classes.items():
         dropped = {a.dest for a in parsers[command]._actions
                    if a.option_strings and a.dest != "help" and _target(cls, a.dest) is None}

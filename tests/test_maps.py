@@ -34,7 +34,7 @@ def build(world, out: Path, *extra: str) -> Path:
     return out
 
 
-def test_lifecycle_build_query_add_remove_threshold(world, tmp_path: Path, capsys) -> None:
+def test_lifecycle_build_query_add_remove_threshold(world, tmp_path: Path, capsys, caplog) -> None:
     old = os.umask(0o022)
     try:
         csv = tmp_path / "meta.csv"
@@ -76,8 +76,11 @@ def test_lifecycle_build_query_add_remove_threshold(world, tmp_path: Path, capsy
         q = json.loads(out.read_text())["queries"][0]
         assert q["name"] == "n000.png" and q["accepted"] is (q["matches"][0]["similarity"] >= 1.0)
         assert main(["map", "threshold", str(m_dir), "--clear"]) == 0
-        assert main(["map", "query", str(m_dir), str(world["new_paths"][0]), "--json", str(out)]) == 0
+        caplog.set_level("WARNING", logger="mrnetvlad")
+        assert main(["map", "query", str(m_dir), str(world["new_paths"][0]), "--json", str(out),
+                     "--precision", "bf16"]) == 0
         assert json.loads(out.read_text())["queries"][0]["accepted"] is None
+        assert "described in fp32, queried in bf16" in caplog.text  # --precision reaches the map's model
 
         assert main(["map", "remove", str(m_dir), "003.png", "seq2/n001.png"]) == 0
         assert main(["map", "verify", str(m_dir)]) == 0
@@ -85,6 +88,9 @@ def test_lifecycle_build_query_add_remove_threshold(world, tmp_path: Path, capsy
         assert m.count == 11 and "003.png" not in m.names() and m.names()[-2:] == ["seq2/n000.png", "seq2/n002.png"]
         res = m.match(m.describe([world["new_paths"][2]]), ["x"], 1)
         assert res[0]["matches"][0]["name"] == "seq2/n002.png"
+        caplog.clear()
+        assert main(["map", "add", str(m_dir), str(world["refs"] / "003.png"), "--precision", "bf16"]) == 0
+        assert "described in fp32, queried in bf16" in caplog.text and open_map(m_dir).count == 12
         for p in list(m_dir.iterdir()) + [m_dir, out, pairs]:  # files respect the umask
             want = 0o755 if p.is_dir() else 0o644
             assert stat.S_IMODE(p.stat().st_mode) == want, p

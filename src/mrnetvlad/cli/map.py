@@ -150,7 +150,7 @@ def run_build(args) -> int:
 def run_add(args) -> int:
     from mrnetvlad.pipelines.maps import add
 
-    conf = MapAddConfig(batch_size=args.batch_size, metadata=args.metadata, features=args.features)
+    conf = conf_from_args(MapAddConfig, args, command="map-add")  # every option a config field (tested)
     n = add(conf, args.map, args.images)
     print(f"added {n} images to {args.map}")
     return 0
@@ -159,9 +159,8 @@ def run_add(args) -> int:
 def run_query(args) -> int:
     from mrnetvlad.pipelines.maps import query
 
-    conf = MapQueryConfig(top_k=args.top_k, batch_size=args.batch_size, features=args.features,
-                          sequence=args.sequence, seq_method=args.seq_method, velocities=_velocities(args.velocities),
-                          seq_window=args.seq_window, frame_order=args.frame_order, rerank=args.rerank)
+    args.velocities = _velocities(args.velocities)
+    conf = conf_from_args(MapQueryConfig, args, command="map-query")  # every option a config field (tested)
     doc = query(conf, args.map, args.images, args.json, args.pairs)
     if args.json is None:
         for q in doc["queries"]:
