@@ -183,14 +183,19 @@ def test_every_option_reaches_the_config():
 def test_vocabulary_seed_is_its_own_option():
     from mrnetvlad.pipelines.cluster import ClusterRunConfig
     from mrnetvlad.pipelines.demo import DemoConfig
+    from mrnetvlad.pipelines.rank import RankConfig
     from mrnetvlad.training.clustering import ClusterConfig
 
     default = ClusterConfig().seed
     base = ["--dataset", "nordland64"]
     assert conf_from_args(EvaluateConfig, parse(["evaluate", *base, "--seed", "4"])).cluster.seed == default
     assert conf_from_args(EvaluateConfig, parse(["evaluate", *base, "--vocabulary-seed", "5"])).cluster.seed == 5
-    assert conf_from_args(DemoConfig, parse(["demo", "--vocabulary-seed", "6"])).vocabulary_seed == 6
-    assert DemoConfig().vocabulary_seed == default
+    assert conf_from_args(DemoConfig, parse(["demo", "--vocabulary-seed", "6"])).cluster.seed == 6
+    assert DemoConfig().cluster.seed == default
+    folders = ["q", "db", "--out", "o"]
+    assert conf_from_args(ExtractConfig, parse(["extract", "d", "--out", "f.h5", "--vocabulary-seed", "7"])).cluster.seed == 7
+    assert conf_from_args(RankConfig, parse(["rank", *folders, "--vocabulary-seed", "8"])).cluster.seed == 8
+    assert conf_from_args(RankConfig, parse(["rank", *folders])).cluster.seed == default
 
     def cluster(*extra):
         args = parse(["cluster", *base, "--out", "v.npz", *extra])

@@ -300,6 +300,10 @@ def test_cluster_records_its_precision_and_seeds_like_evaluate(places, tmp_path,
                             *MODEL])
     assert code == 0, err
     assert f"vocabulary {vocab}: fitted on bf16 features, describing in fp32" in caplog.text
+    # extract's own vocabulary takes --vocabulary-seed (the k-means seed is in the cache's key)
+    assert run_cli(["extract", str(places / "db"), "--out", str(tmp_path / "s.h5"), "--vocabulary-seed", "5", *MODEL])[0] == 0
+    with np.load(tmp_path / "s.h5.vocabulary.npz") as data:
+        assert json.loads(str(data["key"]))["conf"]["seed"] == 5
     # int8 graphs give descriptors, not the features these commands need: refused, nothing written
     for argv, what in ((["cluster", "--dataset", spec, "--out", str(tmp_path / "v8.npz")], "cluster samples encoder"),
                        (["plot", "clusters", str(places / "db" / "00.png"), "--out", str(tmp_path / "c.png")],

@@ -75,16 +75,16 @@ def add_model_args(p: argparse.ArgumentParser, resize_default: str | None = "640
         (("--skip-small-levels",), {"action": "store_true",
                                     "help": "skip pyramid levels too small for a conv5_3 map instead of failing"}),
         (("--seed",), {"type": int, "default": 0, "help": "random seed of random weights and the bootstrap (not of "
-                       f"the k-means vocabulary: --vocabulary-seed where a command offers it, default {ClusterConfig().seed})"}),
+                       f"the k-means vocabulary: --vocabulary-seed, default {ClusterConfig().seed})"}),
     ]
     for flags, kwargs in options:
         if flags[0][2:].replace("-", "_") not in without:
             g.add_argument(*flags, **kwargs)
 
 
-def add_vocabulary_seed_arg(p: argparse.ArgumentParser, dest: str = "cluster.seed", aliases: tuple[str, ...] = ()) -> None:
-    """--vocabulary-seed: the k-means vocabulary's seed (its images, features and start)."""
-    p.add_argument("--vocabulary-seed", *aliases, dest=dest, type=int, default=None,
+def add_vocabulary_seed_arg(p: argparse.ArgumentParser, aliases: tuple[str, ...] = ()) -> None:
+    """--vocabulary-seed: ``cluster.seed``, the k-means vocabulary's (its images, features and start)."""
+    p.add_argument("--vocabulary-seed", *aliases, dest="cluster.seed", type=int, default=None,
                    help=f"seed of the k-means vocabulary fitted when there is no checkpoint: which features are "
                    f"sampled and where k-means starts (default {ClusterConfig().seed})")
 

@@ -24,7 +24,7 @@ def register(sub) -> None:
     p.add_argument("--grid-variant", choices=list(VARIANTS),
                    help="variant drawn in matches.png (default: BR+MLR)")
     p.add_argument("--precision", choices=list(COMMAND_PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto")
-    add_vocabulary_seed_arg(p, dest="vocabulary_seed")
+    add_vocabulary_seed_arg(p)
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)
 

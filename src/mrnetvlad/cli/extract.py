@@ -4,7 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_config_args, add_model_args, add_variant_arg, conf_from_args
+from mrnetvlad.cli.common import (
+    add_config_args,
+    add_model_args,
+    add_variant_arg,
+    add_vocabulary_seed_arg,
+    conf_from_args,
+)
 from mrnetvlad.pipelines.extract import ExtractConfig
 
 
@@ -17,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="output h5 file")
     add_variant_arg(p)
     add_model_args(p)
+    add_vocabulary_seed_arg(p)
     p.add_argument("--vocabulary", default=None, help="vocabulary (.npz) when no checkpoint is given: an existing file "
                    "is used as it is, never rebuilt or overwritten (describe queries with the database's "
                    "DB.h5.vocabulary.npz); a new one is k-means on these images (default cache OUT.vocabulary.npz)")

@@ -9,6 +9,7 @@ from mrnetvlad.cli.common import (
     add_config_args,
     add_model_args,
     add_variant_arg,
+    add_vocabulary_seed_arg,
     conf_from_args,
 )
 from mrnetvlad.pipelines.rank import RankConfig
@@ -26,6 +27,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/rank"), help="output folder")
     add_variant_arg(p)
     add_model_args(p)
+    add_vocabulary_seed_arg(p)
     p.add_argument("--vocabulary", default=None, help="vocabulary (.npz): used as it is when it exists, else k-means "
                    "on the database written there")
     p.add_argument("--top-k", type=int, help="matches kept per query")

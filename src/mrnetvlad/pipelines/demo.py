@@ -48,8 +48,8 @@ class DemoConfig:
     # Pyramid levels too small at the chosen size are left out of BR+MLR (warned, recorded).
     skip_small_levels: bool = True
     seed: int = 0
-    # the k-means vocabulary's seed (its sampled features and start); R@1 moves with it (docs/performance.md)
-    vocabulary_seed: int = field(default_factory=lambda: ClusterConfig().seed)
+    # the k-means vocabulary (cluster.seed: its sampled features and start; R@1 moves with it, docs/performance.md)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
     def validate(self) -> None:
         for v in self.variants:
@@ -86,7 +86,7 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     ev = EvaluateConfig(
         dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
         weights=conf.weights, backbone=conf.backbone, precision=conf.precision, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
-        skip_small_levels=conf.skip_small_levels, cluster=ClusterConfig(seed=conf.vocabulary_seed),
+        skip_small_levels=conf.skip_small_levels, cluster=conf.cluster,
     )
     from mrnetvlad.data.registry import load_dataset
 

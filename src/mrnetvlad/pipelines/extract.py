@@ -14,7 +14,7 @@ never replaced. The file records the model fingerprint of the variant, and each 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +51,8 @@ class ExtractConfig:
     # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
     precision: str = "fp32"
     prefix: str = ""
+    # the k-means vocabulary fitted without a checkpoint or --vocabulary (its batch_size is the extraction's)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
 def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Path:
@@ -79,7 +81,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
         else:
             # one encoder pass per image: the vocabulary pass's maps are aggregated, not re-encoded
             # (in batches of the extraction's size: the kept maps are those a second pass would give)
-            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=ClusterConfig(batch_size=conf.batch_size),
+            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=replace(conf.cluster, batch_size=conf.batch_size),
                                      keep_levels=True, progress=progress)
     names = [conf.prefix + p.relative_to(images_dir).as_posix() for p in paths]
     fingerprint = model_fingerprint(model, conf.variant)

@@ -31,7 +31,7 @@ from mrnetvlad.io.pairs import write_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
 from mrnetvlad.pipelines.pairs import Ranking, rank
-from mrnetvlad.training.clustering import load_vocabulary_file
+from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,7 @@ class RankConfig:
     # encoder precision: fp32, bf16, auto or int8 (see mrnetvlad.models.precision); None: fp32
     precision: str | None = None
     grid_queries: int = 8
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)  # the k-means vocabulary fitted without a checkpoint
 
 
 def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], variant: str, fingerprint: str,
@@ -95,7 +96,7 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
         if vocab is not None and vocab.is_file():
             load_vocabulary_file(model, vocab)
         else:
-            kept = ensure_vocabulary(model, db_paths, vocab, keep_levels=True, progress=progress)
+            kept = ensure_vocabulary(model, db_paths, vocab, conf.cluster, keep_levels=True, progress=progress)
     v = conf.variant
     db = describe_paths(model, db_paths, (v,), conf.batch_size, kept, progress=progress, desc="database")[v]
     q = describe_paths(model, q_paths, (v,), conf.batch_size, progress=progress, desc="queries")[v]
