@@ -24,7 +24,7 @@ import numpy as np
 from benchmarks.timing import Context, Sizes
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.evaluation.intervals import mcnemar_exact, paired_bootstrap_difference
+from mrnetvlad.evaluation.intervals import paired_comparison
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.pipelines import export
 from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
@@ -94,8 +94,8 @@ def recall_changes(sizes: Sizes, ctx: Context, precision: str) -> list[dict]:
     out = []
     for (d, v), ranks in base.items():
         before, after = ranks == 0, other[(d, v)] == 0
-        test = mcnemar_exact(after, before)
-        diff = paired_bootstrap_difference(other[(d, v)], ranks, ns=(1,), seed=0)["1"]
+        paired = paired_comparison(other[(d, v)], ranks, ns=(1,))
+        test, diff = paired["mcnemar_r1"], paired["difference"]["1"]
         out.append({"dataset": d, "variant": v, "queries": len(ranks), "fp32": round(100 * before.mean(), 2),
                     precision: round(100 * after.mean(), 2), "change_points": round(100 * diff["difference"], 2),
                     "gained": test["a_only"], "lost": test["b_only"], "mcnemar_p": round(test["p_value"], 4),

@@ -136,3 +136,18 @@ def mcnemar_exact(correct_a: np.ndarray, correct_b: np.ndarray) -> dict[str, flo
         tail = sum(math.comb(n, i) for i in range(k + 1))
         p = min(1.0, 2 * tail / 2**n)  # int / int: correctly rounded even for huge n
     return {"a_only": b, "b_only": c, "discordant": n, "p_value": float(p)}
+
+
+def paired_comparison(
+    ranks_a: np.ndarray,
+    ranks_b: np.ndarray,
+    ns: Sequence[int] = DEFAULT_NS,
+    n_boot: int = DEFAULT_N_BOOT,
+    confidence: float = DEFAULT_CONFIDENCE,
+    seed: int = 0,
+) -> dict:
+    """Two runs on the same queries (first-correct ranks): ``difference``, the per-N paired
+    bootstrap of A - B (:func:`paired_bootstrap_difference`), and ``mcnemar_r1``, the exact test
+    of the queries right at R@1 in one run only (:func:`mcnemar_exact`)."""
+    return {"difference": paired_bootstrap_difference(ranks_a, ranks_b, ns, n_boot, confidence, seed),
+            "mcnemar_r1": mcnemar_exact(correct_at_n(ranks_a, 1), correct_at_n(ranks_b, 1))}

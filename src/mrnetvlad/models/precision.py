@@ -79,6 +79,13 @@ def resolve_precision(name: str | None, device: torch.device | str = "cpu") -> s
     return chosen
 
 
+def check_feature_precision(precision: str | None, what: str) -> None:
+    """Refuse int8 where encoder features are needed (``what`` says where): the int8 graphs give
+    descriptors only, and the encoder would run in fp32 without a word."""
+    if precision == "int8":
+        raise MRNetVLADError(f"precision: {what}; expected fp32, bf16 or auto, got int8")
+
+
 @contextlib.contextmanager
 def encoder_precision(precision: str, device: torch.device) -> Iterator[None]:
     """The autocast context the encoder runs in (a no-op for fp32)."""

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mrnetvlad.config import from_dict
-from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_model
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.precision import check_feature_precision
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
 
@@ -37,8 +37,7 @@ def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | P
     npz cache (and the initialised model to ``checkpoint_out``)."""
     conf = from_dict(ClusterRunConfig, conf)
     dataset, frames, model_conf, cluster = conf.dataset, conf.frames, conf.model, conf.cluster
-    if conf.precision == "int8":  # int8 graphs give descriptors, not the features k-means needs
-        raise MRNetVLADError("precision: cluster samples encoder features; expected fp32, bf16 or auto, got int8")
+    check_feature_precision(conf.precision, "cluster samples encoder features")
     from mrnetvlad.pipelines.train import load_split
 
     ds = load_split(dataset, frames)

@@ -26,6 +26,7 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.plots import plot_base_resolution_sensitivity, plot_cluster_assignments
 from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.models.precision import check_feature_precision
 from mrnetvlad.pipelines.common import (
     ensure_vocabulary,
     make_model,
@@ -96,8 +97,7 @@ def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path,
                         skip_small_levels: bool = False) -> Path:
     """Draw the hard centre assignment of each level's features of ``image`` (vocabulary from the
     checkpoint, or k-means on ``database`` images)."""
-    if precision == "int8":  # int8 graphs give descriptors, not the level features drawn here
-        raise MRNetVLADError("precision: the cluster plot draws encoder features; expected fp32, bf16 or auto, got int8")
+    check_feature_precision(precision, "the cluster plot draws encoder features")
     out = Path(out)
     check_writable_dir(out, "figure")
     model = make_model(weights, checkpoint, scales, resize, skip_small_levels=skip_small_levels, backbone=backbone,

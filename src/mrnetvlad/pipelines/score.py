@@ -24,15 +24,13 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.intervals import (
     DEFAULT_CONFIDENCE,
     DEFAULT_N_BOOT,
-    mcnemar_exact,
-    paired_bootstrap_difference,
+    paired_comparison,
 )
 from mrnetvlad.evaluation.plots import plot_pr_curves, plot_recall_curves
 from mrnetvlad.evaluation.pr import DEFAULT_PR_RECALLS, ranking_pr
 from mrnetvlad.evaluation.reader import RunResults, load_all_results, load_results
 from mrnetvlad.evaluation.recall import (
     DEFAULT_NS,
-    correct_at_n,
     first_correct_rank,
     recall_from_ranks,
 )
@@ -222,15 +220,14 @@ def compare_runs(
     ra = first_correct_rank(a.predictions, a.positives, a.db_group_size)
     rb = first_correct_rank(b.predictions, b.positives, b.db_group_size)
     recall_a, recall_b = recall_from_ranks(ra, ns), recall_from_ranks(rb, ns)
-    diff = paired_bootstrap_difference(ra, rb, ns, n_boot, confidence, seed)
-    mc = mcnemar_exact(correct_at_n(ra, 1), correct_at_n(rb, 1))
+    paired = paired_comparison(ra, rb, ns, n_boot, confidence, seed)
     return {
         "a": {"source": str(a.path), "label": a.label, "recalls": recall_a},
         "b": {"source": str(b.path), "label": b.label, "recalls": recall_b},
         "num_queries": len(ra),
-        "difference": diff,
+        "difference": paired["difference"],
         "interval": {**interval_settings(n_boot, confidence, seed), "method": "paired " + INTERVAL_METHOD},
-        "mcnemar_r1": mc,
+        "mcnemar_r1": paired["mcnemar_r1"],
     }
 
 
