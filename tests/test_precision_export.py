@@ -166,3 +166,25 @@ def test_int8_graph_of_another_model_is_refused(tiny_checkpoint, tmp_path, capsy
     err = capsys.readouterr().err
     assert "was exported from another model" in err and "export it again" in err
     assert not (tmp_path / "b.h5").exists() and not (tmp_path / "c.h5").exists()
+
+
+def test_gem_baseline_pools_the_encoder_in_the_asked_precision(tmp_path):
+    """``evaluate --method gem --precision bf16`` runs the encoder in bf16 and says so in its info;
+    a method without an encoder (HOG) refuses a precision that would change nothing."""
+    from mrnetvlad.data.dataset import Dataset
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig
+    from mrnetvlad.pipelines.methods import run_baseline, uses_encoder
+
+    imgs = write_random_images(tmp_path / "im", 3, (64, 48), seed=5)
+    ds = Dataset("tiny", imgs[:1], imgs, [np.array([0])])
+    out = {}
+    for prec in ("fp32", "bf16"):
+        conf = EvaluateConfig(dataset="tiny", method="gem", weights="random", resize="64x48", precision=prec)
+        torch.manual_seed(0)
+        out[prec] = run_baseline("gem", ds, conf, top_k=3, progress=False)
+        assert out[prec].info["precision"] == prec
+    cos = (out["fp32"].database * out["bf16"].database).sum(1)
+    assert cos.min() > 0.99 and not np.allclose(out["fp32"].database, out["bf16"].database, atol=1e-6)  # bf16 really ran
+    assert uses_encoder("gem") and not uses_encoder("hog")
+    with pytest.raises(MRNetVLADError, match="precision: hog runs no encoder"):
+        run_baseline("hog", ds, EvaluateConfig(dataset="tiny", method="hog", resize="64x48", precision="bf16"), 3, False)

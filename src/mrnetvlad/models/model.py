@@ -29,7 +29,7 @@ from mrnetvlad.models.netvlad import (
     ScaleSpecificNetVLAD,
     spc_num_regions,
 )
-from mrnetvlad.models.precision import encoder_precision, resolve_precision
+from mrnetvlad.models.precision import check_feature_precision, encoder_precision, resolve_precision
 from mrnetvlad.models.preprocessing import Normalize
 from mrnetvlad.models.pyramid import (
     PyramidSpec,
@@ -43,6 +43,29 @@ from mrnetvlad.models.whitening import PCAWhitening
 log = logging.getLogger(__name__)
 
 BASE = PyramidSpec("stride", (1,))
+
+
+def run_encoder(encoder: nn.Module, x: torch.Tensor, precision: str) -> torch.Tensor:
+    """``encoder`` on a normalised (B, 3, H, W) batch in ``precision``; the map comes back fp32, NCHW.
+
+    The input (often a strided pyramid view) is copied once into the channels-last layout that the
+    CPU (oneDNN) and cuDNN convolutions use natively, instead of each conv reordering its input. In
+    bf16 the map is returned as fp32: what aggregates it stays fp32.
+    """
+    with encoder_precision(precision, x.device):
+        out = encoder(x.contiguous(memory_format=torch.channels_last))
+    return out.contiguous() if out.dtype == torch.float32 else out.float().contiguous()
+
+
+class EncoderAtPrecision(nn.Module):
+    """An encoder that runs in a given precision (:func:`run_encoder`)."""
+
+    def __init__(self, encoder: nn.Module, precision: str) -> None:
+        super().__init__()
+        self.encoder, self.precision = encoder, precision
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return run_encoder(self.encoder, x, self.precision)
 
 
 def _level_name(spec: PyramidSpec, level: int) -> str:
@@ -221,16 +244,14 @@ class MRNetVLAD(nn.Module):
         return [self._encode(levels[i], part) for i in keep]
 
     def _encode(self, level: torch.Tensor, part: str = "all") -> torch.Tensor:
-        """The backbone on one level, run channels-last; the map comes back contiguous (NCHW).
+        """The backbone (or its ``prefix``) on one normalised level (:func:`run_encoder`)."""
+        return run_encoder(self.encoder if part == "all" else self.encoder.prefix, level, self.precision)
 
-        The strided pyramid views are copied once into the channels-last layout the CPU (oneDNN)
-        and cuDNN convolutions use natively, instead of each conv reordering its input. In bf16
-        the map is returned as fp32: the aggregation stays fp32.
-        """
-        run = self.encoder if part == "all" else self.encoder.prefix
-        with encoder_precision(self.precision, level.device):
-            out = run(level.contiguous(memory_format=torch.channels_last))
-        return out.contiguous() if out.dtype == torch.float32 else out.float().contiguous()
+    def encoder_at_precision(self) -> nn.Module:
+        """The encoder as this model runs it (channels-last, in its precision, fp32 maps out), for
+        methods that pool its map themselves (the GeM baseline); int8 graphs give no maps."""
+        check_feature_precision(self.precision, "this method pools the encoder's feature map")
+        return EncoderAtPrecision(self.encoder, self.precision)
 
     def aggregate(self, levels: list[torch.Tensor], variant: str, base: torch.Tensor | None = None,
                   whiten: bool = True) -> torch.Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import random
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,33 @@ def make_model(
                            fold_preprocessing=fold_preprocessing)
     model.set_precision(precision, checkpoint)
     return model
+
+
+@dataclass
+class ModelSettings:
+    """The model a command that describes images runs: the fields each such command's config shares.
+
+    ``weights`` are used only without a ``checkpoint`` (which holds its own vocabulary, backbone
+    and scales); ``precision`` is the encoder's (``fp32``, ``bf16``, ``auto``, ``int8``; None is
+    fp32). A config whose command has other defaults (the demo's 320x240) declares the field again.
+    """
+
+    weights: str = "auto"
+    checkpoint: str | None = None
+    backbone: str | None = None
+    scales: str | None = None
+    resize: str | None = "640x480"
+    skip_small_levels: bool = False
+    precision: str | None = "fp32"
+    batch_size: int = 8
+    seed: int = 0
+
+    def build_model(self, **overrides) -> MRNetVLAD:
+        """:func:`make_model` of these settings; ``overrides`` replace its arguments (e.g. the
+        ``scales`` a run resolved, or ``num_clusters`` for a fitted vocabulary)."""
+        args = {"weights": self.weights, "checkpoint": self.checkpoint, "scales": self.scales, "resize": self.resize,
+                "skip_small_levels": self.skip_small_levels, "backbone": self.backbone, "precision": self.precision}
+        return make_model(**(args | overrides))
 
 
 def ensure_vocabulary(

@@ -32,7 +32,7 @@ from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
-from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.pipelines.loop_closure import (
     LoopClosureConfig,
     check_loop_closure,
@@ -47,28 +47,18 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class EvaluateConfig:
-    """Settings of ``evaluate`` (and of each variant the demo runs)."""
+class EvaluateConfig(ModelSettings):
+    """Settings of ``evaluate`` (and of each variant the demo runs); the model's are :class:`ModelSettings`'s."""
 
     dataset: str = "corridor"
     variants: list[str] = field(default_factory=lambda: ["BR"])
     method: str = "mrnetvlad"
-    resize: str | None = "640x480"
-    scales: str | None = None
-    weights: str = "auto"
-    checkpoint: str | None = None
     vocabulary: str | None = None
-    batch_size: int = 8
     top_k: int = 100
     index: str = "flat"
     index_params: dict = field(default_factory=dict)  # e.g. {"nprobe": 128} (retrieval.search)
     radius: float | None = None
-    seed: int = 0
     bootstrap: int = 1000
-    skip_small_levels: bool = False
-    backbone: str | None = None
-    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
-    precision: str = "fp32"
     features: str | None = None  # "Q.h5,DB.h5": score these extracted descriptors instead
     rerank: str | None = None  # "patches[:KEY=VALUE,...]": re-rank the top K by patches (pipelines.rerank)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
@@ -88,8 +78,7 @@ def model_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = T
     """
     scales = "1" if conf.method == "netvlad" else conf.scales
     seed_everything(conf.seed)  # random weights (--weights random) are drawn from the seed too
-    model = make_model(conf.weights, conf.checkpoint, scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone, precision=conf.precision)
+    model = conf.build_model(scales=scales)
     seed_everything(conf.seed)
     vocab = Path(conf.vocabulary) if conf.vocabulary else None
     kept, source = None, "checkpoint" if conf.checkpoint else "k-means on database"

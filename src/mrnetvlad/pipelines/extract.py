@@ -27,29 +27,19 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.features import PartWriter, check_compatible, check_prefix, list_names
 from mrnetvlad.models.fingerprint import model_fingerprint
-from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class ExtractConfig:
-    """Settings of ``extract``."""
+class ExtractConfig(ModelSettings):
+    """Settings of ``extract``; the model's are :class:`ModelSettings`'s."""
 
     variant: str = "BR"
-    scales: str | None = None
-    resize: str | None = "640x480"
-    batch_size: int = 8
-    weights: str = "auto"
-    checkpoint: str | None = None
     vocabulary: str | None = None
     dtype: str = "float32"
-    seed: int = 0
-    skip_small_levels: bool = False
-    backbone: str | None = None
-    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
-    precision: str = "fp32"
     prefix: str = ""
     # the k-means vocabulary fitted without a checkpoint or --vocabulary (its batch_size is the extraction's)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
@@ -71,8 +61,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     paths = list_images(images_dir, recursive=True)
     check_writable_dir(out, "feature file")
     seed_everything(conf.seed)
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone, precision=conf.precision)
+    model = conf.build_model()
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     kept = None
     if conf.checkpoint is None:

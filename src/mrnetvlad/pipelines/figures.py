@@ -28,6 +28,7 @@ from mrnetvlad.evaluation.plots import plot_base_resolution_sensitivity, plot_cl
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.models.precision import check_feature_precision
 from mrnetvlad.pipelines.common import (
+    ModelSettings,
     ensure_vocabulary,
     make_model,
     seed_everything,
@@ -39,21 +40,14 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class SensitivityConfig:
-    """Settings of the base-resolution sensitivity sweep."""
+class SensitivityConfig(ModelSettings):
+    """Settings of the base-resolution sensitivity sweep (320x240, small levels skipped; the rest
+    of the model's as :class:`ModelSettings`)."""
 
     dataset: str = "corridor"
     resize: str = "320x240"
     factors: list[float] = field(default_factory=lambda: [0.5, 0.625, 0.75, 0.875, 1.0, 1.25])
     variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
-    scales: str | None = None
-    weights: str = "auto"
-    backbone: str | None = None
-    # encoder precision: fp32, bf16, or auto (bf16 where the hardware has it natively)
-    precision: str = "fp32"
-    checkpoint: str | None = None
-    batch_size: int = 8
-    seed: int = 0
     skip_small_levels: bool = True  # small factors drop the pyramid levels that no longer fit
 
 
@@ -68,8 +62,7 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
     check_writable_dir(out, "figure")
     seed_everything(conf.seed)
     dataset = load_dataset(conf.dataset)
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone, precision=conf.precision)
+    model = conf.build_model()
     ensure_vocabulary(model, dataset.database, progress=progress)
     ev = EvaluateConfig(dataset=conf.dataset, variants=list(conf.variants), bootstrap=0, seed=conf.seed)
     recalls: dict[str, list[float]] = {v: [] for v in conf.variants}

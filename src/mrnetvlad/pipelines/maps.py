@@ -38,7 +38,7 @@ from mrnetvlad.maps.sequence import (
     sequence_threshold,
     set_sequence_threshold,
 )
-from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.pipelines.map_patches import (
     describe_map_patches,
     new_image_patches,
@@ -53,15 +53,10 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class MapBuildConfig:
-    """Settings of ``map build``."""
+class MapBuildConfig(ModelSettings):
+    """Settings of ``map build``; the model's are :class:`ModelSettings`'s."""
 
     variant: str = "BR"
-    scales: str | None = None
-    resize: str | None = "640x480"
-    batch_size: int = 8
-    weights: str = "auto"
-    checkpoint: str | None = None
     num_clusters: int = 64
     index: str = "flat"
     index_params: dict = field(default_factory=dict)
@@ -69,10 +64,6 @@ class MapBuildConfig:
     metadata: str | None = None
     threshold: float | None = None
     shard: str | None = None  # "i/n": this machine's part of a sharded build
-    seed: int = 0
-    skip_small_levels: bool = False
-    backbone: str | None = None
-    precision: str = "fp32"  # the encoder's: fp32, bf16, auto (bf16 where native)
     patches: str | None = None  # store patch descriptors ("KEY=VALUE,..." of the --rerank description keys)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
@@ -188,8 +179,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
             raise MRNetVLADError(f"shard {conf.shard}: holds no images (only {len(names)} in {images_dir})")
     metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
     seed_everything(conf.seed)  # as evaluate: random weights from the seed (the vocabulary has conf.cluster.seed)
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, num_clusters=conf.num_clusters,
-                       skip_small_levels=conf.skip_small_levels, backbone=conf.backbone, precision=conf.precision)
+    model = conf.build_model(num_clusters=conf.num_clusters)
     seed_everything(conf.seed)
     kept = ensure_vocabulary(model, paths, None, conf.cluster, keep_levels=True, progress=progress)
     model.eval()

@@ -73,6 +73,14 @@ def table_rows() -> list[tuple[str, str, str]]:
     return rows + [(m.name, v, label) for m in MODEL_METHODS.values() for v, label in m.labels.items()]
 
 
+def uses_encoder(method: str) -> bool:
+    """True when ``method`` runs the model's encoder (the model methods, and baselines that pool
+    its map, such as ``gem``): ``--precision`` means something to it."""
+    from mrnetvlad.baselines import method_arguments
+
+    return method in MODEL_METHODS or "encoder" in method_arguments(method)
+
+
 def check_method(method: str, variants: Sequence[str]) -> None:
     """Refuse unknown methods, variants a method does not have, and a baseline whose optional
     modules are not installed (one line naming the install command, before any work)."""
@@ -122,20 +130,21 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
     from mrnetvlad.baselines import get_method
 
     size = parse_resize(conf.resize)
-    from mrnetvlad.baselines import method_arguments
-
-    kwargs = {}
-    if "encoder" in method_arguments(method):  # a method pooling the encoder's feature map
-        from mrnetvlad.pipelines.common import make_model
-
-        model = make_model(conf.weights, conf.checkpoint, None, conf.resize, backbone=getattr(conf, "backbone", None)).eval()
-        kwargs = {"encoder": model.encoder, "normalize": model.normalize_input, "conf": {"feature_dim": model.encoder.out_dim}}
+    kwargs, used = {}, {}
+    if uses_encoder(method):  # a method pooling the encoder's feature map, in the run's precision
+        model = conf.build_model(scales=None, skip_small_levels=False).eval()
+        kwargs = {"encoder": model.encoder_at_precision(), "normalize": model.normalize_input,
+                  "conf": {"feature_dim": model.encoder.out_dim}}
+        used = {"precision": model.precision}
+    elif conf.precision not in (None, "fp32", "auto"):
+        raise MRNetVLADError(f"precision: {method} runs no encoder, so {conf.precision} would change nothing; "
+                             "expected fp32 (leave --precision out)")
     impl = get_method(method, **kwargs)
     t0 = time.perf_counter()
     db_imgs = load_arrays(dataset.database, size, "database images", progress)
     db = impl.fit_describe(db_imgs)
     del db_imgs
     q = impl.describe(load_arrays(dataset.queries, size, "query images", progress))
-    info = {**impl.info(), "describe_seconds": round(time.perf_counter() - t0, 2)}
+    info = {**impl.info(), **used, "describe_seconds": round(time.perf_counter() - t0, 2)}
     ranked = None if impl.uses_inner_product else impl.rank(q, db, top_k)
     return MethodOutput("BR", q, db, info, ranked)

@@ -29,7 +29,7 @@ from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.io.pairs import write_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
-from mrnetvlad.pipelines.common import ensure_vocabulary, make_model, seed_everything
+from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.pipelines.pairs import Ranking, rank
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
@@ -40,24 +40,14 @@ RANKING_VERSION = 1
 
 
 @dataclass
-class RankConfig:
-    """Settings of ``rank``."""
+class RankConfig(ModelSettings):
+    """Settings of ``rank``; the model's are :class:`ModelSettings`'s."""
 
     variant: str = "BR"
-    scales: str | None = None
-    resize: str | None = "640x480"
-    batch_size: int = 8
-    weights: str = "auto"
-    checkpoint: str | None = None
     vocabulary: str | None = None
     top_k: int = 10
     index: str = "flat"
     index_params: dict = field(default_factory=dict)
-    seed: int = 0
-    skip_small_levels: bool = False
-    backbone: str | None = None
-    # encoder precision: fp32, bf16, auto or int8 (see mrnetvlad.models.precision); None: fp32
-    precision: str | None = None
     grid_queries: int = 8
     cluster: ClusterConfig = field(default_factory=ClusterConfig)  # the k-means vocabulary fitted without a checkpoint
 
@@ -87,8 +77,7 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     out = Path(out)
     check_writable_dir(out / "predictions.json", "rank output")
     seed_everything(conf.seed)
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone, precision=conf.precision)
+    model = conf.build_model()
     seed_everything(conf.seed)
     kept = None
     vocab = Path(conf.vocabulary) if conf.vocabulary else None

@@ -137,11 +137,9 @@ def model_of_settings(conf, variant: str, fingerprint: str | None) -> MRNetVLAD:
     """The model an ``evaluate --features`` run's settings name (``--checkpoint``, or weights
     with ``--vocabulary``), refused unless it made the feature files (same fingerprint)."""
     from mrnetvlad.models.fingerprint import model_fingerprint
-    from mrnetvlad.pipelines.common import make_model
     from mrnetvlad.training.clustering import load_vocabulary_file
 
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize, skip_small_levels=conf.skip_small_levels,
-                       backbone=conf.backbone, precision=conf.precision)
+    model = conf.build_model()
     if conf.checkpoint is None:
         if not conf.vocabulary or not Path(conf.vocabulary).is_file():
             raise MRNetVLADError("--rerank with --features: describing patches needs the model of the feature files: "

@@ -24,7 +24,13 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
-from mrnetvlad.pipelines.methods import MethodOutput, check_method, method_names, table_rows
+from mrnetvlad.pipelines.methods import (
+    MethodOutput,
+    check_method,
+    method_names,
+    table_rows,
+    uses_encoder,
+)
 from mrnetvlad.pipelines.score import score_variant
 
 log = logging.getLogger(__name__)
@@ -119,12 +125,16 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
         cells[ds_name] = {}
         for method in conf.methods:
             variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
+            # the precision is the encoder's: a method without one (HOG) is described alike in any
+            precision = conf.precision if uses_encoder(method) else "fp32"
             # no --scales here: pyramid levels that do not fit the resize are left out (warned, recorded)
             ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
-                                backbone=conf.backbone, precision=conf.precision, checkpoint=conf.checkpoint, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed,
+                                backbone=conf.backbone, precision=precision, checkpoint=conf.checkpoint,
+                                batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed,
                                 skip_small_levels=True)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
-                   "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone, "precision": conf.precision, "checkpoint": conf.checkpoint, "seed": conf.seed}
+                   "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone,
+                   "precision": precision, "checkpoint": conf.checkpoint, "seed": conf.seed}
 
             def compute(ev=ev, dataset=dataset):
                 t0 = time.perf_counter()
@@ -132,7 +142,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
                 wall = round(time.perf_counter() - t0, 1)
                 for o in outs.values():
                     o.info = {"method": ev.method, "describe_seconds": wall, "note": o.info.get("note", ""),
-                              **({"skipped_levels": o.info["skipped_levels"]} if o.info.get("skipped_levels") else {})}
+                              **{k: o.info[k] for k in ("precision", "skipped_levels") if o.info.get(k)}}
                 return outs
 
             outs = _cached_outputs(out / "cache" / f"{dataset.name.replace('/', '_')}_{method}.npz", key, compute)

@@ -1,0 +1,359 @@
+"""The rows of the bad-input table (``tests/test_bad_inputs.py`` runs them).
+
+Each :class:`Case` builds one CLI command line from the shared :class:`World` (images, a
+checkpoint, datasets) and says what its error line must name; working rows say what to check
+instead. ``scripts/bad_inputs_table.py`` prints ``docs/bad_inputs.md`` from these rows and the
+real messages, so the documentation is never hand-written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from mrnetvlad.cli.main import main
+
+SIZE = (64, 48)  # (W, H) of the fixture images
+MODEL = ["--scales", "1,2", "--resize", "64x48"]
+
+
+# -- fixtures shared by every row -------------------------------------------------------------
+def save_png(path: Path, seed: int, size: tuple[int, int] = SIZE) -> Path:
+    rng = np.random.default_rng(seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)).save(path)
+    return path
+
+
+def build_checkpoint(path: Path, num_clusters: int = 8, break_with: str | None = None) -> Path:
+    """A small mrnetvlad checkpoint: random VGG-16 weights, K clusters from a seeded vocabulary.
+
+    ``break_with``: "nan" puts a NaN in the centroids; "dim" stores centroids with D=256 while the
+    config says 512 (tensors that do not fit the stated K x D).
+    """
+    from mrnetvlad.models.checkpoint import checkpoint_dict
+    from mrnetvlad.pipelines.common import make_model
+
+    torch.manual_seed(0)
+    model = make_model("random", None, "1,2", "64x48", num_clusters=num_clusters)
+    rng = np.random.default_rng(0)
+    model.pool.init_from_clusters(rng.standard_normal((num_clusters, 512)).astype(np.float32),
+                                  rng.standard_normal((64, 512)).astype(np.float32))
+    data = checkpoint_dict(model)
+    if break_with == "nan":
+        data["state_dict"]["pool.centroids"][0, 0] = float("nan")
+    elif break_with == "dim":
+        data["state_dict"]["pool.centroids"] = data["state_dict"]["pool.centroids"][:, :256].clone()
+    torch.save(data, path)
+    return path
+
+
+@dataclass
+class World:
+    """Files every row may use (built once per test session under one temporary folder)."""
+
+    root: Path
+    images: Path
+    checkpoint: Path
+
+    def model(self) -> list[str]:
+        return ["--checkpoint", str(self.checkpoint), *MODEL]
+
+
+def build_world(root: Path) -> World:
+    images = root / "images"
+    for i in range(4):
+        save_png(images / f"{i:02d}.png", i)
+    return World(root, images, build_checkpoint(root / "ck.pth"))
+
+
+# -- the rows ------------------------------------------------------------------------------------
+@dataclass
+class Case:
+    """One row: ``build(world, folder) -> argv``; ``folder`` is the row's own output folder."""
+
+    id: str
+    what: str
+    build: Callable[[World, Path], list[str]]
+    expect: tuple[str, ...] = ()  # substrings of the error line (file / field and expectation)
+    works: bool = False  # a row that must succeed
+    check: Callable[[World, Path], None] | None = None  # extra checks of a working row
+    keep: tuple[str, ...] = ()  # inputs the row itself put in its folder (left untouched)
+
+
+def _extract(folder_or_images, out: Path, w: World, *extra: str) -> list[str]:
+    return ["extract", str(folder_or_images), "--out", str(out), *w.model(), *extra]
+
+
+def _corrupt_jpeg(w: World, d: Path) -> list[str]:
+    imgs = d / "in"
+    save_png(imgs / "00.png", 0)
+    (imgs / "01.jpg").write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + bytes(range(256)) * 2)
+    return _extract(imgs, d / "feats.h5", w)
+
+
+def _zero_byte(w: World, d: Path) -> list[str]:
+    imgs = d / "in"
+    save_png(imgs / "00.png", 0)
+    (imgs / "01.png").write_bytes(b"")
+    return _extract(imgs, d / "feats.h5", w)
+
+
+def _write_csv(path: Path, rows: list[tuple[str, float, float]]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("path,easting,northing\n" + "".join(f"{p},{e},{n}\n" for p, e, n in rows))
+    return path
+
+
+def _csv_missing(w: World, d: Path) -> list[str]:
+    q = _write_csv(d / "in" / "q.csv", [(str(w.images / "00.png"), 0, 0), (str(d / "in" / "missing.png"), 5, 0)])
+    db = _write_csv(d / "in" / "db.csv", [(str(w.images / f"{i:02d}.png"), i, 0) for i in range(4)])
+    return ["evaluate", "--dataset", f"csv:{q},{db}", "--json", str(d / "run.json"), *w.model()]
+
+
+def _csv_nan(w: World, d: Path) -> list[str]:
+    q = _write_csv(d / "in" / "q.csv", [(str(w.images / "00.png"), float("nan"), 0)])
+    db = _write_csv(d / "in" / "db.csv", [(str(w.images / f"{i:02d}.png"), i, 0) for i in range(4)])
+    return ["evaluate", "--dataset", f"csv:{q},{db}", "--json", str(d / "run.json"), *w.model()]
+
+
+def _modes_folder(w: World, d: Path) -> list[str]:
+    imgs = d / "in"
+    imgs.mkdir(parents=True)
+    rng = np.random.default_rng(5)
+    rgb = rng.integers(0, 256, (SIZE[1], SIZE[0], 3), dtype=np.uint8)
+    alpha = rng.integers(0, 256, (SIZE[1], SIZE[0], 1), dtype=np.uint8)
+    Image.fromarray(np.concatenate([rgb, alpha], axis=2), "RGBA").save(imgs / "rgba.png")
+    Image.fromarray(rgb).save(imgs / "rgb.png")
+    grey8 = rng.integers(0, 256, (SIZE[1], SIZE[0]), dtype=np.uint8)
+    Image.fromarray(grey8, "L").save(imgs / "grey8.png")
+    Image.fromarray(grey8.astype(np.uint16) * 257).save(imgs / "grey16.png")  # 16-bit PNG (I;16)
+    Image.fromarray(rgb).quantize(16).save(imgs / "palette.png")
+    (imgs / "notes.txt").write_text("not an image")
+    (imgs / "Thumbs.db").write_bytes(b"\x00\x01garbage")
+    return _extract(imgs, d / "feats.h5", w)
+
+
+def _check_modes(w: World, d: Path) -> None:
+    from mrnetvlad.io.features import list_names, read_descriptors
+
+    out = d / "feats.h5"
+    names = sorted(list_names(out))
+    assert names == ["grey16.png", "grey8.png", "palette.png", "rgb.png", "rgba.png"]  # .txt/.db skipped
+    with Image.open(d / "in" / "grey16.png") as im:
+        assert im.mode.startswith("I")  # really a 16-bit file
+    desc = read_descriptors(out, names)
+    assert np.isfinite(desc).all() and desc.shape[1] == 8 * 512
+    g16, g8 = desc[0], desc[1]
+    np.testing.assert_allclose(g16, g8, atol=1e-5)  # 16-bit equals its 8-bit version
+    rgb, rgba = desc[3], desc[4]
+    np.testing.assert_allclose(rgba, rgb, atol=1e-5)  # alpha dropped
+
+
+def _too_small(w: World, d: Path) -> list[str]:
+    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(w.checkpoint),
+            "--variant", "BR+MLR", "--scales", "1,2", "--resize", "24x24"]
+
+
+def _vprbench(d: Path, gt_rows: list, n_query: int = 2, n_ref: int = 3) -> Path:
+    folder = d / "in" / "vpr"
+    for i in range(n_query):
+        save_png(folder / "query" / f"{i:02d}.png", 10 + i)
+    for i in range(n_ref):
+        save_png(folder / "ref" / f"{i:02d}.png", 20 + i)
+    gt = np.empty((len(gt_rows), 2), dtype=object)
+    for i, refs in enumerate(gt_rows):
+        gt[i, 0], gt[i, 1] = i, list(refs)
+    np.save(folder / "ground_truth_new.npy", gt, allow_pickle=True)
+    return folder
+
+
+def _gt_rows(w: World, d: Path) -> list[str]:
+    folder = _vprbench(d, [[0], [1], [2]], n_query=2)
+    return ["evaluate", "--dataset", f"vprbench:{folder}", "--json", str(d / "run.json"), *w.model()]
+
+
+def _gt_beyond(w: World, d: Path) -> list[str]:
+    folder = _vprbench(d, [[0], [7]], n_query=2, n_ref=3)
+    return ["evaluate", "--dataset", f"vprbench:{folder}", "--json", str(d / "run.json"), *w.model()]
+
+
+def _list_vs_gt(w: World, d: Path) -> list[str]:
+    root = d / "in"
+    root.mkdir(parents=True)
+    for i in range(3):
+        save_png(root / f"q{i}.png", 30 + i)
+        save_png(root / f"db{i}.png", 40 + i)
+    (root / "q.txt").write_text("".join(f"q{i}.png\n" for i in range(3)))
+    (root / "db.txt").write_text("".join(f"db{i}.png\n" for i in range(3)))
+    with open(root / "other_gt.npz", "wb") as fh:  # ground truth of another dataset: 5 queries
+        np.savez(fh, utmQ=np.zeros((5, 2)), utmDb=np.zeros((3, 2)), posDistThr=np.array(25.0))
+    spec = f"patchnetvlad:{root / 'q.txt'},{root / 'db.txt'},{root / 'other_gt.npz'},{root}"
+    return ["evaluate", "--dataset", spec, "--json", str(d / "run.json"), *w.model()]
+
+
+def _empty_folder(w: World, d: Path) -> list[str]:
+    (d / "in").mkdir(parents=True)
+    return _extract(d / "in", d / "feats.h5", w)
+
+
+def scales_row(spec: str) -> Callable[[World, Path], list[str]]:
+    def build(w: World, d: Path) -> list[str]:
+        return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(w.checkpoint),
+                f"--scales={spec}", "--resize", "64x48"]
+
+    return build
+
+
+def _resize(spec: str) -> Callable[[World, Path], list[str]]:
+    def build(w: World, d: Path) -> list[str]:
+        return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(w.checkpoint),
+                "--scales", "1,2", f"--resize={spec}"]
+
+    return build
+
+
+def _broken_checkpoint(name: str, break_with: str) -> Callable[[World, Path], list[str]]:
+    def build(w: World, d: Path) -> list[str]:
+        (d / "in").mkdir(parents=True)
+        ck = build_checkpoint(d / "in" / name, break_with=break_with)
+        return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(ck), *MODEL]
+
+    return build
+
+
+def _inf_weights(w: World, d: Path) -> list[str]:
+    from mrnetvlad.models.backbones.vgg16 import VGG16
+
+    (d / "in").mkdir(parents=True)
+    state = {f"features.{k}": v.clone() for k, v in VGG16().features.state_dict().items()}
+    state["features.0.weight"][0, 0, 0, 0] = float("inf")
+    torch.save(state, d / "in" / "vgg16_inf.pth")
+    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--weights", str(d / "in" / "vgg16_inf.pth"),
+            "--vocabulary", str(d / "vocab.npz"), *MODEL]
+
+
+def _nan_predictions(w: World, d: Path) -> list[str]:
+    (d / "in").mkdir(parents=True)
+    doc = {"recalls": [0.5, 1.0], "predictions": [[float("nan"), 1], [1, 0]], "gt": [[0], [1]]}
+    (d / "in" / "tokyo247_recall.json").write_text(json.dumps(json.dumps(doc)))
+    return ["recall", str(d / "in" / "tokyo247_recall.json"), "--json", str(d / "scores.json"), "--bootstrap", "0"]
+
+
+def _k_mismatch(w: World, d: Path) -> list[str]:
+    # a K=8 checkpoint given as --weights: the run asks for the default K=64
+    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--weights", str(w.checkpoint), *MODEL]
+
+
+def _truncated(w: World, d: Path) -> list[str]:
+    (d / "in").mkdir(parents=True)
+    data = w.checkpoint.read_bytes()
+    (d / "in" / "trunc.pth").write_bytes(data[: len(data) // 2])
+    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(d / "in" / "trunc.pth"), *MODEL]
+
+
+def _append_other(w: World, d: Path) -> list[str]:
+    assert main(_extract(w.images, d / "feats.h5", w)) == 0  # made with scales 1,2
+    return ["extract", str(w.images), "--out", str(d / "feats.h5"), "--checkpoint", str(w.checkpoint),
+            "--scales", "1,3", "--resize", "64x48"]
+
+
+def _readonly(w: World, d: Path) -> list[str]:
+    # Tests run as root, where chmod 0o500 does not stop writes: the output's folder is a FILE.
+    (d / "in").mkdir(parents=True)
+    (d / "in" / "somefile").write_text("a regular file, not a folder")
+    return _extract(w.images, d / "in" / "somefile" / "feats.h5", w)
+
+
+def _readonly_chmod(w: World, d: Path) -> list[str]:
+    ro = d / "in" / "readonly"
+    ro.mkdir(parents=True)
+    target = ro / "feats.h5" if os.geteuid() != 0 else Path("/proc/mrnetvlad-test/feats.h5")
+    ro.chmod(0o500)
+    return _extract(w.images, target, w)
+
+
+def _batch_zero(w: World, d: Path) -> list[str]:
+    return _extract(w.images, d / "feats.h5", w, "--batch-size", "0")
+
+
+def _unknown_preset(w: World, d: Path) -> list[str]:
+    return ["train", "--preset", "no-such-preset", "--out", str(d / "run")]
+
+
+def _bad_yaml(w: World, d: Path) -> list[str]:
+    (d / "in").mkdir(parents=True)
+    (d / "in" / "train.yaml").write_text("model:\n  scales: [1, 2\n  resize: : x\n")
+    return ["train", "--config", str(d / "in" / "train.yaml"), "--out", str(d / "run")]
+
+
+def _yaml_unknown_field(w: World, d: Path) -> list[str]:
+    (d / "in").mkdir(parents=True)
+    (d / "in" / "train.yaml").write_text("model:\n  num_clusterz: 8\n")
+    return ["train", "--config", str(d / "in" / "train.yaml"), "--out", str(d / "run")]
+
+
+def _non_utf8_name(w: World, d: Path) -> list[str]:
+    imgs = d / "in"
+    save_png(imgs / "00.png", 0)
+    save_png(Path(os.fsdecode(bytes(imgs) + b"/bad\xff.png")), 1)  # a Latin-1 name: not UTF-8
+    return _extract(imgs, d / "feats.h5", w)
+
+
+def _table_resize_key(w: World, d: Path) -> list[str]:
+    return ["table", "--datasets", "corridor", "--methods", "hog", "--resize", "coridor=160x120", "--out", str(d / "out")]
+
+
+CASES: list[Case] = [
+    Case("corrupt-jpeg", "corrupt JPEG in the image folder", _corrupt_jpeg, ("01.jpg", "not a readable image")),
+    Case("zero-byte", "zero-byte image file", _zero_byte, ("01.png", "empty (0 bytes)")),
+    Case("listed-missing", "CSV lists an image that does not exist", _csv_missing, ("q.csv", "missing.png")),
+    Case("nan-position", "NaN easting in a CSV of positions", _csv_nan, ("NaN",)),
+    Case("modes-and-non-image", "RGBA, greyscale, palette, 16-bit PNG and a .txt / .db in the folder (works: "
+         "converted to RGB; files without an image suffix are skipped)", _modes_folder, works=True, check=_check_modes),
+    Case("too-small", "image too small for the pyramid (24x24, BR+MLR with scales 1,2)", _too_small,
+         ("24x24", "too small for pyramid level 2")),
+    Case("gt-rows", "VPR-Bench gt with 3 rows for 2 queries", _gt_rows, ("ground_truth_new.npy", "3 ground-truth rows", "2 images")),
+    Case("gt-beyond-db", "VPR-Bench gt names ref index 7, database has 3", _gt_beyond,
+         ("ground_truth_new.npy", "ref index 7", "0..2")),
+    Case("list-vs-gt", "image list and gt .npz of different datasets (3 vs 5 queries)", _list_vs_gt,
+         ("q.txt", "3 query names", "5 rows")),
+    Case("empty-folder", "empty image folder", _empty_folder, ("in", "no image files")),
+    Case("non-utf8-name", "an image whose file name is not valid UTF-8 (b'bad\\xff.png')", _non_utf8_name,
+         ("in", "not valid UTF-8", "b'bad\\xff.png'")),
+    Case("table-resize-key", "table --resize key that names no dataset of the run", _table_resize_key,
+         ("coridor", "not a dataset of this run")),
+    Case("unknown-dataset", "unknown dataset spec", lambda w, d: ["evaluate", "--dataset", "foo:bar", *w.model()],
+         ("unknown dataset 'foo:bar'", "vprbench:DIR")),
+    Case("scales-zero", "--scales 0", scales_row("0"), ("scales", ">= 1, got 0")),
+    Case("scales-negative", "--scales=-2,1", scales_row("-2,1"), ("scales", ">= 1, got -2")),
+    Case("scales-duplicate", "--scales 1,2,2", scales_row("1,2,2"), ("scales", "factor 2 appears twice")),
+    Case("scales-non-integer", "--scales 1,1.5", scales_row("1,1.5"), ("scales", "'1.5' is not an integer")),
+    Case("resize-malformed", "--resize 64by48", _resize("64by48"), ("resize", "WIDTHxHEIGHT")),
+    Case("resize-zero", "--resize 0x48", _resize("0x48"), ("resize", "0x48", "out of range")),
+    Case("nan-checkpoint", "NaN in a checkpoint's tensors", _broken_checkpoint("nan.pth", "nan"), ("nan.pth", "pool.centroids", "NaN or inf")),
+    Case("inf-weights", "inf in a --weights VGG-16 state dict", _inf_weights, ("vgg16_inf.pth", "NaN or inf")),
+    Case("nan-predictions", "NaN in predictions given to the scorer (recall)", _nan_predictions,
+         ("tokyo247_recall.json", "integer indices")),
+    Case("k-mismatch", "checkpoint with K=8 where K=64 is asked (--weights)", _k_mismatch, ("ck.pth", "num_clusters=8", "64")),
+    Case("d-mismatch", "checkpoint whose centroids are K x 256, not K x 512",
+         _broken_checkpoint("d256.pth", "dim"), ("d256.pth", "pool.centroids")),
+    Case("truncated-checkpoint", "truncated checkpoint (first half of the file)", _truncated, ("trunc.pth", "cannot be loaded")),
+    Case("append-other-config", "appending to an h5 made with other scales", _append_other,
+         ("feats.h5", "another configuration"), keep=("feats.h5",)),
+    Case("output-under-file", "output location not writable (its folder is a regular file)", _readonly,
+         ("somefile", "cannot write")),
+    Case("output-readonly", "read-only output folder (chmod 0o500; as root: a /proc path)", _readonly_chmod,
+         ("cannot write",)),
+    Case("batch-size-zero", "--batch-size 0", _batch_zero, ("batch_size", ">= 1, got 0")),
+    Case("unknown-preset", "unknown training preset", _unknown_preset, ("preset", "no-such-preset", "nordland64-smoke")),
+    Case("malformed-yaml", "malformed YAML training config", _bad_yaml, ("train.yaml", "not valid YAML")),
+    Case("yaml-unknown-field", "YAML config with an unknown field", _yaml_unknown_field, ("num_clusterz", "unknown field")),
+]
