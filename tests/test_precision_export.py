@@ -172,7 +172,7 @@ def test_gem_baseline_pools_the_encoder_in_the_asked_precision(tmp_path):
     """``evaluate --method gem --precision bf16`` runs the encoder in bf16 and says so in its info;
     a method without an encoder (HOG) refuses a precision that would change nothing."""
     from mrnetvlad.data.dataset import Dataset
-    from mrnetvlad.pipelines.evaluate import EvaluateConfig
+    from mrnetvlad.pipelines.evaluate import EvaluateConfig, method_descriptors
     from mrnetvlad.pipelines.methods import run_baseline, uses_encoder
 
     imgs = write_random_images(tmp_path / "im", 3, (64, 48), seed=5)
@@ -187,4 +187,4 @@ def test_gem_baseline_pools_the_encoder_in_the_asked_precision(tmp_path):
     assert cos.min() > 0.99 and not np.allclose(out["fp32"].database, out["bf16"].database, atol=1e-6)  # bf16 really ran
     assert uses_encoder("gem") and not uses_encoder("hog")
     with pytest.raises(MRNetVLADError, match="precision: hog runs no encoder"):
-        run_baseline("hog", ds, EvaluateConfig(dataset="tiny", method="hog", resize="64x48", precision="bf16"), 3, False)
+        method_descriptors(ds, EvaluateConfig(dataset="tiny", method="hog", resize="64x48", precision="bf16"), False)

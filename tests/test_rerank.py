@@ -315,7 +315,7 @@ def test_evaluate_rerank_bad_inputs_are_one_line(tmp_path: Path, capsys: pytest.
     assert main([*base, "--rerank", "patches:sizes=5,k=2,dim=4,pca_samples=20", "--json", str(tmp_path / "x.json")]) == 2
     assert "patch size 5: larger than the 4x4" in _error(capsys)
     assert not (tmp_path / "x.json").exists()
-    assert main([*base, "--method", "hog", "--rerank", "patches"]) == 2
+    assert main(["evaluate", "--dataset", spec, "--method", "hog", "--rerank", "patches"]) == 2  # not TINY: HOG refuses its --weights/--scales first
     assert "method 'hog' has none" in _error(capsys)
     # a patch file of another model is refused; so are sizes and levels it does not hold
     import h5py

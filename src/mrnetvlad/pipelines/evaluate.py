@@ -99,7 +99,7 @@ def model_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = T
 def method_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = True,
                            on_model: Callable[[MRNetVLAD], None] | None = None) -> dict[str, MethodOutput]:
     """Descriptors of every variant of ``conf.method`` (one encoder pass for model methods)."""
-    check_method(conf.method, conf.variants)
+    check_method(conf.method, conf.variants, conf)
     if conf.method in BASELINE_METHODS:
         return {"BR": run_baseline(conf.method, dataset, conf, conf.top_k, progress)}
     t0 = time.perf_counter()
@@ -212,7 +212,7 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)
-    check_method(conf.method, conf.variants)
+    check_method(conf.method, conf.variants, conf)
     check_loop_closure(conf.loop)
     if json_path is not None:
         check_writable_dir(Path(json_path), "results file")

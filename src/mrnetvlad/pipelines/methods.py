@@ -81,9 +81,36 @@ def uses_encoder(method: str) -> bool:
     return method in MODEL_METHODS or "encoder" in method_arguments(method)
 
 
-def check_method(method: str, variants: Sequence[str]) -> None:
-    """Refuse unknown methods, variants a method does not have, and a baseline whose optional
-    modules are not installed (one line naming the install command, before any work)."""
+def ignored_settings(method: str) -> dict[str, str]:
+    """The settings of an evaluation that ``method`` does not use, each with why: a run that sets
+    one away from its default is refused (:func:`check_settings`) rather than run without it."""
+    if method == "netvlad":
+        return {"scales": "netvlad has one resolution (L=1)"}
+    if method in MODEL_METHODS:
+        return {}
+    own = {"scales": f"{method} describes one resolution (no pyramid)", "vocabulary": f"{method} has no NetVLAD vocabulary",
+           "features": f"{method} describes the images itself (feature files hold the model's descriptors)"}
+    if uses_encoder(method):
+        return own
+    return own | {k: f"{method} runs no encoder" for k in ("weights", "checkpoint", "backbone", "precision")}
+
+
+def check_settings(method: str, conf) -> None:
+    """Refuse a setting of ``conf`` (an evaluation's config) that ``method`` would ignore; fp32 and
+    auto are every method's precision (auto picks fp32 where no encoder runs)."""
+    defaults = type(conf)()
+    for name, why in ignored_settings(method).items():
+        value = getattr(conf, name)
+        if value == getattr(defaults, name) or (name == "precision" and value in (None, "fp32", "auto")):
+            continue
+        flag = "--" + name.replace("_", "-")
+        raise MRNetVLADError(f"{name}: {why}, so {flag} {value} is not used; leave it out")
+
+
+def check_method(method: str, variants: Sequence[str], conf=None) -> None:
+    """Refuse unknown methods, variants a method does not have, settings it would ignore (with
+    ``conf``), and a baseline whose optional modules are not installed (one line naming the
+    install command, before any work)."""
     from mrnetvlad.baselines import UNAVAILABLE_METHODS, check_requirements
 
     if method in UNAVAILABLE_METHODS:
@@ -96,6 +123,8 @@ def check_method(method: str, variants: Sequence[str]) -> None:
             raise MRNetVLADError(f"variant: {model.refused[v]}")
     if model is None and list(variants) != ["BR"]:
         raise MRNetVLADError(f"variant: {method} has no descriptor variants (only the default)")
+    if conf is not None:
+        check_settings(method, conf)
     if method in BASELINE_METHODS:
         check_requirements(method)
 
@@ -136,9 +165,6 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
         kwargs = {"encoder": model.encoder_at_precision(), "normalize": model.normalize_input,
                   "conf": {"feature_dim": model.encoder.out_dim}}
         used = {"precision": model.precision}
-    elif conf.precision not in (None, "fp32", "auto"):
-        raise MRNetVLADError(f"precision: {method} runs no encoder, so {conf.precision} would change nothing; "
-                             "expected fp32 (leave --precision out)")
     impl = get_method(method, **kwargs)
     t0 = time.perf_counter()
     db_imgs = load_arrays(dataset.database, size, "database images", progress)

@@ -27,9 +27,9 @@ from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
 from mrnetvlad.pipelines.methods import (
     MethodOutput,
     check_method,
+    ignored_settings,
     method_names,
     table_rows,
-    uses_encoder,
 )
 from mrnetvlad.pipelines.score import score_variant
 
@@ -125,16 +125,17 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
         cells[ds_name] = {}
         for method in conf.methods:
             variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
-            # the precision is the encoder's: a method without one (HOG) is described alike in any
-            precision = conf.precision if uses_encoder(method) else "fp32"
-            # no --scales here: pyramid levels that do not fit the resize are left out (warned, recorded)
-            ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, weights=conf.weights,
-                                backbone=conf.backbone, precision=precision, checkpoint=conf.checkpoint,
+            # each method gets the model settings it uses: HOG runs no encoder, so one cache of it
+            # serves every --weights/--precision; no --scales here: pyramid levels that do not fit
+            # the resize are left out (warned, recorded)
+            model = {"weights": conf.weights, "backbone": conf.backbone, "precision": conf.precision,
+                     "checkpoint": conf.checkpoint}
+            model = {k: (getattr(EvaluateConfig, k) if k in ignored_settings(method) else v) for k, v in model.items()}
+            ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, **model,
                                 batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed,
                                 skip_small_levels=True)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
-                   "variants": variants, "resize": resize, "weights": conf.weights, "backbone": conf.backbone,
-                   "precision": precision, "checkpoint": conf.checkpoint, "seed": conf.seed}
+                   "variants": variants, "resize": resize, **model, "seed": conf.seed}
 
             def compute(ev=ev, dataset=dataset):
                 t0 = time.perf_counter()
