@@ -106,7 +106,7 @@ def _h5(path: Path, names: list[str], desc: np.ndarray, fingerprint: str) -> Pat
     return path
 
 
-def test_h5_features_of_the_map_model_only(world, tmp_path: Path, capsys) -> None:
+def test_h5_features_of_the_map_model_only(world, tmp_path: Path, capsys, caplog) -> None:
     m_dir = build(world, tmp_path / "map")
     m = open_map(m_dir)
     desc = m.describe(world["new_paths"])
@@ -128,7 +128,19 @@ def test_h5_features_of_the_map_model_only(world, tmp_path: Path, capsys) -> Non
     assert main(["map", "add", str(m_dir), "--features", str(unknown)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all("different models" in e for e in err[:2]) and "no model fingerprint" in err[2]
+    # the file's descriptors were made already: --precision beside them is refused, not dropped
+    for command in ("query", "add"):
+        assert main(["map", command, str(m_dir), "--features", str(tmp_path / "new.h5"), "--precision", "bf16"]) == 2
+        assert "--precision bf16 is not used" in capsys.readouterr().err
     assert digest(m_dir) == before
+    # a file of the map's model made in another precision is allowed and said
+    made = _h5(tmp_path / "bf16.h5", names, desc, m.fingerprint)
+    import h5py
+
+    with h5py.File(made, "a") as fh:
+        fh.attrs["mrnetvlad_config"] = json.dumps(json.loads(fh.attrs["mrnetvlad_config"]) | {"precision": "bf16"})
+    assert main(["map", "query", str(m_dir), "--features", str(made)]) == 0
+    assert "described in bf16, map" in caplog.text
 
 
 def test_shards_merge_like_one_build(world, tmp_path: Path, capsys) -> None:

@@ -103,6 +103,11 @@ def test_export_refuses_what_it_cannot(tiny_checkpoint, tmp_path, capsys):
     assert cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "none", "--out", str(tmp_path / "a.onnx")]) == 2
     assert "resize: an exported graph has a fixed input size" in capsys.readouterr().err
     assert not (tmp_path / "a.onnx").exists()
+    from mrnetvlad.pipelines.export import main as export_main
+
+    with pytest.raises(MRNetVLADError, match="checkpoint: export needs a fitted model"):  # the API as the CLI
+        export_main({"resize": "64x48"}, tmp_path / "a.onnx")
+    assert not (tmp_path / "a.onnx").exists()
 
 
 def test_int8_missing_graph_names_the_command(tiny_checkpoint, tmp_path, capsys):

@@ -232,7 +232,7 @@ def test_rank_without_labels_and_exports(places, tmp_path):
     assert not (tmp_path / "self" / "matches.png").exists()
 
 
-def test_evaluate_features_one_parent_file_and_exports(places, tmp_path):
+def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog):
     """One h5 of the parent folder (names ``db/..``, ``query/..``) scored for a dataset of the two
     folders: images are found by their path relative to their own folder."""
     feats = tmp_path / "all.h5"
@@ -251,6 +251,25 @@ def test_evaluate_features_one_parent_file_and_exports(places, tmp_path):
     assert read_pairs(tmp_path / "k.txt", "kapture")[0][:2] == ("/data/places/query/00.png", "/data/places/db/00.png")
     code, _, err = run_cli(["evaluate", "--dataset", spec, "--features", f"{feats}", "--json", str(tmp_path / "x.json")])
     assert code == 2 and "Q" in err and "DATABASE.h5" in err
+    # settings the file fixed when it was made are refused, not dropped (the file holds BR, fp32)
+    for extra, name in ((["--precision", "bf16"], "precision"), (["--variant", "BR+MLR"], "variant"),
+                        (["--resize", "32x24"], "resize")):
+        code, _, err = run_cli(["evaluate", "--dataset", spec, "--features", f"{feats},{feats}", *extra, "--json",
+                                str(tmp_path / "y.json")])
+        assert code == 2 and f"{name}: feature file" in err and f"{' '.join(extra)} is not used" in err, err
+    assert not (tmp_path / "y.json").exists()
+    # the results record the files' precision, not the run's setting; queries made in another are said
+    import h5py
+
+    bf16 = tmp_path / "bf16.h5"
+    bf16.write_bytes(feats.read_bytes())
+    with h5py.File(bf16, "a") as fh:
+        fh.attrs["mrnetvlad_config"] = json.dumps(json.loads(fh.attrs["mrnetvlad_config"]) | {"precision": "bf16"})
+    code, _, err = run_cli(["evaluate", "--dataset", spec, "--features", f"{bf16},{feats}", "--precision", "auto",
+                            "--json", str(tmp_path / "p.json"), "--bootstrap", "0"])
+    assert code == 0 and "described in bf16, database" in caplog.text, err
+    config = json.loads((tmp_path / "p.json").read_text())["config"]
+    assert config["precision"] == "fp32" and config["query_precision"] == "bf16"
 
 
 def test_checkpoint_carries_the_fingerprint(tmp_path):

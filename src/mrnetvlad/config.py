@@ -109,6 +109,25 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
     return cls(**kwargs)
 
 
+# Fields of nested configs that have a command-line flag of their own (the rest are set as name=value).
+NESTED_FLAGS = {"cluster.seed": "--vocabulary-seed"}
+
+
+def changed(name: str, value: Any, default: Any) -> str | None:
+    """How setting ``name`` differs from its default, as a user set it (``--weights random``;
+    ``--vocabulary-seed 5`` or ``cluster.niter=3`` for a field of a nested config), or None."""
+    if value == default:
+        return None
+    if dataclasses.is_dataclass(value) and dataclasses.is_dataclass(default):
+        shown = []
+        for f in dataclasses.fields(value):
+            mine, theirs, key = getattr(value, f.name), getattr(default, f.name), f"{name}.{f.name}"
+            if mine != theirs:
+                shown.append(f"{NESTED_FLAGS[key]} {mine}" if key in NESTED_FLAGS else f"{key}={mine}")
+        return ", ".join(shown)
+    return f"--{name.replace('_', '-')} {value}"
+
+
 def to_dict(obj: Any) -> dict:
     """A dataclass as a plain, JSON-serialisable dict."""
     return dataclasses.asdict(obj)

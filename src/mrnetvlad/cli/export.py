@@ -14,8 +14,8 @@ def register(sub) -> None:
                        "an ONNX graph: float32 RGB (B, 3, H, W) in [0, 1] at the exported size -> L2-normalised "
                        "descriptor, dynamic batch. --int8-calibration DIR also writes NAME.int8.xml "
                        "(OpenVINO IR, convolutions quantised by NNCF on those images).")
-    p.add_argument("--checkpoint", help="mrnetvlad checkpoint (vocabulary and PCA included)")
-    p.add_argument("--weights", help="encoder weights, for a checkpoint-less model (needs a vocabulary)")
+    p.add_argument("--checkpoint", help="mrnetvlad checkpoint (encoder, vocabulary and PCA; a vocabulary of "
+                   "ImageNet weights becomes one with `mrnetvlad cluster --checkpoint-out`)")
     p.add_argument("--format", choices=["onnx"], help="graph format")
     add_variant_arg(p)
     p.add_argument("--resize", help="the graph's input size WxH")
@@ -25,7 +25,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="output .onnx file (default: beside the checkpoint, MODEL.VARIANT.WxH.onnx, where "
                    "--precision int8 finds the int8 graph)")
-    add_config_args(p, ExportConfig, "export")
+    add_config_args(p, ExportConfig, "export", required=("checkpoint",))
     p.set_defaults(func=run)
 
 

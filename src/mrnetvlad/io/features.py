@@ -226,6 +226,16 @@ class FeatureFile:
         """The name prefix the file was extracted with (``extract --prefix``; '' when none)."""
         return str((self.config or {}).get("prefix") or "")
 
+    @property
+    def precision(self) -> str:
+        """The encoder precision the descriptors were made in (:func:`precision_of`)."""
+        return precision_of(self.config)
+
+
+def precision_of(config: dict | None) -> str:
+    """The encoder precision recorded in a feature file's configuration (fp32 for files older than the setting)."""
+    return str((config or {}).get("precision") or "fp32")
+
 
 def load_features(path: str | Path) -> FeatureFile:
     """Read a whole h5 feature file (one error line naming it when it is missing or corrupt)."""

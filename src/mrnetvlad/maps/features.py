@@ -7,18 +7,32 @@ line when they differ).
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 
-from mrnetvlad.io.features import list_names, read_descriptors, read_fingerprint
+from mrnetvlad.io.features import (
+    list_names,
+    precision_of,
+    read_config,
+    read_descriptors,
+    read_fingerprint,
+)
 from mrnetvlad.maps.map import Map
 from mrnetvlad.models.fingerprint import check_same_model
 
+log = logging.getLogger(__name__)
+
 
 def read_feature_file(path: str | Path, m: Map) -> tuple[list[str], np.ndarray]:
-    """Names and descriptors of an h5 feature file made by ``m``'s model (refused otherwise)."""
+    """Names and descriptors of an h5 feature file made by ``m``'s model (refused otherwise; made
+    in another precision than the map's: allowed and said, as for images)."""
     path = Path(path)
     check_same_model(read_fingerprint(path), m.fingerprint, f"feature file {path}", f"map {m.root}")
+    made, built = precision_of(read_config(path)), m.manifest.get("precision", "fp32")
+    if made != built:
+        log.warning("feature file %s: described in %s, map %s in %s (allowed; descriptors differ slightly)", path,
+                    made, m.root, built)
     names = list_names(path)
     return names, read_descriptors(path, names)

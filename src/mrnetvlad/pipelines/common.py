@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mrnetvlad.config import parse_resize
+from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.describe import KeptLevels
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_model
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
@@ -83,7 +84,26 @@ class ModelSettings:
         ``scales`` a run resolved, or ``num_clusters`` for a fitted vocabulary)."""
         args = {"weights": self.weights, "checkpoint": self.checkpoint, "scales": self.scales, "resize": self.resize,
                 "skip_small_levels": self.skip_small_levels, "backbone": self.backbone, "precision": self.precision}
-        return make_model(**(args | overrides))
+        model = make_model(**(args | overrides))
+        self.check_checkpoint_settings(model)
+        return model
+
+    def check_checkpoint_settings(self, model: MRNetVLAD | None = None) -> None:
+        """Refuse what a checkpoint makes unused: its encoder replaces ``weights``; its vocabulary
+        (when fitted: known from the loaded ``model``) replaces ``vocabulary``, the k-means
+        settings and ``num_clusters``. Nothing to refuse without a checkpoint."""
+        if self.checkpoint is None:
+            return
+        held = {"weights": "its encoder"}
+        if model is not None and bool(model.pool.initialised):
+            held |= {"vocabulary": "its vocabulary", "cluster": "its vocabulary (no k-means runs)",
+                     "num_clusters": f"its vocabulary of {model.pool.num_clusters} centres"}
+        defaults = type(self)()
+        for name, what in held.items():
+            shown = changed(name, getattr(self, name), getattr(defaults, name)) if hasattr(self, name) else None
+            if shown is not None:
+                raise MRNetVLADError(f"{name}: checkpoint {self.checkpoint} holds {what}, so {shown} is not used; "
+                                     "leave it out")
 
 
 def ensure_vocabulary(

@@ -269,10 +269,17 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
     variant = str((dbf.config or {}).get("variant", "BR"))
     check_variant(variant)
+    if conf.variants not in (EvaluateConfig().variants, [variant]):
+        raise MRNetVLADError(f"variant: feature file {dbf.path} holds {variant} descriptors, so "
+                             f"{' '.join('--variant ' + v for v in conf.variants)} is not used; leave it out")
     root = common_folder([*dataset.queries, *dataset.database])
     q = qf.descriptors[match_names(dataset.queries, qf, "query", root)]
     db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]
     info = {"features": parts, "model": (dbf.config or {}).get("model"), "vocabulary": (dbf.config or {}).get("vocabulary"),
-            "fingerprints": {variant: dbf.fingerprint}}
+            "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint}}
+    if qf.precision != dbf.precision:  # allowed (same model), but said and recorded
+        log.warning("feature files: queries %s described in %s, database %s in %s (allowed; descriptors differ "
+                    "slightly)", qf.path, qf.precision, dbf.path, dbf.precision)
+        info["query_precision"] = qf.precision
     conf.variants = [variant]
     return {variant: MethodOutput(variant, q, db, info)}

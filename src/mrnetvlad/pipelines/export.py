@@ -45,8 +45,7 @@ INPUT, OUTPUT = "images", MAIN_OUTPUT
 class ExportConfig:
     """Settings of ``export``."""
 
-    checkpoint: str | None = None
-    weights: str = "auto"  # used only without a checkpoint (a model whose vocabulary is fitted)
+    checkpoint: str | None = None  # required: the exported model (its encoder, vocabulary and PCA)
     variant: str = "BR"
     resize: str | None = "640x480"
     scales: str | None = None
@@ -77,7 +76,8 @@ def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path
     if variant == "BR+SPC":
         raise MRNetVLADError("variant: BR+SPC is not exported (688k-D descriptors); export BR or BR+MLR")
     if not bool(model.pool.initialised):
-        raise MRNetVLADError("export: the model has no vocabulary; give --checkpoint (e.g. from `mrnetvlad cluster --checkpoint-out`)")
+        raise MRNetVLADError("export: the model has no fitted vocabulary; export a checkpoint that has one "
+                             "(e.g. from `mrnetvlad cluster --checkpoint-out`)")
     model = model.eval()
     model.set_precision("fp32")
     example = torch.rand(2, 3, size[1], size[0])
@@ -167,13 +167,12 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
     size = parse_resize(conf.resize)
     if size is None:
         raise MRNetVLADError("resize: an exported graph has a fixed input size; give --resize WxH")
-    if out is None:
-        if conf.checkpoint is None:
-            raise MRNetVLADError("export: give --out FILE.onnx (or --checkpoint, to write beside it)")
-        out = default_out(conf.checkpoint, conf.variant, size)
-    out = Path(out)
+    if conf.checkpoint is None:
+        raise MRNetVLADError("checkpoint: export needs a fitted model; give --checkpoint M.pth (`mrnetvlad cluster "
+                             "--checkpoint-out M.pth` makes one of ImageNet weights and a k-means vocabulary)")
+    out = Path(out) if out is not None else default_out(conf.checkpoint, conf.variant, size)
     check_writable_dir(out, "export")
-    model = make_model(conf.weights, conf.checkpoint, conf.scales, conf.resize)
+    model = make_model("auto", conf.checkpoint, conf.scales, conf.resize)
     export_onnx(model, conf.variant, size, out, conf.opset)
     result = {"onnx": str(out), "variant": conf.variant, "size": list(size), "dim": model.descriptor_dim(conf.variant)}
     if conf.int8_calibration is not None:

@@ -194,9 +194,17 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     return m
 
 
+def check_features_precision(conf: MapAddConfig | MapQueryConfig) -> None:
+    """A feature file's descriptors were made already: a ``precision`` beside it is refused, not dropped."""
+    if conf.features and conf.precision is not None:
+        raise MRNetVLADError(f"precision: feature file {conf.features} holds descriptors made already, so "
+                             f"--precision {conf.precision} is not used; leave it out")
+
+
 def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]) -> int:
     """Append images (or an h5 feature file of the map's model) to a map; returns how many."""
     conf = from_dict(MapAddConfig, conf)
+    check_features_precision(conf)
     m = open_map(map_path, precision=conf.precision)
     with m.writer():  # a second writer fails here, before any work
         if conf.features:
@@ -261,6 +269,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     if conf.rerank and conf.features:
         raise MRNetVLADError("map query --rerank: needs the query images (their patches are described from them), "
                              "not --features")
+    check_features_precision(conf)
     m = open_map(map_path, precision=conf.precision)
     seq = None
     if conf.sequence is not None:

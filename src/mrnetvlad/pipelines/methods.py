@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mrnetvlad.baselines import BASELINES
-from mrnetvlad.config import parse_resize
+from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.images import load_image
 from mrnetvlad.errors import MRNetVLADError
@@ -81,14 +81,25 @@ def uses_encoder(method: str) -> bool:
     return method in MODEL_METHODS or "encoder" in method_arguments(method)
 
 
-def ignored_settings(method: str) -> dict[str, str]:
+# The model settings an evaluation of feature files does not use (they were fixed when the files were made).
+FEATURE_FILE_IGNORES = ("weights", "checkpoint", "backbone", "scales", "resize", "skip_small_levels", "precision",
+                        "vocabulary", "cluster")
+
+
+def ignored_settings(method: str, conf=None) -> dict[str, str]:
     """The settings of an evaluation that ``method`` does not use, each with why: a run that sets
-    one away from its default is refused (:func:`check_settings`) rather than run without it."""
+    one away from its default is refused (:func:`check_settings`) rather than run without it.
+    With ``conf``, also those its ``features`` make unused (all the model's, unless ``rerank``
+    must describe patches with that model)."""
+    if conf is not None and getattr(conf, "features", None) and method in MODEL_METHODS and not conf.rerank:
+        why = f"feature files {conf.features} hold descriptors made already"
+        return dict.fromkeys(FEATURE_FILE_IGNORES, why)
     if method == "netvlad":
         return {"scales": "netvlad has one resolution (L=1)"}
     if method in MODEL_METHODS:
         return {}
     own = {"scales": f"{method} describes one resolution (no pyramid)", "vocabulary": f"{method} has no NetVLAD vocabulary",
+           "cluster": f"{method} fits no NetVLAD vocabulary",
            "features": f"{method} describes the images itself (feature files hold the model's descriptors)"}
     if uses_encoder(method):
         return own
@@ -99,12 +110,11 @@ def check_settings(method: str, conf) -> None:
     """Refuse a setting of ``conf`` (an evaluation's config) that ``method`` would ignore; fp32 and
     auto are every method's precision (auto picks fp32 where no encoder runs)."""
     defaults = type(conf)()
-    for name, why in ignored_settings(method).items():
+    for name, why in ignored_settings(method, conf).items():
         value = getattr(conf, name)
-        if value == getattr(defaults, name) or (name == "precision" and value in (None, "fp32", "auto")):
-            continue
-        flag = "--" + name.replace("_", "-")
-        raise MRNetVLADError(f"{name}: {why}, so {flag} {value} is not used; leave it out")
+        shown = changed(name, value, getattr(defaults, name))
+        if shown is not None and not (name == "precision" and value in (None, "fp32", "auto")):
+            raise MRNetVLADError(f"{name}: {why}, so {shown} is not used; leave it out")
 
 
 def check_method(method: str, variants: Sequence[str], conf=None) -> None:

@@ -102,13 +102,30 @@ def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
     return outs
 
 
+def method_config(conf: TableConfig, method: str, ds_name: str) -> EvaluateConfig:
+    """The evaluation of ``method`` on dataset ``ds_name`` in the table: every variant of it the
+    table has, and only the model settings the method uses (HOG runs no encoder, so one cache of
+    it serves every --weights/--precision). No --scales here: pyramid levels that do not fit the
+    resize are left out (warned, recorded)."""
+    all_rows = table_rows()
+    variants = sorted({v for m, v, _ in all_rows if m == method}, key=[r[1] for r in all_rows].index)
+    model = {"weights": conf.weights, "backbone": conf.backbone, "precision": conf.precision,
+             "checkpoint": conf.checkpoint}
+    model = {k: (getattr(EvaluateConfig, k) if k in ignored_settings(method) else v) for k, v in model.items()}
+    return EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=conf.resize.get(ds_name, "640x480"),
+                          **model, batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed,
+                          skip_small_levels=True)
+
+
 def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
     """Run the table; returns ``{dataset: {label: cell}}`` and writes ``table.md``/``table.png``."""
     conf = from_dict(TableConfig, conf)
     from mrnetvlad.pipelines.evaluate import method_descriptors
 
-    for m in conf.methods:
-        check_method(m, ["BR"])
+    for m in conf.methods:  # every method's settings refused or accepted before any work
+        ev = method_config(conf, m, conf.datasets[0] if conf.datasets else "corridor")
+        check_method(m, ev.variants, ev)
+        ev.check_checkpoint_settings()
     check_dataset_keys(conf)
     out = Path(out)
     check_writable_dir(out / "table.md", "table output")
@@ -121,21 +138,12 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
         if every > 1:  # the same indices on both sides keep aligned traverses aligned
             dataset = dataset.subset(range(0, dataset.num_queries, every), range(0, dataset.num_database, every),
                                      name=f"{dataset.name}/every{every}", meta={"subsample": every})
-        resize = conf.resize.get(ds_name, "640x480")
         cells[ds_name] = {}
         for method in conf.methods:
-            variants = sorted({v for m, v, _ in rows if m == method}, key=[r[1] for r in all_rows].index)
-            # each method gets the model settings it uses: HOG runs no encoder, so one cache of it
-            # serves every --weights/--precision; no --scales here: pyramid levels that do not fit
-            # the resize are left out (warned, recorded)
-            model = {"weights": conf.weights, "backbone": conf.backbone, "precision": conf.precision,
-                     "checkpoint": conf.checkpoint}
-            model = {k: (getattr(EvaluateConfig, k) if k in ignored_settings(method) else v) for k, v in model.items()}
-            ev = EvaluateConfig(dataset=ds_name, method=method, variants=variants, resize=resize, **model,
-                                batch_size=conf.batch_size, bootstrap=conf.bootstrap, seed=conf.seed,
-                                skip_small_levels=True)
+            ev = method_config(conf, method, ds_name)
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
-                   "variants": variants, "resize": resize, **model, "seed": conf.seed}
+                   "variants": ev.variants, "resize": ev.resize, "weights": ev.weights, "backbone": ev.backbone,
+                   "precision": ev.precision, "checkpoint": ev.checkpoint, "seed": conf.seed}
 
             def compute(ev=ev, dataset=dataset):
                 t0 = time.perf_counter()
