@@ -300,6 +300,11 @@ def _yaml_unknown_field(w: World, d: Path) -> list[str]:
     return ["train", "--config", str(d / "in" / "train.yaml"), "--out", str(d / "run")]
 
 
+def _demo_int8(w: World, d: Path) -> list[str]:
+    (d / "demo.yaml").write_text("precision: int8\n")
+    return ["demo", "--config", str(d / "demo.yaml"), "--out", str(d / "demo")]
+
+
 def _non_utf8_name(w: World, d: Path) -> list[str]:
     imgs = d / "in"
     save_png(imgs / "00.png", 0)
@@ -349,6 +354,8 @@ CASES: list[Case] = [
                        "--out", str(d / "out")], ("weights", "ck.pth holds its encoder", "--weights random")),
     Case("export-no-checkpoint", "export without --checkpoint (the graph needs a fitted model)",
          lambda w, d: ["export", "--resize", "64x48", "--out", str(d / "m.onnx")], ("checkpoint", "is required")),
+    Case("demo-int8", "demo with precision: int8 in its YAML (no checkpoint, so no int8 graphs)", _demo_int8,
+         ("precision", "demo fits its own vocabulary", "got 'int8'")),
     Case("features-precision", "evaluate --features with --precision bf16 (the files hold descriptors made already)",
          lambda w, d: ["evaluate", "--dataset", "corridor", "--features", f"{d / 'q.h5'},{d / 'db.h5'}", "--precision",
                        "bf16"], ("precision", "hold descriptors made already", "--precision bf16")),

@@ -215,3 +215,26 @@ def test_options_a_command_cannot_use_are_refused(argv, capsys):
         parse(argv)
     assert exc.value.code == 2
     assert "unrecognized arguments" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra,shown", [(["--scales", "1,2"], "--scales 1,2"), (["--backbone", "resnet50"], "--backbone resnet50"),
+                                         (["--preset", "nordland64-smoke"], "--preset nordland64-smoke"),
+                                         (["--out", "elsewhere"], "--out elsewhere")])
+def test_resumed_training_refuses_what_would_change_it(tmp_path, capsys, extra, shown):
+    """A resumed run keeps the settings it was started with; these were once dropped without a word."""
+    from mrnetvlad.cli.main import main
+
+    assert main(["train", "--resume", str(tmp_path / "run"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert f"{shown} is not used" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists() and not (tmp_path / "elsewhere").exists()
+
+
+@pytest.mark.parametrize("extra,msg", [(["--batch-size", "0"], "--batch-size: expected >= 1, got 0"),
+                                       (["--image-root", "/nonexistent/images"], "not a folder")])
+def test_serve_refuses_at_start_what_would_fail_each_request(tmp_path, capsys, extra, msg):
+    """Checked before the map is opened or a port bound (each query would have failed instead)."""
+    from mrnetvlad.cli.main import main
+
+    assert main(["serve", str(tmp_path / "map"), *extra]) == 2
+    assert msg in capsys.readouterr().err

@@ -72,3 +72,15 @@ def test_evaluate_method_hog_beats_random(data_dir, tmp_path, capsys):
 def test_method_errors(tmp_path, capsys, argv, msg):
     code = cli(["evaluate", "--dataset", "vprbench:" + str(tmp_path), *argv])
     assert code == 2 and msg in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("conf,msg", [
+    ({"precision": "int8"}, r"BR\+SPC is not exported to int8"),  # the API too; the CLI's choices refuse it
+    ({"methods": ["hog", "gem"], "checkpoint": "ck.pth", "precision": "bf16", "weights": "random"}, "holds its encoder"),
+])
+def test_table_refuses_before_any_method_runs(tmp_path, conf, msg):
+    from mrnetvlad.errors import MRNetVLADError
+
+    with pytest.raises(MRNetVLADError, match=msg):
+        main(conf, tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -161,7 +161,7 @@ def test_our_files_read_by_hlocs_rules(two_files, places, tmp_path):
     assert not any(a == b for a, b in _hloc_pairs(plain_q, [plain_db], 2))
 
 
-def test_pairs_self_and_fingerprint_rules(two_files, places, tmp_path):
+def test_pairs_self_and_fingerprint_rules(two_files, places, tmp_path, caplog):
     db = two_files["db"]
     # the same file: a query is never paired with itself
     pairs.main({"top_k": 3}, db, db, tmp_path / "self.txt")
@@ -172,6 +172,12 @@ def test_pairs_self_and_fingerprint_rules(two_files, places, tmp_path):
     copy.write_bytes(db.read_bytes())
     res = pairs.main({"top_k": 1}, copy, db, tmp_path / "copy.txt")
     assert res["colliding_names"] == N and all(a == b for a, b in read_pairs(tmp_path / "copy.txt"))
+    assert "described in" not in caplog.text
+    # the same model in another precision: paired, and said
+    with h5py.File(copy, "a") as fh:
+        fh.attrs["mrnetvlad_config"] = json.dumps(json.loads(fh.attrs["mrnetvlad_config"]) | {"precision": "bf16"})
+    pairs.main({"top_k": 1}, copy, db, tmp_path / "copy.txt")
+    assert "described in bf16, database" in caplog.text
     # another model (vocabulary fitted on the queries): refused with one line
     other = tmp_path / "other.h5"
     assert run_cli(["extract", str(places / "query"), "--out", str(other), *MODEL])[0] == 0

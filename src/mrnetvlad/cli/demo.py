@@ -7,7 +7,7 @@ from pathlib import Path
 from mrnetvlad.cli.common import add_config_args, add_vocabulary_seed_arg, conf_from_args
 from mrnetvlad.config import VARIANTS
 from mrnetvlad.models.backbones import backbone_names
-from mrnetvlad.models.precision import COMMAND_PRECISIONS
+from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.demo import DemoConfig
 
 
@@ -23,7 +23,7 @@ def register(sub) -> None:
     p.add_argument("--backbone", choices=backbone_names(), help="encoder (default vgg16)")
     p.add_argument("--grid-variant", choices=list(VARIANTS),
                    help="variant drawn in matches.png (default: BR+MLR)")
-    p.add_argument("--precision", choices=list(COMMAND_PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto")
+    p.add_argument("--precision", choices=list(PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto (int8 needs a checkpoint's exported graphs; the demo fits its own vocabulary)")
     add_vocabulary_seed_arg(p)
     add_config_args(p, DemoConfig, "demo")
     p.set_defaults(func=run)

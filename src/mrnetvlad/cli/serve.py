@@ -39,9 +39,12 @@ def run(args) -> int:
 
     if args.max_upload_mb <= 0:
         raise MRNetVLADError(f"--max-upload-mb: expected > 0, got {args.max_upload_mb}")
-    for flag, value in (("--max-top-k", args.max_top_k), ("--max-rerank-k", args.max_rerank_k)):
-        if value < 1:
+    for flag, value in (("--max-top-k", args.max_top_k), ("--max-rerank-k", args.max_rerank_k),
+                        ("--batch-size", args.batch_size)):
+        if value < 1:  # refused at start, not as a failing request later
             raise MRNetVLADError(f"{flag}: expected >= 1, got {value}")
+    if args.image_root is not None and not Path(args.image_root).is_dir():
+        raise MRNetVLADError(f"--image-root {args.image_root}: not a folder (the map's images, for thumbnails)")
     m = open_map(args.map, precision=args.precision)
     settings = ServiceSettings(max_upload_bytes=int(args.max_upload_mb * 1024 * 1024), max_top_k=args.max_top_k,
                                max_rerank_k=args.max_rerank_k,

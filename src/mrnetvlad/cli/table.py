@@ -18,7 +18,7 @@ from mrnetvlad.cli.common import (
 )
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import backbone_names
-from mrnetvlad.models.precision import COMMAND_PRECISIONS
+from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.methods import method_names
 from mrnetvlad.pipelines.table import TableConfig
 
@@ -44,7 +44,7 @@ def register(sub) -> None:
     p.add_argument("--weights", help="encoder weights (see `mrnetvlad extract --help`)")
     p.add_argument("--checkpoint", default=None, help="trained checkpoint for the netvlad/mrnetvlad rows")
     p.add_argument("--backbone", choices=backbone_names(), help="encoder of the model rows (default vgg16)")
-    p.add_argument("--precision", choices=list(COMMAND_PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto")
+    p.add_argument("--precision", choices=list(PRECISIONS), help="encoder arithmetic: fp32, bf16 or auto (int8 graphs are exported from a checkpoint per variant: use extract/evaluate)")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the intervals")
     add_config_args(p, TableConfig, "table")
     p.set_defaults(func=run)

@@ -41,9 +41,15 @@ def run(args) -> int:
     from mrnetvlad.training.distributed import distributed_context
 
     if args.resume is not None:
+        # a resumed run keeps the settings and model it was started with: what would change them is refused
+        fixed = {"--config": args.config, "--preset": args.preset, "--scales": vars(args).pop("model.scales"),
+                 "--backbone": vars(args).pop("model.backbone"),
+                 "--out": None if args.out is None or Path(args.out).resolve() == Path(args.resume).resolve() else args.out}
+        given = [f"{flag} {value}" for flag, value in fixed.items() if value is not None]
+        if given:
+            raise MRNetVLADError(f"train --resume {args.resume}: the run keeps the settings it was started with "
+                                 f"(its last.pth), so {', '.join(given)} is not used; leave it out")
         base = read_train_config(Path(args.resume) / "last.pth")
-        for fixed in ("model.scales", "model.backbone"):  # a resumed run keeps the model it was trained with
-            vars(args).pop(fixed)
         conf = conf_from_args(TrainConfig, args, base=base)
         out = Path(args.resume)
     else:

@@ -15,7 +15,9 @@ from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.describe import KeptLevels
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_model
+from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
@@ -124,3 +126,14 @@ def ensure_vocabulary(
     log.info("no trained vocabulary: k-means on %d database images", len(images))
     _, kept = build_vocabulary(model, images, conf, cache_file=cache_file, keep_levels=keep_levels, progress=progress)
     return KeptLevels(kept, model) if kept else None
+
+
+def load_feature_pair(queries: str | Path, database: str | Path) -> tuple[FeatureFile, FeatureFile]:
+    """The query and database feature files of one run, refused unless one model made both; made
+    in two precisions is allowed (descriptors differ slightly) and said once."""
+    qf, dbf = load_features(queries), load_features(database)
+    check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
+    if qf.precision != dbf.precision:
+        log.warning("feature files: queries %s described in %s, database %s in %s (allowed; descriptors differ "
+                    "slightly)", qf.path, qf.precision, dbf.path, dbf.precision)
+    return qf, dbf

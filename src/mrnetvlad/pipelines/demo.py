@@ -24,6 +24,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.report import format_table
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import check_writable_dir
+from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, model_descriptors, score_outputs
 from mrnetvlad.pipelines.methods import MethodOutput
 from mrnetvlad.training.clustering import ClusterConfig
@@ -54,6 +55,9 @@ class DemoConfig:
     def validate(self) -> None:
         for v in self.variants:
             check_variant(v)
+        if self.precision not in PRECISIONS:  # int8 runs graphs exported from a checkpoint; the demo has none
+            raise MRNetVLADError(f"precision: the demo fits its own vocabulary (no checkpoint to export int8 graphs "
+                                 f"from); expected one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.grid_variant is not None and self.grid_variant not in self.variants:
             raise MRNetVLADError(f"grid_variant: {self.grid_variant!r} is not one of the variants evaluated "
                                  f"({', '.join(self.variants)})")

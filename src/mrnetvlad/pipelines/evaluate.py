@@ -28,11 +28,16 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation import writer
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.features import FeatureFile, load_features
+from mrnetvlad.io.features import FeatureFile
 from mrnetvlad.io.names import common_folder, relative_names
-from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
-from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
+from mrnetvlad.pipelines.common import (
+    ModelSettings,
+    ensure_vocabulary,
+    load_feature_pair,
+    seed_everything,
+)
 from mrnetvlad.pipelines.loop_closure import (
     LoopClosureConfig,
     check_loop_closure,
@@ -265,8 +270,7 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     parts = [p.strip() for p in str(conf.features).split(",")]
     if len(parts) != 2 or not all(parts):
         raise MRNetVLADError(f"features {conf.features!r}: expected QUERIES.h5,DATABASE.h5")
-    qf, dbf = (load_features(p) for p in parts)
-    check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
+    qf, dbf = load_feature_pair(*parts)
     variant = str((dbf.config or {}).get("variant", "BR"))
     check_variant(variant)
     if conf.variants not in (EvaluateConfig().variants, [variant]):
@@ -277,9 +281,7 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]
     info = {"features": parts, "model": (dbf.config or {}).get("model"), "vocabulary": (dbf.config or {}).get("vocabulary"),
             "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint}}
-    if qf.precision != dbf.precision:  # allowed (same model), but said and recorded
-        log.warning("feature files: queries %s described in %s, database %s in %s (allowed; descriptors differ "
-                    "slightly)", qf.path, qf.precision, dbf.path, dbf.precision)
+    if qf.precision != dbf.precision:  # allowed and said (load_feature_pair); recorded
         info["query_precision"] = qf.precision
     conf.variants = [variant]
     return {variant: MethodOutput(variant, q, db, info)}

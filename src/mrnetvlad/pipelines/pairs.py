@@ -21,9 +21,8 @@ import numpy as np
 from mrnetvlad.config import from_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.features import load_features
 from mrnetvlad.io.pairs import PairRow, pair_format, write_pairs
-from mrnetvlad.models.fingerprint import check_same_model
+from mrnetvlad.pipelines.common import load_feature_pair
 from mrnetvlad.retrieval.search import search_with_info
 
 log = logging.getLogger(__name__)
@@ -77,8 +76,7 @@ def main(conf: PairsConfig | dict | None, queries: Path, database: Path, out: Pa
     conf = from_dict(PairsConfig, conf)
     pair_format(conf.format)
     check_writable_dir(Path(out), "pairs file")
-    qf, dbf = load_features(queries), load_features(database)
-    check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
+    qf, dbf = load_feature_pair(queries, database)
     same_file = os.path.samefile(qf.path, dbf.path)
     ranking = rank(qf.names, qf.descriptors, dbf.names, dbf.descriptors, conf.top_k, same_file, conf.index,
                    conf.index_params)

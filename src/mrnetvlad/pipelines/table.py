@@ -23,6 +23,7 @@ from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir
+from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
 from mrnetvlad.pipelines.methods import (
     MethodOutput,
@@ -122,6 +123,9 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
     conf = from_dict(TableConfig, conf)
     from mrnetvlad.pipelines.evaluate import method_descriptors
 
+    if conf.precision not in PRECISIONS:  # int8 graphs are per variant, and BR+SPC has none
+        raise MRNetVLADError(f"precision: the table runs every variant (BR+SPC is not exported to int8); expected "
+                             f"one of {', '.join(PRECISIONS)}, got {conf.precision!r}")
     for m in conf.methods:  # every method's settings refused or accepted before any work
         ev = method_config(conf, m, conf.datasets[0] if conf.datasets else "corridor")
         check_method(m, ev.variants, ev)
