@@ -143,7 +143,7 @@ def test_h5_features_of_the_map_model_only(world, tmp_path: Path, capsys, caplog
     assert "described in bf16, map" in caplog.text
 
 
-def test_shards_merge_like_one_build(world, tmp_path: Path, capsys) -> None:
+def test_shards_merge_like_one_build(world, tmp_path: Path, capsys, caplog) -> None:
     whole = open_map(build(world, tmp_path / "whole"))
     parts = [build(world, tmp_path / f"s{i}", "--shard", f"{i}/3") for i in (0, 2)]
     capsys.readouterr()
@@ -156,6 +156,14 @@ def test_shards_merge_like_one_build(world, tmp_path: Path, capsys) -> None:
     merged = open_map(tmp_path / "merged")
     assert merged.names() == whole.names() and merged.fingerprint == whole.fingerprint
     np.testing.assert_array_equal(np.asarray(merged.descriptors()), np.asarray(whole.descriptors()))
+    assert "map merge: the parts'" not in caplog.text
+    # parts stored or thresholded differently: merged without rounding or a borrowed threshold, and said
+    odd = build(world, tmp_path / "s1f", "--shard", "1/3", "--float32", "--threshold", "0.5")
+    assert main(["map", "merge", str(parts[0]), str(odd), str(parts[2]), "--out", str(tmp_path / "mixed")]) == 0
+    mixed = open_map(tmp_path / "mixed")
+    assert mixed.manifest["dtype"] == "float32" and mixed.threshold is None
+    assert "descriptor dtypes differ (float16, float32)" in caplog.text and "accept thresholds differ" in caplog.text
+    np.testing.assert_array_equal(np.asarray(mixed.descriptors())[3:6], np.asarray(open_map(odd).descriptors()))
     assert main(["map", "build", str(world["refs"]), "--out", str(tmp_path / "x"), "--shard", "0/2", *TINY]) == 2
     assert "--checkpoint" in capsys.readouterr().err
 

@@ -33,6 +33,7 @@ from mrnetvlad.maps.patches import (
     read_patches,
     read_pca,
 )
+from mrnetvlad.maps.sequence import sequence_thresholds
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
 from mrnetvlad.retrieval.search import build_index, resolve_index_config
@@ -188,13 +189,43 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
             seen[n] = m.root
     patches = merged_patches(maps, Path(out))
     model = load_map_model(first.root, first.manifest)
-    descriptors = np.concatenate([np.asarray(m.descriptors()) for m in maps])
+    descriptors = np.concatenate([np.asarray(m.descriptors(), dtype=np.float32) for m in maps])
     rows = [r for m in maps for r in m.rows()]
-    thresholds = {m.threshold for m in maps}
+    settings = merged_settings(maps)
     return create_map(out, model, first.variant, [r["name"] for r in rows], descriptors,
-                      [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, first.manifest["dtype"],
-                      first.manifest.get("image_root"), None, thresholds.pop() if len(thresholds) == 1 else None,
-                      precision=first.manifest.get("precision", "fp32"), patches=patches)
+                      [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, settings["dtype"],
+                      settings["image_root"], None, settings["threshold"], precision=settings["precision"],
+                      patches=patches)
+
+
+def merged_settings(maps: Sequence[Map]) -> dict:
+    """The merged map's storage dtype, image folder, accept threshold and precision. Where the
+    parts differ it is said once: float32 is kept if any part stores it (nothing rounded), no
+    threshold (one part's would be applied to all), the first part's image folder and precision.
+    Sequence thresholds are not carried over (said when a part has one)."""
+    def values(get) -> list:
+        return list(dict.fromkeys(get(m) for m in maps))
+
+    def said(what: str, got: list, then: str) -> None:
+        log.warning("map merge: the parts' %s differ (%s); %s", what, ", ".join(map(str, got)), then)
+
+    out = {"dtype": values(lambda m: m.manifest["dtype"]), "image_root": values(lambda m: m.manifest.get("image_root")),
+           "threshold": values(lambda m: m.threshold), "precision": values(lambda m: m.manifest.get("precision", "fp32"))}
+    if len(out["dtype"]) > 1:
+        said("descriptor dtypes", out["dtype"], "the merged map stores float32")
+        out["dtype"] = ["float32"]
+    if len(out["threshold"]) > 1:
+        said("accept thresholds", out["threshold"], "the merged map has none (set one: mrnetvlad map threshold)")
+        out["threshold"] = [None]
+    if len(out["image_root"]) > 1:
+        said("image folders", out["image_root"], f"thumbnails use {out['image_root'][0]} (serve --image-root)")
+    if any(sequence_thresholds(m) for m in maps):
+        log.warning("map merge: the parts' sequence thresholds are not carried over; set them on the merged map "
+                    "(mrnetvlad map threshold --sequence L --score S)")
+    if len(out["precision"]) > 1:
+        said("precisions", out["precision"], f"the merged map records {out['precision'][0]} (descriptors differ "
+             "slightly)")
+    return {k: v[0] for k, v in out.items()}
 
 
 def merged_patches(maps: Sequence[Map], out: Path) -> PatchData | None:
