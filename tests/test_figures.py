@@ -51,3 +51,15 @@ def test_cluster_assignment_plot(tiny_vprbench, tmp_path):
     assert out.read_bytes()[:4] == b"\x89PNG" and out.stat().st_size > 5000
     assert cli(["plot", "clusters", str(tiny_vprbench / "query" / "000.png"), "--weights", "random",
                 "--resize", "64x48", "--scales", "1,2", "--out", str(tmp_path / "y.png")]) == 2
+
+
+def test_cluster_plot_refuses_a_database_beside_a_fitted_checkpoint(tiny_vprbench, tmp_path, capsys):
+    """The checkpoint's vocabulary is drawn: a --database to fit one was once dropped without a word."""
+    from tests.maps_fixtures import tiny_checkpoint
+
+    ckpt = tiny_checkpoint(tmp_path / "ck.pth", sorted((tiny_vprbench / "ref").glob("*.png")))
+    argv = ["plot", "clusters", str(tiny_vprbench / "query" / "000.png"), "--checkpoint", str(ckpt), "--resize", "64x48"]
+    assert cli([*argv, "--database", str(tiny_vprbench / "ref"), "--out", str(tmp_path / "c.png")]) == 2
+    assert "ck.pth holds its vocabulary, so --database is not used" in capsys.readouterr().err
+    assert not (tmp_path / "c.png").exists()
+    assert cli([*argv, "--out", str(tmp_path / "c.png")]) == 0 and (tmp_path / "c.png").is_file()

@@ -95,6 +95,9 @@ def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path,
     check_writable_dir(out, "figure")
     model = make_model(weights, checkpoint, scales, resize, skip_small_levels=skip_small_levels, backbone=backbone,
                        precision=precision).eval()
+    if bool(model.pool.initialised) and database:  # refused, not dropped
+        raise MRNetVLADError(f"database: checkpoint {checkpoint} holds its vocabulary, so --database is not used; "
+                             "leave it out")
     if not bool(model.pool.initialised):
         if not database:
             raise MRNetVLADError("cluster plot: no trained vocabulary; give --checkpoint or --database DIR to fit one")
