@@ -83,6 +83,15 @@ def test_fit_pca_on_a_checkpoint_of_an_untrained_run(tmp_path):
     data = read_checkpoint(best)
     assert data["whitening"] == {"BR": [4 * 512, 3], "BR_MLR": [4 * 512, 3]}
     assert json.loads(data["train_config"]) == recorded  # the record survives the PCA append
+    # --frames picks rows of the recorded training set (it was once replaced by the recorded frames)
+    from mrnetvlad.pipelines import fit_pca
+
+    res = fit_pca.main({"frames": [0, 4], "dim": 2, "variants": ["BR"]}, best, tmp_path / "f.pth", progress=False)
+    assert res["train_database"] == 4 and res["dataset"] == spec
+    # --scales with no multi-resolution variant to fit is refused, nothing written
+    assert cli(["fit-pca", "--checkpoint", str(best), "--variant", "BR", "--scales", "1,2", "--out",
+                str(tmp_path / "g.pth")]) == 2
+    assert not (tmp_path / "g.pth").exists()
 
 
 def test_read_train_config_refuses_a_checkpoint_without_one(tmp_path):

@@ -37,13 +37,17 @@ def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Pa
         conf.dataset, conf.frames, conf.dim, tuple(conf.variants), conf.scales, conf.batch_size)
     from mrnetvlad.pipelines.train import load_split
 
+    if scales is not None and "BR+MLR" not in variants:  # refused, not dropped
+        raise MRNetVLADError(f"scales: only {', '.join(variants)} is fitted (one resolution), so --scales {scales} is "
+                             "not used; leave it out")
     data = read_checkpoint(checkpoint)
     if dataset is None:
         tc = data.get("train_config")
         if not isinstance(tc, str):
             raise MRNetVLADError(f"checkpoint {checkpoint}: records no training set; pass --dataset (a training set)")
         tc = json.loads(tc)
-        dataset, frames = tc["dataset"], tc.get("frames")
+        # --frames picks rows of the checkpoint's training set (it was once replaced by the recorded ones)
+        dataset, frames = tc["dataset"], frames if frames is not None else tc.get("frames")
         scales = scales or tc.get("test_scales")
     train_set = load_split(dataset, frames)
     model = load_checkpoint(checkpoint)
