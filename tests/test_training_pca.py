@@ -83,7 +83,7 @@ def test_fit_pca_on_a_checkpoint_of_an_untrained_run(tmp_path):
     data = read_checkpoint(best)
     assert data["whitening"] == {"BR": [4 * 512, 3], "BR_MLR": [4 * 512, 3]}
     assert json.loads(data["train_config"]) == recorded  # the record survives the PCA append
-    # --frames picks rows of the recorded training set (it was once replaced by the recorded frames)
+    # --frames picks rows of the recorded training dataset (it was once replaced by the recorded frames)
     from mrnetvlad.pipelines import fit_pca
 
     res = fit_pca.main({"frames": [0, 4], "dim": 2, "variants": ["BR"]}, best, tmp_path / "f.pth", progress=False)

@@ -16,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", type=Path, required=True, help="trained mrnetvlad checkpoint")
     p.add_argument("--out", type=Path, default=None, help="output checkpoint (default: replace --checkpoint atomically)")
     p.add_argument("--dataset", default=None, help="training dataset spec (default: the checkpoint's training set)")
-    p.add_argument("--frames", type=parse_frames, default=None, help="START:STOP[:STEP] of the training set")
+    p.add_argument("--frames", type=parse_frames, default=None, help="START:STOP[:STEP]: the rows of the training dataset used (default: the checkpoint's training frames)")
     p.add_argument("--dim", type=int, help="output dimension")
     p.add_argument("--variant", dest="variants", action="append", choices=list(VARIANTS),
                    help="variants to fit, repeatable (default: BR and BR+MLR)")

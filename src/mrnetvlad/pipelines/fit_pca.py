@@ -46,7 +46,7 @@ def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Pa
         if not isinstance(tc, str):
             raise MRNetVLADError(f"checkpoint {checkpoint}: records no training set; pass --dataset (a training set)")
         tc = json.loads(tc)
-        # --frames picks rows of the checkpoint's training set (it was once replaced by the recorded ones)
+        # --frames picks rows of the checkpoint's training dataset (it was once replaced by the recorded frames)
         dataset, frames = tc["dataset"], frames if frames is not None else tc.get("frames")
         scales = scales or tc.get("test_scales")
     train_set = load_split(dataset, frames)
