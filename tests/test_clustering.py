@@ -33,8 +33,12 @@ def test_cached_vocabulary_gives_the_same_layer(tmp_path):
     # another setting (scales) does not reuse the cache, nor replace it: refused
     before = (tmp_path / "v.npz").read_bytes()
     c = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 48]})
-    with pytest.raises(MRNetVLADError, match="fitted on other scales; it is never replaced"):
+    with pytest.raises(MRNetVLADError, match="fitted on other scales; it is never replaced: pass it as --vocabulary"):
         build_vocabulary(c, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
+    # the way out is the command's own (cluster has no --vocabulary: it writes its cache to --out)
+    with pytest.raises(MRNetVLADError, match="never replaced: write the new one to another --out"):
+        build_vocabulary(c, paths, conf, cache_file=tmp_path / "v.npz", progress=False,
+                         hint="write the new one to another --out, or delete it")
     assert (tmp_path / "v.npz").read_bytes() == before
     # fitted on other images: refused too
     with pytest.raises(MRNetVLADError, match="fitted on other images"):
@@ -110,3 +114,19 @@ def test_sampling_settings_decide_how_many_features_are_clustered(tmp_path, monk
     model = MRNetVLAD({"num_clusters": 4, "scales": "1,2", "resize": [128, 96]})  # 6x8 + 3x4 = 60 positions
     build_vocabulary(model, paths, conf, progress=False)
     assert seen == [(expected, 512)]
+
+
+def test_cluster_command_refuses_its_own_cache_of_other_settings(tmp_path, capsys):
+    """``cluster --out v.npz`` again with other settings: refused with cluster's own way out."""
+    from mrnetvlad.cli.main import main
+
+    write_random_images(tmp_path / "q", 4)
+    write_random_images(tmp_path / "d", 4, seed=1)
+    base = ["cluster", "--dataset", f"traverses:{tmp_path / 'q'},{tmp_path / 'd'},0", "--out", str(tmp_path / "v.npz"),
+            "--weights", "random", "--resize", "64x48", "--num-clusters", "4", "--niter", "3"]
+    assert main([*base, "--scales", "1,2"]) == 0
+    before = (tmp_path / "v.npz").read_bytes()
+    assert main([*base, "--scales", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "fitted on other scales; it is never replaced: write the new one to another --out" in err
+    assert (tmp_path / "v.npz").read_bytes() == before

@@ -43,7 +43,8 @@ def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | P
     ds = load_split(dataset, frames)
     model = load_model(weights=model_conf.weights, config=model_conf)
     model.set_precision(conf.precision)
-    alpha, _ = build_vocabulary(model, ds.database, cluster or ClusterConfig(), cache_file=out, progress=progress)
+    alpha, _ = build_vocabulary(model, ds.database, cluster or ClusterConfig(), cache_file=out, progress=progress,
+                                hint="write the new one to another --out, or delete it")
     if checkpoint_out is not None:
         save_checkpoint(model, checkpoint_out, vocabulary_precision=model.precision)
     return {"vocabulary": str(out), "alpha": alpha, "num_images": ds.num_database, "precision": model.precision,

@@ -204,6 +204,10 @@ def prefix_level_batches(model: MRNetVLAD, prefix: PrefixCache, batch_size: int)
     return batches
 
 
+# A training run's vocabulary cache (its config's ``vocabulary``) fitted on other images or settings.
+TRAIN_HINT = "set vocabulary to another file for the new one, or delete it"
+
+
 def vocabulary_from_prefix(model: MRNetVLAD, prefix: PrefixCache, paths: Sequence[Path], conf, progress: bool = True,
                            cache_file: str | Path | None = None) -> float | list[float]:
     """k-means vocabulary exactly like :func:`build_vocabulary`, its features from the prefix cache."""
@@ -211,14 +215,16 @@ def vocabulary_from_prefix(model: MRNetVLAD, prefix: PrefixCache, paths: Sequenc
     if model.config.scale_clusters is not None:  # shared-vocabulary keys unchanged
         key += f":scale_clusters={list(model.config.scale_clusters)}"
     alpha, _ = build_vocabulary(model, paths, conf, cache_file=cache_file, progress=progress,
-                                level_batches=prefix_level_batches(model, prefix, conf.batch_size), cache_key=key)
+                                level_batches=prefix_level_batches(model, prefix, conf.batch_size), cache_key=key,
+                                hint=TRAIN_HINT)
     return alpha
 
 
 def fit_vocabulary(model: MRNetVLAD, conf: TrainConfig, train_set: Dataset, prefix: PrefixCache | None, progress: bool = True) -> None:
     """Initialise the vocabulary on the training database (cached in ``conf.vocabulary``)."""
     if prefix is None:
-        build_vocabulary(model, train_set.database, conf.cluster, cache_file=conf.vocabulary, progress=progress)
+        build_vocabulary(model, train_set.database, conf.cluster, cache_file=conf.vocabulary, progress=progress,
+                         hint=TRAIN_HINT)
     else:
         vocabulary_from_prefix(model, prefix, train_set.database, conf.cluster, progress, cache_file=conf.vocabulary)
 

@@ -191,11 +191,17 @@ def _say_precision(model, data, source: str | Path) -> None:
         log.info("vocabulary %s: fitted on %s features, describing in %s", source, fitted, model.precision)
 
 
-def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> float | list[float] | None:
+# What a command that describes images can do with a cache fitted on other images or settings.
+DESCRIBE_HINT = "pass it as --vocabulary to describe these images with it, or delete it to fit a new one"
+
+
+def load_cached_vocabulary(model, cache_file: str | Path | None, key: str,
+                           hint: str = DESCRIBE_HINT) -> float | list[float] | None:
     """Initialise from ``cache_file`` if it was made with ``key``; returns alpha (None: no file).
 
     A cache is never replaced: one made with another key (other images or settings) or that
-    cannot be read is refused with one line saying how to use it anyway or how to fit anew.
+    cannot be read is refused with one line saying how to use it anyway or how to fit anew
+    (``hint``: the command's own way, e.g. ``cluster``'s "write it to another --out").
     Shared vocabulary: ``centroids``, ``alpha``. Scale-specific: ``num_levels`` and, per level
     ``l``, ``centroids_l``, ``alpha_l`` (the alphas are returned as a list).
     """
@@ -207,7 +213,7 @@ def load_cached_vocabulary(model, cache_file: str | Path | None, key: str) -> fl
             if stored != key:
                 raise MRNetVLADError(
                     f"vocabulary cache {cache_file}: was fitted on other {_key_difference(stored, key)}; it is never "
-                    "replaced: pass it as --vocabulary to describe these images with it, or delete it to fit a new one"
+                    f"replaced: {hint}"
                 )
             alpha = _init_from_file(model, data, cache_file)
             _say_precision(model, data, cache_file)
@@ -273,6 +279,7 @@ def build_vocabulary(
     keep_budget_bytes: int = 2 * 1024**3,
     level_batches: Callable[[Sequence[Path]], Iterable[tuple[list[int], list[torch.Tensor]]]] | None = None,
     cache_key: str | None = None,
+    hint: str = DESCRIBE_HINT,
 ) -> tuple[float | list[float], dict[int, list[torch.Tensor]]]:
     """Fit the model's vocabulary on ``paths`` (database images) and initialise its layer.
 
@@ -289,6 +296,7 @@ def build_vocabulary(
             paths yielding ``(indices, levels)`` batches (default: decode + ``encode_levels``;
             training passes its frozen-prefix cache).
         cache_key: identifies the settings in the cache (default: derived from model and conf).
+        hint: what the refusal of a cache fitted on other images or settings tells the user to do.
 
     Returns:
         ``(alpha, {image index: levels})``; for a scale-specific vocabulary alpha is the list of
@@ -300,7 +308,7 @@ def build_vocabulary(
     if not paths:
         raise MRNetVLADError("vocabulary: no images to cluster")
     key = cache_key or _cache_key(model, paths, conf)
-    alpha = load_cached_vocabulary(model, cache_file, key)
+    alpha = load_cached_vocabulary(model, cache_file, key, hint)
     if alpha is not None:
         return alpha, {}
     rng = np.random.default_rng(conf.seed)
