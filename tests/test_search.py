@@ -124,6 +124,13 @@ def test_resolve_ivfpq_auto_config():
         resolve_index_config("ivfpq", 100, 8, {"bogus": 1})
     with pytest.raises(MRNetVLADError, match="must divide"):
         resolve_index_config("ivfpq", 100, 8, {"m": 3})
+    # settings exact search would drop (it probes no lists, re-ranks and trains nothing) are refused
+    with pytest.raises(MRNetVLADError, match=r"exact search takes no k_factor, nprobe, so --index-param k_factor=2 "
+                                             r"--index-param nprobe=4 is not used"):
+        resolve_index_config("flat", 100, 8, {"nprobe": 4, "k_factor": 2})
+    db = np.random.default_rng(0).standard_normal((64, 8)).astype(np.float32)
+    with pytest.raises(MRNetVLADError, match="nprobe applies only to an IVF index"):  # was set in a try/except: pass
+        search_with_info(db, db[:2], 3, index="HNSW8", index_params={"nprobe": 4})
 
 
 def test_resolve_ivfpq_refine_config():

@@ -169,6 +169,11 @@ def resolve_index_config(
     factory, nprobe, k_factor = plan.factory, plan.nprobe, plan.k_factor
     if params:
         raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")
+    unused = sorted(set(index_params or {}) & {"nprobe", "k_factor", "seed", "max_train"}) if factory == "Flat" else []
+    if unused:  # exact search is streamed: no lists to probe, nothing re-ranked, nothing trained
+        raise MRNetVLADError(f"index '{name}': exact search takes no {', '.join(unused)}, so "
+                             f"{' '.join(f'--index-param {k}={index_params[k]}' for k in unused)} is not used; "
+                             "leave it out")
     if nprobe is None and factory.upper().startswith("IVF"):
         nprobe = 16
     return {
@@ -218,8 +223,8 @@ def build_index(
     if cfg["nprobe"] is not None:
         try:
             faiss.extract_index_ivf(fidx).nprobe = cfg["nprobe"]
-        except RuntimeError:
-            pass
+        except RuntimeError:  # nprobe is only ever set for IVF factories unless it was asked for
+            raise MRNetVLADError(f"index '{cfg['factory']}': nprobe applies only to an IVF index") from None
     if cfg["k_factor"] is not None:
         if not isinstance(fidx, faiss.IndexRefine):
             raise MRNetVLADError(f"index '{cfg['factory']}': k_factor applies only to a re-ranking (Refine) index")
