@@ -238,6 +238,9 @@ def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path):
     (["--target-precision", "1.5"], "outside (0, 1]"),
     (["--save-similarity", "S.npy", "--max-similarity-bytes", "100"], "max_similarity_bytes=100"),
     (["--sequence", "3", "--dataset-not-ordered"], "not ordered frames"),
+    (["--velocities", "1,2"], "--velocities 1,2 set sequence matching, which runs only with --sequence L"),
+    (["--seq-method", "seqmatch", "--seq-window", "5", "--seq-centre"],
+     "--seq-method seqmatch, --seq-window 5, --seq-centre set sequence"),
 ])
 def test_bad_loop_closure_input_is_one_line_and_writes_nothing(traverse, tmp_path, extra, words):
     dataset = None

@@ -137,6 +137,8 @@ def test_sequence_threshold_is_stored_per_settings(frames, tmp_path: Path, capsy
     assert open_map(m_dir).threshold is None
     assert main(["map", "threshold", str(m_dir), "--score", "1"]) == 2  # --score needs --sequence
     assert "--score goes with --sequence" in _error(capsys)
+    assert main(["map", "threshold", str(m_dir), "--similarity", "0.5", "--seq-window", "5"]) == 2  # not dropped
+    assert "--seq-window 5 set sequence matching" in _error(capsys) and open_map(m_dir).threshold is None
     assert main(["map", "threshold", str(m_dir), "--sequence", str(L), "--clear"]) == 0
     doc = query_json(m_dir, q, tmp_path / "d.json", "--sequence", str(L))
     assert all(r["accepted"] is None for r in doc["queries"])
@@ -153,6 +155,7 @@ def test_sequence_threshold_is_stored_per_settings(frames, tmp_path: Path, capsy
     (["--sequence", "3", "--seq-window", "0"], "seq_window: 0 must be >= 1"),
     (["--sequence", "3", "--rerank", "patches"], "--sequence and --rerank do not combine"),
     (["--frame-order", "time"], "frame_order: unknown 'time'"),
+    (["--seq-method", "seqmatch"], "--seq-method seqmatch set sequence matching, which runs only with --sequence L"),
 ])
 def test_bad_sequence_queries_are_one_line(frames, tmp_path: Path, capsys, args: list[str], msg: str) -> None:
     out = tmp_path / "q.json"

@@ -14,7 +14,7 @@ from mrnetvlad.cli.common import (
     conf_from_args,
 )
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.evaluation.sequence import DEFAULT_WINDOW, SEQUENCE_METHODS
+from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, SEQUENCE_METHODS
 from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.maps import FRAME_ORDERS, MapAddConfig, MapBuildConfig, MapQueryConfig
 
@@ -113,7 +113,7 @@ def register(sub) -> None:
 
 def _sequence_args(p, what: str) -> None:
     p.add_argument("--sequence", type=int, default=None, metavar="L", help=what)
-    p.add_argument("--seq-method", default="seqslam", metavar="|".join(SEQUENCE_METHODS),
+    p.add_argument("--seq-method", default=DEFAULT_METHOD, metavar="|".join(SEQUENCE_METHODS),
                    help="; ".join(f"{m.name}: {m.help}" for m in SEQUENCE_METHODS.values()))
     p.add_argument("--velocities", default=None, metavar="V[,V2,...]",
                    help="map frames per query frame tried by the sequence search (default: the method's)")
@@ -131,11 +131,13 @@ def _velocities(text: str | None) -> list[float] | None:
 
 
 def _sequence_settings(args):
+    from mrnetvlad.evaluation.sequence import check_sequence_asked
     from mrnetvlad.maps.sequence import SequenceSettings
 
-    if args.sequence is None:
-        return None
     vel = _velocities(args.velocities)
+    if args.sequence is None:
+        check_sequence_asked(None, args.seq_method, vel, args.seq_window)  # refused, not dropped
+        return None
     return SequenceSettings(args.sequence, args.seq_method, None if vel is None else tuple(vel), args.seq_window)
 
 

@@ -60,6 +60,21 @@ SEQUENCE_METHODS: dict[str, SequenceMethod] = {
     )
 }
 DEFAULT_WINDOW = 10
+DEFAULT_METHOD = "seqslam"
+
+
+def check_sequence_asked(lengths: Sequence[int] | int | None, method: str, velocities: Sequence[float] | None,
+                         window: int, centre: bool = False) -> None:
+    """Refuse sequence-matching settings given without a sequence length: nothing would use them."""
+    if lengths:
+        return
+    given = [f"--seq-method {method}" if method != DEFAULT_METHOD else None,
+             None if velocities is None else "--velocities " + ",".join(f"{float(v):g}" for v in velocities),
+             f"--seq-window {window}" if window != DEFAULT_WINDOW else None, "--seq-centre" if centre else None]
+    given = [g for g in given if g]
+    if given:
+        raise MRNetVLADError(f"sequence: {', '.join(given)} set sequence matching, which runs only with --sequence L; "
+                             "give --sequence or leave them out")
 
 
 def get_sequence_method(name: str) -> SequenceMethod:

@@ -29,6 +29,7 @@ import numpy as np
 import mrnetvlad.maps.store as store
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.sequence import (
+    DEFAULT_METHOD,
     DEFAULT_WINDOW,
     check_sequence_settings,
     get_sequence_method,
@@ -50,7 +51,7 @@ class SequenceSettings:
     velocities (None: the method's) and the seqslam contrast window."""
 
     length: int
-    method: str = "seqslam"
+    method: str = DEFAULT_METHOD
     velocities: tuple[float, ...] | None = None
     window: int = DEFAULT_WINDOW
 

@@ -36,7 +36,9 @@ from mrnetvlad.evaluation.pr import (
 )
 from mrnetvlad.evaluation.scoring import ns_within, score_ranking
 from mrnetvlad.evaluation.sequence import (
+    DEFAULT_METHOD,
     DEFAULT_WINDOW,
+    check_sequence_asked,
     check_sequence_settings,
     get_sequence_method,
     sequence_scores,
@@ -56,7 +58,7 @@ class LoopClosureConfig:
     # the largest (queries x database) float32 matrix computed or written, in bytes
     max_similarity_bytes: int = 2 * 1024**3
     sequence: list[int] = field(default_factory=list)
-    seq_method: str = "seqslam"
+    seq_method: str = DEFAULT_METHOD
     velocities: list[float] | None = None  # None: the method's own (seqslam 0.8,1,1.25; seqmatch 1)
     seq_window: int = DEFAULT_WINDOW
     seq_centre: bool = False  # centre each database frame's similarities on the query traverse first
@@ -84,7 +86,8 @@ def check_loop_closure(loop: LoopClosureConfig, dataset: Dataset | None = None, 
             raise MRNetVLADError(f"precision_at_recalls: {r} is outside (0, 1]")
     if loop.max_similarity_bytes < 1:
         raise MRNetVLADError(f"max_similarity_bytes: {loop.max_similarity_bytes} must be >= 1")
-    if loop.sequence or loop.velocities is not None:
+    check_sequence_asked(loop.sequence, loop.seq_method, loop.velocities, loop.seq_window, loop.seq_centre)
+    if loop.sequence:
         get_sequence_method(loop.seq_method)
     if loop.save_similarity and loop.sequence:
         raise MRNetVLADError("save_similarity: writes the single-frame similarity matrix; it cannot be combined "

@@ -17,7 +17,7 @@ from mrnetvlad.config import check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.evaluation.sequence import DEFAULT_WINDOW
+from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, check_sequence_asked
 from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
 from mrnetvlad.maps import (
     Map,
@@ -87,7 +87,7 @@ class MapQueryConfig:
     features: str | None = None
     precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
     sequence: int | None = None  # match the last L frames of the stream (None: single frames)
-    seq_method: str = "seqslam"
+    seq_method: str = DEFAULT_METHOD
     velocities: list[float] | None = None  # None: the method's own
     seq_window: int = DEFAULT_WINDOW
     frame_order: str = "given"  # the stream's order: given | name (FRAME_ORDERS)
@@ -258,6 +258,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     conf = from_dict(MapQueryConfig, conf)
     if int(conf.top_k) < 1:
         raise MRNetVLADError(f"top_k: expected >= 1, got {conf.top_k}")
+    check_sequence_asked(conf.sequence, conf.seq_method, conf.velocities, conf.seq_window)
     for p, what in ((json_path, "results file"), (pairs_path, "pairs file")):
         if p is not None:
             check_writable_dir(Path(p), what)
