@@ -75,6 +75,14 @@ def test_queries_use_the_database_vocabulary_read_only(two_files):
     assert sorted(list_names(two_files["db"]))[0] == "db/00.png"
 
 
+def test_an_existing_vocabulary_refuses_k_means_settings(two_files, places, tmp_path):
+    """The file is used as it is: a --vocabulary-seed beside it was once dropped without a word."""
+    code, _, err = run_cli(["extract", str(places / "query"), "--out", str(tmp_path / "q.h5"), "--vocabulary",
+                            str(two_files["vocab"]), "--vocabulary-seed", "5", *MODEL])
+    assert code == 2 and "exists and is used as it is" in err and "--vocabulary-seed 5 is not used" in err, err
+    assert not (tmp_path / "q.h5").exists() and two_files["vocab"].read_bytes() == two_files["vocab_before"]
+
+
 def test_default_cache_of_other_images_is_refused(places, two_files, tmp_path):
     # the database's default cache, next to an output made of the query images: refused, untouched
     out = two_files["dir"] / "db.h5"

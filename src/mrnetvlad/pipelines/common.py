@@ -87,25 +87,31 @@ class ModelSettings:
         args = {"weights": self.weights, "checkpoint": self.checkpoint, "scales": self.scales, "resize": self.resize,
                 "skip_small_levels": self.skip_small_levels, "backbone": self.backbone, "precision": self.precision}
         model = make_model(**(args | overrides))
-        self.check_checkpoint_settings(model)
+        self.check_unused_settings(model)
         return model
 
-    def check_checkpoint_settings(self, model: MRNetVLAD | None = None) -> None:
-        """Refuse what a checkpoint makes unused: its encoder replaces ``weights``; its vocabulary
-        (when fitted: known from the loaded ``model``) replaces ``vocabulary``, the k-means
-        settings and ``num_clusters``. Nothing to refuse without a checkpoint."""
-        if self.checkpoint is None:
-            return
-        held = {"weights": "its encoder"}
-        if model is not None and bool(model.pool.initialised):
-            held |= {"vocabulary": "its vocabulary", "cluster": "its vocabulary (no k-means runs)",
-                     "num_clusters": f"its vocabulary of {model.pool.num_clusters} centres"}
+    def check_unused_settings(self, model: MRNetVLAD | None = None) -> None:
+        """Refuse what a checkpoint or an existing vocabulary file makes unused. A checkpoint's
+        encoder replaces ``weights``; its vocabulary (when fitted: known from the loaded
+        ``model``) replaces ``vocabulary``, the k-means settings and ``num_clusters``. A
+        ``vocabulary`` file that exists is used as it is, so no k-means settings apply."""
         defaults = type(self)()
-        for name, what in held.items():
-            shown = changed(name, getattr(self, name), getattr(defaults, name)) if hasattr(self, name) else None
-            if shown is not None:
-                raise MRNetVLADError(f"{name}: checkpoint {self.checkpoint} holds {what}, so {shown} is not used; "
-                                     "leave it out")
+
+        def refuse(held: dict[str, str], source: str) -> None:
+            for name, what in held.items():
+                shown = changed(name, getattr(self, name), getattr(defaults, name)) if hasattr(self, name) else None
+                if shown is not None:
+                    raise MRNetVLADError(f"{name}: {source} {what}, so {shown} is not used; leave it out")
+
+        if self.checkpoint is not None:
+            held = {"weights": "its encoder"}
+            if model is not None and bool(model.pool.initialised):
+                held |= {"vocabulary": "its vocabulary", "cluster": "its vocabulary (no k-means runs)",
+                         "num_clusters": f"its vocabulary of {model.pool.num_clusters} centres"}
+            refuse(held, f"checkpoint {self.checkpoint} holds")
+        elif getattr(self, "vocabulary", None) and Path(self.vocabulary).is_file():
+            refuse({"cluster": "(no k-means runs; name a new file to fit one)"}, f"vocabulary {self.vocabulary} "
+                   "exists and is used as it is")
 
 
 def ensure_vocabulary(

@@ -129,7 +129,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
     for m in conf.methods:  # every method's settings refused or accepted before any work
         ev = method_config(conf, m, conf.datasets[0] if conf.datasets else "corridor")
         check_method(m, ev.variants, ev)
-        ev.check_checkpoint_settings()
+        ev.check_unused_settings()
     check_dataset_keys(conf)
     out = Path(out)
     check_writable_dir(out / "table.md", "table output")
