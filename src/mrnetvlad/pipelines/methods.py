@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mrnetvlad.baselines import BASELINES
+from mrnetvlad.baselines import BASELINES, method_class
 from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.images import load_image
@@ -102,6 +102,8 @@ def ignored_settings(method: str, conf=None) -> dict[str, str]:
     own = {"scales": f"{method} describes one resolution (no pyramid)", "vocabulary": f"{method} has no NetVLAD vocabulary",
            "cluster": f"{method} fits no NetVLAD vocabulary",
            "features": f"{method} describes the images itself (feature files hold the model's descriptors)"}
+    if not method_class(method).uses_inner_product:  # it ranks the database itself: no faiss index
+        own |= dict.fromkeys(("index", "index_params"), f"{method} ranks by its own similarity (no search index)")
     if uses_encoder(method):
         return own
     return own | {k: f"{method} runs no encoder" for k in ("weights", "checkpoint", "backbone", "precision")}
