@@ -312,6 +312,11 @@ def _non_utf8_name(w: World, d: Path) -> list[str]:
     return _extract(imgs, d / "feats.h5", w)
 
 
+def _method_run(method: str, *extra: str) -> Callable[[World, Path], list[str]]:
+    """``evaluate`` of ``method`` on Corridor with ``extra`` (refused before any image is read)."""
+    return lambda w, d: ["evaluate", "--dataset", "corridor", "--method", method, *extra]
+
+
 def _table_resize_key(w: World, d: Path) -> list[str]:
     return ["table", "--datasets", "corridor", "--methods", "hog", "--resize", "coridor=160x120", "--out", str(d / "out")]
 
@@ -340,18 +345,14 @@ CASES: list[Case] = [
     Case("hog-checkpoint", "evaluate --method hog with a checkpoint (HOG runs no encoder)",
          lambda w, d: ["evaluate", "--dataset", "corridor", "--method", "hog", "--checkpoint", str(w.checkpoint)],
          ("checkpoint", "hog runs no encoder", "ck.pth", "is not used")),
-    Case("hog-bf16", "evaluate --method hog --precision bf16",
-         lambda w, d: ["evaluate", "--dataset", "corridor", "--method", "hog", "--precision", "bf16"],
+    Case("hog-bf16", "evaluate --method hog --precision bf16", _method_run("hog", "--precision", "bf16"),
          ("precision", "hog runs no encoder", "--precision bf16")),
     Case("gem-scales", "evaluate --method gem --scales 1,2 (GeM pools one resolution)",
-         lambda w, d: ["evaluate", "--dataset", "corridor", "--method", "gem", "--scales", "1,2"],
-         ("scales", "gem describes one resolution")),
+         _method_run("gem", "--scales", "1,2"), ("scales", "gem describes one resolution")),
     Case("cohog-index", "evaluate --method cohog --index ivfpq (CoHOG ranks by its own similarity)",
-         lambda w, d: ["evaluate", "--dataset", "corridor", "--method", "cohog", "--index", "ivfpq"],
-         ("index", "cohog ranks by its own similarity", "--index ivfpq")),
+         _method_run("cohog", "--index", "ivfpq"), ("index", "cohog ranks by its own similarity", "--index ivfpq")),
     Case("netvlad-scales", "evaluate --method netvlad --scales 1,2 (NetVLAD is L=1)",
-         lambda w, d: ["evaluate", "--dataset", "corridor", "--method", "netvlad", "--scales", "1,2"],
-         ("scales", "netvlad has one resolution")),
+         _method_run("netvlad", "--scales", "1,2"), ("scales", "netvlad has one resolution")),
     Case("table-checkpoint-weights", "table --checkpoint with --weights (refused before any method runs)",
          lambda w, d: ["table", "--datasets", "corridor", "--checkpoint", str(w.checkpoint), "--weights", "random",
                        "--out", str(d / "out")], ("weights", "ck.pth holds its encoder", "--weights random")),
