@@ -7,7 +7,6 @@ line when they differ).
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +20,7 @@ from mrnetvlad.io.features import (
 )
 from mrnetvlad.maps.map import Map
 from mrnetvlad.models.fingerprint import check_same_model
-
-log = logging.getLogger(__name__)
+from mrnetvlad.models.precision import say_mixed_precision
 
 
 def read_feature_file(path: str | Path, m: Map) -> tuple[list[str], np.ndarray]:
@@ -30,9 +28,7 @@ def read_feature_file(path: str | Path, m: Map) -> tuple[list[str], np.ndarray]:
     in another precision than the map's: allowed and said, as for images)."""
     path = Path(path)
     check_same_model(read_fingerprint(path), m.fingerprint, f"feature file {path}", f"map {m.root}")
-    made, built = precision_of(read_config(path)), m.manifest.get("precision", "fp32")
-    if made != built:
-        log.warning("feature file %s: described in %s, map %s in %s (allowed; descriptors differ slightly)", path,
-                    made, m.root, built)
+    say_mixed_precision(f"feature file {path}:", precision_of(read_config(path)), f"map {m.root}",
+                        m.manifest.get("precision", "fp32"))
     names = list_names(path)
     return names, read_descriptors(path, names)

@@ -10,7 +10,6 @@ processes (a second writer gets "map is locked" at once).
 from __future__ import annotations
 
 import contextlib
-import logging
 import sqlite3
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -25,9 +24,8 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
 from mrnetvlad.maps.model import load_map_model
+from mrnetvlad.models.precision import say_mixed_precision
 from mrnetvlad.retrieval.search import build_index, normalize_chunk, search_index
-
-log = logging.getLogger(__name__)
 
 #: ``hook(map, keep, generation) -> state keys``, run by :meth:`Map.rewrite` before its commit:
 #: stores kept beside the descriptors (a map's patches) write their new files there and name
@@ -383,7 +381,5 @@ def open_map(root: str | Path, device: str = "cpu", precision: str | None = None
     model = load_map_model(root, manifest, device)
     built = manifest.get("precision", "fp32")
     model.set_precision(precision or built, Path(root) / store.MODEL)
-    if model.precision != built:
-        log.warning("map %s: described in %s, queried in %s (allowed; descriptors differ slightly)", root, built,
-                    model.precision)
+    say_mixed_precision(f"map {root}:", built, "queried", model.precision)
     return Map(root, manifest, model, device)

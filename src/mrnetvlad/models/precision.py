@@ -86,6 +86,13 @@ def check_feature_precision(precision: str | None, what: str) -> None:
         raise MRNetVLADError(f"precision: {what}; expected fp32, bf16 or auto, got int8")
 
 
+def say_mixed_precision(made: str, made_in: str, used: str, used_in: str) -> None:
+    """Say that descriptors described in ``made_in`` (by ``made``) meet ones in ``used_in`` (by
+    ``used``): allowed, their last bits differ, so it is said rather than refused."""
+    if made_in != used_in:
+        log.warning("%s described in %s, %s in %s (allowed; descriptors differ slightly)", made, made_in, used, used_in)
+
+
 @contextlib.contextmanager
 def encoder_precision(precision: str, device: torch.device) -> Iterator[None]:
     """The autocast context the encoder runs in (a no-op for fp32)."""

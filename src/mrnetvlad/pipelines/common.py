@@ -19,6 +19,7 @@ from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.models.precision import say_mixed_precision
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
 log = logging.getLogger(__name__)
@@ -139,7 +140,5 @@ def load_feature_pair(queries: str | Path, database: str | Path) -> tuple[Featur
     in two precisions is allowed (descriptors differ slightly) and said once."""
     qf, dbf = load_features(queries), load_features(database)
     check_same_model(qf.fingerprint, dbf.fingerprint, f"feature file {qf.path}", f"feature file {dbf.path}")
-    if qf.precision != dbf.precision:
-        log.warning("feature files: queries %s described in %s, database %s in %s (allowed; descriptors differ "
-                    "slightly)", qf.path, qf.precision, dbf.path, dbf.precision)
+    say_mixed_precision(f"feature files: queries {qf.path}", qf.precision, f"database {dbf.path}", dbf.precision)
     return qf, dbf
