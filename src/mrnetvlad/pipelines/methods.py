@@ -23,7 +23,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mrnetvlad.baselines import BASELINES, method_class
+from mrnetvlad.baselines import (
+    BASELINES,
+    UNAVAILABLE_METHODS,
+    check_requirements,
+    get_method,
+    method_arguments,
+    method_class,
+)
 from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.images import load_image
@@ -77,8 +84,6 @@ def table_rows() -> list[tuple[str, str, str]]:
 def uses_encoder(method: str) -> bool:
     """True when ``method`` runs the model's encoder (the model methods, and baselines that pool
     its map, such as ``gem``): ``--precision`` means something to it."""
-    from mrnetvlad.baselines import method_arguments
-
     return method in MODEL_METHODS or "encoder" in method_arguments(method)
 
 
@@ -126,8 +131,6 @@ def check_method(method: str, variants: Sequence[str], conf=None) -> None:
     """Refuse unknown methods, variants a method does not have, settings it would ignore (with
     ``conf``), and a baseline whose optional modules are not installed (one line naming the
     install command, before any work)."""
-    from mrnetvlad.baselines import UNAVAILABLE_METHODS, check_requirements
-
     if method in UNAVAILABLE_METHODS:
         raise MRNetVLADError(f"method {method!r} is not available: {UNAVAILABLE_METHODS[method]}")
     if method not in method_names():
@@ -171,8 +174,6 @@ def load_arrays(paths: Sequence[Path], resize: Sequence[int] | None, desc: str, 
 
 def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool = True) -> MethodOutput:
     """Describe a dataset with a baseline (fitted on its database only) and rank if needed."""
-    from mrnetvlad.baselines import get_method
-
     size = parse_resize(conf.resize)
     kwargs, used = {}, {}
     if uses_encoder(method):  # a method pooling the encoder's feature map, in the run's precision
