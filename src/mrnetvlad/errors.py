@@ -23,3 +23,11 @@ class MRNetVLADError(Exception):
     @property
     def message(self) -> str:
         return str(self)
+
+
+class UnusedSetting(MRNetVLADError):
+    """A setting the run would not use (a checkpoint's vocabulary replaces it, a method ignores
+    it, ...): refused, not silently dropped. ``field: why, so given is not used; leave it out``."""
+
+    def __init__(self, field: str, why: str, given: str) -> None:
+        super().__init__(f"{field}: {why}, so {given} is not used; leave it out")

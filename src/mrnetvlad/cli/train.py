@@ -36,7 +36,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from mrnetvlad.config import load_preset, load_yaml
-    from mrnetvlad.errors import MRNetVLADError
+    from mrnetvlad.errors import MRNetVLADError, UnusedSetting
     from mrnetvlad.pipelines.train import TrainConfig, main, read_train_config
     from mrnetvlad.training.distributed import distributed_context
 
@@ -47,8 +47,8 @@ def run(args) -> int:
                  "--out": None if args.out is None or Path(args.out).resolve() == Path(args.resume).resolve() else args.out}
         given = [f"{flag} {value}" for flag, value in fixed.items() if value is not None]
         if given:
-            raise MRNetVLADError(f"train --resume {args.resume}: the run keeps the settings it was started with "
-                                 f"(its last.pth), so {', '.join(given)} is not used; leave it out")
+            raise UnusedSetting(f"train --resume {args.resume}", "the run keeps the settings it was started with "
+                                "(its last.pth)", ", ".join(given))
         base = read_train_config(Path(args.resume) / "last.pth")
         conf = conf_from_args(TrainConfig, args, base=base)
         out = Path(args.resume)

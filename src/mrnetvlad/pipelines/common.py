@@ -13,7 +13,7 @@ import torch
 
 from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.describe import KeptLevels
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import UnusedSetting
 from mrnetvlad.factory import load_model
 from mrnetvlad.io.features import FeatureFile, load_features
 from mrnetvlad.models.config import ModelConfig
@@ -102,7 +102,7 @@ class ModelSettings:
             for name, what in held.items():
                 shown = changed(name, getattr(self, name), getattr(defaults, name)) if hasattr(self, name) else None
                 if shown is not None:
-                    raise MRNetVLADError(f"{name}: {source} {what}, so {shown} is not used; leave it out")
+                    raise UnusedSetting(name, f"{source} {what}", shown)
 
         if self.checkpoint is not None:
             held = {"weights": "its encoder"}

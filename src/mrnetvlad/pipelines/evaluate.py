@@ -25,7 +25,7 @@ from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.features import FeatureFile
@@ -274,8 +274,8 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     variant = str((dbf.config or {}).get("variant", "BR"))
     check_variant(variant)
     if conf.variants not in (EvaluateConfig().variants, [variant]):
-        raise MRNetVLADError(f"variant: feature file {dbf.path} holds {variant} descriptors, so "
-                             f"{' '.join('--variant ' + v for v in conf.variants)} is not used; leave it out")
+        raise UnusedSetting("variant", f"feature file {dbf.path} holds {variant} descriptors",
+                            " ".join("--variant " + v for v in conf.variants))
     root = common_folder([*dataset.queries, *dataset.database])
     q = qf.descriptors[match_names(dataset.queries, qf, "query", root)]
     db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]

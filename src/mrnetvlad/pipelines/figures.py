@@ -23,7 +23,7 @@ from mrnetvlad.config import parse_resize, to_dict
 from mrnetvlad.data.images import load_tensor
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation.plots import plot_base_resolution_sensitivity, plot_cluster_assignments
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.models.precision import check_feature_precision
@@ -96,8 +96,7 @@ def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path,
     model = make_model(weights, checkpoint, scales, resize, skip_small_levels=skip_small_levels, backbone=backbone,
                        precision=precision).eval()
     if bool(model.pool.initialised) and database:  # refused, not dropped
-        raise MRNetVLADError(f"database: checkpoint {checkpoint} holds its vocabulary, so --database is not used; "
-                             "leave it out")
+        raise UnusedSetting("database", f"checkpoint {checkpoint} holds its vocabulary", "--database")
     if not bool(model.pool.initialised):
         if not database:
             raise MRNetVLADError("cluster plot: no trained vocabulary; give --checkpoint or --database DIR to fit one")

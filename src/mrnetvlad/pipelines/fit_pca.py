@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mrnetvlad.config import from_dict
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.models.checkpoint import read_checkpoint
 from mrnetvlad.training.pca import append_pca, fit_pca
@@ -38,8 +38,7 @@ def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Pa
     from mrnetvlad.pipelines.train import load_split
 
     if scales is not None and "BR+MLR" not in variants:  # refused, not dropped
-        raise MRNetVLADError(f"scales: only {', '.join(variants)} is fitted (one resolution), so --scales {scales} is "
-                             "not used; leave it out")
+        raise UnusedSetting("scales", f"only {', '.join(variants)} is fitted (one resolution)", f"--scales {scales}")
     data = read_checkpoint(checkpoint)
     if dataset is None:
         tc = data.get("train_config")

@@ -16,7 +16,7 @@ from pathlib import Path
 from mrnetvlad.config import check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, check_sequence_asked
 from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
 from mrnetvlad.maps import (
@@ -197,8 +197,8 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
 def check_features_precision(conf: MapAddConfig | MapQueryConfig) -> None:
     """A feature file's descriptors were made already: a ``precision`` beside it is refused, not dropped."""
     if conf.features and conf.precision is not None:
-        raise MRNetVLADError(f"precision: feature file {conf.features} holds descriptors made already, so "
-                             f"--precision {conf.precision} is not used; leave it out")
+        raise UnusedSetting("precision", f"feature file {conf.features} holds descriptors made already",
+                            f"--precision {conf.precision}")
 
 
 def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]) -> int:

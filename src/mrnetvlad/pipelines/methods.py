@@ -34,7 +34,7 @@ from mrnetvlad.baselines import (
 from mrnetvlad.config import changed, parse_resize
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.images import load_image
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.models.precision import check_feature_precision
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,7 @@ def check_settings(method: str, conf) -> None:
         value = getattr(conf, name)
         shown = changed(name, value, getattr(defaults, name))
         if shown is not None and not (name == "precision" and value in (None, "fp32", "auto")):
-            raise MRNetVLADError(f"{name}: {why}, so {shown} is not used; leave it out")
+            raise UnusedSetting(name, why, shown)
     if method not in MODEL_METHODS and uses_encoder(method):  # before any work, not when the encoder first runs
         check_feature_precision(getattr(conf, "precision", None), f"{method} pools the encoder's feature map")
 

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.retrieval.indexes import IndexPlan, flat, ivfpq, ivfpq_refine
 
 #: Largest number of database vectors used to train a compressed index (seeded sample).
@@ -171,9 +171,8 @@ def resolve_index_config(
         raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")
     unused = sorted(set(index_params or {}) & {"nprobe", "k_factor", "seed", "max_train"}) if factory == "Flat" else []
     if unused:  # exact search is streamed: no lists to probe, nothing re-ranked, nothing trained
-        raise MRNetVLADError(f"index '{name}': exact search takes no {', '.join(unused)}, so "
-                             f"{' '.join(f'--index-param {k}={index_params[k]}' for k in unused)} is not used; "
-                             "leave it out")
+        raise UnusedSetting(f"index '{name}'", f"exact search takes no {', '.join(unused)}",
+                            " ".join(f"--index-param {k}={index_params[k]}" for k in unused))
     if nprobe is None and factory.upper().startswith("IVF"):
         nprobe = 16
     return {
