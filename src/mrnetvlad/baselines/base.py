@@ -194,6 +194,13 @@ class BaselineMethod(abc.ABC):
     def dim(self) -> int:
         """Descriptor length (may depend on what :meth:`fit` learnt)."""
 
+    def known_dim(self) -> int | None:
+        """:attr:`dim`, or None while it waits for :meth:`fit` (DenseVLAD's PCA)."""
+        try:
+            return self.dim
+        except MRNetVLADError:
+            return None
+
     def _require_fitted(self) -> None:
         if not self.is_fitted:
             raise MRNetVLADError(f"{self.name}: call fit(database_images) before describe()")
@@ -251,14 +258,10 @@ class BaselineMethod(abc.ABC):
 
     def info(self) -> dict[str, Any]:
         """Name, configuration, dimension, fit record and note, for results and cache keys."""
-        try:
-            dim: int | None = self.dim
-        except MRNetVLADError:
-            dim = None
         return {
             "method": self.name,
             "conf": dataclasses.asdict(self.conf),
-            "dim": dim,
+            "dim": self.known_dim(),
             "uses_inner_product": self.uses_inner_product,
             "fit_info": dict(self.fit_info),
             "note": self.note,

@@ -46,6 +46,7 @@ from mrnetvlad.pipelines.loop_closure import (
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.pipelines.rerank import Reranker, make_reranker, model_of_settings
 from mrnetvlad.pipelines.score import VariantRun, score_variant
+from mrnetvlad.retrieval.search import check_index
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
@@ -87,10 +88,13 @@ def model_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = T
     seed_everything(conf.seed)
     vocab = Path(conf.vocabulary) if conf.vocabulary else None
     kept, source = None, "checkpoint" if conf.checkpoint else "k-means on database"
-    if conf.checkpoint is None and vocab is not None and vocab.is_file():
+    from_file = conf.checkpoint is None and vocab is not None and vocab.is_file()
+    if from_file:
         load_vocabulary_file(model, vocab)  # read only: e.g. the vocabulary of another database
         source = f"file {vocab.name}"
-    else:
+    for v in conf.variants:  # the index is refused before k-means or any image is described
+        check_index(conf.index, dataset.num_database, model.descriptor_dim(v), conf.index_params)
+    if not from_file:
         kept = ensure_vocabulary(model, dataset.database, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")
     q = describe_paths(model, dataset.queries, conf.variants, conf.batch_size, progress=progress, desc="queries")

@@ -47,6 +47,7 @@ from mrnetvlad.pipelines.map_patches import (
     rerank_results,
 )
 from mrnetvlad.pipelines.rerank_settings import RerankSettings
+from mrnetvlad.retrieval.search import check_index
 from mrnetvlad.training.clustering import ClusterConfig
 
 log = logging.getLogger(__name__)
@@ -180,6 +181,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
     seed_everything(conf.seed)  # as evaluate: random weights from the seed (the vocabulary has conf.cluster.seed)
     model = conf.build_model(num_clusters=conf.num_clusters)
+    check_index(conf.index, len(paths), model.descriptor_dim(conf.variant), conf.index_params)  # before any work
     seed_everything(conf.seed)
     kept = ensure_vocabulary(model, paths, None, conf.cluster, keep_levels=True, progress=progress)
     model.eval()

@@ -36,6 +36,7 @@ from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.images import load_image
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.models.precision import check_feature_precision
+from mrnetvlad.retrieval.search import check_index
 
 log = logging.getLogger(__name__)
 
@@ -182,10 +183,19 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
                   "conf": {"feature_dim": model.encoder.out_dim}}
         used = {"precision": model.precision}
     impl = get_method(method, **kwargs)
+
+    def check_search(dim: int | None) -> None:  # the run's index, refused before the images it would search
+        if impl.uses_inner_product and dim is not None:
+            check_index(conf.index, dataset.num_database, dim, conf.index_params)
+
+    dim = impl.known_dim()
+    check_search(dim)
     t0 = time.perf_counter()
     db_imgs = load_arrays(dataset.database, size, "database images", progress)
     db = impl.fit_describe(db_imgs)
     del db_imgs
+    if dim is None:  # known once fitted (DenseVLAD): still before the queries are described
+        check_search(db.shape[1])
     q = impl.describe(load_arrays(dataset.queries, size, "query images", progress))
     info = {**impl.info(), **used, "describe_seconds": round(time.perf_counter() - t0, 2)}
     ranked = None if impl.uses_inner_product else impl.rank(q, db, top_k)

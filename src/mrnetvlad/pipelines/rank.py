@@ -31,6 +31,7 @@ from mrnetvlad.io.pairs import write_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.pipelines.pairs import Ranking, rank
+from mrnetvlad.retrieval.search import check_index
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
@@ -81,12 +82,13 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     seed_everything(conf.seed)
     kept = None
     vocab = Path(conf.vocabulary) if conf.vocabulary else None
-    if conf.checkpoint is None:
-        if vocab is not None and vocab.is_file():
-            load_vocabulary_file(model, vocab)
-        else:
-            kept = ensure_vocabulary(model, db_paths, vocab, conf.cluster, keep_levels=True, progress=progress)
+    from_file = conf.checkpoint is None and vocab is not None and vocab.is_file()
+    if from_file:
+        load_vocabulary_file(model, vocab)
     v = conf.variant
+    check_index(conf.index, len(db_paths), model.descriptor_dim(v), conf.index_params)  # before any work
+    if conf.checkpoint is None and not from_file:
+        kept = ensure_vocabulary(model, db_paths, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, db_paths, (v,), conf.batch_size, kept, progress=progress, desc="database")[v]
     q = describe_paths(model, q_paths, (v,), conf.batch_size, progress=progress, desc="queries")[v]
     root = common_folder([*q_paths, *db_paths])

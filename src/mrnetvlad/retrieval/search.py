@@ -19,10 +19,10 @@ of) the database. Index types (:mod:`mrnetvlad.retrieval.indexes`) are registere
   than exact search without losing Recall@1 (benchmark P5, ``docs/performance.md``).
 * ``"ivfpq"``: plain IVF-PQ with parameters picked from the database size and dimension (one
   stage, 8-bit PQ codes: smaller, but its ranking drifts from the exact one).
-* any faiss factory string (``"IVF1024,PQ64"``, ``"IVF4096,PQ32x8"``, ``"HNSW32"``, ...), used
-  as given. The parameters
-actually used are returned by :func:`search_with_info` / :func:`resolve_index_config` so they can
-be recorded in the results.
+* any faiss factory string (``"IVF1024,PQ64"``, ``"HNSW32"``, ...), used as given.
+
+The parameters used are returned by :func:`search_with_info` / :func:`resolve_index_config` (for
+the results); :func:`check_index` refuses an unusable index before any descriptor is made.
 
 ``k`` larger than the database is clamped to the database size (the returned arrays then have
 ``num_database`` columns). Compressed indices may find fewer than ``k`` candidates for a query;
@@ -188,6 +188,37 @@ def resolve_index_config(
     }
 
 
+def new_index(cfg: dict) -> faiss.Index:
+    """The empty faiss index of a resolved configuration (:func:`resolve_index_config`), its
+    ``nprobe`` and ``k_factor`` set; one line when faiss cannot build it or they do not apply."""
+    try:
+        fidx = (faiss.IndexFlatIP(cfg["dim"]) if cfg["factory"] == "Flat"
+                else faiss.index_factory(cfg["dim"], cfg["factory"], faiss.METRIC_INNER_PRODUCT))
+    except RuntimeError as err:
+        raise MRNetVLADError(f"index '{cfg['index']}': faiss cannot build '{cfg['factory']}' "
+                             f"({str(err).splitlines()[0]})") from err
+    if cfg["nprobe"] is not None:
+        try:
+            faiss.extract_index_ivf(fidx).nprobe = cfg["nprobe"]
+        except RuntimeError:  # nprobe is only ever set for IVF factories unless it was asked for
+            raise MRNetVLADError(f"index '{cfg['factory']}': nprobe applies only to an IVF index") from None
+    if cfg["k_factor"] is not None:
+        if not isinstance(fidx, faiss.IndexRefine):
+            raise MRNetVLADError(f"index '{cfg['factory']}': k_factor applies only to a re-ranking (Refine) index")
+        fidx.k_factor = cfg["k_factor"]
+    return fidx
+
+
+def check_index(index: str, num_database: int, dim: int, index_params: dict | None = None) -> dict:
+    """Refuse an index that could not be used for ``num_database`` x ``dim`` descriptors before
+    any of them is made: its name, parameters and, for an approximate index, the faiss index
+    itself (built empty). Returns the :func:`resolve_index_config` configuration."""
+    cfg = resolve_index_config(index, num_database, dim, index_params)
+    if cfg["factory"] != "Flat":  # exact search is streamed: no faiss index to build
+        new_index(cfg)
+    return cfg
+
+
 def build_index(
     database: np.ndarray,
     index: str = "flat",
@@ -203,13 +234,7 @@ def build_index(
         raise MRNetVLADError(f"chunk_size must be >= 1, got {chunk_size}")
     n, dim = database.shape
     cfg = resolve_index_config(index, n, dim, index_params)
-    try:
-        if cfg["factory"] == "Flat":
-            fidx = faiss.IndexFlatIP(dim)
-        else:
-            fidx = faiss.index_factory(dim, cfg["factory"], faiss.METRIC_INNER_PRODUCT)
-    except RuntimeError as err:
-        raise MRNetVLADError(f"index '{index}': faiss cannot build '{cfg['factory']}' ({str(err).splitlines()[0]})") from err
+    fidx = new_index(cfg)
     if not fidx.is_trained:
         rng = np.random.default_rng(cfg["seed"])
         sel = np.sort(rng.choice(n, size=cfg["train_size"], replace=False))
@@ -219,15 +244,6 @@ def build_index(
         except RuntimeError as err:
             raise MRNetVLADError(f"index '{cfg['factory']}': training failed ({str(err).splitlines()[0]})") from err
         del train
-    if cfg["nprobe"] is not None:
-        try:
-            faiss.extract_index_ivf(fidx).nprobe = cfg["nprobe"]
-        except RuntimeError:  # nprobe is only ever set for IVF factories unless it was asked for
-            raise MRNetVLADError(f"index '{cfg['factory']}': nprobe applies only to an IVF index") from None
-    if cfg["k_factor"] is not None:
-        if not isinstance(fidx, faiss.IndexRefine):
-            raise MRNetVLADError(f"index '{cfg['factory']}': k_factor applies only to a re-ranking (Refine) index")
-        fidx.k_factor = cfg["k_factor"]
     starts = range(0, n, chunk_size)
     for s in tqdm(starts, desc="index database", unit="chunk", disable=len(starts) < 8 or None):
         fidx.add(normalize_chunk(database[s : s + chunk_size], "database"))
@@ -378,9 +394,7 @@ def search(
         chunk_size: rows converted/normalised/searched at a time.
         index_params: e.g. ``{"nprobe": 32, "nlist": 1024, "m": 64, "seed": 0}``.
 
-    Returns:
-        ``(similarities, indices)``: float32 and int64 arrays of shape (Nq, min(k, Ndb)),
-        best first.
+    Returns ``(similarities, indices)``: float32 and int64 (Nq, min(k, Ndb)), best first.
     """
     sims, idx, _ = search_with_info(database, queries, k, index, chunk_size, index_params)
     return sims, idx

@@ -1,0 +1,73 @@
+"""An index the run could not use is refused before any work: no k-means, no image described.
+
+The index name, its parameters and (approximate indexes) faiss's own factory string were once
+checked only when the search ran, after every image had been described.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+import mrnetvlad.pipelines.evaluate as evaluate_mod
+import mrnetvlad.pipelines.maps as maps_mod
+import mrnetvlad.pipelines.methods as methods_mod
+import mrnetvlad.pipelines.rank as rank_mod
+from conftest import write_scene_traverses
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.retrieval.search import check_index
+
+TINY = {"weights": "random", "resize": "64x64", "scales": "1", "num_clusters": 4}
+BAD = [  # (index, index_params, what the one line says)
+    ("flat", {"nprobe": 4}, "exact search takes no nprobe"),
+    ("ivfpq", {"m": 7}, "m=7 must divide the descriptor dimension"),
+    ("NotAFaissIndex", {}, "faiss cannot build 'NotAFaissIndex'"),
+    ("HNSW8", {"nprobe": 4}, "nprobe applies only to an IVF index"),
+]
+
+
+@pytest.fixture(scope="module")
+def traverses(tmp_path_factory):
+    root = tmp_path_factory.mktemp("traverses")
+    write_scene_traverses(root, 4)
+    return root
+
+
+def _no_work(*args, **kwargs):
+    raise AssertionError("work started before the index was checked")
+
+
+def test_check_index_builds_the_empty_faiss_index():
+    assert check_index("ivfpq", 2000, 64)["factory"].startswith("IVF51,")
+    assert check_index("flat", 10, 4)["factory"] == "Flat"
+    for index, params, said in BAD:
+        with pytest.raises(MRNetVLADError, match=said):
+            check_index(index, 100, 512, params)
+
+
+@pytest.mark.parametrize("index,params,said", BAD)
+def test_evaluate_refuses_the_index_before_kmeans(traverses, monkeypatch, index, params, said):
+    monkeypatch.setattr(evaluate_mod, "ensure_vocabulary", _no_work)
+    monkeypatch.setattr(evaluate_mod, "describe_paths", _no_work)
+    conf = {"dataset": f"traverses:{traverses / 'q'},{traverses / 'db'},0", "index": index, "index_params": params,
+            "bootstrap": 0, **{k: v for k, v in TINY.items() if k != "num_clusters"}}
+    with pytest.raises(MRNetVLADError, match=said):
+        evaluate_mod.main(conf, progress=False)
+
+
+def test_baseline_refuses_the_index_before_reading_images(traverses, monkeypatch):
+    monkeypatch.setattr(methods_mod, "load_arrays", _no_work)
+    conf = {"dataset": f"traverses:{traverses / 'q'},{traverses / 'db'},0", "method": "hog", "resize": "64x64",
+            "index": "ivfpq", "index_params": {"m": 7}, "bootstrap": 0}
+    with pytest.raises(MRNetVLADError, match="m=7 must divide"):
+        evaluate_mod.main(conf, progress=False)
+
+
+def test_rank_and_map_build_refuse_the_index_before_kmeans(traverses, tmp_path, monkeypatch):
+    monkeypatch.setattr(rank_mod, "ensure_vocabulary", _no_work)
+    monkeypatch.setattr(maps_mod, "ensure_vocabulary", _no_work)
+    rank_conf = {k: v for k, v in TINY.items() if k != "num_clusters"} | {"index": "flat", "index_params": {"nprobe": 4}}
+    with pytest.raises(MRNetVLADError, match="exact search takes no nprobe"):
+        rank_mod.main(rank_conf, traverses / "q", traverses / "db", tmp_path / "ranked", progress=False)
+    with pytest.raises(MRNetVLADError, match="faiss cannot build 'NotAFaissIndex'"):
+        maps_mod.build(TINY | {"index": "NotAFaissIndex"}, traverses / "db", tmp_path / "map", progress=False)
+    assert not (tmp_path / "map").exists() and not (tmp_path / "ranked" / "predictions.json").exists()
