@@ -31,7 +31,7 @@ from mrnetvlad.data.folders import read_csv_pair, read_traverses, read_utm_folde
 from mrnetvlad.data.netvlad_mat import read_netvlad_mat
 from mrnetvlad.data.patchnetvlad import read_patchnetvlad
 from mrnetvlad.data.vprbench import read_vprbench
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 
 DATA_ENV = "MRNETVLAD_DATA"
 
@@ -92,9 +92,19 @@ def _read_traverses_spec(query_dir: str, db_dir: str, tolerance: str | None = No
             raise MRNetVLADError(
                 f"dataset spec 'traverses:{query_dir},{db_dir},{tolerance}': tolerance '{tolerance}' is not an integer"
             ) from err
+        if radius is not None:
+            raise UnusedSetting("radius", f"dataset spec 'traverses:{query_dir},{db_dir},{tolerance}' sets the "
+                                f"tolerance ({tolerance} frames)", f"--radius {radius:g}")
     else:
-        tol = 1 if radius is None else int(radius)
+        tol = 1 if radius is None else frames_of(radius)
     return read_traverses(query_dir, db_dir, tolerance=tol)
+
+
+def frames_of(radius: float) -> int:
+    """A traverse dataset's radius: a whole number of frames (2.5 was once cut to 2 silently)."""
+    if float(radius) != int(radius):
+        raise MRNetVLADError(f"radius: a traverse dataset's tolerance is in frames; expected an integer, got {radius:g}")
+    return int(radius)
 
 
 register_format("vprbench", "vprbench:DIR", read_vprbench)
@@ -115,6 +125,8 @@ def read_spec(kind: str, rest: str, radius: float | None = None, check_images: b
     if not (entry.min_parts <= len(parts) <= entry.max_parts) or any(not p for p in parts):
         raise MRNetVLADError(f"dataset spec '{kind}:{rest}': expected {entry.form}")
     accepted = inspect.signature(entry.reader).parameters
+    if radius is not None and "radius" not in accepted:  # refused, not dropped
+        raise UnusedSetting("radius", f"dataset format '{kind}' has its ground truth given", f"--radius {radius:g}")
     options = {k: v for k, v in (("radius", radius), ("check_images", check_images)) if k in accepted}
     dataset = entry.reader(*parts, **options)
     if not isinstance(dataset, Dataset):
@@ -166,6 +178,9 @@ def _vprbench_entry(name: str, folder: str, description: str, obtain: str = _VPR
     """``ordered_frames``: queries and references are both traverses in frame order (sequence
     matching applies; ``Dataset.meta["ordered_frames"]``)."""
     def load(path: Path, radius: float | None, check: bool) -> Dataset:
+        if radius is not None:  # refused, not dropped
+            raise UnusedSetting("radius", f"dataset {name} has its ground truth given (VPR-Bench)",
+                                f"--radius {radius:g}")
         ds = read_vprbench(path, name=name)
         ds.meta["ordered_frames"] = ordered_frames
         return ds
@@ -212,7 +227,7 @@ register_dataset(NamedDataset(
     expected=("winter/", "summer/"),
     obtain="shipped in the project's shared data folder (set MRNETVLAD_DATA)",
     loader=lambda path, radius, check: read_traverses(
-        path / "winter", path / "summer", tolerance=1 if radius is None else int(radius), name="nordland64"),
+        path / "winter", path / "summer", tolerance=1 if radius is None else frames_of(radius), name="nordland64"),
 ))
 for _n, _m in (
     ("pitts30k-test", "pitts30k_test.mat"),
@@ -325,6 +340,8 @@ def load_dataset(
     Raises:
         MRNetVLADError: unknown spec, missing files, or any mismatch between the parts.
     """
+    if radius is not None and not radius > 0:
+        raise MRNetVLADError(f"radius: expected > 0 (metres; frames for traverses), got {radius:g}")
     spec = spec.strip()
     kind, sep, rest = spec.partition(":")
     # A Windows drive letter ("C:\...") is not a format prefix.

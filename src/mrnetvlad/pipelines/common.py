@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mrnetvlad.config import changed, parse_resize
+from mrnetvlad.config import changed, check_at_least, parse_resize
 from mrnetvlad.describe import KeptLevels
 from mrnetvlad.errors import UnusedSetting
 from mrnetvlad.factory import load_model
@@ -82,9 +82,18 @@ class ModelSettings:
     batch_size: int = 8
     seed: int = 0
 
+    def validate(self) -> None:
+        """Refuse counts out of range (a batch of 0 images, a negative seed), the k-means
+        settings' too, before any work. Subclasses add their own fields' checks."""
+        check_at_least(self, batch_size=1, seed=0)
+        if isinstance(getattr(self, "cluster", None), ClusterConfig):
+            self.cluster.validate()
+
     def build_model(self, **overrides) -> MRNetVLAD:
-        """:func:`make_model` of these settings; ``overrides`` replace its arguments (e.g. the
-        ``scales`` a run resolved, or ``num_clusters`` for a fitted vocabulary)."""
+        """:func:`make_model` of these settings (checked first: :meth:`validate`); ``overrides``
+        replace its arguments (e.g. the ``scales`` a run resolved, or ``num_clusters`` for a
+        fitted vocabulary)."""
+        self.validate()
         args = {"weights": self.weights, "checkpoint": self.checkpoint, "scales": self.scales, "resize": self.resize,
                 "skip_small_levels": self.skip_small_levels, "backbone": self.backbone, "precision": self.precision}
         model = make_model(**(args | overrides))

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import VARIANTS, check_variant, from_dict, to_dict
+from mrnetvlad.config import VARIANTS, check_at_least, check_variant, from_dict, to_dict
 from mrnetvlad.data.registry import locate_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.report import format_table
@@ -53,6 +53,8 @@ class DemoConfig:
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
     def validate(self) -> None:
+        check_at_least(self, batch_size=1, grid_queries=1, seed=0)
+        self.cluster.validate()
         for v in self.variants:
             check_variant(v)
         if self.precision not in PRECISIONS:  # int8 runs graphs exported from a checkpoint; the demo has none

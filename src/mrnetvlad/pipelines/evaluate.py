@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
+from mrnetvlad.config import check_at_least, check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
@@ -70,6 +70,12 @@ class EvaluateConfig(ModelSettings):
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     # precision-recall settings, accept threshold, similarity matrix, sequence matching
     loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+
+    def validate(self) -> None:
+        """:meth:`ModelSettings.validate`, and the evaluation's counts (``top_k`` >= 1,
+        ``bootstrap`` >= 0: 0 is no intervals)."""
+        super().validate()
+        check_at_least(self, top_k=1, bootstrap=0)
 
 
 default_conf = to_dict(EvaluateConfig())
@@ -218,6 +224,7 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     """Evaluate every variant of ``conf`` (an :class:`EvaluateConfig` or a dict of its fields);
     writes ``json_path`` (see :func:`score_and_write`). Returns the results document."""
     conf = from_dict(EvaluateConfig, conf)
+    conf.validate()  # here too: a baseline builds no model (build_model checks the rest)
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)

@@ -54,8 +54,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     if conf.dtype not in ("float32", "float16"):
         raise MRNetVLADError(f"dtype: expected float32 or float16, got {conf.dtype!r}")
     parse_resize(conf.resize)
-    if int(conf.batch_size) < 1:
-        raise MRNetVLADError(f"batch_size: expected >= 1, got {conf.batch_size}")
+    conf.validate()  # before the folder is listed (build_model checks it again, cheaply)
     check_prefix(conf.prefix)
     images_dir, out = Path(images_dir), Path(out)
     paths = list_images(images_dir, recursive=True)

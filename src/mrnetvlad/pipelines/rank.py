@@ -22,7 +22,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import check_variant, from_dict, parse_resize, to_dict
+from mrnetvlad.config import check_at_least, check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.io import check_writable_dir, write_json
@@ -51,6 +51,11 @@ class RankConfig(ModelSettings):
     index_params: dict = field(default_factory=dict)
     grid_queries: int = 8
     cluster: ClusterConfig = field(default_factory=ClusterConfig)  # the k-means vocabulary fitted without a checkpoint
+
+    def validate(self) -> None:
+        """:meth:`ModelSettings.validate`, ``top_k`` >= 1 and ``grid_queries`` >= 0 (0: no figure)."""
+        super().validate()
+        check_at_least(self, top_k=1, grid_queries=0)
 
 
 def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], variant: str, fingerprint: str,

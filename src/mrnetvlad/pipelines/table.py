@@ -128,6 +128,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
                              f"one of {', '.join(PRECISIONS)}, got {conf.precision!r}")
     for m in conf.methods:  # every method's settings refused or accepted before any work
         ev = method_config(conf, m, conf.datasets[0] if conf.datasets else "corridor")
+        ev.validate()
         check_method(m, ev.variants, ev)
         ev.check_unused_settings()
     check_dataset_keys(conf)

@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from mrnetvlad.config import check_at_least
 from mrnetvlad.data.images import iter_batches, should_prefetch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
@@ -67,9 +68,8 @@ class ClusterConfig:
     per_image: int | None = None
 
     def validate(self) -> None:
-        for name in ("max_descriptors", "min_per_image", "max_images", "niter", "batch_size"):
-            if getattr(self, name) < 1:
-                raise MRNetVLADError(f"cluster.{name}: expected >= 1, got {getattr(self, name)}")
+        check_at_least(self, "cluster.", max_descriptors=1, min_per_image=1, max_images=1, niter=1, batch_size=1,
+                       seed=0)
         if self.per_image is not None and self.per_image < 1:
             raise MRNetVLADError(f"cluster.per_image: expected >= 1 or null, got {self.per_image}")
 

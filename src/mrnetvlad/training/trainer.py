@@ -26,6 +26,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from mrnetvlad.config import check_at_least
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
@@ -63,9 +64,7 @@ class TrainerConfig:
 
     def validate(self) -> None:
         self.mining.validate()
-        for name in ("epochs", "batch_queries", "cache_refresh", "batch_size", "lr_step"):
-            if getattr(self, name) < 1:
-                raise MRNetVLADError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        check_at_least(self, epochs=1, batch_queries=1, cache_refresh=1, batch_size=1, lr_step=1, seed=0)
         if self.lr <= 0:
             raise MRNetVLADError(f"lr: expected > 0, got {self.lr}")
         if self.random_resize and any(int(f) < 1 for f in self.random_resize):

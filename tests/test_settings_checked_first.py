@@ -1,18 +1,25 @@
-"""An index the run could not use is refused before any work: no k-means, no image described.
+"""Settings a run could not use are refused before any work: no k-means, no image described.
 
 The index name, its parameters and (approximate indexes) faiss's own factory string were once
-checked only when the search ran, after every image had been described.
+checked only when the search ran, after every image had been described; counts out of range
+(``--top-k 0``, ``--batch-size 0``, a negative seed) failed late or with a traceback, and a
+radius was dropped where the dataset's ground truth is given.
 """
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
+import mrnetvlad.pipelines.demo as demo_mod
 import mrnetvlad.pipelines.evaluate as evaluate_mod
 import mrnetvlad.pipelines.maps as maps_mod
 import mrnetvlad.pipelines.methods as methods_mod
 import mrnetvlad.pipelines.rank as rank_mod
+import mrnetvlad.pipelines.table as table_mod
 from conftest import write_scene_traverses
+from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.retrieval.search import check_index
 
@@ -71,3 +78,48 @@ def test_rank_and_map_build_refuse_the_index_before_kmeans(traverses, tmp_path, 
     with pytest.raises(MRNetVLADError, match="faiss cannot build 'NotAFaissIndex'"):
         maps_mod.build(TINY | {"index": "NotAFaissIndex"}, traverses / "db", tmp_path / "map", progress=False)
     assert not (tmp_path / "map").exists() and not (tmp_path / "ranked" / "predictions.json").exists()
+
+
+COUNTS = [  # (settings, the one line)
+    ({"top_k": 0}, "top_k: expected >= 1, got 0"),
+    ({"bootstrap": -1}, "bootstrap: expected >= 0, got -1"),  # was: no intervals, silently
+    ({"batch_size": 0}, "batch_size: expected >= 1, got 0"),  # was: a traceback (range step 0)
+    ({"seed": -1}, "seed: expected >= 0, got -1"),  # was: numpy's traceback
+    ({"cluster": {"seed": -1}}, "cluster.seed: expected >= 0, got -1"),
+    ({"radius": -1}, "radius: expected > 0"),
+    ({"radius": 2.5, "tolerance": None}, "tolerance is in frames; expected an integer, got 2.5"),  # was: cut to 2
+    ({"radius": 3}, "sets the tolerance (0 frames), so --radius 3 is not used"),  # was: dropped
+]
+
+
+@pytest.mark.parametrize("settings,said", COUNTS)
+def test_evaluate_refuses_counts_and_radius_before_work(traverses, monkeypatch, settings, said):
+    monkeypatch.setattr(evaluate_mod, "ensure_vocabulary", _no_work)
+    settings = dict(settings)
+    tolerance = settings.pop("tolerance", 0)  # in the spec; None: left to --radius
+    conf = {"dataset": f"traverses:{traverses / 'q'},{traverses / 'db'}" + ("" if tolerance is None else f",{tolerance}"),
+            "bootstrap": 0, **{k: v for k, v in TINY.items() if k != "num_clusters"}, **settings}
+    with pytest.raises(MRNetVLADError, match=re.escape(said)):
+        evaluate_mod.main(conf, progress=False)
+
+
+def test_radius_where_the_ground_truth_is_given_is_refused(traverses, tmp_path):
+    (tmp_path / "bench").mkdir()
+    with pytest.raises(MRNetVLADError, match=r"radius: dataset format 'vprbench' has its ground truth given, so "
+                                             r"--radius 5 is not used"):
+        load_dataset(f"vprbench:{tmp_path / 'bench'}", radius=5)
+    assert load_dataset(f"traverses:{traverses / 'q'},{traverses / 'db'}", radius=2).positives[0].tolist() == [0, 1, 2]
+
+
+def test_rank_demo_and_table_refuse_counts_before_work(traverses, tmp_path, monkeypatch):
+    monkeypatch.setattr(rank_mod, "ensure_vocabulary", _no_work)
+    rank_conf = {k: v for k, v in TINY.items() if k != "num_clusters"}
+    for bad, said in (({"top_k": 0}, "top_k: expected >= 1"), ({"grid_queries": -1}, "grid_queries: expected >= 0")):
+        with pytest.raises(MRNetVLADError, match=said):
+            rank_mod.main(rank_conf | bad, traverses / "q", traverses / "db", tmp_path / "ranked", progress=False)
+    with pytest.raises(MRNetVLADError, match="batch_size: expected >= 1, got 0"):
+        demo_mod.main({"batch_size": 0}, out=tmp_path / "demo", progress=False)
+    with pytest.raises(MRNetVLADError, match="bootstrap: expected >= 0, got -1"):
+        table_mod.main({"bootstrap": -1, "datasets": ["corridor"]}, tmp_path / "table", progress=False)
+    made = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()]
+    assert made == [], made  # nothing half-written
