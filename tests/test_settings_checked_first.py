@@ -123,3 +123,12 @@ def test_rank_demo_and_table_refuse_counts_before_work(traverses, tmp_path, monk
         table_mod.main({"bootstrap": -1, "datasets": ["corridor"]}, tmp_path / "table", progress=False)
     made = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()]
     assert made == [], made  # nothing half-written
+
+
+def test_map_build_refuses_threshold_and_dtype_before_kmeans(traverses, tmp_path, monkeypatch):
+    monkeypatch.setattr(maps_mod, "ensure_vocabulary", _no_work)  # the threshold was checked after describing
+    for bad, said in (({"threshold": 2}, "threshold: expected a cosine similarity in [-1, 1], got 2"),
+                      ({"dtype": "float8"}, "dtype: expected one of")):
+        with pytest.raises(MRNetVLADError, match=re.escape(said)):
+            maps_mod.build(TINY | bad, traverses / "db", tmp_path / "map", progress=False)
+    assert not (tmp_path / "map").exists()

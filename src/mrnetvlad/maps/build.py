@@ -22,7 +22,7 @@ from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import current_umask
-from mrnetvlad.maps.map import Map
+from mrnetvlad.maps.map import Map, check_threshold
 from mrnetvlad.maps.metadata import FIELDS, check_name
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.maps.patches import (
@@ -48,6 +48,14 @@ def check_new_map(out: Path) -> None:
         raise MRNetVLADError(f"map {out}: already exists and is not empty; choose a new --out (or `mrnetvlad map add` to it)")
 
 
+def check_map_settings(variant: str, dtype: str, threshold: float | None) -> None:
+    """A new map's variant, storage dtype and accept threshold (checked before any image is described)."""
+    check_variant(variant)
+    if dtype not in store.DTYPES:
+        raise MRNetVLADError(f"dtype: expected one of {', '.join(store.DTYPES)}, got {dtype!r}")
+    check_threshold(threshold)
+
+
 def create_map(out: str | Path, model, variant: str, names: Sequence[str], descriptors: np.ndarray,
                metadata: Sequence[dict] | None = None, index: str = "flat", index_params: dict | None = None,
                dtype: str = "float16", image_root: str | Path | None = None, shard: dict | None = None,
@@ -70,9 +78,7 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
             (:mod:`mrnetvlad.maps.patches`; None: the map stores no patches).
     """
     out = Path(out)
-    check_variant(variant)
-    if dtype not in store.DTYPES:
-        raise MRNetVLADError(f"dtype: expected one of {', '.join(store.DTYPES)}, got {dtype!r}")
+    check_map_settings(variant, dtype, threshold)
     names = [check_name(n) for n in names]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
@@ -84,8 +90,6 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
     if not names:
         raise MRNetVLADError(f"map {out}: no images to build it from")
     metadata = list(metadata) if metadata is not None else [{} for _ in names]
-    if threshold is not None and not -1.0 <= float(threshold) <= 1.0:
-        raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {threshold}")
     check_new_map(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.build-"))

@@ -356,8 +356,7 @@ class Map:
 
     def set_threshold(self, similarity: float | None) -> None:
         """Store (or clear, with None) the accept threshold on the best match's similarity."""
-        if similarity is not None and not -1.0 <= float(similarity) <= 1.0:
-            raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {similarity}")
+        check_threshold(similarity)
         with self.writer():
             con = store.connect(self.root)
             try:
@@ -368,6 +367,12 @@ class Map:
             finally:
                 con.close()
             self.refresh()
+
+
+def check_threshold(similarity: float | None) -> None:
+    """An accept threshold is a cosine similarity in [-1, 1] (None: no threshold)."""
+    if similarity is not None and not -1.0 <= float(similarity) <= 1.0:
+        raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {similarity}")
 
 
 def open_map(root: str | Path, device: str = "cpu", precision: str | None = None) -> Map:

@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import check_variant, from_dict, parse_resize
+from mrnetvlad.config import from_dict, parse_resize
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
@@ -28,7 +28,7 @@ from mrnetvlad.maps import (
     read_feature_file,
     verify_map,
 )
-from mrnetvlad.maps.build import check_new_map
+from mrnetvlad.maps.build import check_map_settings, check_new_map
 from mrnetvlad.maps.metadata import read_metadata_csv
 from mrnetvlad.maps.patches import add_with_patches, has_patches
 from mrnetvlad.maps.sequence import (
@@ -157,7 +157,7 @@ def collect_images(inputs: Sequence[str | Path], image_root: Path | None = None)
 def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Map:
     """Describe every image under ``images_dir`` into a new map at ``out``."""
     conf = from_dict(MapBuildConfig, conf)
-    check_variant(conf.variant)
+    check_map_settings(conf.variant, conf.dtype, conf.threshold)
     parse_resize(conf.resize)
     shard = parse_shard(conf.shard)
     if shard and conf.checkpoint is None:
