@@ -132,3 +132,18 @@ def test_map_build_refuses_threshold_and_dtype_before_kmeans(traverses, tmp_path
         with pytest.raises(MRNetVLADError, match=re.escape(said)):
             maps_mod.build(TINY | bad, traverses / "db", tmp_path / "map", progress=False)
     assert not (tmp_path / "map").exists()
+
+
+def test_map_add_and_query_refuse_a_batch_of_zero(traverses, tmp_path):
+    """They crashed with "range() arg 3 must not be zero"; describe_paths refuses it too."""
+    from mrnetvlad.describe import describe_paths
+    from mrnetvlad.pipelines.common import make_model
+
+    m = maps_mod.build(TINY, traverses / "db", tmp_path / "map", progress=False)
+    new = traverses / "q" / "00.png"
+    for call in (lambda: maps_mod.add({"batch_size": 0}, m.root, [new]),
+                 lambda: maps_mod.query({"batch_size": 0}, m.root, [new]),
+                 lambda: describe_paths(make_model("random", None, "1", "64x64"), [new], batch_size=0)):
+        with pytest.raises(MRNetVLADError, match="batch_size: expected >= 1, got 0"):
+            call()
+    assert maps_mod.open_map(m.root).count == 4

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mrnetvlad.data.images import iter_batches, should_prefetch
+from mrnetvlad.data.images import check_batch_size, iter_batches, should_prefetch
 from mrnetvlad.models.model import MRNetVLAD
 
 
@@ -73,6 +73,7 @@ def describe_paths(
     descriptor training mines on); ``dtype`` is the returned arrays' type.
     """
     paths = [Path(p) for p in paths]
+    check_batch_size(batch_size)  # before the first batch, also where every image was encoded already
     was_training = model.training
     model.eval()
     try:

@@ -151,6 +151,12 @@ def should_prefetch(device: torch.device | str | None = None) -> bool:
     return (os.cpu_count() or 1) > torch.get_num_threads()
 
 
+def check_batch_size(batch_size: int) -> None:
+    """Images per batch: at least one."""
+    if batch_size < 1:
+        raise MRNetVLADError(f"batch_size: expected >= 1, got {batch_size}")
+
+
 def iter_batches(
     paths: Sequence[str | Path],
     resize: Sequence[int] | None,
@@ -163,8 +169,7 @@ def iter_batches(
     :func:`should_prefetch` for the CPU). Without ``resize`` a batch only holds images of one
     size (a new batch starts at a change).
     """
-    if batch_size < 1:
-        raise MRNetVLADError(f"batch_size: expected >= 1, got {batch_size}")
+    check_batch_size(batch_size)
     chunks = [list(range(i, min(len(paths), i + batch_size))) for i in range(0, len(paths), batch_size)]
 
     def load_chunk(idx: list[int]) -> list[tuple[int, torch.Tensor]]:

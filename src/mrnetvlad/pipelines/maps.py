@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import from_dict, parse_resize
+from mrnetvlad.config import check_at_least, from_dict, parse_resize
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
@@ -78,6 +78,9 @@ class MapAddConfig:
     features: str | None = None  # an h5 feature file made by the map's model, instead of images
     precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
 
+    def validate(self) -> None:
+        check_at_least(self, batch_size=1)
+
 
 @dataclass
 class MapQueryConfig:
@@ -94,6 +97,9 @@ class MapQueryConfig:
     frame_order: str = "given"  # the stream's order: given | name (FRAME_ORDERS)
     rerank: str | None = None  # "patches[:KEY=VALUE,...]": re-rank the top K by the map's patches
     seed: int = 0  # RANSAC's
+
+    def validate(self) -> None:
+        check_at_least(self, top_k=1, batch_size=1, seed=0)
 
 
 def _natural_key(name: str) -> list:
@@ -206,6 +212,7 @@ def check_features_precision(conf: MapAddConfig | MapQueryConfig) -> None:
 def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]) -> int:
     """Append images (or an h5 feature file of the map's model) to a map; returns how many."""
     conf = from_dict(MapAddConfig, conf)
+    conf.validate()
     check_features_precision(conf)
     m = open_map(map_path, precision=conf.precision)
     with m.writer():  # a second writer fails here, before any work
@@ -258,8 +265,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
           pairs_path: Path | None = None) -> dict:
     """Top matches in the map of each query image (no ground truth needed)."""
     conf = from_dict(MapQueryConfig, conf)
-    if int(conf.top_k) < 1:
-        raise MRNetVLADError(f"top_k: expected >= 1, got {conf.top_k}")
+    conf.validate()
     check_sequence_asked(conf.sequence, conf.seq_method, conf.velocities, conf.seq_window)
     for p, what in ((json_path, "results file"), (pairs_path, "pairs file")):
         if p is not None:
