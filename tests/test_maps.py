@@ -210,3 +210,21 @@ def test_store_layout_constants_name_real_files(world, tmp_path: Path) -> None:
     manifest = json.loads((m_dir / store.MANIFEST).read_text())
     assert manifest["format"] == store.FORMAT and manifest["version"] == store.VERSION
     assert manifest["image_root"] == str(world["refs"].resolve())
+
+
+def test_map_add_prefix_keeps_a_second_traverse_apart(world, tmp_path: Path, capsys) -> None:
+    """A second traverse whose files are named like the map's (0000.png ...) was refused with no
+    way to add it but renaming; ``--prefix`` names them apart, for images and feature files."""
+    m_dir = build(world, tmp_path / "map")
+    capsys.readouterr()
+    assert main(["map", "add", str(m_dir), str(world["refs"])]) == 2  # the same names again
+    assert "map add --prefix NAME/ keeps new names apart" in capsys.readouterr().err
+    assert main(["map", "add", str(m_dir), str(world["refs"]), "--prefix", "night/"]) == 0
+    m = open_map(m_dir)
+    assert m.count == 20 and m.names()[10:] == [f"night/{n}" for n in m.names()[:10]]
+    h5 = _h5(tmp_path / "n.h5", ["a.png"], m.describe(world["new_paths"][:1]), m.fingerprint)
+    assert main(["map", "add", str(m_dir), "--features", str(h5), "--prefix", "h5/"]) == 0
+    assert open_map(m_dir).names()[-1] == "h5/a.png"
+    for bad in ("/abs/", "a b/", "../up/"):
+        assert main(["map", "add", str(m_dir), str(world["refs"]), "--prefix", bad]) == 2
+    assert open_map(m_dir).count == 21

@@ -62,6 +62,7 @@ def register(sub) -> None:
     a.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
     a.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     a.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")
+    a.add_argument("--prefix", default="", help="prepended to every new name, e.g. night/ (names must be unique in a map)")
     a.set_defaults(func=run_add)
 
     q = cmds.add_parser("query", help="top matches in the map of each query image (no ground truth)")

@@ -250,7 +250,8 @@ class Map:
         have = {r["name"] for r in self._snap.rows}
         dup = [n for n in names if n in have]
         if dup:
-            raise MRNetVLADError(f"name {dup[0]!r}: already in map {self.root} ({len(dup)} name(s) already there)")
+            raise MRNetVLADError(f"name {dup[0]!r}: already in map {self.root} ({len(dup)} name(s) already there; "
+                                 "map add --prefix NAME/ keeps new names apart)")
         return names
 
     def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None,

@@ -19,6 +19,7 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, check_sequence_asked
 from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
+from mrnetvlad.io.features import check_prefix
 from mrnetvlad.maps import (
     Map,
     create_map,
@@ -77,9 +78,12 @@ class MapAddConfig:
     metadata: str | None = None
     features: str | None = None  # an h5 feature file made by the map's model, instead of images
     precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
+    # prepended to every new name ("night/" keeps a second traverse's 0001.jpg apart from the map's)
+    prefix: str = ""
 
     def validate(self) -> None:
         check_at_least(self, batch_size=1)
+        check_prefix(self.prefix)
 
 
 @dataclass
@@ -223,10 +227,11 @@ def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]
                 raise MRNetVLADError(f"map add --features: map {map_path} stores patches, which are described from "
                                      "images; add the images instead")
             names, desc = read_feature_file(Path(conf.features), m)
+            names = [conf.prefix + n for n in names]
             metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
             return m.add(names, desc, metadata)
         paths, names = collect_images(inputs, m.image_root)
-        names = m.check_new_names(names)
+        names = m.check_new_names([conf.prefix + n for n in names])
         metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
         return add_images(m, paths, names, metadata, conf.batch_size)
 
