@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -64,6 +66,24 @@ def test_refuses_other_configuration(image_dir, tmp_path):
     with pytest.raises(MRNetVLADError, match="another configuration"):
         main(conf(variant="BR"), image_dir, out, progress=False)
     assert out.read_bytes() == before
+    # another folder with the same names (a second traverse's im0.png ...): its images were taken
+    # for those already there and skipped ("wrote 0 new descriptors"); refused now
+    other = tmp_path / "other"
+    other.mkdir()
+    Image.fromarray(np.full((40, 56, 3), 200, dtype=np.uint8)).save(other / "im0.png")
+    vocab = str(tmp_path / "feats.h5.vocabulary.npz")
+    with pytest.raises(MRNetVLADError, match=f"holds the images of {image_dir.resolve()}, not of {other.resolve()}"):
+        main(conf(vocabulary=vocab), other, out, progress=False)
+    assert out.read_bytes() == before
+    names = sorted(list_names(out))
+    main(conf(vocabulary=vocab), image_dir / "sub" / "..", out, progress=False)  # the same folder, spelt otherwise
+    assert sorted(list_names(out)) == names
+    # a file from before the folder was recorded is compared without it
+    with h5py.File(out, "a") as fh:
+        cfg = read_config(out)
+        del cfg["folder"]
+        fh.attrs["mrnetvlad_config"] = json.dumps(cfg, sort_keys=True)
+    main(conf(vocabulary=vocab), image_dir, out, progress=False)
 
 
 def test_float16_and_bad_inputs(image_dir, tmp_path):

@@ -127,8 +127,17 @@ def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.n
 
 
 def check_compatible(path: Path, config: dict) -> None:
-    """Refuse to append to ``path`` when it was made with another configuration."""
+    """Refuse to append to ``path`` when it was made with another configuration, or from another
+    image folder (its names are relative to the folder: another folder's ``0001.jpg`` would be
+    taken for the one already there and skipped). Files older than the ``folder`` key are
+    compared without it."""
     old = read_config(path)
+    if old is not None and "folder" not in old:
+        config = {k: v for k, v in config.items() if k != "folder"}
+    if old is not None and old.get("folder") != config.get("folder"):
+        raise MRNetVLADError(f"feature file {path}: holds the images of {old['folder']}, not of {config['folder']} "
+                             "(names are relative to the folder, so a name in both would be skipped as done); "
+                             "write them to another --out, or give the same folder")
     if old is not None and old != config:
         diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
         raise MRNetVLADError(

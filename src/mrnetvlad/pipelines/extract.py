@@ -75,6 +75,7 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     fingerprint = model_fingerprint(model, conf.variant)
     run_config = {
         "fingerprint": fingerprint,
+        "folder": str(images_dir.resolve()),  # appending from another folder is refused (check_compatible)
         "prefix": conf.prefix,
         "variant": conf.variant,
         "model": to_dict(model.config),
