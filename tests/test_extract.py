@@ -84,6 +84,12 @@ def test_refuses_other_configuration(image_dir, tmp_path):
         del cfg["folder"]
         fh.attrs["mrnetvlad_config"] = json.dumps(cfg, sort_keys=True)
     main(conf(vocabulary=vocab), image_dir, out, progress=False)
+    # and so are the parts of an extraction interrupted before the folder was recorded
+    fresh = tmp_path / "fresh.h5"
+    (tmp_path / "fresh.h5.parts").mkdir()
+    (tmp_path / "fresh.h5.parts" / "config.json").write_text(json.dumps(cfg, sort_keys=True))
+    main(conf(vocabulary=vocab), image_dir, fresh, progress=False)
+    assert read_config(fresh)["folder"] == str(image_dir.resolve()) and sorted(list_names(fresh)) == names
 
 
 def test_float16_and_bad_inputs(image_dir, tmp_path):

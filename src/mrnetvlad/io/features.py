@@ -126,14 +126,22 @@ def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.n
     return out
 
 
+#: Keys the extraction configuration gained after files were made: compared only where recorded.
+LATER_KEYS = ("folder",)
+
+
+def as_recorded(old: dict, config: dict) -> dict:
+    """``config`` without the :data:`LATER_KEYS` that ``old`` (a file's, or a parts folder's) lacks."""
+    return {k: v for k, v in config.items() if k in old or k not in LATER_KEYS}
+
+
 def check_compatible(path: Path, config: dict) -> None:
     """Refuse to append to ``path`` when it was made with another configuration, or from another
     image folder (its names are relative to the folder: another folder's ``0001.jpg`` would be
     taken for the one already there and skipped). Files older than the ``folder`` key are
     compared without it."""
     old = read_config(path)
-    if old is not None and "folder" not in old:
-        config = {k: v for k, v in config.items() if k != "folder"}
+    config = config if old is None else as_recorded(old, config)
     if old is not None and old.get("folder") != config.get("folder"):
         raise MRNetVLADError(f"feature file {path}: holds the images of {old['folder']}, not of {config['folder']} "
                              "(names are relative to the folder, so a name in both would be skipped as done); "
@@ -157,7 +165,8 @@ class PartWriter:
         self.dir.mkdir(parents=True, exist_ok=True)
         cfg_file = self.dir / "config.json"
         if cfg_file.is_file():
-            if json.loads(cfg_file.read_text()) != config:
+            old = json.loads(cfg_file.read_text())
+            if old != as_recorded(old, config):  # parts of an extraction interrupted before an upgrade resume
                 raise MRNetVLADError(
                     f"{self.dir}: holds an interrupted extraction with another configuration; delete it or use the same settings"
                 )
