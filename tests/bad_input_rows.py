@@ -11,83 +11,19 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
+from bad_input_world import MODEL, SIZE, Case, World, build_checkpoint, save_png
 from mrnetvlad.cli.main import main
 
-SIZE = (64, 48)  # (W, H) of the fixture images
-MODEL = ["--scales", "1,2", "--resize", "64x48"]
-
-
-# -- fixtures shared by every row -------------------------------------------------------------
-def save_png(path: Path, seed: int, size: tuple[int, int] = SIZE) -> Path:
-    rng = np.random.default_rng(seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)).save(path)
-    return path
-
-
-def build_checkpoint(path: Path, num_clusters: int = 8, break_with: str | None = None) -> Path:
-    """A small mrnetvlad checkpoint: random VGG-16 weights, K clusters from a seeded vocabulary.
-
-    ``break_with``: "nan" puts a NaN in the centroids; "dim" stores centroids with D=256 while the
-    config says 512 (tensors that do not fit the stated K x D).
-    """
-    from mrnetvlad.models.checkpoint import checkpoint_dict
-    from mrnetvlad.pipelines.common import make_model
-
-    torch.manual_seed(0)
-    model = make_model("random", None, "1,2", "64x48", num_clusters=num_clusters)
-    rng = np.random.default_rng(0)
-    model.pool.init_from_clusters(rng.standard_normal((num_clusters, 512)).astype(np.float32),
-                                  rng.standard_normal((64, 512)).astype(np.float32))
-    data = checkpoint_dict(model)
-    if break_with == "nan":
-        data["state_dict"]["pool.centroids"][0, 0] = float("nan")
-    elif break_with == "dim":
-        data["state_dict"]["pool.centroids"] = data["state_dict"]["pool.centroids"][:, :256].clone()
-    torch.save(data, path)
-    return path
-
-
-@dataclass
-class World:
-    """Files every row may use (built once per test session under one temporary folder)."""
-
-    root: Path
-    images: Path
-    checkpoint: Path
-
-    def model(self) -> list[str]:
-        return ["--checkpoint", str(self.checkpoint), *MODEL]
-
-
-def build_world(root: Path) -> World:
-    images = root / "images"
-    for i in range(4):
-        save_png(images / f"{i:02d}.png", i)
-    return World(root, images, build_checkpoint(root / "ck.pth"))
+__all__ = ["CASES", "scales_row"]
 
 
 # -- the rows ------------------------------------------------------------------------------------
-@dataclass
-class Case:
-    """One row: ``build(world, folder) -> argv``; ``folder`` is the row's own output folder."""
-
-    id: str
-    what: str
-    build: Callable[[World, Path], list[str]]
-    expect: tuple[str, ...] = ()  # substrings of the error line (file / field and expectation)
-    works: bool = False  # a row that must succeed
-    check: Callable[[World, Path], None] | None = None  # extra checks of a working row
-    keep: tuple[str, ...] = ()  # inputs the row itself put in its folder (left untouched)
-
-
 def _extract(folder_or_images, out: Path, w: World, *extra: str) -> list[str]:
     return ["extract", str(folder_or_images), "--out", str(out), *w.model(), *extra]
 
@@ -321,6 +257,38 @@ def _table_resize_key(w: World, d: Path) -> list[str]:
     return ["table", "--datasets", "corridor", "--methods", "hog", "--resize", "coridor=160x120", "--out", str(d / "out")]
 
 
+def _small_vprbench(*extra: str) -> Callable[[World, Path], list[str]]:
+    """``evaluate`` on a small VPR-Bench folder with the world's model and ``extra``."""
+    def build(w: World, d: Path) -> list[str]:
+        folder = _vprbench(d, [[0], [1]])
+        return ["evaluate", "--dataset", f"vprbench:{folder}", *w.model(), *extra]
+
+    return build
+
+
+def _build_map(w: World, d: Path) -> Path:
+    assert main(["map", "build", str(w.images), "--out", str(d / "m"), *w.model()]) == 0
+    return d / "m"
+
+
+def _map_files(*names: str) -> tuple[str, ...]:
+    return tuple(f"m/{n}" for n in names)
+
+
+def _map_add_taken(w: World, d: Path) -> list[str]:
+    return ["map", "add", str(_build_map(w, d)), str(w.images)]  # the same names again
+
+
+def _map_add_batch_zero(w: World, d: Path) -> list[str]:
+    return ["map", "add", str(_build_map(w, d)), str(w.images), "--prefix", "night/", "--batch-size", "0"]
+
+
+def _append_other_folder(w: World, d: Path) -> list[str]:
+    assert main(_extract(w.images, d / "feats.h5", w)) == 0
+    save_png(d / "other" / "00.png", 9)  # a second folder whose 00.png is not the first's
+    return _extract(d / "other", d / "feats.h5", w)
+
+
 CASES: list[Case] = [
     Case("corrupt-jpeg", "corrupt JPEG in the image folder", _corrupt_jpeg, ("01.jpg", "not a readable image")),
     Case("zero-byte", "zero-byte image file", _zero_byte, ("01.png", "empty (0 bytes)")),
@@ -388,6 +356,21 @@ CASES: list[Case] = [
     Case("truncated-checkpoint", "truncated checkpoint (first half of the file)", _truncated, ("trunc.pth", "cannot be loaded")),
     Case("append-other-config", "appending to an h5 made with other scales", _append_other,
          ("feats.h5", "another configuration"), keep=("feats.h5",)),
+    Case("append-other-folder", "extract appending another folder's images to a feature file", _append_other_folder,
+         ("feats.h5", "holds the images of", "not of", "another --out"), keep=("feats.h5", "other/00.png")),
+    Case("seed-negative", "evaluate --seed -1", _small_vprbench("--seed", "-1"), ("seed", ">= 0, got -1")),
+    Case("top-k-zero", "evaluate --top-k 0 (refused before any image is described)", _small_vprbench("--top-k", "0"), ("top_k", ">= 1, got 0")),
+    Case("bootstrap-negative", "evaluate --bootstrap -1", _small_vprbench("--bootstrap", "-1"), ("bootstrap", ">= 0, got -1")),
+    Case("radius-given-gt", "evaluate --radius on a VPR-Bench folder (its ground truth is given)",
+         _small_vprbench("--radius", "5"), ("radius", "ground truth given", "--radius 5 is not used")),
+    Case("index-param-flat", "evaluate --index flat --index-param nprobe=4 (refused before any image is described)",
+         _small_vprbench("--index", "flat", "--index-param", "nprobe=4"), ("index 'flat'", "takes no nprobe")),
+    Case("map-threshold", "map build --threshold 2 (a cosine is in [-1, 1]; refused before any image is described)",
+         lambda w, d: ["map", "build", str(w.images), "--out", str(d / "m"), *w.model(), "--threshold", "2"],
+         ("threshold", "[-1, 1]", "got 2.0")),
+    Case("map-add-name-taken", "map add of images named like the map's own", _map_add_taken,
+         ("name '00.png'", "already in map", "--prefix"), keep=_map_files("manifest.json", "meta.sqlite", "descriptors.0.f16")),
+    Case("map-add-batch-zero", "map add --batch-size 0", _map_add_batch_zero, ("batch_size", ">= 1, got 0"), keep=_map_files("manifest.json", "meta.sqlite", "descriptors.0.f16")),
     Case("output-under-file", "output location not writable (its folder is a regular file)", _readonly,
          ("somefile", "cannot write")),
     Case("output-readonly", "read-only output folder (chmod 0o500; as root: a /proc path)", _readonly_chmod,

@@ -23,7 +23,8 @@ import h5py
 import numpy as np
 import pytest
 
-from bad_input_rows import CASES, MODEL, SIZE, Case, World, build_world, save_png, scales_row
+from bad_input_rows import CASES, scales_row
+from bad_input_world import MODEL, SIZE, Case, World, build_world, save_png
 from mrnetvlad.cli.main import main
 
 __all__ = ["CASES", "SIZE", "build_world", "error_line", "run_case", "run_cli", "save_png"]

@@ -74,10 +74,10 @@ def test_rank_and_map_build_refuse_the_index_before_kmeans(traverses, tmp_path, 
     monkeypatch.setattr(maps_mod, "ensure_vocabulary", _no_work)
     rank_conf = {k: v for k, v in TINY.items() if k != "num_clusters"} | {"index": "flat", "index_params": {"nprobe": 4}}
     with pytest.raises(MRNetVLADError, match="exact search takes no nprobe"):
-        rank_mod.main(rank_conf, traverses / "q", traverses / "db", tmp_path / "ranked", progress=False)
+        rank_mod.main(rank_conf, traverses / "q", traverses / "db", tmp_path / "new" / "ranked", progress=False)
     with pytest.raises(MRNetVLADError, match="faiss cannot build 'NotAFaissIndex'"):
-        maps_mod.build(TINY | {"index": "NotAFaissIndex"}, traverses / "db", tmp_path / "map", progress=False)
-    assert not (tmp_path / "map").exists() and not (tmp_path / "ranked" / "predictions.json").exists()
+        maps_mod.build(TINY | {"index": "NotAFaissIndex"}, traverses / "db", tmp_path / "maps" / "map", progress=False)
+    assert list(tmp_path.iterdir()) == []  # the output folders, once made by the writable check, are not left empty
 
 
 COUNTS = [  # (settings, the one line)
@@ -121,8 +121,8 @@ def test_rank_demo_and_table_refuse_counts_before_work(traverses, tmp_path, monk
         demo_mod.main({"batch_size": 0}, out=tmp_path / "demo", progress=False)
     with pytest.raises(MRNetVLADError, match="bootstrap: expected >= 0, got -1"):
         table_mod.main({"bootstrap": -1, "datasets": ["corridor"]}, tmp_path / "table", progress=False)
-    made = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()]
-    assert made == [], made  # nothing half-written
+    made = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")]
+    assert made == [], made  # nothing half-written, no empty output folder
 
 
 def test_map_build_refuses_threshold_and_dtype_before_kmeans(traverses, tmp_path, monkeypatch):

@@ -23,11 +23,19 @@ from mrnetvlad.errors import MRNetVLADError
 
 
 def check_writable_dir(path: Path, what: str = "output") -> None:
-    """Fail early, with a clear message, if files cannot be created in ``path``'s folder."""
+    """Fail early, with a clear message, if files cannot be created in ``path``'s folder.
+
+    Creates nothing: the folder's nearest existing ancestor is probed, and the missing folders
+    are made when the first file is written (:func:`atomic_path`), so a run refused after this
+    check leaves no empty output folder behind."""
     folder = Path(path).parent if not Path(path).is_dir() else Path(path)
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=folder, prefix=".mrnetvlad-probe-")
+        if not existing.is_dir():
+            raise NotADirectoryError
+        fd, probe = tempfile.mkstemp(dir=existing, prefix=".mrnetvlad-probe-")
         os.close(fd)
         os.unlink(probe)
     except OSError as err:

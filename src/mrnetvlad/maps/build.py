@@ -22,6 +22,7 @@ from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import current_umask
+from mrnetvlad.maps.locks import LOCK
 from mrnetvlad.maps.map import Map, check_threshold
 from mrnetvlad.maps.metadata import FIELDS, check_name
 from mrnetvlad.maps.model import load_map_model
@@ -108,6 +109,9 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
 
 def _write_parts(root: Path, model, variant, names, descriptors, metadata, index, index_params, dtype, image_root,
                  shard, threshold, precision, patches) -> dict:
+    # The writers' lock file is part of the map from the start: a first `map add` that is then
+    # refused would otherwise leave it behind as the one new file.
+    (root / LOCK).touch()
     save_checkpoint(model, root / store.MODEL)
     fingerprint = model_fingerprint(model, variant)
     patch_entry, patch_state = initial_patches(root, names, patches, fingerprint) if patches else (None, {})
