@@ -130,3 +130,22 @@ def test_cluster_command_refuses_its_own_cache_of_other_settings(tmp_path, capsy
     err = capsys.readouterr().err
     assert "fitted on other scales; it is never replaced: write the new one to another --out" in err
     assert (tmp_path / "v.npz").read_bytes() == before
+
+
+def test_a_cache_written_meanwhile_is_not_replaced(tmp_path, monkeypatch):
+    """Two runs fitting one new --vocabulary FILE at once: the later write used to replace the first."""
+    import mrnetvlad.training.clustering as clustering
+
+    cache, real = tmp_path / "v.npz", clustering.kmeans
+
+    def another_run_writes_first(*args, **kwargs):
+        cache.write_bytes(b"the other run's vocabulary")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(clustering, "kmeans", another_run_writes_first)
+    conf = ClusterConfig(max_descriptors=400, min_per_image=20, niter=2, batch_size=3)
+    model = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 48]})
+    with pytest.raises(MRNetVLADError, match="v.npz: another run wrote it while this one was fitting"):
+        build_vocabulary(model, _images(tmp_path), conf, cache_file=cache, progress=False)
+    assert cache.read_bytes() == b"the other run's vocabulary"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporary file left

@@ -130,3 +130,19 @@ def test_one_encoder_pass_per_image(image_dir, tmp_path, monkeypatch):
     assert sum(encoded) == 5  # the vocabulary given: one describe pass
     names = list_names(out)
     assert np.abs(read_descriptors(out, names) - read_descriptors(again, names)).max() <= 1e-6
+
+
+def test_second_extract_to_one_file_is_refused_at_once(image_dir, tmp_path):
+    """Two extracts to one file raced (the first's assembly removed the parts the second read);
+    the second is refused before its k-means, and the first's parts folder is left alone."""
+    from mrnetvlad.io.features import extraction_lock, parts_dir
+
+    out = tmp_path / "feats.h5"
+    with extraction_lock(out):  # the first extract
+        with pytest.raises(MRNetVLADError, match=r"feature file .*feats.h5: another extract \(process \d+\) is writing"):
+            main(conf(), image_dir, out, progress=False)
+        assert parts_dir(out).is_dir() and not out.exists()
+        assert not (tmp_path / "feats.h5.vocabulary.npz").exists()  # refused before k-means
+    assert not parts_dir(out).exists()  # released with no batch written: removed
+    main(conf(), image_dir, out, progress=False)  # the next one goes ahead
+    assert len(list_names(out)) == 5 and not parts_dir(out).exists()

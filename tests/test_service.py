@@ -11,6 +11,7 @@ import pytest
 
 from mrnetvlad.cli.main import main
 from mrnetvlad.client import Client, ServiceError
+from mrnetvlad.maps.locks import file_lock
 from tests.maps_fixtures import Server, digest, tiny_checkpoint, write_place_images
 
 pytest.importorskip("fastapi")
@@ -85,6 +86,10 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
     with pytest.raises(ServiceError) as err:  # the client raises with the service's message
         c.add([("bad.png", b"GIF89a broken")])
     assert err.value.status == 400 and err.value.field == "images" and "bad.png" in err.value.error
+    with file_lock(m_dir):  # another process is changing the map: the request is fine, it clashes (409)
+        with pytest.raises(ServiceError) as err:
+            c.add([("new.png", img)])
+    assert err.value.status == 409 and "is locked" in err.value.error
     assert c.health()["images"] == 8
     assert digest(m_dir) == before
 

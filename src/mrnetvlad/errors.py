@@ -15,6 +15,7 @@ class MRNetVLADError(Exception):
     """A user-facing error: bad input, bad configuration, missing data or weights."""
 
     exit_code = EXIT_USER_ERROR
+    status = 400  # the service's HTTP answer to a request that raised it
 
     def __init__(self, message: str) -> None:
         # One line, always: multi-line messages break the "one clear line" contract.
@@ -31,3 +32,17 @@ class UnusedSetting(MRNetVLADError):
 
     def __init__(self, field: str, why: str, given: str) -> None:
         super().__init__(f"{field}: {why}, so {given} is not used; leave it out")
+
+
+class Conflict(MRNetVLADError):
+    """Well-formed, but it clashes with what is there now: a name already in the map, another
+    writer at work (the service answers 409)."""
+
+    status = 409
+
+
+class NotPermitted(MRNetVLADError):
+    """This user may not change it: another user's files, or read-only storage (the service
+    answers 403)."""
+
+    status = 403

@@ -11,6 +11,7 @@ mode a plain ``open()`` would give it (``0o666`` less the umask: 0644 under umas
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -63,11 +64,15 @@ def current_umask() -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
+def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success it replaces ``path``.
 
     Whatever was written at the temporary path (by ``open``, h5py, ``np.savez``, ``torch.save``,
-    matplotlib) gets mode ``0o666 & ~umask`` before the rename."""
+    matplotlib) gets mode ``0o666 & ~umask`` before the rename. ``exclusive``: never replace a
+    file, for files that are written once (a vocabulary cache): the temporary file is
+    hard-linked to ``path``, and ``FileExistsError`` is raised when another process made
+    ``path`` in the meantime (where the file system has no hard links: replaced unless it
+    exists)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -81,11 +86,27 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
         with open(tmp_path, "rb+") as fh:  # make the bytes durable before the rename
             os.fsync(fh.fileno())
         os.chmod(tmp_path, 0o666 & ~current_umask())  # mkstemp made it 0600
-        os.replace(tmp_path, path)
+        if exclusive:
+            _publish_once(tmp_path, path)
+        else:
+            os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
         raise
+
+
+def _publish_once(tmp: Path, path: Path) -> None:
+    try:
+        os.link(tmp, path)  # fails if path exists: no check-then-rename race
+    except FileExistsError:
+        raise
+    except OSError:
+        if path.exists():
+            raise FileExistsError(errno.EEXIST, "file exists", str(path)) from None
+        os.replace(tmp, path)
+        return
+    tmp.unlink()
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

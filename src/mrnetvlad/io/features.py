@@ -11,14 +11,16 @@ Writing is kill-safe: each batch is first saved as its own part file (``OUT.part
 rename), and the h5 file is assembled from the parts into a temporary file that replaces
 ``OUT`` at the end. Killing the process at any moment loses at most the batch in flight; a
 re-run recomputes exactly the missing batches (batch boundaries are fixed by the sorted image
-list, so results are byte-identical to an uninterrupted run).
+list, so results are byte-identical to an uninterrupted run). One ``extract`` writes a file at a
+time (:func:`extraction_lock`): a second one is refused at once rather than racing the first.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +29,7 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
+from mrnetvlad.io.locks import writer_lock
 
 CONFIG_ATTR = "mrnetvlad_config"
 FINGERPRINT_ATTR = "mrnetvlad_fingerprint"
@@ -154,13 +157,41 @@ def check_compatible(path: Path, config: dict) -> None:
         )
 
 
+def parts_dir(out: str | Path) -> Path:
+    """``OUT.parts/``: where an extraction to ``out`` keeps its finished batches until assembly."""
+    return Path(out).with_name(Path(out).name + ".parts")
+
+
+@contextlib.contextmanager
+def extraction_lock(out: str | Path) -> Iterator[None]:
+    """Be the one ``extract`` writing ``out``: the lock file lives in ``OUT.parts/``.
+
+    Two extractions to one file raced: the first's assembly removed the parts the second was
+    reading and writing. Now the second is refused at once, naming the first's process. On the
+    way out the parts folder is removed when no batch was written (a run refused or failed
+    before its first batch), and kept with its batches for the re-run otherwise.
+    """
+    parts = parts_dir(out)
+    parts.mkdir(parents=True, exist_ok=True)
+
+    def busy(pid: str) -> str:
+        return f"feature file {out}: another extract (process {pid}) is writing it; wait for it to end, or write to another --out"
+
+    with writer_lock(parts / "lock", f"feature file {out}", busy):
+        try:
+            yield
+        finally:
+            if parts.is_dir() and not any(parts.glob("batch_*.npz")):
+                shutil.rmtree(parts, ignore_errors=True)
+
+
 class PartWriter:
     """Per-batch part files beside the output, assembled into the h5 file at the end."""
 
     def __init__(self, out: Path, config: dict, fingerprint: str | None = None) -> None:
         self.out = Path(out)
         self.fingerprint = fingerprint
-        self.dir = self.out.with_name(self.out.name + ".parts")
+        self.dir = parts_dir(self.out)
         self.config = config
         self.dir.mkdir(parents=True, exist_ok=True)
         cfg_file = self.dir / "config.json"
@@ -190,11 +221,6 @@ class PartWriter:
                 return data["names"].tolist() == list(names)
         except (OSError, ValueError, KeyError):
             return False
-
-    def discard_if_empty(self) -> None:
-        """Remove the parts folder when no batch was written (a run that failed at its start)."""
-        if not any(self.dir.glob("batch_*.npz")):
-            shutil.rmtree(self.dir, ignore_errors=True)
 
     def write(self, batch_index: int, names: list[str], descriptors: np.ndarray) -> None:
         with atomic_path(self.part_path(batch_index), ".npz") as tmp:

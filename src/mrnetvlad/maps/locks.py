@@ -4,14 +4,11 @@ a process (a read-write lock around the in-memory index)."""
 from __future__ import annotations
 
 import contextlib
-import errno
-import fcntl
-import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.locks import writer_lock
 
 LOCK = "lock"
 
@@ -51,28 +48,9 @@ class ReadWriteLock:
                 self._cond.notify_all()
 
 
-@contextlib.contextmanager
-def file_lock(root: Path) -> Iterator[None]:
+def file_lock(root: Path) -> contextlib.AbstractContextManager[None]:
     """Hold the map's writer lock; another holder makes this fail at once ("map is locked")."""
-    path = Path(root) / LOCK
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as err:
-            if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
-            raise MRNetVLADError(
-                f"map {root} is locked: another writer (process {holder or '?'}) is changing it; try again when it is done"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        try:
-            yield
-        finally:
-            with contextlib.suppress(OSError):
-                os.ftruncate(fd, 0)
-            fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)
+    def busy(pid: str) -> str:
+        return f"map {root} is locked: another writer (process {pid}) is changing it; try again when it is done"
+
+    return writer_lock(Path(root) / LOCK, f"map {root}", busy)

@@ -20,7 +20,7 @@ import numpy as np
 
 import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import Conflict, MRNetVLADError
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
 from mrnetvlad.maps.model import load_map_model
@@ -245,13 +245,13 @@ class Map:
         seen: set[str] = set()
         for n in names:
             if n in seen:
-                raise MRNetVLADError(f"name {n!r}: given twice (names must be unique in a map)")
+                raise Conflict(f"name {n!r}: given twice (names must be unique in a map)")
             seen.add(n)
         have = {r["name"] for r in self._snap.rows}
         dup = [n for n in names if n in have]
         if dup:
-            raise MRNetVLADError(f"name {dup[0]!r}: already in map {self.root} ({len(dup)} name(s) already there; "
-                                 "map add --prefix NAME/ keeps new names apart)")
+            raise Conflict(f"name {dup[0]!r}: already in map {self.root} ({len(dup)} name(s) already there; "
+                           "map add --prefix NAME/ keeps new names apart)")
         return names
 
     def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None,

@@ -4,7 +4,8 @@ Layout (``docs/maps.md``)::
 
     MAP/manifest.json        format, version, model fingerprint, variant, dim, dtype, index settings
     MAP/model.pth            the map's model (a mrnetvlad checkpoint: weights, vocabulary, PCA, config)
-    MAP/meta.sqlite          images (row, name, metadata) and state (count, generation, files, threshold)
+    MAP/meta.sqlite          images (row, name, metadata) and state (count, generation, files, threshold);
+                             a rollback journal, so that users who cannot write the map can read it
     MAP/descriptors.G.f16    descriptors, row-major, float16 (or .f32), memory-mapped
     MAP/index.G.faiss        the trained faiss index (compressed indices only; an exact map has none)
     MAP/lock                 the writers' lock (fcntl.flock, :mod:`mrnetvlad.maps.locks`)
@@ -76,20 +77,56 @@ SCHEMA = (
 
 
 def connect(root: Path, create: bool = False) -> sqlite3.Connection:
-    """A connection to the map's SQLite database (WAL mode, full sync: a commit survives a crash)."""
+    """A connection to the map's SQLite database (rollback journal, full sync: a commit survives
+    a crash).
+
+    Not WAL: a WAL database can be read only by a user who may create its ``-shm`` file in the
+    map's folder, so a map built by a service account, or kept on read-only storage, could not be
+    queried by anyone else ("attempt to write a readonly database"). A rollback-journal database
+    needs only read access to be read. Maps made in WAL mode are converted by the first
+    connection that may write them while nothing else has them open."""
     path = Path(root) / DATABASE
     if not create and not path.is_file():
         raise MRNetVLADError(f"map {root}: has no {DATABASE}")
     try:
         con = sqlite3.connect(path, timeout=30, isolation_level=None)
-        con.execute("PRAGMA journal_mode=WAL")
         con.execute("PRAGMA synchronous=FULL")
         if create:
             for stmt in SCHEMA:
                 con.execute(stmt)
+        elif con.execute("PRAGMA journal_mode").fetchone()[0] == "wal":
+            _leave_wal(con, path)
     except sqlite3.DatabaseError as err:
+        if _in_wal_mode(path) and not os.access(path.parent, os.W_OK):
+            raise MRNetVLADError(
+                f"map {root}: {DATABASE} cannot be read by this user ({err}): it is in WAL mode (maps built by an earlier "
+                f"mrnetvlad) and {root} is not writable here; have its owner run `mrnetvlad map verify {root}` once, "
+                "which converts it") from None
         raise MRNetVLADError(f"map {root}: {DATABASE} is not a readable SQLite database ({err})") from None
     return con
+
+
+def _in_wal_mode(path: Path) -> bool:
+    """Whether an SQLite file's header says WAL (file format versions 2 at offsets 18-19)."""
+    try:
+        with open(path, "rb") as fh:
+            header = fh.read(20)
+    except OSError:
+        return False
+    return len(header) == 20 and header[18] == 2 and header[19] == 2
+
+
+def _leave_wal(con: sqlite3.Connection, path: Path) -> None:
+    """Switch a WAL map database to the rollback journal where this user may (see :func:`connect`)."""
+    if not (os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)):
+        return  # read as it is (its owner's next connection converts it)
+    con.execute("PRAGMA busy_timeout=0")  # another process has it open: convert another time, do not wait
+    try:
+        con.execute("PRAGMA journal_mode=DELETE")
+    except sqlite3.OperationalError:
+        pass
+    finally:
+        con.execute("PRAGMA busy_timeout=30000")
 
 
 def db_error(root: Path, err: sqlite3.Error) -> MRNetVLADError:

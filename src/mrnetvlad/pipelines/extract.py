@@ -25,7 +25,13 @@ from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import KeptLevels, describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.features import PartWriter, check_compatible, check_prefix, list_names
+from mrnetvlad.io.features import (
+    PartWriter,
+    check_compatible,
+    check_prefix,
+    extraction_lock,
+    list_names,
+)
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
@@ -59,6 +65,14 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     images_dir, out = Path(images_dir), Path(out)
     paths = list_images(images_dir, recursive=True)
     check_writable_dir(out, "feature file")
+    with extraction_lock(out):  # before k-means: a second extract to this file is refused at once
+        written, fingerprint = _extract(conf, images_dir, paths, out, progress)
+    log.info("extract: wrote %d new descriptors to %s (model %s)", written, out, fingerprint)
+    return out
+
+
+def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path, progress: bool) -> tuple[int, str]:
+    """The locked part of :func:`main`: (descriptors written, model fingerprint)."""
     seed_everything(conf.seed)
     model = conf.build_model()
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
@@ -99,14 +113,9 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     model.eval()
     try:
         _extract_batches(model, conf, writer, todo, batches, paths, names, dtype, bar, kept)
-    except BaseException:
-        bar.close()  # the error message then starts on its own line
-        writer.discard_if_empty()
-        raise
-    bar.close()
-    written = writer.finalise(len(batches))
-    log.info("extract: wrote %d new descriptors to %s (model %s)", written, out, fingerprint)
-    return out
+    finally:
+        bar.close()  # an error message then starts on its own line
+    return writer.finalise(len(batches)), fingerprint
 
 
 def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],

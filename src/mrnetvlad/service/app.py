@@ -138,8 +138,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
                 with m.writer():
                     added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
             except MRNetVLADError as err:
-                status = 409 if "already in map" in str(err) or "given twice" in str(err) or "locked" in str(err) else 400
-                raise ServiceError(status, "images", str(err)) from None
+                raise ServiceError(err.status, "images", str(err)) from None  # 409 a clash, 403 not ours to change
             for name, f in zip(names, files):  # kept for thumbnails; the map itself is committed
                 target = uploads / name
                 with atomic_path(target) as out:

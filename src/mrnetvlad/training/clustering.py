@@ -264,9 +264,13 @@ def _save_cache(model, cache_file: str | Path, key: str, n_img: int, arrays: dic
     meta = {"key": np.array(key), "fingerprint": np.array(model_fingerprint(model)),
             "backbone": np.array(str(model.config.backbone)), "num_images": np.int64(n_img),
             "precision": np.array(str(model.precision))}  # the encoder's while the features were sampled
-    with atomic_path(cache_file, ".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **meta, **arrays)
+    try:
+        with atomic_path(cache_file, ".npz", exclusive=True) as tmp:  # a cache is never replaced
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **meta, **arrays)
+    except FileExistsError:
+        raise MRNetVLADError(f"vocabulary {cache_file}: another run wrote it while this one was fitting its own (a "
+                             "cache is never replaced); run again to use it, or give another --vocabulary") from None
 
 
 def build_vocabulary(
