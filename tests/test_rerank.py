@@ -339,12 +339,13 @@ def test_evaluate_rerank_bad_inputs_are_one_line(tmp_path: Path, capsys: pytest.
     assert "dim=8: patch file" in _error(capsys)
 
 
-def test_patch_description_resumes_after_a_kill(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_patch_description_resumes_after_a_kill(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
     """A run killed while describing patches keeps the parts it finished (``CACHE.parts/``); the
     re-run describes only the rest, fits no PCA again, and writes what an uninterrupted run writes."""
     import mrnetvlad.pipelines.patch_files as pfiles
     from mrnetvlad.cli.main import main
     from mrnetvlad.io.features import read_patch_file
+    from mrnetvlad.io.locks import writer_lock
 
     spec = _scenes(tmp_path / "data")
     monkeypatch.setattr(pfiles, "PART_IMAGES", 4)  # 12 images: 3 parts
@@ -361,6 +362,10 @@ def test_patch_description_resumes_after_a_kill(tmp_path: Path, monkeypatch: pyt
     run = ["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES + f",cache={cache}"]
     assert main([*run, "--json", str(tmp_path / "a.json")]) not in (0, 2)  # interrupted
     assert not cache.exists() and len(list((tmp_path / "c.h5.parts").glob("part_*.h5"))) == 2
+    with writer_lock(tmp_path / "c.h5.parts" / "lock", "", str):  # another run describes into it: refused
+        assert main([*run, "--json", str(tmp_path / "x.json")]) == 2
+    assert "c.h5: another run (process " in capsys.readouterr().err
+    assert len(list((tmp_path / "c.h5.parts").glob("part_*.h5"))) == 2 and not (tmp_path / "x.json").exists()
     calls.clear()
     monkeypatch.setattr(pfiles, "fit_patch_pca", lambda *a, **k: pytest.fail("the PCA was fitted again"))
     assert main([*run, "--json", str(tmp_path / "b.json")]) == 0

@@ -41,7 +41,7 @@ def check_writable_dir(path: Path, what: str = "output") -> None:
         os.unlink(probe)
     except OSError as err:
         reason = "a file is in the way of the folder" if isinstance(err, (FileExistsError, NotADirectoryError)) else err.strerror
-        raise MRNetVLADError(f"{what} {path}: cannot write in {folder} ({reason})") from None
+        raise MRNetVLADError(f"{what} {path}: cannot write in {existing} ({reason})") from None
 
 
 _UMASK_LOCK = threading.Lock()

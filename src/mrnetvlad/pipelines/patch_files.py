@@ -12,10 +12,11 @@ describes only the rest, and the parts go once the patch file holds them.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from mrnetvlad.io.features import (
     read_patch_file,
     write_patch_file,
 )
+from mrnetvlad.io.locks import writer_lock
 from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.patches import PatchSet, PatchSpec, image_patches, patch_vlads, window_origins
@@ -175,61 +177,85 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
     """The patches of every image of ``names`` (dataset-relative name -> file): read from the
     patch file ``cache`` when it exists (same model fingerprint as ``what``, compatible
     settings; images it lacks are described with its PCA), else described with ``model``
-    (PCA fitted on the database images ``db_names``) and written there."""
-    t0 = time.perf_counter()
-    stored: dict[str, PatchSet] = {}
-    pca_arrays: dict[str, np.ndarray] = {}
-    cell = model.encoder.stride if model is not None else 16  # the backbone's output stride in pixels
+    (PCA fitted on the database images ``db_names``) and written there. A run that may write
+    the patch file holds its lock (:func:`_describing_into`)."""
+    with _describing_into(cache, list(names)):
+        t0 = time.perf_counter()
+        stored: dict[str, PatchSet] = {}
+        pca_arrays: dict[str, np.ndarray] = {}
+        cell = model.encoder.stride if model is not None else 16  # the backbone's output stride in pixels
+        parts = None if cache is None else cache.with_name(cache.name + ".parts")
+        # the patch file, then the parts an interrupted run wrote (the first new one holds the PCA)
+        part_files = _part_files(parts)
+        for source in ([cache] if cache is not None and cache.is_file() else []) + part_files:
+            pf = read_patch_file(source)
+            check_same_model(pf.fingerprint, fingerprint, f"patch file {source}", what)
+            _compatible(source, pf.config or {}, settings)
+            if pca_arrays and pf.arrays and not all(np.array_equal(pca_arrays[k], pf.arrays[k]) for k in pca_arrays):
+                raise MRNetVLADError(f"patch file {source}: made with another patch PCA than {cache}; delete {parts} "
+                                     "to describe those images again")
+            stored.update((n, from_arrays(d)) for n, d in pf.images.items())
+            pca_arrays = pca_arrays or pf.arrays
+            cell = int((pf.config or {}).get("cell", cell))
+        missing = [n for n in names if n not in stored]
+        config = {**settings.patch_config(), "cell": cell}
+        if missing:
+            if model is None:
+                raise MRNetVLADError(f"patch file {cache}: has no patches of {missing[0]!r} ({len(missing)} images); "
+                                     "describe them: give the model (--checkpoint, or --weights with the --vocabulary)")
+            check_model(model)
+            kept: dict[int, list[torch.Tensor]] = {}
+            if pca_arrays:
+                pca = pca_from_arrays(pca_arrays)
+            else:
+                db_paths = [names[n] for n in db_names]
+                pca, kept_db = fit_patch_pca(model, db_paths, settings, batch_size, seed)
+                index = {n: i for i, n in enumerate(missing)}
+                kept = {index[db_names[i]]: maps for i, maps in kept_db.items() if db_names[i] in index}
+                pca_arrays = {"pca_weight": pca.proj.weight.detach().numpy(), "pca_bias": pca.proj.bias.detach().numpy()}
+            pca_on_disk = bool((cache is not None and cache.is_file()) or part_files)
+            for start in range(0, len(missing), PART_IMAGES):  # kill-safe: each chunk is kept as a part file
+                chunk = missing[start:start + PART_IMAGES]
+                chunk_kept = {i - start: maps for i, maps in kept.items() if start <= i < start + PART_IMAGES}
+                new = describe_patches(model, [names[n] for n in chunk], settings, pca, batch_size, chunk_kept, progress)
+                stored.update(zip(chunk, new, strict=True))
+                if parts is not None:
+                    parts.mkdir(parents=True, exist_ok=True)
+                    write_patch_file(parts / f"part_{time.time_ns()}.h5", {n: to_arrays(stored[n]) for n in chunk},
+                                     fingerprint or "", config, {} if pca_on_disk else pca_arrays)
+                    pca_on_disk = True
+        if cache is not None and (missing or part_files):
+            g = global_descriptors or {}
+            write_patch_file(cache, {n: to_arrays(p, g.get(n)) for n, p in stored.items()}, fingerprint or "",
+                             config, pca_arrays, {"variant": variant} if variant and g else None)
+            log.info("wrote patch file %s (%d images)", cache, len(stored))
+        if parts is not None and parts.is_dir():
+            shutil.rmtree(parts, ignore_errors=True)  # everything they held is in the patch file now
+        spec = settings.spec()
+        selected = {n: stored[n].select(spec.sizes, spec.levels) for n in names}
+        return PatchStore(selected, pca_arrays, cell, time.perf_counter() - t0)
+
+
+@contextlib.contextmanager
+def _describing_into(cache: Path | None, names: Sequence[str]) -> Iterator[None]:
+    """One run at a time describes into a patch file (``CACHE.parts/lock``): a second one is
+    refused at once rather than racing the first for its parts. A run with nothing to write
+    (no cache, or one holding every image, replaced whole by writers) takes no lock."""
     parts = None if cache is None else cache.with_name(cache.name + ".parts")
-    # the patch file, then the parts an interrupted run wrote (the first new one holds the PCA)
-    part_files = _part_files(parts)
-    for source in ([cache] if cache is not None and cache.is_file() else []) + part_files:
-        pf = read_patch_file(source)
-        check_same_model(pf.fingerprint, fingerprint, f"patch file {source}", what)
-        _compatible(source, pf.config or {}, settings)
-        if pca_arrays and pf.arrays and not all(np.array_equal(pca_arrays[k], pf.arrays[k]) for k in pca_arrays):
-            raise MRNetVLADError(f"patch file {source}: made with another patch PCA than {cache}; delete {parts} "
-                                 "to describe those images again")
-        stored.update((n, from_arrays(d)) for n, d in pf.images.items())
-        pca_arrays = pca_arrays or pf.arrays
-        cell = int((pf.config or {}).get("cell", cell))
-    missing = [n for n in names if n not in stored]
-    config = {**settings.patch_config(), "cell": cell}
-    if missing:
-        if model is None:
-            raise MRNetVLADError(f"patch file {cache}: has no patches of {missing[0]!r} ({len(missing)} images); "
-                                 "describe them: give the model (--checkpoint, or --weights with the --vocabulary)")
-        check_model(model)
-        kept: dict[int, list[torch.Tensor]] = {}
-        if pca_arrays:
-            pca = pca_from_arrays(pca_arrays)
-        else:
-            db_paths = [names[n] for n in db_names]
-            pca, kept_db = fit_patch_pca(model, db_paths, settings, batch_size, seed)
-            index = {n: i for i, n in enumerate(missing)}
-            kept = {index[db_names[i]]: maps for i, maps in kept_db.items() if db_names[i] in index}
-            pca_arrays = {"pca_weight": pca.proj.weight.detach().numpy(), "pca_bias": pca.proj.bias.detach().numpy()}
-        pca_on_disk = bool((cache is not None and cache.is_file()) or part_files)
-        for start in range(0, len(missing), PART_IMAGES):  # kill-safe: each chunk is kept as a part file
-            chunk = missing[start:start + PART_IMAGES]
-            chunk_kept = {i - start: maps for i, maps in kept.items() if start <= i < start + PART_IMAGES}
-            new = describe_patches(model, [names[n] for n in chunk], settings, pca, batch_size, chunk_kept, progress)
-            stored.update(zip(chunk, new, strict=True))
-            if parts is not None:
-                parts.mkdir(parents=True, exist_ok=True)
-                write_patch_file(parts / f"part_{time.time_ns()}.h5", {n: to_arrays(stored[n]) for n in chunk},
-                                 fingerprint or "", config, {} if pca_on_disk else pca_arrays)
-                pca_on_disk = True
-    if cache is not None and (missing or part_files):
-        g = global_descriptors or {}
-        write_patch_file(cache, {n: to_arrays(p, g.get(n)) for n, p in stored.items()}, fingerprint or "",
-                         config, pca_arrays, {"variant": variant} if variant and g else None)
-        log.info("wrote patch file %s (%d images)", cache, len(stored))
-    if parts is not None and parts.is_dir():
-        shutil.rmtree(parts, ignore_errors=True)  # everything they held is in the patch file now
-    spec = settings.spec()
-    selected = {n: stored[n].select(spec.sizes, spec.levels) for n in names}
-    return PatchStore(selected, pca_arrays, cell, time.perf_counter() - t0)
+    if parts is None or (covers(cache, names) and not _part_files(parts)):
+        yield
+        return
+    parts.mkdir(parents=True, exist_ok=True)
+
+    def busy(pid: str) -> str:
+        return f"patch file {cache}: another run (process {pid}) is describing into it; wait for it to end, or give another cache="
+
+    with writer_lock(parts / "lock", f"patch file {cache}", busy):
+        try:
+            yield
+        finally:
+            if parts.is_dir() and not _part_files(parts):
+                shutil.rmtree(parts, ignore_errors=True)
 
 
 def _part_files(parts: Path | None) -> list[Path]:
