@@ -132,3 +132,23 @@ def test_second_writer_is_told_map_is_locked_at_once(pristine, tmp_path: Path, c
     assert waited < 30  # it does not wait for the lock (opening the model is all it does first)
     assert digest(m) == before
     assert main(["map", "add", str(m), str(pristine["new"])]) == 0  # released: the next writer goes ahead
+
+
+def test_two_builds_of_one_map_at_once(pristine, tmp_path: Path, capsys, monkeypatch) -> None:
+    """The second to finish ended in a traceback (renaming its folder onto the first's map)."""
+    import mrnetvlad.maps.build as build
+
+    m, real = tmp_path / "map", build._write_parts
+
+    def the_other_build_finishes_first(*args, **kwargs):
+        shutil.copytree(pristine["map"], m)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(build, "_write_parts", the_other_build_finishes_first)
+    capsys.readouterr()
+    assert main(["map", "build", str(pristine["refs"]), "--out", str(m), "--checkpoint", str(pristine["root"] / "tiny.pth"),
+                 "--resize", "64x48"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"map {m}: another build made it while this one ran" in err[0], err
+    assert digest(m) == digest(pristine["map"])  # the first build's map, untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]  # this build's folder is gone

@@ -7,6 +7,7 @@ end, so an interrupted build leaves no map (and no half of one) at ``out``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import shutil
@@ -20,7 +21,7 @@ import numpy as np
 import mrnetvlad.maps.store as store
 from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import Conflict, MRNetVLADError
 from mrnetvlad.io import current_umask
 from mrnetvlad.maps.locks import LOCK
 from mrnetvlad.maps.map import Map, check_threshold
@@ -98,9 +99,15 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
         os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700 folders
         manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
                                 image_root, shard, threshold, precision, patches)
-        with contextlib.suppress(FileNotFoundError):
-            out.rmdir()  # an empty folder given as --out
-        os.rename(tmp, out)
+        try:
+            with contextlib.suppress(FileNotFoundError):
+                out.rmdir()  # an empty folder given as --out
+            os.rename(tmp, out)
+        except OSError as err:
+            if err.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                raise
+            raise Conflict(f"map {out}: another build made it while this one ran; choose a new --out (this "
+                           "build's map is not kept)") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

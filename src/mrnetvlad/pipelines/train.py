@@ -28,6 +28,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.factory import load_model
 from mrnetvlad.io import check_writable_dir
+from mrnetvlad.io.locks import writer_lock
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
@@ -269,8 +270,30 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
     ``out_dir/last.pth``. Returns the results dict."""
     conf = from_dict(TrainConfig, conf)
     out_dir = Path(out_dir)
-    if dist[0] == 0:
-        check_writable_dir(out_dir / "last.pth", "output folder")
+    if dist[0] != 0:  # DDP: the other ranks write nothing
+        return _run(conf, out_dir, resume, progress, dist, step_callback)
+    check_writable_dir(out_dir / "last.pth", "output folder")
+    made = [d for d in (out_dir, *out_dir.parents) if not d.exists()]  # deepest first
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    def busy(pid: str) -> str:
+        return (f"output folder {out_dir}: another training (process {pid}) writes into it; wait for it to end, "
+                "or give another --out")
+
+    with writer_lock(out_dir / "lock", f"output folder {out_dir}", busy):  # two trainings overwrote each other
+        try:
+            return _run(conf, out_dir, resume, progress, dist, step_callback)
+        except BaseException:
+            if {p.name for p in out_dir.iterdir()} == {"lock"}:  # refused or failed before writing: leave nothing
+                (out_dir / "lock").unlink()
+                for folder in made:
+                    folder.rmdir()
+            raise
+
+
+def _run(conf: TrainConfig, out_dir: Path, resume: bool, progress: bool, dist: tuple[int, int],
+         step_callback) -> dict:
+    """:func:`main` once its output folder is this process's (rank 0 holds its lock)."""
     if conf.num_threads:
         torch.set_num_threads(conf.num_threads)
     seed_everything(conf.seed)
