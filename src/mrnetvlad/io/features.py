@@ -29,7 +29,7 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
-from mrnetvlad.io.locks import writer_lock
+from mrnetvlad.io.locks import parts_folder_lock
 
 CONFIG_ATTR = "mrnetvlad_config"
 FINGERPRINT_ATTR = "mrnetvlad_fingerprint"
@@ -167,22 +167,14 @@ def extraction_lock(out: str | Path) -> Iterator[None]:
     """Be the one ``extract`` writing ``out``: the lock file lives in ``OUT.parts/``.
 
     Two extractions to one file raced: the first's assembly removed the parts the second was
-    reading and writing. Now the second is refused at once, naming the first's process. On the
-    way out the parts folder is removed when no batch was written (a run refused or failed
-    before its first batch), and kept with its batches for the re-run otherwise.
+    reading and writing. Now the second is refused at once, naming the first's process; parts
+    are kept for the re-run (:func:`~mrnetvlad.io.locks.parts_folder_lock`).
     """
-    parts = parts_dir(out)
-    parts.mkdir(parents=True, exist_ok=True)
-
     def busy(pid: str) -> str:
         return f"feature file {out}: another extract (process {pid}) is writing it; wait for it to end, or write to another --out"
 
-    with writer_lock(parts / "lock", f"feature file {out}", busy):
-        try:
-            yield
-        finally:
-            if parts.is_dir() and not any(parts.glob("batch_*.npz")):
-                shutil.rmtree(parts, ignore_errors=True)
+    with parts_folder_lock(parts_dir(out), "batch_*.npz", f"feature file {out}", busy):
+        yield
 
 
 class PartWriter:

@@ -12,6 +12,7 @@ import contextlib
 import errno
 import fcntl
 import os
+import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -50,3 +51,19 @@ def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iter
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+@contextlib.contextmanager
+def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str], str]) -> Iterator[None]:
+    """Hold the lock of a folder of resumable parts (``PARTS/lock``; the folder is made here).
+
+    On the way out the folder is removed when it holds no part (files matching ``pattern``: the
+    run was refused or failed before its first), and kept with its parts for the re-run otherwise.
+    """
+    parts.mkdir(parents=True, exist_ok=True)
+    with writer_lock(parts / "lock", what, busy):
+        try:
+            yield
+        finally:
+            if parts.is_dir() and not any(parts.glob(pattern)):
+                shutil.rmtree(parts, ignore_errors=True)

@@ -33,7 +33,7 @@ from mrnetvlad.io.features import (
     read_patch_file,
     write_patch_file,
 )
-from mrnetvlad.io.locks import writer_lock
+from mrnetvlad.io.locks import parts_folder_lock
 from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.patches import PatchSet, PatchSpec, image_patches, patch_vlads, window_origins
@@ -245,17 +245,12 @@ def _describing_into(cache: Path | None, names: Sequence[str]) -> Iterator[None]
     if parts is None or (covers(cache, names) and not _part_files(parts)):
         yield
         return
-    parts.mkdir(parents=True, exist_ok=True)
 
     def busy(pid: str) -> str:
         return f"patch file {cache}: another run (process {pid}) is describing into it; wait for it to end, or give another cache="
 
-    with writer_lock(parts / "lock", f"patch file {cache}", busy):
-        try:
-            yield
-        finally:
-            if parts.is_dir() and not _part_files(parts):
-                shutil.rmtree(parts, ignore_errors=True)
+    with parts_folder_lock(parts, "part_*.h5", f"patch file {cache}", busy):
+        yield
 
 
 def _part_files(parts: Path | None) -> list[Path]:
