@@ -135,7 +135,7 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
     try:
         con.execute("BEGIN IMMEDIATE")
         store.insert_rows(con, 0, names, metadata)
-        store.write_state(con, count=len(names), generation=0, descriptors=desc_name, index=index_name,
+        store.write_state(con, count=len(names), generation=0, descriptors=desc_name, index=index_name, index_count=len(names),
                           threshold=None if threshold is None else float(threshold), **patch_state)
         con.execute("COMMIT")
     finally:

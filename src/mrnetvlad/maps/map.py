@@ -21,11 +21,12 @@ import numpy as np
 import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import Conflict, MRNetVLADError
+from mrnetvlad.maps.index import index_is_due, load_index
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.models.precision import say_mixed_precision
-from mrnetvlad.retrieval.search import build_index, normalize_chunk, search_index
+from mrnetvlad.retrieval.search import normalize_chunk, search_index
 
 #: ``hook(map, keep, generation) -> state keys``, run by :meth:`Map.rewrite` before its commit:
 #: stores kept beside the descriptors (a map's patches) write their new files there and name
@@ -44,17 +45,7 @@ class Snapshot:
     descriptors: str  # file name
     index_file: str | None
     threshold: float | None
-
-
-def set_search_params(fidx, cfg: dict) -> None:
-    """Apply the stored search settings (nprobe, k_factor) to a loaded faiss index."""
-    import faiss
-
-    if cfg.get("nprobe") is not None:
-        with contextlib.suppress(RuntimeError):
-            faiss.extract_index_ivf(fidx).nprobe = int(cfg["nprobe"])
-    if cfg.get("k_factor") is not None and isinstance(fidx, faiss.IndexRefine):
-        fidx.k_factor = float(cfg["k_factor"])
+    index_count: int  # the leading rows the index file holds (the rest were added since: maps.index)
 
 
 class Map:
@@ -151,29 +142,12 @@ class Map:
         return state, rows
 
     def _load_snapshot(self, state_rows: tuple[dict, list[dict]] | None = None) -> Snapshot:
-        import faiss
-
         state, rows = state_rows or self._read_state()
-        count, cfg = int(state["count"]), self.manifest["index"]
+        count = int(state["count"])
         desc = store.open_descriptors(self.root, state["descriptors"], self.manifest["dtype"], self.dim, count)
-        if self.is_exact:
-            fidx = faiss.IndexFlatIP(self.dim)
-            if count:
-                fidx, _ = build_index(desc, "flat")
-        else:
-            path = self.root / str(state.get("index"))
-            try:
-                fidx = faiss.read_index(str(path))
-            except RuntimeError:
-                raise MRNetVLADError(f"map {self.root}: index file {path.name} is missing or not a faiss index") from None
-            set_search_params(fidx, cfg)
-        if fidx.ntotal != count or fidx.d != self.dim:
-            raise MRNetVLADError(
-                f"map {self.root}: the index holds {fidx.ntotal} vectors of dimension {fidx.d}, but the map has "
-                f"{count} of dimension {self.dim} (index/metadata count mismatch)"
-            )
+        fidx, covered = load_index(self.root, self.manifest["index"], self.dim, state, desc)
         return Snapshot(int(state["generation"]), count, rows, fidx, state["descriptors"], state.get("index"),
-                        state.get("threshold"))
+                        state.get("threshold"), covered)
 
     def refresh(self) -> bool:
         """Reload when another process committed a change; returns whether it did."""
@@ -275,8 +249,11 @@ class Map:
         stored = np.ascontiguousarray(descriptors, dtype=store.DTYPES[dtype][0])
         vectors = normalize_chunk(stored, "new descriptors")
         store.append_descriptors(self.root, snap.descriptors, dtype, self.dim, snap.count, stored)
-        gen = snap.generation + 1
-        index_name = None if self.is_exact else store.index_file(gen)
+        gen, count = snap.generation + 1, snap.count + len(names)
+        # a compressed map's index file is rewritten only now and then (maps.index): the rows
+        # after its index_count come from the descriptors committed here
+        index_name = store.index_file(gen) if not self.is_exact and index_is_due(count, snap.index_count) else None
+        index_count = count if self.is_exact or index_name else snap.index_count
         try:
             with self._rw.write():
                 snap.index.add(vectors)
@@ -286,12 +263,12 @@ class Map:
                 try:
                     con.execute("BEGIN IMMEDIATE")
                     store.insert_rows(con, snap.count, names, metadata)
-                    store.write_state(con, count=snap.count + len(names), generation=gen, index=index_name,
-                                      **(state or {}))
+                    store.write_state(con, count=count, generation=gen, index=index_name or snap.index_file,
+                                      index_count=index_count, **(state or {}))
                     con.execute("COMMIT")
                 finally:
                     con.close()
-                self._snap = self._load_snapshot_after_add(snap, names, metadata, gen, index_name)
+                self._snap = self._load_snapshot_after_add(snap, names, metadata, gen, index_name, index_count)
         except sqlite3.DatabaseError as err:
             self._snap = self._load_snapshot()  # the in-memory index already took the vectors
             raise store.db_error(self.root, err) from None
@@ -302,10 +279,10 @@ class Map:
         store.remove_stale(self.root, {snap.descriptors, index_name or ""} | ({snap.index_file} if snap.index_file else set()))
         return len(names)
 
-    def _load_snapshot_after_add(self, snap: Snapshot, names, metadata, gen: int, index_name) -> Snapshot:
+    def _load_snapshot_after_add(self, snap: Snapshot, names, metadata, gen: int, index_name, index_count: int) -> Snapshot:
         rows = snap.rows + [{"row": snap.count + i, "name": n, **m} for i, (n, m) in enumerate(zip(names, metadata))]
         return Snapshot(gen, snap.count + len(names), rows, snap.index, snap.descriptors,
-                        index_name or snap.index_file, snap.threshold)
+                        index_name or snap.index_file, snap.threshold, index_count)
 
     def rewrite(self, keep: Sequence[int], threshold: float | None) -> None:
         """Keep only rows ``keep`` (in that order) under a new generation (call inside :meth:`writer`)."""
@@ -333,7 +310,7 @@ class Map:
             con.execute("DELETE FROM images")
             store.insert_rows(con, 0, [r["name"] for r in rows], rows)
             store.write_state(con, count=len(rows), generation=gen, descriptors=desc_name, index=index_name,
-                              threshold=threshold, **extra)
+                              index_count=len(rows), threshold=threshold, **extra)
             con.execute("COMMIT")
         except sqlite3.DatabaseError as err:
             raise store.db_error(self.root, err) from None
