@@ -46,7 +46,7 @@ def _state(m) -> dict:
 
 
 def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, monkeypatch):
-    monkeypatch.setattr(map_index, "INDEX_TAIL_MIN", 3)
+    monkeypatch.setattr(map_index, "INDEX_TAIL_MIN", 4)
     monkeypatch.setattr(map_index, "INDEX_TAIL_FRACTION", 0.0)
     rng = np.random.default_rng(1)
     model = _model()
@@ -55,7 +55,7 @@ def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, mon
                    index="IVF4,Flat")
     first = m.snapshot_index_file()
     before = (m.root / first).read_bytes()
-    for j in range(3):  # 3 rows past the file: within the tail, the file is left as it is
+    for j in range(3):  # rows past the file, within the tail of 4: the file is left as it is
         with m.writer():
             m.add([f"new{j}.png"], _unit(rng, 1, dim))
     assert m.snapshot_index_file() == first and (m.root / first).read_bytes() == before
@@ -63,16 +63,23 @@ def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, mon
     queries = _unit(rng, 5, dim)
     live = m.search(queries, 10)
     again = open_map(m.root)  # another process: the file's 200 rows, then the 3 added from the descriptors
+    loaded = again.search_index()
+    with m.writer():  # and while it is open (a service), one more add by the first
+        m.add(["new2b.png"], _unit(rng, 1, dim))
+    live = m.search(queries, 10)
+    assert again.refresh() and again.count == 204 and again.search_index() is loaded  # the new row joins, no reload
     assert again.search(queries, 10) == live
-    assert again.search(m.descriptors()[202:203].astype(np.float32), 1)[0][0][0] == 202  # the last add is found
-    assert verify_map(m.root)["images"] == 203
-    with m.writer():  # the 4th row past the file: it is rewritten
+    assert again.search(m.descriptors()[203:204].astype(np.float32), 1)[0][0][0] == 203  # the last add is found
+    assert verify_map(m.root)["images"] == 204
+    with m.writer():  # the 5th row past the file: it is rewritten
         m.add(["new3.png"], _unit(rng, 1, dim))
-    assert m.snapshot_index_file() != first and _state(m)["index_count"] == 204
+    assert m.snapshot_index_file() != first and _state(m)["index_count"] == 205
+    assert again.refresh() and again.search_index() is not loaded  # another file: loaded again
+    assert again.search(queries, 10) == m.search(queries, 10)
     assert (m.root / first).exists()  # kept for a reader one commit behind, as every add does
     with m.writer():
         m.add(["new4.png"], _unit(rng, 1, dim))
-    assert not (m.root / first).exists() and _state(m)["index_count"] == 204
+    assert not (m.root / first).exists() and _state(m)["index_count"] == 205
     assert open_map(m.root).search(queries, 10) == m.search(queries, 10)
 
 

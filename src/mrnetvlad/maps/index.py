@@ -65,10 +65,15 @@ def load_index(root: Path, cfg: dict, dim: int, state: dict, descriptors: np.nda
     if fidx.ntotal != covered or not 0 <= covered <= count:
         raise MRNetVLADError(f"map {root}: index file {path.name} holds {fidx.ntotal} vectors, but the state says it "
                              f"holds {covered} of the map's {count} (index/metadata count mismatch)")
-    for s in range(covered, count, 4096):
-        fidx.add(normalize_chunk(np.asarray(descriptors[s:min(count, s + 4096)], dtype=np.float32), "map descriptors"))
+    add_rows(fidx, descriptors, covered, count)
     set_search_params(fidx, cfg)
     return _checked(root, fidx, count, dim), covered
+
+
+def add_rows(fidx, descriptors: np.ndarray, start: int, stop: int, block: int = 4096) -> None:
+    """Add the stored rows ``start:stop`` to ``fidx`` (normalised as an add normalises them)."""
+    for s in range(start, stop, block):
+        fidx.add(normalize_chunk(np.asarray(descriptors[s:min(stop, s + block)], dtype=np.float32), "map descriptors"))
 
 
 def _checked(root: Path, fidx, count: int, dim: int):

@@ -21,7 +21,7 @@ import numpy as np
 import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import Conflict, MRNetVLADError
-from mrnetvlad.maps.index import index_is_due, load_index
+from mrnetvlad.maps.index import add_rows, index_is_due, load_index
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
 from mrnetvlad.maps.model import load_map_model
@@ -160,7 +160,18 @@ class Map:
             con.close()
         if row is None or int(row[0]) == self._snap.generation:
             return False
-        snap = self._load_snapshot()
+        state, rows = self._read_state()
+        old, count = self._snap, int(state["count"])
+        if state["descriptors"] == old.descriptors and state.get("index") == old.index_file and count >= old.count:
+            # only appended to (or a new threshold): the new rows join the loaded index, which is
+            # not read again (a compressed map's file is the size of the map)
+            desc = store.open_descriptors(self.root, old.descriptors, self.manifest["dtype"], self.dim, count)
+            with self._rw.write():
+                add_rows(old.index, desc, old.count, count)
+                self._snap = Snapshot(int(state["generation"]), count, rows, old.index, old.descriptors, old.index_file,
+                                      state.get("threshold"), int(state.get("index_count", count)))
+            return True
+        snap = self._load_snapshot((state, rows))
         with self._rw.write():
             self._snap = snap
         return True
