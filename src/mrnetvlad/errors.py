@@ -1,4 +1,4 @@
-"""The project's error type and its mapping to exit codes.
+"""The project's error type and its mapping to exit codes (and, for the service, HTTP statuses).
 
 Every problem the *user* can fix (a missing file, a malformed option, a dataset whose parts do
 not match) is raised as :class:`MRNetVLADError` with a one-line message that names the file or
