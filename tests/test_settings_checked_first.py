@@ -29,6 +29,9 @@ BAD = [  # (index, index_params, what the one line says)
     ("ivfpq", {"m": 7}, "m=7 must divide the descriptor dimension"),
     ("NotAFaissIndex", {}, "faiss cannot build 'NotAFaissIndex'"),
     ("HNSW8", {"nprobe": 4}, "nprobe applies only to an IVF index"),
+    # trained on the database, too small for them: failed after every image was described
+    ("ivfpq-refine", {}, "256-D PCA sketch is trained on the database"),
+    ("ivfpq", {"nbits": 8}, "256-centroid PQ code books are trained on the database"),
 ]
 
 

@@ -58,6 +58,11 @@ def ivfpq_refine(num_database: int, dim: int, params: dict, nprobe=None, k_facto
     sketch = int(params.pop("sketch_dim", min(256, dim)))
     if not 1 <= sketch <= dim:
         raise MRNetVLADError(f"index ivfpq-refine: sketch_dim={sketch} must be in 1..{dim}")
+    if sketch < dim and num_database < sketch:  # the PCA is fitted on the database (it failed after describing)
+        raise MRNetVLADError(f"index ivfpq-refine: its {sketch}-D PCA sketch is trained on the database, which has "
+                             f"{num_database} descriptors (at least {sketch} needed); use --index flat (exact, and fast at "
+                             "this size; a map grown large is rewritten compressed by `mrnetvlad map merge MAP --out NEW "
+                             "--index ivfpq-refine`) or a smaller --index-param sketch_dim")
     m = int(params.pop("m", max(1, sketch // 2)))
     if m < 1 or sketch % m:
         raise MRNetVLADError(f"index ivfpq-refine: m={m} must divide the sketch dimension {sketch}")
@@ -81,4 +86,7 @@ def ivfpq(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None)
     while nbits_default > 4 and num_database < 39 * 2**nbits_default:
         nbits_default -= 1
     nbits = int(params.pop("nbits", nbits_default))
+    if num_database < 2**nbits:  # each PQ code book is k-means on the database
+        raise MRNetVLADError(f"index ivfpq: its {2**nbits}-centroid PQ code books are trained on the database, which "
+                             f"has {num_database} descriptors; use --index flat (exact, and fast at this size)")
     return IndexPlan(f"IVF{nlist},PQ{m}x{nbits}", max(1, min(nlist, 32)) if nprobe is None else nprobe, k_factor)
