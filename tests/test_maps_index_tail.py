@@ -19,7 +19,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.maps import store
 from mrnetvlad.maps.build import create_map
 from mrnetvlad.maps.map import open_map
-from mrnetvlad.maps.verify import verify_map
+from mrnetvlad.maps.verify import map_info, verify_map
 
 
 def _model():
@@ -71,6 +71,7 @@ def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, mon
     assert again.search(queries, 10) == live
     assert again.search(m.descriptors()[203:204].astype(np.float32), 1)[0][0][0] == 203  # the last add is found
     assert verify_map(m.root)["images"] == 204
+    assert map_info(again)["index_file_rows"] == 200  # `map info` says how many rows its file holds
     with m.writer():  # the 5th row past the file: it is rewritten
         m.add(["new3.png"], _unit(rng, 1, dim))
     assert m.snapshot_index_file() != first and _state(m)["index_count"] == 205

@@ -183,8 +183,10 @@ def run_info(args) -> int:
         print(json.dumps(doc, indent=2))
         return 0
     model = doc["model"]
+    rows = doc["index_file_rows"]
+    since = f" (its file holds {rows}, {doc['images'] - rows} added since)" if rows is not None and rows < doc["images"] else ""
     print(f"map {doc['map']}: {doc['images']} images, {doc['variant']} {doc['dim']}-D {doc['dtype']}, "
-          f"index {doc['index']['factory']}, threshold {doc['threshold']}")
+          f"index {doc['index']['factory']}{since}, threshold {doc['threshold']}")
     print(f"model {doc['model_fingerprint']}: {model['backbone']} K={model['num_clusters']} resize={model['resize']} "
           f"scales={model['scales']} weights={model['weights']}")
     sizes = doc["sizes_bytes"]

@@ -110,6 +110,10 @@ class Map:
         """The index file the committed state names (None for an exact map)."""
         return self._snap.index_file
 
+    def snapshot_index_rows(self) -> int:
+        """The leading rows the index file holds (the rest were added since: :mod:`mrnetvlad.maps.index`)."""
+        return self._snap.index_count
+
     def search_index(self):
         """The loaded faiss index of the committed state (read it, do not change it)."""
         return self._snap.index

@@ -87,6 +87,7 @@ def map_info(m: Map) -> dict:
         "image_root": m.manifest.get("image_root"),
         "shard": m.manifest.get("shard"),
         "generation": m.generation,
+        "index_file_rows": m.snapshot_index_rows() if m.snapshot_index_file() else None,  # the rest added since
         "sizes_bytes": sizes,
         "bytes_per_image": round(per_image, 1),
     }
