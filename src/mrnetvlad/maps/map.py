@@ -165,19 +165,23 @@ class Map:
         if row is None or int(row[0]) == self._snap.generation:
             return False
         state, rows = self._read_state()
-        old, count = self._snap, int(state["count"])
-        if state["descriptors"] == old.descriptors and state.get("index") == old.index_file and count >= old.count:
-            # only appended to (or a new threshold): the new rows join the loaded index, which is
-            # not read again (a compressed map's file is the size of the map)
-            desc = store.open_descriptors(self.root, old.descriptors, self.manifest["dtype"], self.dim, count)
-            with self._rw.write():
+        gen, count = int(state["generation"]), int(state["count"])
+        with self._rw.write():  # decided under the lock: an add of this process may have committed meanwhile
+            old = self._snap
+            if gen <= old.generation:
+                return False  # this process's own commit is already loaded
+            if state["descriptors"] == old.descriptors and state.get("index") == old.index_file and count >= old.count:
+                # only appended to (or a new threshold): the new rows join the loaded index, which is
+                # not read again (a compressed map's file is the size of the map)
+                desc = store.open_descriptors(self.root, old.descriptors, self.manifest["dtype"], self.dim, count)
                 add_rows(old.index, desc, old.count, count)
-                self._snap = Snapshot(int(state["generation"]), count, rows, old.index, old.descriptors, old.index_file,
+                self._snap = Snapshot(gen, count, rows, old.index, old.descriptors, old.index_file,
                                       state.get("threshold"), int(state.get("index_count", count)))
-            return True
+                return True
         snap = self._load_snapshot((state, rows))
         with self._rw.write():
-            self._snap = snap
+            if gen > self._snap.generation:
+                self._snap = snap
         return True
 
     # -- describing and searching ------------------------------------------------------------
