@@ -146,3 +146,12 @@ def test_second_extract_to_one_file_is_refused_at_once(image_dir, tmp_path):
     assert not parts_dir(out).exists()  # released with no batch written: removed
     main(conf(), image_dir, out, progress=False)  # the next one goes ahead
     assert len(list_names(out)) == 5 and not parts_dir(out).exists()
+
+
+def test_a_refused_extract_leaves_no_output_folder(image_dir, tmp_path):
+    """The parts folder's lock made `--out new/sub/f.h5`'s folders; a run refused inside it left them empty."""
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a vocabulary")
+    with pytest.raises(MRNetVLADError, match="bad.npz"):
+        main(conf(vocabulary=str(bad)), image_dir, tmp_path / "new" / "sub" / "feats.h5", progress=False)
+    assert not (tmp_path / "new").exists()

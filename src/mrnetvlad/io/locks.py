@@ -60,6 +60,7 @@ def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str]
     On the way out the folder is removed when it holds no part (files matching ``pattern``: the
     run was refused or failed before its first), and kept with its parts for the re-run otherwise.
     """
+    made = missing_folders(parts)
     parts.mkdir(parents=True, exist_ok=True)
     with writer_lock(parts / "lock", what, busy):
         try:
@@ -67,3 +68,17 @@ def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str]
         finally:
             if parts.is_dir() and not any(parts.glob(pattern)):
                 shutil.rmtree(parts, ignore_errors=True)
+                remove_empty(made[1:])  # the output's own folders, made for the parts (`--out new/f.h5`)
+
+
+def missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first (what a
+    ``mkdir(parents=True)`` makes, for :func:`remove_empty` to take back)."""
+    return [d for d in (folder, *folder.parents) if not d.exists()]
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """Remove ``folders`` (deepest first) where they are empty: a refused run leaves no empty folder."""
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()

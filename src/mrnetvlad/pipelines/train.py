@@ -28,7 +28,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.factory import load_model
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.locks import writer_lock
+from mrnetvlad.io.locks import missing_folders, remove_empty, writer_lock
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
@@ -273,7 +273,7 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
     if dist[0] != 0:  # DDP: the other ranks write nothing
         return _run(conf, out_dir, resume, progress, dist, step_callback)
     check_writable_dir(out_dir / "last.pth", "output folder")
-    made = [d for d in (out_dir, *out_dir.parents) if not d.exists()]  # deepest first
+    made = missing_folders(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 
     def busy(pid: str) -> str:
@@ -286,8 +286,7 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
         except BaseException:
             if {p.name for p in out_dir.iterdir()} == {"lock"}:  # refused or failed before writing: leave nothing
                 (out_dir / "lock").unlink()
-                for folder in made:
-                    folder.rmdir()
+                remove_empty(made)
             raise
 
 
