@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import urllib.request
 from pathlib import Path
 
@@ -116,8 +118,16 @@ def test_docs_stats_and_thumbnails(served) -> None:
 def test_add_then_query_finds_it(served) -> None:
     c = served["client"]
     new = write_place_images(served["root"] / "added", 2, seed=23, prefix="a")
-    res = c.add(new, metadata=[{"sequence": "run2", "frame": 7}, {"name": "sub/renamed.png", "latitude": 48.1}])
+    m_dir = served["map"]
+    os.chmod(m_dir, 0o770)  # shared with a group after it was built: what the service writes follows
+    try:
+        res = c.add(new, metadata=[{"sequence": "run2", "frame": 7}, {"name": "sub/renamed.png", "latitude": 48.1}])
+    finally:
+        os.chmod(m_dir, 0o755)
     assert res == {"added": 2, "images": 10}
+    kept = m_dir / "uploads"
+    assert {stat.S_IMODE(p.stat().st_mode) for p in [kept / "a000.png", kept / "sub/renamed.png"]} == {0o660}
+    assert stat.S_IMODE((kept / "sub").stat().st_mode) == 0o770
     hits = c.query(new, top_k=1)["queries"]
     assert hits[0]["matches"][0] == {**hits[0]["matches"][0], "name": "a000.png", "sequence": "run2", "frame": 7}
     assert hits[1]["matches"][0]["name"] == "sub/renamed.png" and hits[1]["matches"][0]["latitude"] == 48.1

@@ -17,8 +17,9 @@ from PIL import Image
 
 from mrnetvlad.cli.main import main as cli
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path, atomic_write_text, current_umask, write_json
+from mrnetvlad.io import atomic_path, atomic_write_text, write_json
 from mrnetvlad.io.features import FINGERPRINT_ATTR, check_prefix, list_names, read_fingerprint
+from mrnetvlad.io.modes import current_umask
 from mrnetvlad.io.pairs import format_pairs, read_pairs
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.fingerprint import model_fingerprint

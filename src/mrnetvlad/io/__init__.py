@@ -4,7 +4,7 @@ Atomic output (here): write to a temporary file beside the target, then rename, 
 (or a re-run after a crash) sees either the old file or the complete new one, never a
 half-written one; temporary files are removed when the write fails. The renamed file gets the
 mode a plain ``open()`` would give it (``0o666`` less the umask: 0644 under umask 022), not the
-0600 of the temporary file. Safe ``torch.load``
+0600 of the temporary file; files written into a map take the map's mode (:mod:`mrnetvlad.io.modes`). Safe ``torch.load``
 (:func:`load_torch_file`). Global-descriptor h5 feature files: :mod:`mrnetvlad.io.features`.
 """
 
@@ -15,12 +15,12 @@ import errno
 import json
 import os
 import tempfile
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.modes import make_folders, settle
 
 
 def check_writable_dir(path: Path, what: str = "output") -> None:
@@ -44,38 +44,20 @@ def check_writable_dir(path: Path, what: str = "output") -> None:
         raise MRNetVLADError(f"{what} {path}: cannot write in {existing} ({reason})") from None
 
 
-_UMASK_LOCK = threading.Lock()
-
-
-def current_umask() -> int:
-    """The process umask, read without changing it where the system says it (Linux
-    ``/proc/self/status``); elsewhere set and restored at once under a lock."""
-    try:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    with _UMASK_LOCK:  # os.umask can only be read by setting it; threads of ours wait meanwhile
-        mask = os.umask(0o077)
-        os.umask(mask)
-    return mask
-
-
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success it replaces ``path``.
 
     Whatever was written at the temporary path (by ``open``, h5py, ``np.savez``, ``torch.save``,
-    matplotlib) gets mode ``0o666 & ~umask`` before the rename. ``exclusive``: never replace a
+    matplotlib) gets mode ``0o666 & ~umask`` before the rename (inside
+    :func:`mrnetvlad.io.modes.like_folder`: the folder's mode), as do the folders made for it. ``exclusive``: never replace a
     file, for files that are written once (a vocabulary cache): the temporary file is
     hard-linked to ``path``, and ``FileExistsError`` is raised when another process made
     ``path`` in the meantime (where the file system has no hard links: replaced unless it
     exists)."""
     path = Path(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        make_folders(path.parent)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or ".tmp")
         os.close(fd)
     except OSError as err:
@@ -85,7 +67,7 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
         yield tmp_path
         with open(tmp_path, "rb+") as fh:  # make the bytes durable before the rename
             os.fsync(fh.fileno())
-        os.chmod(tmp_path, 0o666 & ~current_umask())  # mkstemp made it 0600
+        settle(tmp_path)  # mkstemp made it 0600
         if exclusive:
             _publish_once(tmp_path, path)
         else:

@@ -22,7 +22,7 @@ import mrnetvlad.maps.store as store
 from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import Conflict, MRNetVLADError
-from mrnetvlad.io import current_umask
+from mrnetvlad.io.modes import folder_mode, like_folder, settle
 from mrnetvlad.maps.locks import LOCK
 from mrnetvlad.maps.map import Map, check_threshold
 from mrnetvlad.maps.metadata import FIELDS, check_name
@@ -96,9 +96,10 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.build-"))
     try:
-        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700 folders
-        manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
-                                image_root, shard, threshold, precision, patches)
+        os.chmod(tmp, folder_mode(out.parent))  # mkdtemp makes 0700 folders; a group folder's setgid bit kept
+        with like_folder(tmp):  # every file the map will hold gets the map's mode (mrnetvlad.io.modes)
+            manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
+                                    image_root, shard, threshold, precision, patches)
         try:
             with contextlib.suppress(FileNotFoundError):
                 out.rmdir()  # an empty folder given as --out
@@ -119,6 +120,7 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
     # The writers' lock file is part of the map from the start: a first `map add` that is then
     # refused would otherwise leave it behind as the one new file.
     (root / LOCK).touch()
+    settle(root / LOCK)
     save_checkpoint(model, root / store.MODEL)
     fingerprint = model_fingerprint(model, variant)
     patch_entry, patch_state = initial_patches(root, names, patches, fingerprint) if patches else (None, {})

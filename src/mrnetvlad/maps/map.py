@@ -21,6 +21,7 @@ import numpy as np
 import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import Conflict, MRNetVLADError
+from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps.index import add_rows, index_is_due, load_index
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
 from mrnetvlad.maps.metadata import check_name, public_fields
@@ -228,7 +229,7 @@ class Map:
     @contextlib.contextmanager
     def writer(self) -> Iterator[None]:
         """Be the map's one writer: the process's writer thread lock, then the file lock."""
-        with self._writer_mutex, file_lock(self.root):
+        with self._writer_mutex, file_lock(self.root), like_folder(self.root):
             self.refresh()
             yield
 

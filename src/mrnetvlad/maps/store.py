@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, NotPermitted
 from mrnetvlad.io import atomic_path, write_json
+from mrnetvlad.io.modes import settle
 from mrnetvlad.maps.metadata import FIELDS
 
 FORMAT = "mrnetvlad-map"
@@ -94,6 +95,7 @@ def connect(root: Path, create: bool = False) -> sqlite3.Connection:
         if create:
             for stmt in SCHEMA:
                 con.execute(stmt)
+            settle(path)  # SQLite makes its files 0644 less the umask: a group's map gets the map's mode
         elif con.execute("PRAGMA journal_mode").fetchone()[0] == "wal":
             _leave_wal(con, path)
     except sqlite3.DatabaseError as err:
@@ -208,7 +210,15 @@ def append_descriptors(root: Path, name: str, dtype: str, dim: int, count: int, 
     np_dtype = DTYPES[dtype][0]
     path = Path(root) / name
     keep = count * dim * np.dtype(np_dtype).itemsize
-    with open(path, "r+b" if path.exists() else "w+b") as fh:
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        settle(path)  # a new file: the map's mode, not the umask's
+    except FileExistsError:
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except PermissionError:
+            raise NotPermitted(f"map {root}: this user cannot change it (Permission denied: {path})") from None
+    with os.fdopen(fd, "r+b") as fh:
         fh.truncate(keep)
         fh.seek(keep)
         fh.write(np.ascontiguousarray(rows, dtype=np_dtype).tobytes())

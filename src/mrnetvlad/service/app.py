@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
+from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps import Map, map_info
 from mrnetvlad.maps.metadata import check_name, parse_metadata_json
 from mrnetvlad.pipelines.map_patches import query_settings
@@ -139,10 +140,10 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
                     added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
             except MRNetVLADError as err:
                 raise ServiceError(err.status, "images", str(err)) from None  # 409 a clash, 403 not ours to change
-            for name, f in zip(names, files):  # kept for thumbnails; the map itself is committed
-                target = uploads / name
-                with atomic_path(target) as out:
-                    shutil.copyfile(f.path, out)
+            with like_folder(m.root):  # kept for thumbnails (the map's mode); the map itself is committed
+                for name, f in zip(names, files):
+                    with atomic_path(uploads / name) as out:
+                        shutil.copyfile(f.path, out)
         latencies.record("add", time.perf_counter() - start, len(files))
         return {"added": added, "images": m.count}
 
