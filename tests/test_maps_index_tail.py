@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import mrnetvlad.maps.index as map_index
+from mrnetvlad.cli.main import main
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.maps import store
 from mrnetvlad.maps.build import create_map
@@ -45,7 +46,7 @@ def _state(m) -> dict:
         con.close()
 
 
-def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, monkeypatch):
+def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(map_index, "INDEX_TAIL_MIN", 4)
     monkeypatch.setattr(map_index, "INDEX_TAIL_FRACTION", 0.0)
     rng = np.random.default_rng(1)
@@ -70,7 +71,10 @@ def test_adds_keep_the_index_file_and_a_reopened_map_answers_alike(tmp_path, mon
     assert again.refresh() and again.count == 204 and again.search_index() is loaded  # the new row joins, no reload
     assert again.search(queries, 10) == live
     assert again.search(m.descriptors()[203:204].astype(np.float32), 1)[0][0][0] == 203  # the last add is found
-    assert verify_map(m.root)["images"] == 204
+    assert verify_map(m.root)["images"] == 204 and verify_map(m.root)["index_file_rows"] == 200
+    capsys.readouterr()
+    assert main(["map", "verify", str(m.root)]) == 0
+    assert capsys.readouterr().out == f"map {m.root}: ok, 204 images (its index file holds 200, 4 added since)\n"
     assert map_info(again)["index_file_rows"] == 200  # `map info` says how many rows its file holds
     with m.writer():  # the 5th row past the file: it is rewritten
         m.add(["new3.png"], _unit(rng, 1, dim))

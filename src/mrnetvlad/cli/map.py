@@ -199,8 +199,12 @@ def run_verify(args) -> int:
     from mrnetvlad.pipelines.maps import verify
 
     doc = verify(args.map)
-    tail = f" ({doc['uncommitted_bytes']} bytes of an interrupted write, dropped by the next writer)" if doc["uncommitted_bytes"] else ""
-    print(f"map {args.map}: ok, {doc['images']} images{tail}")
+    notes = []
+    if doc["index_file_rows"] is not None and doc["index_file_rows"] != doc["images"]:
+        notes.append(f"its index file holds {doc['index_file_rows']}, {doc['images'] - doc['index_file_rows']} added since")
+    if doc["uncommitted_bytes"]:
+        notes.append(f"{doc['uncommitted_bytes']} bytes of an interrupted write, dropped by the next writer")
+    print(f"map {args.map}: ok, {doc['images']} images" + (f" ({'; '.join(notes)})" if notes else ""))
     return 0
 
 

@@ -20,7 +20,9 @@ def verify_map(root: str | Path) -> dict:
     """Check manifest, model, metadata, descriptors and index agree; one-line error otherwise.
 
     Returns a summary (``images``, ``generation``, ``uncommitted_bytes``: the tail an interrupted
-    write left after the committed descriptors, dropped by the next writer).
+    write left after the committed descriptors, dropped by the next writer; ``index_file_rows``:
+    the rows a compressed map's index file holds, the rest added from the descriptors when it is
+    opened, None for an exact map).
     """
     root = Path(root)
     manifest = store.read_manifest(root)
@@ -50,8 +52,10 @@ def verify_map(root: str | Path) -> dict:
             raise MRNetVLADError(f"map {root}: descriptors near row {s} hold NaN or inf")
     itemsize = np.dtype(store.DTYPES[manifest["dtype"]][0]).itemsize
     size = (root / opened.snapshot_descriptor_file()).stat().st_size
+    index_rows = opened.snapshot_index_rows() if opened.snapshot_index_file() else None
     return {"map": str(root), "images": opened.count, "generation": opened.generation,
-            "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), **verify_patches(opened), "ok": True}
+            "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), "index_file_rows": index_rows,
+            **verify_patches(opened), "ok": True}
 
 
 def _size(path: Path) -> int:
