@@ -362,8 +362,13 @@ def test_patch_description_resumes_after_a_kill(tmp_path: Path, monkeypatch: pyt
     run = ["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES + f",cache={cache}"]
     assert main([*run, "--json", str(tmp_path / "a.json")]) not in (0, 2)  # interrupted
     assert not cache.exists() and len(list((tmp_path / "c.h5.parts").glob("part_*.h5"))) == 2
-    with writer_lock(tmp_path / "c.h5.parts" / "lock", "", str):  # another run describes into it: refused
+    import mrnetvlad.pipelines.evaluate as evaluate_module
+
+    described = evaluate_module.method_descriptors
+    monkeypatch.setattr(evaluate_module, "method_descriptors", lambda *a, **k: pytest.fail("described, then refused"))
+    with writer_lock(tmp_path / "c.h5.parts" / "lock", "", str):  # another run describes into it: refused at once
         assert main([*run, "--json", str(tmp_path / "x.json")]) == 2
+    monkeypatch.setattr(evaluate_module, "method_descriptors", described)
     assert "c.h5: another run (process " in capsys.readouterr().err
     assert len(list((tmp_path / "c.h5.parts").glob("part_*.h5"))) == 2 and not (tmp_path / "x.json").exists()
     calls.clear()

@@ -15,6 +15,7 @@ dataset-relative names (relative to the folder holding all of the dataset's imag
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -235,9 +236,13 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
     check_loop_closure(conf.loop, dataset)
-    outputs = (feature_file_descriptors(dataset, conf) if conf.features else
-               method_descriptors(dataset, conf, progress, reranker.keep_model if reranker else None))
-    return score_and_write(dataset, outputs, conf, json_path, reranker)
+    # the patch files' locks before describing (a feature file's run describes nothing first)
+    held = (reranker.writing([n for side in dataset_names(dataset) for n in side], conf.variants)
+            if reranker is not None and not conf.features else contextlib.nullcontext())
+    with held:
+        outputs = (feature_file_descriptors(dataset, conf) if conf.features else
+                   method_descriptors(dataset, conf, progress, reranker.keep_model if reranker else None))
+        return score_and_write(dataset, outputs, conf, json_path, reranker)
 
 
 def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None) -> list[int]:

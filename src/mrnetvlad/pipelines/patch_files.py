@@ -178,8 +178,8 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
     patch file ``cache`` when it exists (same model fingerprint as ``what``, compatible
     settings; images it lacks are described with its PCA), else described with ``model``
     (PCA fitted on the database images ``db_names``) and written there. A run that may write
-    the patch file holds its lock (:func:`_describing_into`)."""
-    with _describing_into(cache, list(names)):
+    the patch file holds its lock (:func:`describing_into`)."""
+    with describing_into(cache, list(names)):
         t0 = time.perf_counter()
         stored: dict[str, PatchSet] = {}
         pca_arrays: dict[str, np.ndarray] = {}
@@ -236,13 +236,19 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
         return PatchStore(selected, pca_arrays, cell, time.perf_counter() - t0)
 
 
+#: The patch files' parts folders this process holds the lock of (taken once, kept by the run).
+_HELD: set[Path] = set()
+
+
 @contextlib.contextmanager
-def _describing_into(cache: Path | None, names: Sequence[str]) -> Iterator[None]:
+def describing_into(cache: Path | None, names: Sequence[str]) -> Iterator[None]:
     """One run at a time describes into a patch file (``CACHE.parts/lock``): a second one is
     refused at once rather than racing the first for its parts. A run with nothing to write
-    (no cache, or one holding every image, replaced whole by writers) takes no lock."""
-    parts = None if cache is None else cache.with_name(cache.name + ".parts")
-    if parts is None or (covers(cache, names) and not _part_files(parts)):
+    (no cache, or one holding every image, replaced whole by writers) takes no lock. Taken
+    again inside itself (``evaluate`` takes it before describing the global descriptors, then
+    :func:`load_or_describe` describes the patches), it is already held."""
+    parts = None if cache is None else cache.with_name(cache.name + ".parts").absolute()
+    if parts is None or parts in _HELD or (covers(cache, names) and not _part_files(parts)):
         yield
         return
 
@@ -250,7 +256,11 @@ def _describing_into(cache: Path | None, names: Sequence[str]) -> Iterator[None]
         return f"patch file {cache}: another run (process {pid}) is describing into it; wait for it to end, or give another cache="
 
     with parts_folder_lock(parts, "part_*.h5", f"patch file {cache}", busy):
-        yield
+        _HELD.add(parts)
+        try:
+            yield
+        finally:
+            _HELD.discard(parts)
 
 
 def _part_files(parts: Path | None) -> list[Path]:

@@ -12,9 +12,10 @@ matching and scoring are :mod:`mrnetvlad.retrieval.rerank`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.pyramid import PyramidSpec, level_size
-from mrnetvlad.pipelines.patch_files import PatchStore, covers, load_or_describe
+from mrnetvlad.pipelines.patch_files import PatchStore, covers, describing_into, load_or_describe
 from mrnetvlad.pipelines.rerank_settings import RerankSettings, parse_rerank
 from mrnetvlad.pipelines.score import VariantRun
 from mrnetvlad.retrieval.rerank import rerank_query, size_groups
@@ -108,6 +109,16 @@ class Reranker:
             return None
         stem = self.json_path.with_suffix("")
         return stem.with_name(f"{stem.name}.{variant.replace('+', '_')}.patches.h5")
+
+    @contextlib.contextmanager
+    def writing(self, names: Sequence[str], variants: Sequence[str]) -> Iterator[None]:
+        """Hold the lock of each patch file the run may describe into, from before any work: a
+        second run into one patch file is refused at once, not after describing its global
+        descriptors (minutes on a real dataset)."""
+        with contextlib.ExitStack() as stack:
+            for cache in dict.fromkeys(self.cache_path(v) for v in variants):  # cache= is one file for all
+                stack.enter_context(describing_into(cache, list(names)))
+            yield
 
     def apply(self, dataset: Dataset, run: VariantRun, fingerprint: str | None, q_names: Sequence[str],
               db_names: Sequence[str], n_boot: int, build_model=None,
