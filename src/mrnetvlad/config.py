@@ -113,9 +113,13 @@ def check_at_least(obj: Any, prefix: str = "", **minimums: float) -> None:
     """Refuse a field of ``obj`` below its minimum, one line naming it (None is left to the
     field's own meaning): ``check_at_least(conf, batch_size=1, seed=0)``."""
     for name, low in minimums.items():
-        value = getattr(obj, name)
-        if value is not None and value < low:
-            raise MRNetVLADError(f"{prefix}{name}: expected >= {low}, got {value}")
+        check_value_at_least(prefix + name, getattr(obj, name), low)
+
+
+def check_value_at_least(name: str, value: float | None, low: float) -> None:
+    """Refuse one value below ``low`` (None passes), one line naming ``name``."""
+    if value is not None and value < low:
+        raise MRNetVLADError(f"{name}: expected >= {low}, got {value}")
 
 
 # Fields of nested configs that have a command-line flag of their own (the rest are set as name=value).

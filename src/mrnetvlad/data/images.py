@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
 
+from mrnetvlad.config import check_value_at_least
 from mrnetvlad.errors import MRNetVLADError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
@@ -153,8 +154,7 @@ def should_prefetch(device: torch.device | str | None = None) -> bool:
 
 def check_batch_size(batch_size: int) -> None:
     """Images per batch: at least one."""
-    if batch_size < 1:
-        raise MRNetVLADError(f"batch_size: expected >= 1, got {batch_size}")
+    check_value_at_least("batch_size", batch_size, 1)
 
 
 def iter_batches(
