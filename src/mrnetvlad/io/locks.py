@@ -54,21 +54,33 @@ def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iter
 
 
 @contextlib.contextmanager
-def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str], str]) -> Iterator[None]:
-    """Hold the lock of a folder of resumable parts (``PARTS/lock``; the folder is made here).
+def folder_lock(folder: Path, what: str, busy: Callable[[str], str], keep: Callable[[Path], bool],
+                scratch: bool = False) -> Iterator[None]:
+    """Hold ``FOLDER/lock`` (the folder made here) while a run writes into the folder.
 
-    On the way out the folder is removed when it holds no part (files matching ``pattern``: the
-    run was refused or failed before its first), and kept with its parts for the re-run otherwise.
+    On the way out, a folder holding nothing ``keep`` wants (the run was refused or failed before
+    writing) is taken back: a ``scratch`` folder whole (its temporary files too), an output folder
+    only its lock; then the folders made for it, where empty. A refused run leaves no folder.
     """
-    made = missing_folders(parts)
-    parts.mkdir(parents=True, exist_ok=True)
-    with writer_lock(parts / "lock", what, busy):
+    made = missing_folders(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with writer_lock(folder / "lock", what, busy):
         try:
             yield
         finally:
-            if parts.is_dir() and not any(parts.glob(pattern)):
-                shutil.rmtree(parts, ignore_errors=True)
-                remove_empty(made[1:])  # the output's own folders, made for the parts (`--out new/f.h5`)
+            if folder.is_dir() and not keep(folder):
+                if scratch:
+                    shutil.rmtree(folder, ignore_errors=True)
+                else:
+                    with contextlib.suppress(OSError):
+                        (folder / "lock").unlink()
+                remove_empty(made)
+
+
+def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str], str]) -> Iterator[None]:
+    """The lock of a folder of resumable parts (``PARTS/lock``): removed on the way out when it
+    holds no part (files matching ``pattern``), kept with its parts for the re-run otherwise."""
+    return folder_lock(parts, what, busy, keep=lambda f: any(f.glob(pattern)), scratch=True)
 
 
 def missing_folders(folder: Path) -> list[Path]:

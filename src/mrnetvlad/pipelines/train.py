@@ -28,7 +28,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.factory import load_model
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.locks import missing_folders, remove_empty, writer_lock
+from mrnetvlad.io.locks import folder_lock
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
@@ -273,21 +273,16 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
     if dist[0] != 0:  # DDP: the other ranks write nothing
         return _run(conf, out_dir, resume, progress, dist, step_callback)
     check_writable_dir(out_dir / "last.pth", "output folder")
-    made = missing_folders(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-
     def busy(pid: str) -> str:
         return (f"output folder {out_dir}: another training (process {pid}) writes into it; wait for it to end, "
                 "or give another --out")
 
-    with writer_lock(out_dir / "lock", f"output folder {out_dir}", busy):  # two trainings overwrote each other
-        try:
-            return _run(conf, out_dir, resume, progress, dist, step_callback)
-        except BaseException:
-            if {p.name for p in out_dir.iterdir()} == {"lock"}:  # refused or failed before writing: leave nothing
-                (out_dir / "lock").unlink()
-                remove_empty(made)
-            raise
+    def wrote(folder: Path) -> bool:
+        return any(p.name != "lock" for p in folder.iterdir())
+
+    # two trainings into one folder overwrote each other's checkpoints
+    with folder_lock(out_dir, f"output folder {out_dir}", busy, keep=wrote):
+        return _run(conf, out_dir, resume, progress, dist, step_callback)
 
 
 def _run(conf: TrainConfig, out_dir: Path, resume: bool, progress: bool, dist: tuple[int, int],
