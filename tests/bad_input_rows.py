@@ -289,6 +289,30 @@ def _append_other_folder(w: World, d: Path) -> list[str]:
     return _extract(d / "other", d / "feats.h5", w)
 
 
+def _output_folder(w: World, d: Path) -> list[str]:
+    (d / "feats").mkdir()
+    return _extract(w.images, d / "feats", w)
+
+
+def _one_run_results(d: Path) -> Path:
+    from mrnetvlad.evaluation.writer import RESULTS_FORMAT
+
+    path = d / "run.json"
+    path.write_text(json.dumps({"format": RESULTS_FORMAT, "variant": "BR", "recalls": {"1": 0.5}}))
+    return path
+
+
+def _npz(path: Path) -> Path:
+    np.savez(path, predictions=np.zeros((2, 3), dtype=np.int64))
+    return path
+
+
+def _cluster_over_checkpoint(w: World, d: Path) -> list[str]:
+    (d / "m.pth").write_bytes(w.checkpoint.read_bytes())
+    return ["cluster", "--dataset", "corridor", "--out", str(d / "new.npz"), "--checkpoint-out", str(d / "m.pth"),
+            "--weights", "random", *MODEL]
+
+
 CASES: list[Case] = [
     Case("corrupt-jpeg", "corrupt JPEG in the image folder", _corrupt_jpeg, ("01.jpg", "not a readable image")),
     Case("zero-byte", "zero-byte image file", _zero_byte, ("01.png", "empty (0 bytes)")),
@@ -376,6 +400,18 @@ CASES: list[Case] = [
     Case("output-readonly", "read-only output folder (chmod 0o500; as root: a /proc path)", _readonly_chmod,
          ("cannot write",)),
     Case("batch-size-zero", "--batch-size 0", _batch_zero, ("batch_size", ">= 1, got 0")),
+    Case("output-is-folder", "extract --out an existing folder (refused before any work, not at the final rename)",
+         _output_folder, ("feats: is a folder", "give a file name")),
+    Case("output-slash", "extract --out new/ (a folder's name for a file)",
+         lambda w, d: ["extract", str(w.images), "--out", f"{d / 'new'}/", *w.model()],
+         ("--out", "ends with '/'", "give a file name")),
+    Case("results-not-json", "recall of a predictions .npz instead of its results .json",
+         lambda w, d: ["recall", str(_npz(d / "run.BR.predictions.npz"))], ("not a results file", "results .json")),
+    Case("results-variant", "recall FILE#BR+MLR of a one-run (BR) results file",
+         lambda w, d: ["recall", f"{_one_run_results(d)}#BR+MLR"], ("run.json", "holds variant BR, not BR+MLR"),
+         keep=("run.json",)),
+    Case("cluster-checkpoint-out", "cluster --checkpoint-out over an existing checkpoint with a new vocabulary",
+         _cluster_over_checkpoint, ("checkpoint-out", "m.pth: exists", "new.npz is a new vocabulary"), keep=("m.pth",)),
     Case("unknown-preset", "unknown training preset", _unknown_preset, ("preset", "no-such-preset", "nordland64-smoke")),
     Case("malformed-yaml", "malformed YAML training config", _bad_yaml, ("train.yaml", "not valid YAML")),
     Case("yaml-unknown-field", "YAML config with an unknown field", _yaml_unknown_field, ("num_clusterz", "unknown field")),

@@ -131,6 +131,9 @@ def test_results_writer_is_atomic_and_validates(tmp_path):
         raise RuntimeError("crash mid-write")
     assert target.read_text() == before  # failed write left the old file untouched
     assert not list(tmp_path.glob(".r.json.*"))  # and no temp file behind
+    with pytest.raises(RuntimeError), atomic_path(tmp_path / "new" / "sub" / "m.onnx"):
+        raise RuntimeError("tracing failed")  # `export --out new/sub/m.onnx` left new/sub/ behind
+    assert not (tmp_path / "new").exists()
     doc = write_results(target, {"recalls": {"1": 0.75}, "num_queries": 4})
     assert json.loads(target.read_text()) == doc and doc["recalls"] == {"1": 0.75} and doc["version"] == 1
     with pytest.raises(MRNetVLADError, match="'version' is reserved"):

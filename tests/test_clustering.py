@@ -132,6 +132,26 @@ def test_cluster_command_refuses_its_own_cache_of_other_settings(tmp_path, capsy
     assert (tmp_path / "v.npz").read_bytes() == before
 
 
+def test_cluster_twice_keeps_its_checkpoint_and_refuses_another_model(tmp_path, capsys):
+    """The same ``cluster --checkpoint-out`` twice: the random encoder is drawn from the seed, so the
+    re-run (reusing its vocabulary) makes the same model and leaves the file; another model
+    (other resize, same vocabulary file name) never replaces it."""
+    from mrnetvlad.cli.main import main
+
+    write_random_images(tmp_path / "q", 3)
+    write_random_images(tmp_path / "d", 3, seed=1)
+    base = ["cluster", "--dataset", f"traverses:{tmp_path / 'q'},{tmp_path / 'd'},0", "--out", str(tmp_path / "v.npz"),
+            "--checkpoint-out", str(tmp_path / "m.pth"), "--weights", "random", "--num-clusters", "4", "--niter", "3",
+            "--scales", "1"]
+    assert main([*base, "--resize", "64x48"]) == 0
+    before = (tmp_path / "m.pth").read_bytes()
+    assert main([*base, "--resize", "64x48"]) == 0  # unseeded, its random encoder was another one
+    assert (tmp_path / "m.pth").read_bytes() == before
+    (tmp_path / "v.npz").rename(tmp_path / "v1.npz")
+    assert main([*base, "--resize", "96x72"]) == 2
+    assert "checkpoint-out " in capsys.readouterr().err and (tmp_path / "m.pth").read_bytes() == before
+
+
 def test_a_cache_written_meanwhile_is_not_replaced(tmp_path, monkeypatch):
     """Two runs fitting one new --vocabulary FILE at once: the later write used to replace the first."""
     import mrnetvlad.training.clustering as clustering

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from mrnetvlad.cli.common import (
     add_config_args,
     add_model_args,
     add_vocabulary_seed_arg,
     conf_from_args,
+    output_file,
     parse_frames,
 )
 from mrnetvlad.pipelines.cluster import ClusterRunConfig
@@ -21,8 +20,8 @@ def register(sub) -> None:
     p.add_argument("--dataset", default=None, help="dataset spec (its database images are clustered); required "
                    "here or in --config")
     p.add_argument("--frames", type=parse_frames, default=None, help="START:STOP[:STEP] of the database rows")
-    p.add_argument("--out", type=Path, required=True, help="vocabulary cache .npz")
-    p.add_argument("--checkpoint-out", type=Path, default=None, help="also write the initialised model checkpoint")
+    p.add_argument("--out", type=output_file, required=True, help="vocabulary cache .npz")
+    p.add_argument("--checkpoint-out", type=output_file, default=None, help="also write the initialised model checkpoint")
     p.add_argument("--num-clusters", type=int, default=64, help="K")
     p.add_argument("--max-descriptors", type=int, default=50000, help="features clustered")
     p.add_argument("--niter", type=int, default=100, help="k-means iterations")

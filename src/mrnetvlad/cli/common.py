@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import typing
 from importlib import resources
 from pathlib import Path
@@ -49,6 +50,14 @@ class Parser(argparse.ArgumentParser):
         # and overwrite M.pth
         kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
+
+
+def output_file(text: str) -> Path:
+    """An argument naming a file to write: ``out/`` (a folder's name) is refused, where a plain
+    ``Path`` would drop the slash and write a file named ``out``."""
+    if text.endswith(("/", os.sep)):
+        raise argparse.ArgumentTypeError(f"{text!r} ends with '/', a folder; give a file name (e.g. {text}NAME)")
+    return Path(text)
 
 
 def add_model_args(p: argparse.ArgumentParser, resize_default: str | None = "640x480",

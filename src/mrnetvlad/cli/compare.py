@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+from mrnetvlad.cli.common import output_file
 from mrnetvlad.cli.recall import add_scoring_args, parse_ns
 
 
@@ -16,7 +15,7 @@ def register(sub) -> None:
     )
     p.add_argument("a", help="results JSON A (FILE#VARIANT for a multi-variant file)")
     p.add_argument("b", help="results JSON B")
-    p.add_argument("--json", type=Path, default=None, help="write the comparison to this JSON file")
+    p.add_argument("--json", type=output_file, default=None, help="write the comparison to this JSON file")
     add_scoring_args(p)
     p.set_defaults(func=run)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mrnetvlad.cli.common import output_file
+
 
 def register(sub) -> None:
     p = sub.add_parser("convert", help="convert a released NetVLAD / Patch-NetVLAD / MultiRes-NetVLAD checkpoint",
@@ -11,7 +13,7 @@ def register(sub) -> None:
                        "WPCA.0.*; 'module.' prefixes stripped, K inferred) with torch.load(weights_only=True) and "
                        "write a mrnetvlad checkpoint giving the same descriptors.")
     p.add_argument("src", type=Path, help="released checkpoint (e.g. checkpoint.pth.tar)")
-    p.add_argument("--out", type=Path, required=True, help="mrnetvlad checkpoint to write")
+    p.add_argument("--out", type=output_file, required=True, help="mrnetvlad checkpoint to write")
     p.add_argument("--wpca", type=Path, default=None, help="PCA file (e.g. checkpoint_WPCA_4096.pth.tar)")
     p.add_argument("--flags", type=Path, default=None, help="the release's flags.json (density_L gives the scales)")
     p.add_argument("--scales", default=None, help="pyramid, overriding flags.json")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from mrnetvlad.cli.common import (
     KeyValueAction,
@@ -11,6 +10,7 @@ from mrnetvlad.cli.common import (
     add_model_args,
     add_vocabulary_seed_arg,
     conf_from_args,
+    output_file,
 )
 from mrnetvlad.cli.loop_args import add_loop_closure_args, parse_loop_closure_args
 from mrnetvlad.config import VARIANTS
@@ -39,7 +39,7 @@ def register(sub) -> None:
     p.add_argument("--method", help=methods_help())
     p.add_argument("--variant", dest="variants", action="append", choices=list(VARIANTS),
                    help="BR (the default), BR+MLR or BR+SPC; repeat for several")
-    p.add_argument("--json", type=Path, default=None, help="results JSON to write (predictions are written beside it)")
+    p.add_argument("--json", type=output_file, default=None, help="results JSON to write (predictions are written beside it)")
     p.add_argument("--radius", type=float, default=None, help="localisation radius overriding the dataset's default")
     p.add_argument("--index", help=index_help())
     p.add_argument("--index-param", dest="index_params", action=KeyValueAction, metavar="KEY=VALUE",

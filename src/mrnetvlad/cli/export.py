@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from mrnetvlad.cli.common import add_config_args, add_variant_arg, conf_from_args
+from mrnetvlad.cli.common import add_config_args, add_variant_arg, conf_from_args, output_file
 from mrnetvlad.pipelines.export import ExportConfig
 
 
@@ -22,7 +20,7 @@ def register(sub) -> None:
     p.add_argument("--scales", help="pyramid for BR+MLR (default: the checkpoint's)")
     p.add_argument("--int8-calibration", metavar="DIR", help="also write an int8 graph calibrated on these images")
     p.add_argument("--calibration-images", type=int, help="how many calibration images to use")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=output_file, default=None,
                    help="output .onnx file (default: beside the checkpoint, MODEL.VARIANT.WxH.onnx, where "
                    "--precision int8 finds the int8 graph)")
     add_config_args(p, ExportConfig, "export", required=("checkpoint",))

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+from mrnetvlad.cli.common import output_file
 from mrnetvlad.io.pairs import PAIR_FORMATS
 
 
@@ -14,7 +13,7 @@ def register(sub) -> None:
                        "PatchNetVLAD_predictions.txt 'Q, DB', or Kapture's '# query_image, map_image, score' csv.")
     p.add_argument("source", help="results JSON of evaluate (FILE#VARIANT) or predictions.json of rank")
     p.add_argument("--format", default="hloc", choices=list(PAIR_FORMATS), help="pairs file format")
-    p.add_argument("--out", type=Path, required=True, help="pairs file to write")
+    p.add_argument("--out", type=output_file, required=True, help="pairs file to write")
     p.add_argument("--top-k", type=int, default=None, help="pairs kept per query (default: every stored one)")
     p.add_argument("--root", default=None, help="written before every name (e.g. the dataset folder, for full paths)")
     p.set_defaults(func=run)

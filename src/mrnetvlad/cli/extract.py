@@ -10,6 +10,7 @@ from mrnetvlad.cli.common import (
     add_variant_arg,
     add_vocabulary_seed_arg,
     conf_from_args,
+    output_file,
 )
 from mrnetvlad.pipelines.extract import ExtractConfig
 
@@ -20,7 +21,7 @@ def register(sub) -> None:
                        "path holding dataset 'global_descriptor' (hloc's layout) and the model fingerprint in the file's "
                        "attributes. Re-running skips done images.")
     p.add_argument("images_dir", type=Path, help="folder of images (searched recursively)")
-    p.add_argument("--out", type=Path, required=True, help="output h5 file")
+    p.add_argument("--out", type=output_file, required=True, help="output h5 file")
     add_variant_arg(p)
     add_model_args(p)
     add_vocabulary_seed_arg(p)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_config_args, conf_from_args, parse_frames
+from mrnetvlad.cli.common import add_config_args, conf_from_args, output_file, parse_frames
 from mrnetvlad.config import VARIANTS
 from mrnetvlad.pipelines.fit_pca import FitPCAConfig
 
@@ -14,7 +14,7 @@ def register(sub) -> None:
                        description="Describe the TRAINING database (the one recorded in the checkpoint, or --dataset) "
                        "and fit PCA-whitening per variant; the test set is never used.")
     p.add_argument("--checkpoint", type=Path, required=True, help="trained mrnetvlad checkpoint")
-    p.add_argument("--out", type=Path, default=None, help="output checkpoint (default: replace --checkpoint atomically)")
+    p.add_argument("--out", type=output_file, default=None, help="output checkpoint (default: replace --checkpoint atomically)")
     p.add_argument("--dataset", default=None, help="training dataset spec (default: the checkpoint's training set)")
     p.add_argument("--frames", type=parse_frames, default=None, help="START:STOP[:STEP]: the rows of the training dataset used (default: the checkpoint's training frames)")
     p.add_argument("--dim", type=int, help="output dimension")

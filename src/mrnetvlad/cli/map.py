@@ -12,6 +12,7 @@ from mrnetvlad.cli.common import (
     add_variant_arg,
     add_vocabulary_seed_arg,
     conf_from_args,
+    output_file,
 )
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, SEQUENCE_METHODS
@@ -69,8 +70,8 @@ def register(sub) -> None:
     q.add_argument("map", type=Path, help="the map directory")
     q.add_argument("images", type=Path, nargs="*", help="query folders (names relative to each) or image files")
     q.add_argument("--top-k", type=int, default=5, help="matches per query")
-    q.add_argument("--json", type=Path, default=None, help="results JSON to write")
-    q.add_argument("--pairs", type=Path, default=None, help="hloc pairs file to write (QUERY MATCH per line)")
+    q.add_argument("--json", type=output_file, default=None, help="results JSON to write")
+    q.add_argument("--pairs", type=output_file, default=None, help="hloc pairs file to write (QUERY MATCH per line)")
     q.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
     q.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     q.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")

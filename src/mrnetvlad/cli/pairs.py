@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import KeyValueAction, add_config_args, conf_from_args
+from mrnetvlad.cli.common import KeyValueAction, add_config_args, conf_from_args, output_file
 from mrnetvlad.io.pairs import PAIR_FORMATS
 from mrnetvlad.pipelines.pairs import PairsConfig
 
@@ -18,7 +18,7 @@ def register(sub) -> None:
                        "model (fingerprint). Self-pairs are left out only when the two files are the same file.")
     p.add_argument("--queries", type=Path, required=True, help="h5 feature file of the queries")
     p.add_argument("--db", type=Path, required=True, help="h5 feature file of the database (may be the same file)")
-    p.add_argument("--out", type=Path, required=True, help="pairs file to write")
+    p.add_argument("--out", type=output_file, required=True, help="pairs file to write")
     p.add_argument("--top-k", type=int, help="database images paired with each query")
     p.add_argument("--format", choices=list(PAIR_FORMATS), help="hloc ('Q DB'), patchnetvlad ('Q, DB' with "
                    "Patch-NetVLAD's header) or kapture ('Q, DB, SCORE')")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mrnetvlad.cli.common import add_config_args, add_model_args, conf_from_args
+from mrnetvlad.cli.common import add_config_args, add_model_args, conf_from_args, output_file
 from mrnetvlad.pipelines.figures import SensitivityConfig
 
 
@@ -18,7 +18,7 @@ def register(sub) -> None:
         "*_recall.json) in one PNG; our files' bootstrap intervals are drawn as bands.",
     )
     r.add_argument("files", nargs="+", help="results JSON files (FILE#VARIANT picks one variant)")
-    r.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    r.add_argument("--out", type=output_file, required=True, help="PNG file to write")
     r.add_argument("--title", default=None, help="figure title")
     r.add_argument("--max-n", type=int, default=None, help="largest N drawn (default: all)")
     r.set_defaults(func=run_recall)
@@ -29,7 +29,7 @@ def register(sub) -> None:
         "the results files, one colour each, AUC in the legend, the 100%-precision point marked.",
     )
     pr.add_argument("files", nargs="+", help="results JSON files (FILE#VARIANT picks one variant)")
-    pr.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    pr.add_argument("--out", type=output_file, required=True, help="PNG file to write")
     pr.add_argument("--title", default=None, help="figure title")
     pr.set_defaults(func=run_pr)
 
@@ -41,7 +41,7 @@ def register(sub) -> None:
     s.add_argument("--dataset", help="dataset spec or name")
     s.add_argument("--factors", default=",".join(f"{f:g}" for f in SensitivityConfig().factors),
                    help="comma-separated scale factors")
-    s.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    s.add_argument("--out", type=output_file, required=True, help="PNG file to write")
     add_model_args(s, resize_default="320x240")
     add_config_args(s, SensitivityConfig, "plot-resolution")
     s.set_defaults(func=run_resolution)
@@ -53,7 +53,7 @@ def register(sub) -> None:
     )
     c.add_argument("image", type=Path, help="the image")
     c.add_argument("--database", type=Path, default=None, help="image folder to fit a k-means vocabulary (no checkpoint)")
-    c.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    c.add_argument("--out", type=output_file, required=True, help="PNG file to write")
     add_model_args(c, resize_default="320x240", without=("batch_size", "seed"))  # one image; k-means has its own seed
     c.set_defaults(func=run_clusters)
 
@@ -64,7 +64,7 @@ def register(sub) -> None:
     )
     m.add_argument("results", help="results JSON of the re-ranked run (FILE#VARIANT picks one variant)")
     m.add_argument("--query", type=int, default=0, help="query index")
-    m.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    m.add_argument("--out", type=output_file, required=True, help="PNG file to write")
     m.set_defaults(func=run_matches)
 
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
+from mrnetvlad.cli.common import output_file
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.recall import DEFAULT_NS
 
@@ -44,7 +44,7 @@ def register(sub) -> None:
         "FILE#VARIANT picks one variant of a multi-variant results file.",
     )
     p.add_argument("file", help="results JSON (ours or the paper's *_recall.json)")
-    p.add_argument("--json", type=Path, default=None, help="write the scores to this JSON file")
+    p.add_argument("--json", type=output_file, default=None, help="write the scores to this JSON file")
     add_scoring_args(p)
     p.set_defaults(func=run)
 

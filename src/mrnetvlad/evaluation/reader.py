@@ -217,6 +217,9 @@ def _read_doc(path: Path) -> dict:
         raise MRNetVLADError(f"{path}: no such results file") from err
     except OSError as err:
         raise MRNetVLADError(f"{path}: cannot read ({err.strerror or err})") from err
+    except UnicodeDecodeError:
+        hint = " (a predictions file: give the results .json beside it)" if path.suffix == ".npz" else ""
+        raise MRNetVLADError(f"{path}: not a results file (not UTF-8 JSON text){hint}") from None
     try:
         doc = json.loads(text)
         if isinstance(doc, str):  # the paper's files: a JSON-encoded string of JSON
@@ -277,6 +280,8 @@ def load_results(path: str | Path, variant: str | None = None,
     variant = variant or v2
     doc = _read_doc(path)
     if isinstance(doc.get("recalls"), list):
+        if variant is not None:
+            raise MRNetVLADError(f"{path}: a paper results file holds one run, not variants; drop #{variant}")
         return _load_paper(path, doc)
     version = _version(path, doc)
     entries = _entries(doc)
@@ -289,6 +294,9 @@ def load_results(path: str | Path, variant: str | None = None,
                 f"{path}: holds variants {', '.join(names)}; choose one as {path}#VARIANT"
             )
         return _load_ours(path, entries[variant], f"{path.stem} {variant}", version, ground_truth)
+    if variant is not None and variant != doc.get("variant"):  # one run: #VARIANT must name it
+        held = f"variant {doc['variant']}" if doc.get("variant") else "one run of no variant"
+        raise MRNetVLADError(f"{path}: holds {held}, not {variant}")
     return _load_ours(path, doc, None, version, ground_truth)
 
 

@@ -20,17 +20,20 @@ from pathlib import Path
 from typing import Any
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io.modes import make_folders, settle
+from mrnetvlad.io.modes import make_folders, remove_empty, settle
 
 
-def check_writable_dir(path: Path, what: str = "output") -> None:
-    """Fail early, with a clear message, if files cannot be created in ``path``'s folder.
+def check_writable_dir(path: Path, what: str = "output", folder: bool = False) -> None:
+    """Fail early, with a clear message, if the file ``path`` (``folder``: the folder) cannot be
+    created: a folder in the way of a file, or no write access.
 
     Creates nothing: the folder's nearest existing ancestor is probed, and the missing folders
     are made when the first file is written (:func:`atomic_path`), so a run refused after this
     check leaves no empty output folder behind."""
-    folder = Path(path).parent if not Path(path).is_dir() else Path(path)
-    existing = folder
+    path = Path(path)
+    if not folder and path.is_dir():  # else the work is done, then the final rename fails
+        raise MRNetVLADError(f"{what} {path}: is a folder; give a file name (e.g. {path / 'NAME'})")
+    existing = path if folder else path.parent
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
     try:
@@ -50,14 +53,14 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
 
     Whatever was written at the temporary path (by ``open``, h5py, ``np.savez``, ``torch.save``,
     matplotlib) gets mode ``0o666 & ~umask`` before the rename (inside
-    :func:`mrnetvlad.io.modes.like_folder`: the folder's mode), as do the folders made for it. ``exclusive``: never replace a
-    file, for files that are written once (a vocabulary cache): the temporary file is
-    hard-linked to ``path``, and ``FileExistsError`` is raised when another process made
-    ``path`` in the meantime (where the file system has no hard links: replaced unless it
-    exists)."""
+    :func:`mrnetvlad.io.modes.like_folder`: the folder's mode), as do the folders made for it;
+    a failed write removes them again. ``exclusive``: never replace a file, for files that are
+    written once (a vocabulary cache): the temporary file is hard-linked to ``path``, and
+    ``FileExistsError`` is raised when another process made ``path`` in the meantime (where the
+    file system has no hard links: replaced unless it exists)."""
     path = Path(path)
     try:
-        make_folders(path.parent)
+        made = make_folders(path.parent)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or ".tmp")
         os.close(fd)
     except OSError as err:
@@ -75,6 +78,7 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
     except BaseException:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
+        remove_empty(made)  # a failed write leaves no empty folder either
         raise
 
 

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mrnetvlad.errors import Conflict, NotPermitted
+from mrnetvlad.io.modes import missing_folders, remove_empty
 
 
 @contextlib.contextmanager
@@ -82,15 +83,3 @@ def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str]
     holds no part (files matching ``pattern``), kept with its parts for the re-run otherwise."""
     return folder_lock(parts, what, busy, keep=lambda f: any(f.glob(pattern)), scratch=True)
 
-
-def missing_folders(folder: Path) -> list[Path]:
-    """``folder`` and those of its parents that do not exist yet, deepest first (what a
-    ``mkdir(parents=True)`` makes, for :func:`remove_empty` to take back)."""
-    return [d for d in (folder, *folder.parents) if not d.exists()]
-
-
-def remove_empty(folders: list[Path]) -> None:
-    """Remove ``folders`` (deepest first) where they are empty: a refused run leaves no empty folder."""
-    for folder in folders:
-        with contextlib.suppress(OSError):
-            folder.rmdir()

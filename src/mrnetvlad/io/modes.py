@@ -81,12 +81,25 @@ def settle(path: str | Path, is_dir: bool = False) -> None:
             os.chown(path, folder[1], folder[2])
 
 
-def make_folders(folder: str | Path) -> None:
+def make_folders(folder: str | Path) -> list[Path]:
     """``mkdir -p`` whose new folders get :func:`folder_mode` (and, as root in a shared folder,
-    its owner)."""
-    folder = Path(folder)
-    missing = [d for d in (folder, *folder.parents) if not d.exists()]
+    its owner); returns the folders it made, deepest first (for :func:`remove_empty`)."""
+    missing = missing_folders(Path(folder))
     for d in reversed(missing):
         with contextlib.suppress(FileExistsError):
             d.mkdir()
             settle(d, is_dir=True)
+    return missing
+
+
+def missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first (what a
+    ``mkdir(parents=True)`` makes, for :func:`remove_empty` to take back)."""
+    return [d for d in (folder, *folder.parents) if not d.exists()]
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """Remove ``folders`` (deepest first) where they are empty: a refused run leaves no empty folder."""
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()

@@ -180,7 +180,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
         raise MRNetVLADError("patches: a sharded build cannot store patches (each shard would fit its own patch PCA)")
     images_dir, out = Path(images_dir), Path(out)
     check_new_map(out)
-    check_writable_dir(out, "map")
+    check_writable_dir(out, "map", folder=True)
     paths = list_images(images_dir, recursive=True)
     names = [p.relative_to(images_dir).as_posix() for p in paths]
     if shard:
