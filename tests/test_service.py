@@ -73,6 +73,11 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
         ("add", [("ok.png", img)], {"metadata": '[{"colour": "red"}]'}, 400, "metadata"),
         ("add", [("ok.png", img)], {"metadata": '[{"name": "../x.png"}]'}, 400, "metadata"),
         ("add", [("000.png", img)], {}, 409, "images"),
+        ("add", [(".", img)], {}, 400, "images"),  # copied over uploads/ itself: every later add answered 500
+        ("add", [("y" * 300 + ".png", img)], {}, 400, "images"),  # over a file system's name limit
+        ("add", [("ok.png", img)], {"metadata": '[{"name": "a\\nb.png"}]'}, 400, "metadata"),  # split a pairs line
+        ("add", [("x.png", img), ("y.png", img)], {"metadata": '[{"name": "x.png"}, {"name": "x.png/y.png"}]'},
+         409, "images"),  # one name the folder of the other
         ("add", [], {}, 400, "images"),
     ]
     from mrnetvlad.client import encode_multipart
@@ -134,3 +139,6 @@ def test_add_then_query_finds_it(served) -> None:
     with urllib.request.urlopen(served["server"].url + "/image/sub/renamed.png", timeout=30) as r:
         assert r.read() == new[1].read_bytes()  # kept in the map for thumbnails
     assert main(["map", "verify", str(served["map"])]) == 0
+    cli = write_place_images(served["root"] / "cli", 1, seed=24, prefix="cli")
+    assert main(["map", "add", str(served["map"]), str(cli[0])]) == 0  # another process adds
+    assert c.health()["images"] == 11 and c.stats()["images"] == 11  # seen without a query first

@@ -73,9 +73,10 @@ def format_pairs(rows: Iterable[PairRow], fmt: str = "hloc") -> str:
     for row in rows:
         for name in row[:2]:
             if f.bad_name(name):
+                holds = [g.name for g in PAIR_FORMATS.values() if not g.bad_name(name)]
                 raise MRNetVLADError(
                     f"image name {name!r}: a {f.name} pairs file cannot hold it (no {f.refuses} or line breaks in "
-                    "names); rename the image or extract with another --prefix"
+                    "names); rename the image" + (f" (formats that hold it: {', '.join(holds)})" if holds else "")
                 )
         lines.append(f.line(row))
     return "".join(line + "\n" for line in lines)

@@ -39,6 +39,10 @@ FIELDS: dict[str, str] = {
 }
 
 
+#: The longest file name (one path part) file systems take, in bytes (Linux ``NAME_MAX``).
+NAME_MAX = 255
+
+
 def check_name(name: object, what: str = "name") -> str:
     """``name`` as a safe relative POSIX path, or a one-line error naming ``what``."""
     if not isinstance(name, str) or not name.strip():
@@ -50,10 +54,17 @@ def check_name(name: object, what: str = "name") -> str:
         raise MRNetVLADError(f"{what}: {name!r} is an absolute path, expected a name relative to the image folder")
     if any(part == ".." for part in path.parts):
         raise MRNetVLADError(f"{what}: {name!r} contains '..', expected a name inside the image folder")
+    if path.as_posix() == "." or name.endswith("/"):  # a service upload named "." was copied over uploads/
+        raise MRNetVLADError(f"{what}: {name!r} names a folder, expected an image's file name")
+    if any(ord(c) < 32 or c == "\x7f" for c in name):  # a newline split one pair into two lines of a pairs file
+        raise MRNetVLADError(f"{what}: {name!r} contains a control character (newline, tab, ...)")
     try:
-        name.encode("utf-8")
+        too_long = [p for p in path.parts if len(p.encode("utf-8")) > NAME_MAX]
     except UnicodeEncodeError:
         raise MRNetVLADError(f"{what}: {name!r} is not valid UTF-8") from None
+    if too_long:
+        raise MRNetVLADError(f"{what}: {too_long[0][:40]!r}... is longer than {NAME_MAX} bytes (a file system's "
+                             "limit for one file name)")
     return path.as_posix()
 
 

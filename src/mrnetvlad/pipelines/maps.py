@@ -20,6 +20,7 @@ from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, check_sequence_asked
 from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
 from mrnetvlad.io.features import check_prefix
+from mrnetvlad.io.pairs import format_pairs
 from mrnetvlad.maps import (
     Map,
     create_map,
@@ -260,12 +261,6 @@ def match_document(m: Map, desc, names: Sequence[str], paths: Sequence[Path], to
     return {**m.document(results, top_k), "rerank": entry}
 
 
-def write_pairs(path: Path, results: list[dict]) -> Path:
-    """hloc's pairs format: one ``QUERY_NAME MAP_NAME`` line per match."""
-    lines = [f"{q['name']} {hit['name']}" for q in results for hit in q["matches"]]
-    return atomic_write_text(path, "".join(line + "\n" for line in lines))
-
-
 def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[Path], json_path: Path | None = None,
           pairs_path: Path | None = None) -> dict:
     """Top matches in the map of each query image (no ground truth needed)."""
@@ -308,10 +303,13 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         doc = {**m.document(results, top_k), "sequence": {**entry, "frame_order": conf.frame_order}}
     else:
         doc = match_document(m, desc, names, paths, top_k, rerank, conf.batch_size, conf.seed)
+    # hloc's pairs, one `QUERY MATCH` line per match: made (names checked) before anything is written
+    pairs = None if pairs_path is None else format_pairs(
+        [(q["name"], hit["name"], hit["similarity"]) for q in doc["queries"] for hit in q["matches"]], "hloc")
     if json_path is not None:
         write_json(json_path, doc)
-    if pairs_path is not None:
-        write_pairs(Path(pairs_path), doc["queries"])
+    if pairs is not None:
+        atomic_write_text(pairs_path, pairs)
     return doc
 
 

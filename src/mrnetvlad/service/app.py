@@ -9,7 +9,6 @@ by the map's patches (``rerank``), and images added to a map with patches get th
 from __future__ import annotations
 
 import collections
-import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -24,13 +23,18 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path
-from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps import Map, map_info
 from mrnetvlad.maps.metadata import check_name, parse_metadata_json
 from mrnetvlad.pipelines.map_patches import query_settings
 from mrnetvlad.pipelines.maps import add_images, match_document
-from mrnetvlad.service.uploads import ServiceError, SizeLimit, save_uploads, upload_folder
+from mrnetvlad.service.uploads import (
+    ServiceError,
+    SizeLimit,
+    check_upload_targets,
+    keep_uploads,
+    save_uploads,
+    upload_folder,
+)
 
 UPLOADS = "uploads"  # where images added through the service are kept inside the map
 
@@ -91,6 +95,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
     @app.get("/health")
     def health() -> dict:
         """Liveness and the number of images in the map."""
+        m.refresh()  # every answer is of the map as committed (another process may add): one SQLite read
         return {"status": "ok", "images": m.count}
 
     @app.post("/query")
@@ -137,19 +142,18 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
                 raise ServiceError(400, "metadata", str(err)) from None
             try:
                 with m.writer():
+                    check_upload_targets(uploads, names)  # under the lock: no other add copies meanwhile
                     added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
             except MRNetVLADError as err:
                 raise ServiceError(err.status, "images", str(err)) from None  # 409 a clash, 403 not ours to change
-            with like_folder(m.root):  # kept for thumbnails (the map's mode); the map itself is committed
-                for name, f in zip(names, files):
-                    with atomic_path(uploads / name) as out:
-                        shutil.copyfile(f.path, out)
+            keep_uploads(m.root, uploads, names, [f.path for f in files])
         latencies.record("add", time.perf_counter() - start, len(files))
         return {"added": added, "images": m.count}
 
     @app.get("/stats")
     def stats() -> dict:
         """Images, model, index and per-image latency percentiles (ms) of recent requests."""
+        m.refresh()
         info = map_info(m)
         return {"images": m.count, "model_fingerprint": m.fingerprint, "variant": m.variant, "model": info["model"],
                 "index": info["index"], "threshold": m.threshold, "latency_ms_per_image": latencies.summary()}
@@ -161,6 +165,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
             name = check_name(name)
         except MRNetVLADError as err:
             raise ServiceError(400, "name", str(err)) from None
+        m.refresh()
         if name not in {r["name"] for r in m.rows()}:
             raise ServiceError(404, "name", f"name {name!r}: not in the map")
         for base in (uploads, image_root):

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import json
+import logging
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, load_image
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path
+from mrnetvlad.io.modes import like_folder
+
+log = logging.getLogger(__name__)
 
 
 class ServiceError(Exception):
@@ -106,3 +112,31 @@ def save_uploads(files, folder: Path, field: str = "images") -> list[Upload]:
 def upload_folder() -> tempfile.TemporaryDirectory:
     """A temporary folder for one request's uploads (removed afterwards)."""
     return tempfile.TemporaryDirectory(prefix="mrnetvlad-upload-")
+
+
+def check_upload_targets(uploads: Path, names: list[str]) -> None:
+    """Refuse (409, before the add commits) names whose copy under ``uploads`` could not be
+    made: under an upload that is a file (``a.jpg/b.jpg`` after ``a.jpg``), onto an upload
+    folder (``sub`` after ``sub/x.jpg``), or both ways within the request. A copy that failed
+    after the commit answered 500 for an image the map had taken."""
+    new = set(names)
+    for i, name in enumerate(names):
+        target = uploads / name
+        parents = [str(p) for p in PurePosixPath(name).parents if str(p) != "."]
+        clash = next((p for p in parents if p in new or (uploads / p).is_file()), None)
+        if clash is not None or target.is_dir():
+            other = clash if clash is not None else f"{name}/..."
+            raise ServiceError(409, "images", f"images[{i}] {name!r}: clashes with the image {other!r} (one name "
+                               "would be the folder of the other); rename it")
+
+
+def keep_uploads(root: Path, uploads: Path, names: list[str], paths: list[Path]) -> None:
+    """Copy the added images under ``uploads`` (the page's thumbnails), in the map's mode. The map
+    is committed already: a copy that fails costs the thumbnail only, and is logged."""
+    with like_folder(root):
+        for name, path in zip(names, paths, strict=True):
+            try:
+                with atomic_path(uploads / name) as out:
+                    shutil.copyfile(path, out)
+            except (OSError, MRNetVLADError) as err:
+                log.warning("upload %s: kept in the map, but its thumbnail could not be saved (%s)", name, err)
