@@ -302,6 +302,13 @@ def _one_run_results(d: Path) -> Path:
     return path
 
 
+def _features_swapped(w: World, d: Path) -> list[str]:
+    folder = _vprbench(d, [[0], [1]], n_query=2, n_ref=2)  # same file names on both sides: 00.png, 01.png
+    for side in ("query", "ref"):
+        assert main(_extract(folder / side, d / f"{side}.h5", w, "--prefix", f"{side}/")) == 0
+    return ["evaluate", "--dataset", f"vprbench:{folder}", "--features", f"{d / 'ref.h5'},{d / 'query.h5'}"]
+
+
 def _npz(path: Path) -> Path:
     np.savez(path, predictions=np.zeros((2, 3), dtype=np.int64))
     return path
@@ -400,6 +407,11 @@ CASES: list[Case] = [
     Case("output-readonly", "read-only output folder (chmod 0o500; as root: a /proc path)", _readonly_chmod,
          ("cannot write",)),
     Case("batch-size-zero", "--batch-size 0", _batch_zero, ("batch_size", ">= 1, got 0")),
+    Case("features-swapped", "evaluate --features DATABASE.h5,QUERIES.h5 (swapped: its names matched, R@1 was wrong)",
+         _features_swapped, ("ref.h5", "the dataset's database side", "given as its query descriptors",
+                             "QUERIES.h5,DATABASE.h5")),
+    Case("results-name", "evaluate --json run.txt (its predictions were named like run.json's, and replaced them)",
+         lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a name ending in .json")),
     Case("output-is-folder", "extract --out an existing folder (refused before any work, not at the final rename)",
          _output_folder, ("feats: is a folder", "give a file name")),
     Case("output-slash", "extract --out new/ (a folder's name for a file)",

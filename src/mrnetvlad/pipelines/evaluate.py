@@ -194,6 +194,15 @@ def rerank_variant(reranker: Reranker, dataset: Dataset, run: VariantRun, out: M
     return new, fields
 
 
+def check_results_name(json_path: Path) -> None:
+    """A results file's name ends in ``.json``: its predictions and patch files are named from
+    what comes before (``r.json`` -> ``r.BR.predictions.npz``), so ``run.txt`` and ``run.json``
+    (or ``run``) overwrote each other's predictions."""
+    if json_path.suffix != ".json":
+        raise MRNetVLADError(f"results file {json_path}: expected a name ending in .json (the predictions beside it are "
+                             f"named from it), e.g. {json_path.with_name(json_path.name + '.json')}")
+
+
 def predictions_beside(json_path: Path) -> Callable[[str], Path]:
     """``r.json`` -> ``r.<VARIANT>.predictions.npz`` next to it (``+`` written ``_``)."""
     stem = Path(json_path).with_suffix("")
@@ -232,6 +241,7 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     check_method(conf.method, conf.variants, conf)
     check_loop_closure(conf.loop)
     if json_path is not None:
+        check_results_name(Path(json_path))
         check_writable_dir(Path(json_path), "results file")
     reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
@@ -280,6 +290,27 @@ def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path 
     return [h[0] for h in hits]
 
 
+def check_sides(dataset: Dataset, qf: FeatureFile, dbf: FeatureFile) -> None:
+    """Refuse files given for the wrong side: a file extracted from the dataset's query folder
+    given as its database (or both files of one side) was matched by name (``query/`` +
+    ``0000000.jpg`` is also what ``ref/0000000.jpg`` looks like with that prefix) and scored
+    R@1 100. A file of the whole dataset serves both sides; a file whose folder is neither
+    (the dataset was moved since) is matched by name as before."""
+    sides = {"query": common_folder(dataset.queries).resolve(), "database": common_folder(dataset.database).resolve()}
+    for side, other, f in (("query", "database", qf), ("database", "query", dbf)):
+        folder = (f.config or {}).get("folder")
+        if not folder:
+            continue  # files older than the `folder` key
+        folder = Path(folder)
+        if folder != sides[other] and folder not in sides[other].parents:
+            continue
+        if folder == sides[side] or folder in sides[side].parents:
+            continue  # holds both sides' folders
+        raise MRNetVLADError(f"feature file {f.path}: holds the images of {folder} (the dataset's {other} side), given "
+                             f"as its {side} descriptors ({sides[side]}); give --features QUERIES.h5,DATABASE.h5, "
+                             "in that order")
+
+
 def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str, MethodOutput]:
     """The descriptors of ``conf.features`` ("Q.h5,DB.h5") for the dataset's queries and
     database, refused unless both files carry the same model fingerprint."""
@@ -292,6 +323,7 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     if conf.variants not in (EvaluateConfig().variants, [variant]):
         raise UnusedSetting("variant", f"feature file {dbf.path} holds {variant} descriptors",
                             " ".join("--variant " + v for v in conf.variants))
+    check_sides(dataset, qf, dbf)
     root = common_folder([*dataset.queries, *dataset.database])
     q = qf.descriptors[match_names(dataset.queries, qf, "query", root)]
     db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]
