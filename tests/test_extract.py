@@ -59,6 +59,23 @@ def test_layout_and_resume(image_dir, tmp_path):
     assert np.array_equal(read_descriptors(out, names), first)
 
 
+def test_changed_and_removed_images_are_not_kept_as_done(image_dir, tmp_path):
+    """A re-run describes an image whose file changed since (its old descriptor was kept as
+    done) and drops the descriptor of one removed from the folder; the rest stay byte for byte."""
+    out, vocab = tmp_path / "feats.h5", tmp_path / "feats.h5.vocabulary.npz"
+    main(conf(), image_dir, out, progress=False)
+    kept = ["im1.png", "sub/im3.png", "sub/im4.png"]
+    before = read_descriptors(out, kept)
+    Image.fromarray(np.full((40, 56, 3), 200, dtype=np.uint8)).save(image_dir / "im0.png")  # another picture
+    (image_dir / "im2.png").unlink()
+    main(conf(vocabulary=str(vocab)), image_dir, out, progress=False)
+    assert sorted(list_names(out)) == ["im0.png", *kept]
+    assert np.array_equal(read_descriptors(out, kept), before)
+    fresh = tmp_path / "fresh.h5"  # what an extraction of the folder as it is now gives
+    main(conf(vocabulary=str(vocab)), image_dir, fresh, progress=False)
+    assert np.array_equal(read_descriptors(out, ["im0.png"]), read_descriptors(fresh, ["im0.png"]))
+
+
 def test_refuses_other_configuration(image_dir, tmp_path):
     out = tmp_path / "feats.h5"
     main(conf(), image_dir, out, progress=False)
@@ -135,7 +152,7 @@ def test_one_encoder_pass_per_image(image_dir, tmp_path, monkeypatch):
 def test_second_extract_to_one_file_is_refused_at_once(image_dir, tmp_path):
     """Two extracts to one file raced (the first's assembly removed the parts the second read);
     the second is refused before its k-means, and the first's parts folder is left alone."""
-    from mrnetvlad.io.features import extraction_lock, parts_dir
+    from mrnetvlad.io.feature_parts import extraction_lock, parts_dir
 
     out = tmp_path / "feats.h5"
     with extraction_lock(out):  # the first extract

@@ -111,7 +111,7 @@ def test_extract_survives_sigkill(tmp_path: Path) -> None:
 
 def test_stale_parts_of_a_changed_folder_are_redone(tmp_path: Path) -> None:
     """Parts of an interrupted run whose image list changed (batch boundaries shift) are recomputed."""
-    from mrnetvlad.io.features import PartWriter
+    from mrnetvlad.io.feature_parts import PartWriter
 
     out = tmp_path / "feats.h5"
     writer = PartWriter(out, {"a": 1})

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mrnetvlad.cli.main import main
-from mrnetvlad.io.features import PartWriter
+from mrnetvlad.io.feature_parts import PartWriter
 from mrnetvlad.maps import open_map, store, verify_map
 from tests.maps_fixtures import digest, tiny_checkpoint, write_place_images
 

@@ -7,20 +7,13 @@ is a JSON string in the file attribute ``mrnetvlad_config`` and the model finger
 attribute ``mrnetvlad_fingerprint``. Attributes, not datasets: hloc's ``list_h5_names`` takes
 the parent group of *every* dataset in the file as an image name.
 
-Writing is kill-safe: each batch is first saved as its own part file (``OUT.parts/``, atomic
-rename), and the h5 file is assembled from the parts into a temporary file that replaces
-``OUT`` at the end. Killing the process at any moment loses at most the batch in flight; a
-re-run recomputes exactly the missing batches (batch boundaries are fixed by the sorted image
-list, so results are byte-identical to an uninterrupted run). One ``extract`` writes a file at a
-time (:func:`extraction_lock`): a second one is refused at once rather than racing the first.
+Writing (kill-safe, in parts, one extract at a time): :mod:`mrnetvlad.io.feature_parts`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +22,6 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
-from mrnetvlad.io.locks import parts_folder_lock
 
 CONFIG_ATTR = "mrnetvlad_config"
 FINGERPRINT_ATTR = "mrnetvlad_fingerprint"
@@ -155,95 +147,6 @@ def check_compatible(path: Path, config: dict) -> None:
             f"feature file {path}: was made with another configuration (differs in {', '.join(diff)}); "
             "write to a new file or use the same settings"
         )
-
-
-def parts_dir(out: str | Path) -> Path:
-    """``OUT.parts/``: where an extraction to ``out`` keeps its finished batches until assembly."""
-    return Path(out).with_name(Path(out).name + ".parts")
-
-
-@contextlib.contextmanager
-def extraction_lock(out: str | Path) -> Iterator[None]:
-    """Be the one ``extract`` writing ``out``: the lock file lives in ``OUT.parts/``.
-
-    Two extractions to one file raced: the first's assembly removed the parts the second was
-    reading and writing. Now the second is refused at once, naming the first's process; parts
-    are kept for the re-run (:func:`~mrnetvlad.io.locks.parts_folder_lock`).
-    """
-    def busy(pid: str) -> str:
-        return f"feature file {out}: another extract (process {pid}) is writing it; wait for it to end, or write to another --out"
-
-    with parts_folder_lock(parts_dir(out), "batch_*.npz", f"feature file {out}", busy):
-        yield
-
-
-class PartWriter:
-    """Per-batch part files beside the output, assembled into the h5 file at the end."""
-
-    def __init__(self, out: Path, config: dict, fingerprint: str | None = None) -> None:
-        self.out = Path(out)
-        self.fingerprint = fingerprint
-        self.dir = parts_dir(self.out)
-        self.config = config
-        self.dir.mkdir(parents=True, exist_ok=True)
-        cfg_file = self.dir / "config.json"
-        if cfg_file.is_file():
-            old = json.loads(cfg_file.read_text())
-            if old != as_recorded(old, config):  # parts of an extraction interrupted before an upgrade resume
-                raise MRNetVLADError(
-                    f"{self.dir}: holds an interrupted extraction with another configuration; delete it or use the same settings"
-                )
-        else:
-            with atomic_path(cfg_file) as tmp:
-                tmp.write_text(json.dumps(config, sort_keys=True))
-
-    def part_path(self, batch_index: int) -> Path:
-        return self.dir / f"batch_{batch_index:07d}.npz"
-
-    def done(self, batch_index: int, names: list[str] | None = None) -> bool:
-        """Whether batch ``batch_index`` has its part file (holding exactly ``names`` if given:
-        when the image list changed between runs, batch boundaries shift and old parts are redone)."""
-        part = self.part_path(batch_index)
-        if not part.is_file():
-            return False
-        if names is None:
-            return True
-        try:
-            with np.load(part, allow_pickle=False) as data:
-                return data["names"].tolist() == list(names)
-        except (OSError, ValueError, KeyError):
-            return False
-
-    def write(self, batch_index: int, names: list[str], descriptors: np.ndarray) -> None:
-        with atomic_path(self.part_path(batch_index), ".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, names=np.array(names, dtype=str), descriptors=descriptors)
-
-    def finalise(self, num_batches: int) -> int:
-        """Write every part into ``out`` (appending to an existing file), atomically."""
-        written = 0
-        # Temporary files of an earlier assembly that was killed (SIGKILL skips their cleanup).
-        for stale in self.out.parent.glob(f".{self.out.name}.*.h5.tmp"):
-            stale.unlink(missing_ok=True)
-        with atomic_path(self.out, ".h5.tmp") as tmp:
-            if self.out.is_file():
-                shutil.copyfile(self.out, tmp)
-            with h5py.File(tmp, "a") as fh:
-                fh.attrs[CONFIG_ATTR] = json.dumps(self.config, sort_keys=True)
-                if self.fingerprint is not None:
-                    fh.attrs[FINGERPRINT_ATTR] = self.fingerprint
-                for b in range(num_batches):
-                    part = self.part_path(b)
-                    if not part.is_file():
-                        continue
-                    with np.load(part, allow_pickle=False) as data:
-                        for name, desc in zip(data["names"].tolist(), data["descriptors"]):
-                            if f"{name}/{DATASET}" in fh:
-                                continue
-                            fh.create_group(name).create_dataset(DATASET, data=desc)
-                            written += 1
-        shutil.rmtree(self.dir, ignore_errors=True)
-        return written
 
 
 @dataclass

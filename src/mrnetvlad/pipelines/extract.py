@@ -25,13 +25,8 @@ from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import KeptLevels, describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
-from mrnetvlad.io.features import (
-    PartWriter,
-    check_compatible,
-    check_prefix,
-    extraction_lock,
-    list_names,
-)
+from mrnetvlad.io.feature_parts import PartWriter, extraction_lock, read_stamps, stamp
+from mrnetvlad.io.features import check_compatible, check_prefix
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
@@ -99,31 +94,43 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
         "dtype": conf.dtype,
         "dim": model.descriptor_dim(conf.variant),
     }
-    done: set[str] = set()
+    stamps = [stamp(p) for p in paths]
+    held = {}
     if out.is_file():
         check_compatible(out, run_config)
-        done = set(list_names(out))
+        held = read_stamps(out)
+    # an image changed since its descriptor was made is described again; one gone is dropped
+    now = dict(zip(names, stamps, strict=True))
+    changed = {n for n, s in held.items() if n in now and s is not None and s != now[n]}
+    gone = set(held) - set(now)
+    done = set(held) - changed - gone
     writer = PartWriter(out, run_config, fingerprint)
     batches = [list(range(i, min(len(paths), i + conf.batch_size))) for i in range(0, len(paths), conf.batch_size)]
-    todo = [b for b, idx in enumerate(batches)
-            if any(names[i] not in done for i in idx) and not writer.done(b, [names[i] for i in idx])]
-    log.info("extract: %d images, %d already done, %d batches to compute", len(paths), len(done), len(todo))
+    todo = [b for b, idx in enumerate(batches) if any(names[i] not in done for i in idx)
+            and not writer.done(b, [names[i] for i in idx], [stamps[i] for i in idx])]
+    to_describe = set(todo)
+    in_parts = sum(names[i] not in done for b, idx in enumerate(batches) if b not in to_describe for i in idx)
+    notes = [f"{n} {what}" for n, what in ((in_parts, "in parts of an interrupted run"),
+                                           (len(changed), "changed since (described again)"),
+                                           (len(gone), f"no longer in {images_dir} (dropped)")) if n]
+    log.info("extract: %d images: %d described in %s, %d batches to describe%s", len(paths), len(done & set(now)),
+             out.name, len(todo), "".join("; " + n for n in notes))
     dtype = np.float16 if conf.dtype == "float16" else np.float32
     bar = tqdm(total=sum(len(batches[b]) for b in todo), desc="extract", unit="img", disable=not progress)
     model.eval()
     try:
-        _extract_batches(model, conf, writer, todo, batches, paths, names, dtype, bar, kept)
+        _extract_batches(model, conf, writer, todo, batches, paths, names, stamps, dtype, bar, kept)
     finally:
         bar.close()  # an error message then starts on its own line
-    return writer.finalise(len(batches)), fingerprint
+    return writer.finalise(len(batches), drop=changed | gone), fingerprint
 
 
 def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],
-                     paths: list[Path], names: list[str], dtype, bar, kept: KeptLevels | None = None) -> None:
+                     paths: list[Path], names: list[str], stamps: list, dtype, bar, kept: KeptLevels | None = None) -> None:
     for b in todo:
         idx = batches[b]
         encoded = kept.subset(idx) if kept is not None else None
         desc = describe_paths(model, [paths[i] for i in idx], (conf.variant,), len(idx), encoded=encoded, dtype=dtype,
                               progress=False)
-        writer.write(b, [names[i] for i in idx], desc[conf.variant])
+        writer.write(b, [names[i] for i in idx], desc[conf.variant], [stamps[i] for i in idx])
         bar.update(len(idx))

@@ -1,0 +1,167 @@
+"""Writing h5 feature files (:mod:`mrnetvlad.io.features`): kill-safe, in parts, one at a time.
+
+Each batch is first saved as its own part file (``OUT.parts/``, atomic rename), and the h5 file
+is assembled from the parts into a temporary file that replaces ``OUT`` at the end. Killing the
+process at any moment loses at most the batch in flight; a re-run recomputes exactly the missing
+batches (batch boundaries are fixed by the sorted image list, so results are byte-identical to an
+uninterrupted run). One ``extract`` writes a file at a time (:func:`extraction_lock`): a second
+one is refused at once rather than racing the first.
+
+Every descriptor records the size and modification time of the image file it was made from
+(group attributes :data:`STAMP_ATTRS`): a re-run describes again the images that changed since,
+instead of keeping their old descriptors as done, and drops those no longer in the folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import atomic_path
+from mrnetvlad.io.features import CONFIG_ATTR, DATASET, FINGERPRINT_ATTR, as_recorded
+from mrnetvlad.io.locks import parts_folder_lock
+
+#: Per-image attributes: the image file's size (bytes) and modification time (ns) when described.
+STAMP_ATTRS = ("source_size", "source_mtime_ns")
+
+Stamp = tuple[int, int]
+
+
+def stamp(path: Path) -> Stamp:
+    """What says an image file changed: its size and modification time."""
+    st = os.stat(path)
+    return int(st.st_size), int(st.st_mtime_ns)
+
+
+def read_stamps(path: Path) -> dict[str, Stamp | None]:
+    """Each descriptor's name in ``path`` and the stamp of the image it was made from (None:
+    written before stamps were recorded)."""
+    stamps: dict[str, Stamp | None] = {}
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Dataset) and name.endswith("/" + DATASET):
+            attrs = obj.parent.attrs
+            stamps[name[: -len(DATASET) - 1]] = (tuple(int(attrs[a]) for a in STAMP_ATTRS)
+                                                 if all(a in attrs for a in STAMP_ATTRS) else None)
+
+    try:
+        with h5py.File(path, "r") as fh:
+            fh.visititems(visit)
+    except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
+        raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
+    return stamps
+
+
+def parts_dir(out: str | Path) -> Path:
+    """``OUT.parts/``: where an extraction to ``out`` keeps its finished batches until assembly."""
+    return Path(out).with_name(Path(out).name + ".parts")
+
+
+@contextlib.contextmanager
+def extraction_lock(out: str | Path) -> Iterator[None]:
+    """Be the one ``extract`` writing ``out``: the lock file lives in ``OUT.parts/``.
+
+    Two extractions to one file raced: the first's assembly removed the parts the second was
+    reading and writing. Now the second is refused at once, naming the first's process; parts
+    are kept for the re-run (:func:`~mrnetvlad.io.locks.parts_folder_lock`).
+    """
+    def busy(pid: str) -> str:
+        return f"feature file {out}: another extract (process {pid}) is writing it; wait for it to end, or write to another --out"
+
+    with parts_folder_lock(parts_dir(out), "batch_*.npz", f"feature file {out}", busy):
+        yield
+
+
+class PartWriter:
+    """Per-batch part files beside the output, assembled into the h5 file at the end."""
+
+    def __init__(self, out: Path, config: dict, fingerprint: str | None = None) -> None:
+        self.out = Path(out)
+        self.fingerprint = fingerprint
+        self.dir = parts_dir(self.out)
+        self.config = config
+        self.dir.mkdir(parents=True, exist_ok=True)
+        cfg_file = self.dir / "config.json"
+        if cfg_file.is_file():
+            old = json.loads(cfg_file.read_text())
+            if old != as_recorded(old, config):  # parts of an extraction interrupted before an upgrade resume
+                raise MRNetVLADError(
+                    f"{self.dir}: holds an interrupted extraction with another configuration; delete it or use the same settings"
+                )
+        else:
+            with atomic_path(cfg_file) as tmp:
+                tmp.write_text(json.dumps(config, sort_keys=True))
+
+    def part_path(self, batch_index: int) -> Path:
+        return self.dir / f"batch_{batch_index:07d}.npz"
+
+    def done(self, batch_index: int, names: Sequence[str] | None = None,
+             stamps: Sequence[Stamp] | None = None) -> bool:
+        """Whether batch ``batch_index`` has its part file, holding exactly ``names`` if given
+        (when the image list changed between runs, batch boundaries shift and old parts are
+        redone) made from images of these ``stamps`` if given (an image changed since)."""
+        part = self.part_path(batch_index)
+        if not part.is_file():
+            return False
+        if names is None:
+            return True
+        try:
+            with np.load(part, allow_pickle=False) as data:
+                if data["names"].tolist() != list(names):
+                    return False
+                return stamps is None or "stamps" not in data or data["stamps"].tolist() == [list(s) for s in stamps]
+        except (OSError, ValueError, KeyError):
+            return False
+
+    def write(self, batch_index: int, names: Sequence[str], descriptors: np.ndarray,
+              stamps: Sequence[Stamp] | None = None) -> None:
+        arrays = {"names": np.array(list(names), dtype=str), "descriptors": descriptors}
+        if stamps is not None:
+            arrays["stamps"] = np.array(stamps, dtype=np.int64).reshape(len(names), len(STAMP_ATTRS))
+        with atomic_path(self.part_path(batch_index), ".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+
+    def finalise(self, num_batches: int, drop: set[str] | frozenset[str] = frozenset()) -> int:
+        """Write every part into ``out`` (appending to an existing file, whose descriptors named
+        in ``drop`` are removed first), atomically; returns how many descriptors were written."""
+        written = 0
+        # Temporary files of an earlier assembly that was killed (SIGKILL skips their cleanup);
+        # mkstemp's 8 random characters, so that another output's (`OUT.b.h5`) are not taken.
+        for stale in self.out.parent.glob(f".{self.out.name}.{'?' * 8}.h5.tmp"):
+            stale.unlink(missing_ok=True)
+        with atomic_path(self.out, ".h5.tmp") as tmp:
+            if self.out.is_file():
+                shutil.copyfile(self.out, tmp)
+            with h5py.File(tmp, "a") as fh:
+                fh.attrs[CONFIG_ATTR] = json.dumps(self.config, sort_keys=True)
+                if self.fingerprint is not None:
+                    fh.attrs[FINGERPRINT_ATTR] = self.fingerprint
+                for name in drop:
+                    if name in fh:
+                        del fh[name]
+                for b in range(num_batches):
+                    part = self.part_path(b)
+                    if not part.is_file():
+                        continue
+                    with np.load(part, allow_pickle=False) as data:
+                        stamps = data["stamps"] if "stamps" in data else None
+                        for i, (name, desc) in enumerate(zip(data["names"].tolist(), data["descriptors"])):
+                            if f"{name}/{DATASET}" in fh:
+                                continue
+                            group = fh.create_group(name) if name not in fh else fh[name]
+                            group.create_dataset(DATASET, data=desc)
+                            if stamps is not None:
+                                for attr, value in zip(STAMP_ATTRS, stamps[i].tolist()):
+                                    group.attrs[attr] = value
+                            written += 1
+        shutil.rmtree(self.dir, ignore_errors=True)
+        return written
