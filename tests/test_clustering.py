@@ -169,3 +169,26 @@ def test_a_cache_written_meanwhile_is_not_replaced(tmp_path, monkeypatch):
         build_vocabulary(model, _images(tmp_path), conf, cache_file=cache, progress=False)
     assert cache.read_bytes() == b"the other run's vocabulary"
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporary file left
+
+
+def test_the_cache_key_names_the_images_not_the_path_typed(tmp_path, monkeypatch):
+    """The same folder by another path (absolute, a symlink) has the same key; the folder with one
+    image replaced has another; an earlier release's key (path as typed, no digest) still matches."""
+    import json
+    import os
+
+    from mrnetvlad.training.vocabulary_key import cache_key, same_key
+
+    monkeypatch.chdir(tmp_path)
+    paths = _images(tmp_path, 3)
+    os.symlink(paths[0].parent, tmp_path / "link")
+    model, conf = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 48]}), ClusterConfig()
+    key = cache_key(model, paths, conf)
+    rel = [p.relative_to(tmp_path) for p in paths]
+    assert cache_key(model, rel, conf) == key == cache_key(model, [tmp_path / "link" / p.name for p in paths], conf)
+    old = json.loads(key)
+    del old["images"]
+    old["first"] = str(rel[0])  # as an earlier release stored it: the path as typed
+    assert same_key(json.dumps(old, sort_keys=True), key)
+    write_random_images(paths[0].parent, 1, seed=9, size=(60, 40))  # the first image replaced: another size
+    assert not same_key(key, cache_key(model, paths, conf))

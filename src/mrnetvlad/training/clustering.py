@@ -22,7 +22,6 @@ alpha comes from its own sample. Cached as ``centroids_l`` / ``alpha_l`` per lev
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -40,6 +39,8 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.netvlad import ScaleSpecificNetVLAD
+from mrnetvlad.training.vocabulary_key import cache_key as vocabulary_key
+from mrnetvlad.training.vocabulary_key import key_difference, same_key
 
 log = logging.getLogger(__name__)
 
@@ -118,21 +119,6 @@ def kmeans(features: np.ndarray, k: int, niter: int = 100, seed: int = 123) -> n
     return np.asarray(km.centroids, dtype=np.float32).reshape(k, features.shape[1])
 
 
-def _cache_key(model, paths: Sequence[Path], conf: ClusterConfig) -> str:
-    info = {
-        "scales": model.config.scales,
-        "resize": model.config.resize,
-        "num_clusters": model.config.num_clusters,
-        "weights": model.config.weights_resolved or model.config.weights,
-        "num_images": len(paths),
-        "first": str(paths[0]) if paths else "",
-        "conf": conf.key_fields(),
-    }
-    if getattr(model.config, "scale_clusters", None) is not None:  # absent: shared keys unchanged
-        info["scale_clusters"] = list(model.config.scale_clusters)
-    return json.dumps(info, sort_keys=True, default=str)
-
-
 def image_level_batches(model, batch_size: int) -> Callable[[Sequence[Path]], Iterable[tuple[list[int], list[torch.Tensor]]]]:
     """The default feature source: decode images and run ``model.encode_levels`` on batches.
 
@@ -152,18 +138,6 @@ def image_level_batches(model, batch_size: int) -> Callable[[Sequence[Path]], It
 
 def _scale_specific(model) -> bool:
     return isinstance(model.pool, ScaleSpecificNetVLAD)
-
-
-def _key_difference(old: str, new: str) -> str:
-    """Which settings two cache keys differ in (``images`` for the image set), for the error."""
-    try:
-        a, b = json.loads(old), json.loads(new)
-    except ValueError:
-        return "images or settings"
-    if not isinstance(a, dict) or not isinstance(b, dict):
-        return "images or settings"
-    diff = sorted({"images" if k in ("num_images", "first") else k for k in set(a) | set(b) if a.get(k) != b.get(k)})
-    return ", ".join(diff) or "images or settings"
 
 
 def _init_from_file(model, data, source: str | Path) -> float | list[float]:
@@ -210,9 +184,9 @@ def load_cached_vocabulary(model, cache_file: str | Path | None, key: str,
     try:
         with np.load(cache_file, allow_pickle=False) as data:
             stored = str(data["key"])
-            if stored != key:
+            if not same_key(stored, key):
                 raise MRNetVLADError(
-                    f"vocabulary cache {cache_file}: was fitted on other {_key_difference(stored, key)}; it is never "
+                    f"vocabulary cache {cache_file}: was fitted on other {key_difference(stored, key)}; it is never "
                     f"replaced: {hint}"
                 )
             alpha = _init_from_file(model, data, cache_file)
@@ -311,7 +285,7 @@ def build_vocabulary(
     paths = [Path(p) for p in paths]
     if not paths:
         raise MRNetVLADError("vocabulary: no images to cluster")
-    key = cache_key or _cache_key(model, paths, conf)
+    key = cache_key or vocabulary_key(model, paths, conf)
     alpha = load_cached_vocabulary(model, cache_file, key, hint)
     if alpha is not None:
         return alpha, {}
