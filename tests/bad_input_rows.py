@@ -327,8 +327,8 @@ CASES: list[Case] = [
     Case("nan-position", "NaN easting in a CSV of positions", _csv_nan, ("NaN",)),
     Case("modes-and-non-image", "RGBA, greyscale, palette, 16-bit PNG and a .txt / .db in the folder (works: "
          "converted to RGB; files without an image suffix are skipped)", _modes_folder, works=True, check=_check_modes),
-    Case("too-small", "image too small for the pyramid (24x24, BR+MLR with scales 1,2)", _too_small,
-         ("24x24", "too small for pyramid level 2")),
+    Case("too-small", "--resize too small for the pyramid (24x24, BR+MLR with scales 1,2; refused before k-means)",
+         _too_small, ("resize: 24x24", "too small for pyramid level 2")),
     Case("gt-rows", "VPR-Bench gt with 3 rows for 2 queries", _gt_rows, ("ground_truth_new.npy", "3 ground-truth rows", "2 images")),
     Case("gt-beyond-db", "VPR-Bench gt names ref index 7, database has 3", _gt_beyond,
          ("ground_truth_new.npy", "ref index 7", "0..2")),

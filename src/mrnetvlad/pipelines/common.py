@@ -20,6 +20,7 @@ from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.fingerprint import check_same_model
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.precision import say_mixed_precision
+from mrnetvlad.models.pyramid import check_image_size
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 
 log = logging.getLogger(__name__)
@@ -122,6 +123,15 @@ class ModelSettings:
         elif getattr(self, "vocabulary", None) and Path(self.vocabulary).is_file():
             refuse({"cluster": "(no k-means runs; name a new file to fit one)"}, f"vocabulary {self.vocabulary} "
                    "exists and is used as it is")
+
+
+def check_pyramid_fits(model: MRNetVLAD, variants: Sequence[str]) -> None:
+    """Refuse, before k-means or any image, a BR+MLR pyramid too deep for the fixed ``--resize``
+    (the error every image would give): the vocabulary was fitted and cached first (its levels
+    that do not fit are skipped), then the first image failed. Native sizes are checked per image."""
+    size = model.config.resize
+    if "BR+MLR" in variants and size and not model.config.skip_small_levels:
+        check_image_size(int(size[1]), int(size[0]), model.pyramid, model.encoder.stride, "resize")
 
 
 def ensure_vocabulary(

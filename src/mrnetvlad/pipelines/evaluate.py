@@ -35,6 +35,7 @@ from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.pipelines.common import (
     ModelSettings,
+    check_pyramid_fits,
     ensure_vocabulary,
     load_feature_pair,
     seed_everything,
@@ -101,6 +102,7 @@ def model_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = T
         source = f"file {vocab.name}"
     for v in conf.variants:  # the index is refused before k-means or any image is described
         check_index(conf.index, dataset.num_database, model.descriptor_dim(v), conf.index_params)
+    check_pyramid_fits(model, conf.variants)
     if not from_file:
         kept = ensure_vocabulary(model, dataset.database, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, dataset.database, conf.variants, conf.batch_size, kept, progress=progress, desc="database")

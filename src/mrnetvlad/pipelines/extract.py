@@ -28,7 +28,12 @@ from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.feature_parts import PartWriter, extraction_lock, read_stamps, stamp
 from mrnetvlad.io.features import check_compatible, check_prefix
 from mrnetvlad.models.fingerprint import model_fingerprint
-from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
+from mrnetvlad.pipelines.common import (
+    ModelSettings,
+    check_pyramid_fits,
+    ensure_vocabulary,
+    seed_everything,
+)
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
 
 log = logging.getLogger(__name__)
@@ -70,6 +75,7 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     """The locked part of :func:`main`: (descriptors written, model fingerprint)."""
     seed_everything(conf.seed)
     model = conf.build_model()
+    check_pyramid_fits(model, [conf.variant])
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     kept = None
     if conf.checkpoint is None:

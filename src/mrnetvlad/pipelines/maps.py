@@ -40,7 +40,12 @@ from mrnetvlad.maps.sequence import (
     sequence_threshold,
     set_sequence_threshold,
 )
-from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
+from mrnetvlad.pipelines.common import (
+    ModelSettings,
+    check_pyramid_fits,
+    ensure_vocabulary,
+    seed_everything,
+)
 from mrnetvlad.pipelines.map_patches import (
     describe_map_patches,
     new_image_patches,
@@ -193,6 +198,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     seed_everything(conf.seed)  # as evaluate: random weights from the seed (the vocabulary has conf.cluster.seed)
     model = conf.build_model(num_clusters=conf.num_clusters)
     check_index(conf.index, len(paths), model.descriptor_dim(conf.variant), conf.index_params)  # before any work
+    check_pyramid_fits(model, [conf.variant])
     seed_everything(conf.seed)
     kept = ensure_vocabulary(model, paths, None, conf.cluster, keep_levels=True, progress=progress)
     model.eval()
