@@ -152,3 +152,16 @@ def test_two_builds_of_one_map_at_once(pristine, tmp_path: Path, capsys, monkeyp
     assert len(err) == 1 and f"map {m}: another build made it while this one ran" in err[0], err
     assert digest(m) == digest(pristine["map"])  # the first build's map, untouched
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]  # this build's folder is gone
+
+
+def test_a_killed_builds_folder_is_removed_by_the_next_build(pristine, tmp_path: Path) -> None:
+    """SIGKILL skips a build's cleanup: its hidden folder (the size of the map) stayed beside it.
+    The next build of the map removes it; the folder of a build still running (its lock held) stays."""
+    killed, running = tmp_path / ".map.build-killed1", tmp_path / ".map.build-running"
+    shutil.copytree(pristine["map"], killed)  # what a build killed just before its rename leaves
+    shutil.copytree(pristine["map"], running)
+    with file_lock(running):
+        assert main(["map", "build", str(pristine["refs"]), "--out", str(tmp_path / "map"), "--checkpoint",
+                     str(pristine["root"] / "tiny.pth"), "--resize", "64x48"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".map.build-running", "map"]
+    assert main(["map", "verify", str(tmp_path / "map")]) == 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import glob
 import logging
 import os
 import shutil
@@ -22,8 +23,8 @@ import mrnetvlad.maps.store as store
 from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import Conflict, MRNetVLADError
-from mrnetvlad.io.modes import folder_mode, like_folder, settle
-from mrnetvlad.maps.locks import LOCK
+from mrnetvlad.io.modes import folder_mode, like_folder
+from mrnetvlad.maps.locks import file_lock
 from mrnetvlad.maps.map import Map, check_threshold
 from mrnetvlad.maps.metadata import FIELDS, check_name
 from mrnetvlad.maps.model import load_map_model
@@ -94,33 +95,52 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
     metadata = list(metadata) if metadata is not None else [{} for _ in names]
     check_new_map(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.build-"))
+    remove_killed_builds(out)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}{BUILD_INFIX}"))
     try:
         os.chmod(tmp, folder_mode(out.parent))  # mkdtemp makes 0700 folders; a group folder's setgid bit kept
-        with like_folder(tmp):  # every file the map will hold gets the map's mode (mrnetvlad.io.modes)
+        # the build holds the lock of the folder it fills: a killed build's folder is then known
+        # as one (its lock free) and removed by the next build of the map (remove_killed_builds)
+        with like_folder(tmp), file_lock(tmp):
             manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
                                     image_root, shard, threshold, precision, patches)
-        try:
-            with contextlib.suppress(FileNotFoundError):
-                out.rmdir()  # an empty folder given as --out
-            os.rename(tmp, out)
-        except OSError as err:
-            if err.errno not in (errno.ENOTEMPTY, errno.EEXIST):
-                raise
-            raise Conflict(f"map {out}: another build made it while this one ran; choose a new --out (this "
-                           "build's map is not kept)") from None
+            try:
+                with contextlib.suppress(FileNotFoundError):
+                    out.rmdir()  # an empty folder given as --out
+                os.rename(tmp, out)
+            except OSError as err:
+                if err.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                    raise
+                raise Conflict(f"map {out}: another build made it while this one ran; choose a new --out (this "
+                               "build's map is not kept)") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return Map(out, manifest, model)
 
 
+BUILD_INFIX = ".build-"  # a build fills .MAP.build-XXXXXXXX, then renames it MAP
+
+
+def remove_killed_builds(out: Path) -> None:
+    """Remove the folders of builds of ``out`` that were killed (SIGKILL skips their cleanup:
+    a hidden folder the size of the map was left beside it). A build in progress holds its
+    folder's lock, so its folder is left alone."""
+    for folder in out.parent.glob(f".{glob.escape(out.name)}{BUILD_INFIX}*"):
+        if not folder.is_dir():
+            continue
+        try:
+            with file_lock(folder):
+                shutil.rmtree(folder, ignore_errors=True)
+        except MRNetVLADError:  # a build that runs (Conflict), or another user's (NotPermitted)
+            continue
+        log.info("map %s: removed %s, left by a build that was killed", out, folder.name)
+
+
 def _write_parts(root: Path, model, variant, names, descriptors, metadata, index, index_params, dtype, image_root,
                  shard, threshold, precision, patches) -> dict:
-    # The writers' lock file is part of the map from the start: a first `map add` that is then
-    # refused would otherwise leave it behind as the one new file.
-    (root / LOCK).touch()
-    settle(root / LOCK)
+    # The writers' lock file is part of the map from the start (create_map holds it while the
+    # build runs): a first `map add` that is then refused would otherwise leave it behind.
     save_checkpoint(model, root / store.MODEL)
     fingerprint = model_fingerprint(model, variant)
     patch_entry, patch_state = initial_patches(root, names, patches, fingerprint) if patches else (None, {})
