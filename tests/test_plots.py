@@ -57,7 +57,7 @@ def test_qualitative_grid_with_arrays_and_paths(tmp_path):
     assert green > 100 and red > 100  # both border colours drawn
     with pytest.raises(MRNetVLADError, match="row 0 has 2 images but 1 flags"):
         plot_qualitative_grid([imgs[0]], [[imgs[1], imgs[2]]], [[True]], tmp_path / "bad.png")
-    with pytest.raises(MRNetVLADError, match="cannot read"):
+    with pytest.raises(MRNetVLADError, match="does not exist"):
         plot_qualitative_grid([tmp_path / "nope.png"], [[imgs[1]]], [[True]], tmp_path / "bad.png")
 
 

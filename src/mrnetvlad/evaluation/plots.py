@@ -47,14 +47,10 @@ def _save(fig: Figure, out: str | Path) -> Path:
 
 
 def _load_image(img: ImageLike) -> np.ndarray:
-    if isinstance(img, str | Path):
-        from PIL import Image, UnidentifiedImageError
+    if isinstance(img, str | Path):  # decoded as it is described (RGB, upright: its EXIF orientation applied)
+        from mrnetvlad.data.images import load_image
 
-        try:
-            with Image.open(img) as im:
-                return np.asarray(im.convert("RGB"))
-        except (OSError, UnidentifiedImageError) as err:
-            raise MRNetVLADError(f"image {img}: cannot read ({err})") from err
+        return np.asarray(load_image(img))
     arr = np.asarray(img)
     if arr.ndim == 2:
         return arr
