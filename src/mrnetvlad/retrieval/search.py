@@ -72,6 +72,8 @@ def _row_norms(x: np.ndarray, label: str) -> np.ndarray:
 def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
     """A float32, row-L2-normalised copy of ``x`` (zero rows stay zero)."""
     x = np.ascontiguousarray(x, dtype=np.float32)
+    if not x.flags.writeable:  # a float32 map's read-only memmap: torch warned on every map info/verify/merge
+        x = x.copy()
     # numpy's masked divide is replaced by torch's (8x faster in all on 688128-D rows)
     n = torch.from_numpy(_row_norms(x, label))
     return (torch.from_numpy(x) / torch.where(n > 0, n, torch.ones_like(n))).numpy()
