@@ -165,3 +165,18 @@ def test_a_killed_builds_folder_is_removed_by_the_next_build(pristine, tmp_path:
                      str(pristine["root"] / "tiny.pth"), "--resize", "64x48"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == [".map.build-running", "map"]
     assert main(["map", "verify", str(tmp_path / "map")]) == 0
+
+
+def test_merging_maps_of_one_checkpoint_at_two_sizes_says_why(pristine, tmp_path: Path, capsys, caplog) -> None:
+    """`map build --checkpoint` describes at --resize (640x480 unless given), not at the size the
+    checkpoint was made at: said when they differ, and a merge refused for it names the setting."""
+    import logging
+
+    caplog.set_level(logging.INFO, logger="mrnetvlad")
+    ckpt = pristine["root"] / "tiny.pth"
+    assert main(["map", "build", str(pristine["refs"]), "--out", str(tmp_path / "big"), "--checkpoint", str(ckpt),
+                 "--resize", "96x72"]) == 0
+    assert f"checkpoint {ckpt}: made at 64x48; describing at 96x72 (--resize)" in caplog.text
+    capsys.readouterr()
+    assert main(["map", "merge", str(pristine["map"]), str(tmp_path / "big"), "--out", str(tmp_path / "m")]) == 2
+    assert "(their models differ in resize): made by different models" in capsys.readouterr().err

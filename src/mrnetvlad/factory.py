@@ -50,6 +50,10 @@ def _has_non_finite(t: torch.Tensor) -> bool:
     return not bool(torch.isfinite(t.sum())) and not bool(torch.isfinite(t).all())
 
 
+def _size(resize) -> str:
+    return f"{resize[0]}x{resize[1]}" if resize else "native size"
+
+
 def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelConfig | dict | None = None,
                                own_tensors: bool = False) -> MRNetVLAD:
     """Rebuild a model from checkpoint content; ``overrides`` may change run-time settings only.
@@ -62,6 +66,9 @@ def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelC
     if overrides is not None:
         over = to_dict(overrides) if isinstance(overrides, ModelConfig) else dict(overrides)
         _check_overrides(conf, over, source)
+        if "resize" in over and conf.resize and over["resize"] != conf.resize:  # allowed (a test-time setting), said
+            log.info("checkpoint %s: made at %s; describing at %s (--resize)", source, _size(conf.resize),
+                     _size(over["resize"]))
         for key in RUNTIME_SETTINGS:
             if key in over and (over[key] is not None or key == "resize"):
                 setattr(conf, key, over[key])
