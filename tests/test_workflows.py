@@ -245,6 +245,12 @@ def test_rank_without_labels_and_exports(places, tmp_path):
     assert doc["precision"] == "bf16" and doc["config"]["precision"] == "bf16"
     assert not any(m["name"] == q["name"] for q in doc["queries"] for m in q["matches"])
     assert not (tmp_path / "self" / "matches.png").exists()
+    # the queries' folder inside the database's: each query is a database image too, never its own match
+    code, _, err = run_cli(["rank", str(places / "query"), str(places), "--out", str(tmp_path / "inside"),
+                            "--grid-queries", "0", *MODEL])
+    assert code == 0, err
+    doc = json.loads((tmp_path / "inside" / "predictions.json").read_text())
+    assert not any(m["name"] == q["name"] for q in doc["queries"] for m in q["matches"]), doc["queries"][0]
 
 
 def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog):

@@ -11,8 +11,9 @@ nothing to score:
   matches, captioned with name and similarity (grey borders: nothing says which are correct).
 
 Names are the images' paths relative to the folder holding both folders (``query/0001.jpg``,
-``ref/0001.jpg`` for sibling folders), so query and database names never collide. When both
-folders are the same folder, a query is not matched with itself.
+``ref/0001.jpg`` for sibling folders), so query and database names never collide. A query that
+is also a database image (both folders the same, or the queries' folder inside the database's)
+is not matched with itself.
 """
 
 from __future__ import annotations
@@ -98,7 +99,9 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     q = describe_paths(model, q_paths, (v,), conf.batch_size, progress=progress, desc="queries")[v]
     root = common_folder([*q_paths, *db_paths])
     q_names, db_names = relative_names(q_paths, root), relative_names(db_paths, root)
-    same = os.path.samefile(queries_dir, database_dir)
+    # names are relative to one folder, so a query that is also a database image (the same folder,
+    # or the queries' folder inside the database's) has its own name there: not matched with itself
+    same = os.path.samefile(queries_dir, database_dir) or not set(q_names).isdisjoint(db_names)
     ranking = rank(q_names, q, db_names, db, conf.top_k, same, conf.index, conf.index_params)
     fingerprint = model_fingerprint(model, v)
     doc = ranking_document(ranking, q_names, db_names, v, fingerprint,

@@ -210,6 +210,15 @@ def _fmt(v: float, mark: str) -> str:
     return f"**{text}**" if mark == "b" else f"*{text}*" if mark == "i" else text
 
 
+def _ours(conf: TableConfig) -> str:
+    """What "Ours" was in the caption: the checkpoint, or which untrained encoder."""
+    if conf.checkpoint:
+        return f"checkpoint {Path(conf.checkpoint).name}"
+    net = {"resnet50": "ResNet-50"}.get(conf.backbone or "", "VGG-16")
+    weights = {"auto": f"ImageNet {net}", "random": f"random {net} weights"}.get(conf.weights, f"{net} weights {conf.weights}")
+    return f"untrained ({weights}, k-means vocabulary on each test database)"
+
+
 def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
     """The comparison as a markdown table (ours), then the paper's numbers for the same rows."""
     ns = ("1", "5", "20")
@@ -238,7 +247,7 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
     sizes = ", ".join(f"{ds}: {next(iter(cells[ds].values()))['num_queries']} queries x "
                       f"{next(iter(cells[ds].values()))['num_database']} database at {conf.resize.get(ds, '640x480')}"
                       for ds in cells if cells[ds])
-    lines += ["", f"Ours: untrained (ImageNet VGG-16, k-means vocabulary on each test database); {sizes}. "
+    lines += ["", f"Ours: {_ours(conf)}; {sizes}. "
               "AUC = area under the single-best-match precision-recall curve, R@100P = recall at 100% precision (%). "
               "s = wall seconds to describe database + queries on this machine. Best **bold**, second *italic*."]
     paper = [ds for ds in cells if PAPER_KEY.get(ds.split("/")[0]) in PAPER_VPRBENCH]

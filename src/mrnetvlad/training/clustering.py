@@ -142,6 +142,9 @@ def _scale_specific(model) -> bool:
 
 def _init_from_file(model, data, source: str | Path) -> float | list[float]:
     """Initialise ``model``'s layer from an open vocabulary ``.npz`` (shapes checked)."""
+    if "centroids" not in data and "num_levels" not in data:  # a checkpoint (.pth is a zip np.load opens)...
+        raise MRNetVLADError(f"vocabulary {source}: not a vocabulary .npz (it holds no centroids); give the .npz "
+                             "`cluster` or `extract` wrote (a checkpoint goes to --checkpoint)")
     if _scale_specific(model):
         if "num_levels" not in data:
             raise MRNetVLADError(f"vocabulary {source}: holds one shared vocabulary; the model has a scale-specific one "
