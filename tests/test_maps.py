@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import stat
 from pathlib import Path
 
@@ -229,3 +230,16 @@ def test_map_add_prefix_keeps_a_second_traverse_apart(world, tmp_path: Path, cap
     for bad in ("/abs/", "a b/", "../up/"):
         assert main(["map", "add", str(m_dir), str(world["refs"]), "--prefix", bad]) == 2
     assert open_map(m_dir).count == 21
+
+
+def test_query_files_of_one_name_from_two_folders_keep_apart(world, tmp_path: Path) -> None:
+    """`map query M a/x.png b/x.png`: both results were named "x.png"."""
+    m_dir = build(world, tmp_path / "map")
+    for folder, src in (("a", world["ref_paths"][0]), ("b", world["ref_paths"][1])):
+        (tmp_path / folder).mkdir()
+        shutil.copyfile(src, tmp_path / folder / "x.png")
+    out = tmp_path / "q.json"
+    assert main(["map", "query", str(m_dir), str(tmp_path / "a" / "x.png"), str(tmp_path / "b" / "x.png"),
+                 "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [q["name"] for q in doc["queries"]] == ["a/x.png", "b/x.png"]

@@ -20,6 +20,7 @@ from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, check_sequence_asked
 from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
 from mrnetvlad.io.features import check_prefix
+from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.io.pairs import format_pairs
 from mrnetvlad.maps import (
     Map,
@@ -300,6 +301,9 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         names, desc, paths = [names[i] for i in order], desc[order], []
     else:
         paths, names = collect_images(inputs)
+        if len(set(names)) < len(names):  # q/0001.jpg and ref/0001.jpg were both "0001.jpg" in the results
+            names = relative_names(paths)
+            log.info("map query: query file names repeat; named relative to %s", common_folder(paths))
         order = FRAME_ORDERS[conf.frame_order](names)
         paths, names = [paths[i] for i in order], [names[i] for i in order]
         desc = m.describe(paths, conf.batch_size)
