@@ -26,7 +26,13 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
-from mrnetvlad.io.features import CONFIG_ATTR, DATASET, FINGERPRINT_ATTR, as_recorded
+from mrnetvlad.io.features import (
+    CONFIG_ATTR,
+    DATASET,
+    FINGERPRINT_ATTR,
+    as_recorded,
+    each_descriptor,
+)
 from mrnetvlad.io.locks import parts_folder_lock
 
 #: Per-image attributes: the image file's size (bytes) and modification time (ns) when described.
@@ -44,20 +50,11 @@ def stamp(path: Path) -> Stamp:
 def read_stamps(path: Path) -> dict[str, Stamp | None]:
     """Each descriptor's name in ``path`` and the stamp of the image it was made from (None:
     written before stamps were recorded)."""
-    stamps: dict[str, Stamp | None] = {}
+    def read(dataset) -> Stamp | None:
+        attrs = dataset.parent.attrs
+        return tuple(int(attrs[a]) for a in STAMP_ATTRS) if all(a in attrs for a in STAMP_ATTRS) else None
 
-    def visit(name: str, obj) -> None:
-        if isinstance(obj, h5py.Dataset) and name.endswith("/" + DATASET):
-            attrs = obj.parent.attrs
-            stamps[name[: -len(DATASET) - 1]] = (tuple(int(attrs[a]) for a in STAMP_ATTRS)
-                                                 if all(a in attrs for a in STAMP_ATTRS) else None)
-
-    try:
-        with h5py.File(path, "r") as fh:
-            fh.visititems(visit)
-    except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
-        raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
-    return stamps
+    return each_descriptor(path, read)
 
 
 def parts_dir(out: str | Path) -> Path:

@@ -13,9 +13,10 @@ Writing (kill-safe, in parts, one extract at a time): :mod:`mrnetvlad.io.feature
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import h5py
 import numpy as np
@@ -26,6 +27,7 @@ from mrnetvlad.io import atomic_path
 CONFIG_ATTR = "mrnetvlad_config"
 FINGERPRINT_ATTR = "mrnetvlad_fingerprint"
 DATASET = "global_descriptor"
+T = TypeVar("T")
 
 
 def check_prefix(prefix: str) -> str:
@@ -84,18 +86,23 @@ def read_config(path: Path) -> dict | None:
 
 def list_names(path: Path) -> list[str]:
     """Names (relative image paths) of every descriptor in an h5 feature file."""
-    names: list[str] = []
+    return list(each_descriptor(path, lambda dataset: None))
+
+
+def each_descriptor(path: Path, read: Callable[[h5py.Dataset], T]) -> dict[str, T]:
+    """``read(dataset)`` of every descriptor dataset in an h5 feature file, by image name (file order)."""
+    found: dict[str, T] = {}
 
     def visit(name: str, obj) -> None:
         if isinstance(obj, h5py.Dataset) and name.endswith("/" + DATASET):
-            names.append(name[: -len(DATASET) - 1])
+            found[name[: -len(DATASET) - 1]] = read(obj)
 
     try:
         with h5py.File(path, "r") as fh:
             fh.visititems(visit)
     except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
         raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
-    return names
+    return found
 
 
 def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.ndarray:
