@@ -264,6 +264,8 @@ def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog)
     assert code == 0, err
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["recalls"]["1"] == 1.0 and res["fingerprint"] == read_fingerprint(feats)
+    cfg = res["config"]  # the settings the file was made with, not evaluate's defaults (640x480, auto)
+    assert (cfg["resize"], cfg["weights"], cfg["scales"]) == ("64x48", "random", "1,2"), cfg
     with np.load(tmp_path / res["predictions_file"]) as z:  # dataset-relative names, not absolute paths
         assert z["query_names"][0] == "query/00.png" and z["database_names"][0] == "db/00.png"
     code, _, err = run_cli(["export-predictions", str(tmp_path / "r.json"), "--format", "kapture", "--out",

@@ -329,8 +329,14 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     root = common_folder([*dataset.queries, *dataset.database])
     q = qf.descriptors[match_names(dataset.queries, qf, "query", root)]
     db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]
-    info = {"features": parts, "model": (dbf.config or {}).get("model"), "vocabulary": (dbf.config or {}).get("vocabulary"),
-            "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint}}
+    model = (dbf.config or {}).get("model") or {}
+    size = model.get("resize")
+    info = {"features": parts, "model": model or None, "vocabulary": (dbf.config or {}).get("vocabulary"),
+            "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint},
+            # the settings the files were made with, not this command's defaults (nothing was described here)
+            "weights": model.get("weights"), "checkpoint": (dbf.config or {}).get("checkpoint"),
+            "backbone": model.get("backbone"), "scales": model.get("scales"),
+            "resize": f"{size[0]}x{size[1]}" if size else None}
     if qf.precision != dbf.precision:  # allowed and said (load_feature_pair); recorded
         info["query_precision"] = qf.precision
     conf.variants = [variant]
