@@ -309,6 +309,13 @@ def _features_swapped(w: World, d: Path) -> list[str]:
     return ["evaluate", "--dataset", f"vprbench:{folder}", "--features", f"{d / 'ref.h5'},{d / 'query.h5'}"]
 
 
+def _map_add_big_frame(w: World, d: Path) -> list[str]:
+    m = _build_map(w, d)
+    save_png(d / "new" / "n0.png", 7)
+    (d / "meta.csv").write_text("name,frame\nn0.png,99999999999999999999\n")
+    return ["map", "add", str(m), str(d / "new"), "--metadata", str(d / "meta.csv")]
+
+
 def _npz(path: Path) -> Path:
     np.savez(path, predictions=np.zeros((2, 3), dtype=np.int64))
     return path
@@ -412,6 +419,8 @@ CASES: list[Case] = [
                              "QUERIES.h5,DATABASE.h5")),
     Case("results-name", "evaluate --json run.txt (its predictions were named like run.json's, and replaced them)",
          lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a name ending in .json")),
+    Case("map-metadata-range", "map add --metadata with a frame SQLite cannot store (a traceback before)",
+         _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
     Case("output-is-folder", "extract --out an existing folder (refused before any work, not at the final rename)",
          _output_folder, ("feats: is a folder", "give a file name")),
     Case("output-slash", "extract --out new/ (a folder's name for a file)",

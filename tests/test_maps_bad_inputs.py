@@ -157,13 +157,17 @@ def test_two_builds_of_one_map_at_once(pristine, tmp_path: Path, capsys, monkeyp
 def test_a_killed_builds_folder_is_removed_by_the_next_build(pristine, tmp_path: Path) -> None:
     """SIGKILL skips a build's cleanup: its hidden folder (the size of the map) stayed beside it.
     The next build of the map removes it; the folder of a build still running (its lock held) stays."""
-    killed, running = tmp_path / ".map.build-killed1", tmp_path / ".map.build-running"
-    shutil.copytree(pristine["map"], killed)  # what a build killed just before its rename leaves
-    shutil.copytree(pristine["map"], running)
+    from mrnetvlad.maps.build import BUILDING
+
+    killed, running, named = (tmp_path / f".map.build-{s}" for s in ("killed01", "running1", "backup01"))
+    for folder in (killed, running):
+        shutil.copytree(pristine["map"], folder)  # what a build killed just before its rename leaves
+        (folder / BUILDING).touch()
+    shutil.copytree(pristine["map"], named)  # a map its user named like a build's folder: never removed
     with file_lock(running):
         assert main(["map", "build", str(pristine["refs"]), "--out", str(tmp_path / "map"), "--checkpoint",
                      str(pristine["root"] / "tiny.pth"), "--resize", "64x48"]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".map.build-running", "map"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".map.build-backup01", ".map.build-running1", "map"]
     assert main(["map", "verify", str(tmp_path / "map")]) == 0
 
 
@@ -176,7 +180,7 @@ def test_merging_maps_of_one_checkpoint_at_two_sizes_says_why(pristine, tmp_path
     ckpt = pristine["root"] / "tiny.pth"
     assert main(["map", "build", str(pristine["refs"]), "--out", str(tmp_path / "big"), "--checkpoint", str(ckpt),
                  "--resize", "96x72"]) == 0
-    assert f"checkpoint {ckpt}: made at 64x48; describing at 96x72 (--resize)" in caplog.text
+    assert f"checkpoint {ckpt}: made at 64x48; describing at 96x72 (--resize; give --resize 64x48" in caplog.text
     capsys.readouterr()
     assert main(["map", "merge", str(pristine["map"]), str(tmp_path / "big"), "--out", str(tmp_path / "m")]) == 2
     assert "(their models differ in resize): made by different models" in capsys.readouterr().err

@@ -50,6 +50,7 @@ def test_a_group_map_keeps_its_modes_under_another_umask(group_folder):
         assert main(["map", "build", str(refs), "--out", str(m), "--checkpoint", str(ckpt), "--resize", "64x48"]) == 0
     assert stat.S_IMODE(m.stat().st_mode) == 0o2775  # the setgid bit kept: the group's files
     assert set(_modes(m).values()) == {0o664}, _modes(m)  # meta.sqlite too (SQLite made it 0644)
+    (m / "lock").unlink()  # as after a copy that left it out: the next writer makes it
     with umask(0o077):  # another member, private by habit
         assert main(["map", "add", str(m), *map(str, more)]) == 0
         assert main(["map", "remove", str(m), "000.png"]) == 0  # a new descriptor file

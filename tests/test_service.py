@@ -78,6 +78,9 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
         ("add", [("ok.png", img)], {"metadata": '[{"name": "a\\nb.png"}]'}, 400, "metadata"),  # split a pairs line
         ("add", [("x.png", img), ("y.png", img)], {"metadata": '[{"name": "x.png"}, {"name": "x.png/y.png"}]'},
          409, "images"),  # one name the folder of the other
+        ("add", [("ok.png", img)], {"metadata": json.dumps([{"name": "/".join(["z" * 250] * 5) + ".png"}])},
+         400, "metadata"),  # parts under 255 bytes, the whole over the limit: an OSError, a 500
+        ("add", [("ok.png", img)], {"metadata": '[{"frame": 99999999999999999999}]'}, 400, "metadata"),  # SQLite's
         ("add", [], {}, 400, "images"),
     ]
     from mrnetvlad.client import encode_multipart
@@ -142,3 +145,5 @@ def test_add_then_query_finds_it(served) -> None:
     cli = write_place_images(served["root"] / "cli", 1, seed=24, prefix="cli")
     assert main(["map", "add", str(served["map"]), str(cli[0])]) == 0  # another process adds
     assert c.health()["images"] == 11 and c.stats()["images"] == 11  # seen without a query first
+    assert main(["map", "remove", str(served["map"]), "sub/renamed.png"]) == 0  # its kept upload goes too
+    assert not (served["map"] / "uploads" / "sub").exists() and c.health()["images"] == 10

@@ -67,8 +67,8 @@ def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelC
         over = to_dict(overrides) if isinstance(overrides, ModelConfig) else dict(overrides)
         _check_overrides(conf, over, source)
         if "resize" in over and conf.resize and over["resize"] != conf.resize:  # allowed (a test-time setting), said
-            log.info("checkpoint %s: made at %s; describing at %s (--resize)", source, _size(conf.resize),
-                     _size(over["resize"]))
+            log.info("checkpoint %s: made at %s; describing at %s (--resize; give --resize %s to describe at its "
+                     "size)", source, _size(conf.resize), _size(over["resize"]), _size(conf.resize))
         for key in RUNTIME_SETTINGS:
             if key in over and (over[key] is not None or key == "resize"):
                 setattr(conf, key, over[key])

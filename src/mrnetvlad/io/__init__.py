@@ -61,7 +61,9 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
     path = Path(path)
     try:
         made = make_folders(path.parent)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix or ".tmp")
+        # a name near NAME_MAX (255 bytes) has a shorter temporary one: `.NAME.XXXXXXXX.tmp` was too long
+        stem = path.name if len(path.name.encode()) <= 200 else path.name.encode()[:200].decode(errors="ignore")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{stem}.", suffix=suffix or ".tmp")
         os.close(fd)
     except OSError as err:
         raise MRNetVLADError(f"output {path}: cannot write in {path.parent} ({err.strerror})") from None

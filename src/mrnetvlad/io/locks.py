@@ -17,12 +17,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mrnetvlad.errors import Conflict, NotPermitted
-from mrnetvlad.io.modes import missing_folders, remove_empty
+from mrnetvlad.io.modes import missing_folders, remove_empty, settle
 
 
 @contextlib.contextmanager
 def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iterator[None]:
-    """Hold the lock on ``path`` (created if missing, mode ``0o666`` less the umask).
+    """Hold the lock on ``path`` (created if missing, with the mode of :func:`mrnetvlad.io.modes.settle`:
+    the umask's, or in a map being changed the map's, so that the group can still lock it).
 
     Raises:
         Conflict: ``busy(pid)`` when another holder, in any process, has it (``pid`` its
@@ -31,7 +32,11 @@ def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iter
             another user, read-only storage).
     """
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+            settle(path)
+        except FileExistsError:
+            fd = os.open(path, os.O_RDWR)
     except OSError as err:
         raise NotPermitted(f"{what}: this user cannot change it ({err.strerror}: {path})") from None
     try:

@@ -23,6 +23,7 @@ import mrnetvlad.maps.store as store
 from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import Conflict, MRNetVLADError
+from mrnetvlad.io import atomic_path
 from mrnetvlad.io.modes import folder_mode, like_folder
 from mrnetvlad.maps.locks import file_lock
 from mrnetvlad.maps.map import Map, check_threshold
@@ -102,8 +103,10 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
         # the build holds the lock of the folder it fills: a killed build's folder is then known
         # as one (its lock free) and removed by the next build of the map (remove_killed_builds)
         with like_folder(tmp), file_lock(tmp):
+            (tmp / BUILDING).touch()  # what says the folder is a build's, not a map someone named like one
             manifest = _write_parts(tmp, model, variant, names, descriptors, metadata, index, index_params, dtype,
                                     image_root, shard, threshold, precision, patches)
+            (tmp / BUILDING).unlink()
             try:
                 with contextlib.suppress(FileNotFoundError):
                     out.rmdir()  # an empty folder given as --out
@@ -120,14 +123,15 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
 
 
 BUILD_INFIX = ".build-"  # a build fills .MAP.build-XXXXXXXX, then renames it MAP
+BUILDING = "BUILDING"  # in a build's folder until just before its rename
 
 
 def remove_killed_builds(out: Path) -> None:
     """Remove the folders of builds of ``out`` that were killed (SIGKILL skips their cleanup:
     a hidden folder the size of the map was left beside it). A build in progress holds its
     folder's lock, so its folder is left alone."""
-    for folder in out.parent.glob(f".{glob.escape(out.name)}{BUILD_INFIX}*"):
-        if not folder.is_dir():
+    for folder in out.parent.glob(f".{glob.escape(out.name)}{BUILD_INFIX}" + "?" * 8):  # mkdtemp's 8 characters
+        if not (folder / BUILDING).is_file():  # a map (or a copy of one) named like a build's folder: not ours
             continue
         try:
             with file_lock(folder):
@@ -219,7 +223,8 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
     for m in maps[1:]:
         differ = sorted(k for k in {**first.manifest.get("model_config", {}), **m.manifest.get("model_config", {})}
                         if first.manifest.get("model_config", {}).get(k) != m.manifest.get("model_config", {}).get(k))
-        with_settings = f" (their models differ in {', '.join(differ)})" if differ else ""
+        with_settings = (f" (their models differ in {', '.join(differ)})" if differ else
+                         " (their settings agree: their weights or vocabularies differ)")
         check_same_model(first.fingerprint, m.fingerprint, f"map {first.root}", f"map {m.root}{with_settings}")
     seen: dict[str, Path] = {}
     for m in maps:
@@ -232,10 +237,24 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
     descriptors = np.concatenate([np.asarray(m.descriptors(), dtype=np.float32) for m in maps])
     rows = [r for m in maps for r in m.rows()]
     settings = merged_settings(maps)
-    return create_map(out, model, first.variant, [r["name"] for r in rows], descriptors,
-                      [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, settings["dtype"],
-                      settings["image_root"], None, settings["threshold"], precision=settings["precision"],
-                      patches=patches)
+    merged = create_map(out, model, first.variant, [r["name"] for r in rows], descriptors,
+                        [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, settings["dtype"],
+                        settings["image_root"], None, settings["threshold"], precision=settings["precision"],
+                        patches=patches)
+    _copy_uploads(maps, merged.root)
+    return merged
+
+
+def _copy_uploads(maps: Sequence[Map], out: Path) -> None:
+    """The parts' service uploads (the thumbnails of images added over HTTP) into the merged map;
+    the merged map lost them."""
+    with like_folder(out):
+        for m in maps:
+            for name in m.names():
+                src = m.root / store.UPLOADS / name
+                if src.is_file():
+                    with atomic_path(out / store.UPLOADS / name) as tmp:
+                        shutil.copyfile(src, tmp)
 
 
 def merged_settings(maps: Sequence[Map]) -> dict:

@@ -229,7 +229,7 @@ class Map:
     @contextlib.contextmanager
     def writer(self) -> Iterator[None]:
         """Be the map's one writer: the process's writer thread lock, then the file lock."""
-        with self._writer_mutex, file_lock(self.root), like_folder(self.root):
+        with self._writer_mutex, like_folder(self.root), file_lock(self.root):  # a lock file made now: the map's mode
             self.refresh()
             yield
 
@@ -350,6 +350,7 @@ class Map:
                 raise MRNetVLADError(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
             drop = {by_name[n] for n in names}
             self.rewrite([i for i in range(self._snap.count) if i not in drop], self._snap.threshold)
+            store.remove_uploads(self.root, names)
             return len(drop)
 
     def set_threshold(self, similarity: float | None) -> None:

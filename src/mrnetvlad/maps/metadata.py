@@ -27,6 +27,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
+import unicodedata
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -39,8 +41,14 @@ FIELDS: dict[str, str] = {
 }
 
 
-#: The longest file name (one path part) file systems take, in bytes (Linux ``NAME_MAX``).
+#: Metadata fields with a range of their own (else an SQLite INTEGER's).
+RANGES: dict[str, tuple[float, float]] = {"latitude": (-90.0, 90.0), "longitude": (-180.0, 180.0),
+                                          "frame": (0, 2**63 - 1)}
+
+#: The longest file name (one path part) file systems take, in bytes (Linux ``NAME_MAX``), and the
+#: longest image name: its copy under ``MAP/uploads/`` must stay within ``PATH_MAX`` (4096).
 NAME_MAX = 255
+NAME_TOTAL_MAX = 1024
 
 
 def check_name(name: object, what: str = "name") -> str:
@@ -50,14 +58,14 @@ def check_name(name: object, what: str = "name") -> str:
     if "\x00" in name or "\\" in name:
         raise MRNetVLADError(f"{what}: {name!r} contains a NUL or a backslash")
     path = PurePosixPath(name)
-    if path.is_absolute() or (len(name) > 1 and name[1] == ":"):
+    if path.is_absolute() or re.match(r"[A-Za-z]:/", name):  # C:/x (a Windows path); a:b.jpg is a POSIX name
         raise MRNetVLADError(f"{what}: {name!r} is an absolute path, expected a name relative to the image folder")
     if any(part == ".." for part in path.parts):
         raise MRNetVLADError(f"{what}: {name!r} contains '..', expected a name inside the image folder")
     if path.as_posix() == "." or name.endswith("/"):  # a service upload named "." was copied over uploads/
         raise MRNetVLADError(f"{what}: {name!r} names a folder, expected an image's file name")
-    if any(ord(c) < 32 or c == "\x7f" for c in name):  # a newline split one pair into two lines of a pairs file
-        raise MRNetVLADError(f"{what}: {name!r} contains a control character (newline, tab, ...)")
+    if any(unicodedata.category(c) in ("Cc", "Zl", "Zp") for c in name):  # a newline split a pairs line in two
+        raise MRNetVLADError(f"{what}: {name!r} contains a control character or line break (newline, tab, ...)")
     try:
         too_long = [p for p in path.parts if len(p.encode("utf-8")) > NAME_MAX]
     except UnicodeEncodeError:
@@ -65,6 +73,8 @@ def check_name(name: object, what: str = "name") -> str:
     if too_long:
         raise MRNetVLADError(f"{what}: {too_long[0][:40]!r}... is longer than {NAME_MAX} bytes (a file system's "
                              "limit for one file name)")
+    if len(name.encode("utf-8")) > NAME_TOTAL_MAX:
+        raise MRNetVLADError(f"{what}: {name[:40]!r}... is longer than {NAME_TOTAL_MAX} bytes")
     return path.as_posix()
 
 
@@ -97,6 +107,8 @@ def clean_fields(record: dict, what: str) -> dict:
         if key == "pose":
             out[key] = _pose(value, where)
         elif kind == "TEXT":
+            if not isinstance(value, str | int | float) or isinstance(value, bool):  # {"a": 1} was stored as its repr
+                raise MRNetVLADError(f"{where}: expected text, got {type(value).__name__} {value!r}")
             out[key] = str(value).strip()
         else:
             try:
@@ -106,6 +118,9 @@ def clean_fields(record: dict, what: str) -> dict:
                 raise MRNetVLADError(f"{where}: expected {expected}, got {value!r}") from None
             if isinstance(value, bool) or (kind == "REAL" and not math.isfinite(num)):
                 raise MRNetVLADError(f"{where}: expected a finite number, got {value!r}")
+            low, high = RANGES.get(key, (-(2**63), 2**63 - 1))  # SQLite's INTEGER: a larger one was a traceback
+            if not low <= num <= high:
+                raise MRNetVLADError(f"{where}: {value!r} is out of range, expected {low:g} .. {high:g}")
             out[key] = num
     return out
 

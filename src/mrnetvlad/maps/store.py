@@ -21,13 +21,14 @@ import contextlib
 import json
 import os
 import sqlite3
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError, NotPermitted
 from mrnetvlad.io import atomic_path, write_json
-from mrnetvlad.io.modes import settle
+from mrnetvlad.io.modes import remove_empty, settle
 from mrnetvlad.maps.metadata import FIELDS
 
 FORMAT = "mrnetvlad-map"
@@ -47,6 +48,8 @@ def read_manifest(root: Path) -> dict:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise MRNetVLADError(f"map {root}: has no {MANIFEST} (not a mrnetvlad map, or its build was interrupted)") from None
+    except PermissionError:  # another user's private map: not "not readable JSON"
+        raise MRNetVLADError(f"map {root}: this user cannot read it (Permission denied: {path})") from None
     except (OSError, ValueError) as err:
         raise MRNetVLADError(f"map {root}: {MANIFEST} is not readable JSON ({type(err).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -252,6 +255,21 @@ def committed_files(root: Path) -> set[str] | None:
     finally:
         con.close()
     return {str(f) for f in [state.get("descriptors"), state.get("index"), *(state.get("patch_segments") or [])] if f}
+
+
+#: Where the service keeps the images added through it (for thumbnails), by name.
+UPLOADS = "uploads"
+
+
+def remove_uploads(root: Path, names: Sequence[str]) -> None:
+    """Delete the kept uploads of images removed from the map, and the folders they leave empty
+    (an upload left behind blocked a later name: 'st' after 'st/r.jpg' was removed)."""
+    base = Path(root) / UPLOADS
+    for name in names:
+        path = base / name
+        with contextlib.suppress(OSError):
+            path.unlink()
+        remove_empty([d for d in path.parents if d != base and d.is_relative_to(base)])
 
 
 def remove_stale(root: Path, keep: set[str]) -> None:

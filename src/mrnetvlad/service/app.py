@@ -23,7 +23,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.maps import Map, map_info
+from mrnetvlad.maps import Map, map_info, store
 from mrnetvlad.maps.metadata import check_name, parse_metadata_json
 from mrnetvlad.pipelines.map_patches import query_settings
 from mrnetvlad.pipelines.maps import add_images, match_document
@@ -35,8 +35,6 @@ from mrnetvlad.service.uploads import (
     save_uploads,
     upload_folder,
 )
-
-UPLOADS = "uploads"  # where images added through the service are kept inside the map
 
 
 @dataclass
@@ -75,7 +73,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
                   description=f"Queries and additions against map {m.root} ({m.variant}, model {m.fingerprint}).")
     latencies = Latencies()
     image_root = Path(settings.image_root) if settings.image_root else m.image_root
-    uploads = m.root / UPLOADS
+    uploads = m.root / store.UPLOADS
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, err: ServiceError):
