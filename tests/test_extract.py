@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -44,16 +45,17 @@ def test_layout_and_resume(image_dir, tmp_path):
     first = read_descriptors(out, names)
     assert np.allclose(np.linalg.norm(first, axis=1), 1.0, atol=1e-5)
     assert not (tmp_path / "feats.h5.parts").exists()
-    # add an image: the cached vocabulary was fitted on the other five, so it is refused, never
-    # replaced; passed as --vocabulary it describes the new image, the others are kept byte for byte
+    # add an image: the cached vocabulary was fitted on the other five; the file's own re-run uses it
+    # as it is (the file's model), describes the new image and keeps the others byte for byte
     Image.fromarray(np.full((40, 56, 3), 90, dtype=np.uint8)).save(image_dir / "im9.png")
     vocab = tmp_path / "feats.h5.vocabulary.npz"
     vocab_bytes = vocab.read_bytes()
+    main(conf(), image_dir, out, progress=False)
+    assert vocab.read_bytes() == vocab_bytes
+    # without the file it made, the cache of other images is refused, never replaced (a new model)
+    shutil.copyfile(vocab, tmp_path / "alone.h5.vocabulary.npz")
     with pytest.raises(MRNetVLADError, match="fitted on other images.*--vocabulary"):
-        main(conf(), image_dir, out, progress=False)
-    assert vocab.read_bytes() == vocab_bytes
-    main(conf(vocabulary=str(vocab)), image_dir, out, progress=False)
-    assert vocab.read_bytes() == vocab_bytes
+        main(conf(), image_dir, tmp_path / "alone.h5", progress=False)
     again = sorted(list_names(out))
     assert again == sorted([*names, "im9.png"])
     assert np.array_equal(read_descriptors(out, names), first)

@@ -39,6 +39,6 @@ def run(args) -> int:
     size = parse_resize(args.resize)
     args.resize = list(size) if size else None  # ModelConfig keeps [width, height]
     res = main(conf_from_args(ClusterRunConfig, args), args.out, args.checkpoint_out)
-    print(f"wrote {res['vocabulary']} (alpha {res['alpha']:.2f}, {res['num_images']} database images, "
+    print(f"{'reused' if res['reused'] else 'wrote'} {res['vocabulary']} (alpha {res['alpha']:.2f}, {res['num_images']} database images, "
           f"{res['precision']} features)")
     return 0

@@ -44,6 +44,8 @@ def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | P
     npz cache (and the initialised model to ``checkpoint_out``)."""
     conf = from_dict(ClusterRunConfig, conf)
     dataset, frames, model_conf, cluster = conf.dataset, conf.frames, conf.model, conf.cluster
+    if checkpoint_out is not None and Path(checkpoint_out).absolute() == Path(out).absolute():
+        raise MRNetVLADError(f"checkpoint-out {checkpoint_out}: is the vocabulary file --out; give another name")
     if checkpoint_out is not None and Path(checkpoint_out).exists() and not Path(out).exists():
         # a new vocabulary makes a new model: the checkpoint (and every file made with it) would be replaced
         raise MRNetVLADError(f"checkpoint-out {checkpoint_out}: exists, and {out} is a new vocabulary; write the new "
@@ -52,16 +54,17 @@ def main(conf: ClusterRunConfig | dict, out: str | Path, checkpoint_out: str | P
     from mrnetvlad.pipelines.train import load_split
 
     ds = load_split(dataset, frames)
-    # random weights (--weights random) from the seed too: unseeded, a re-run reusing the cached
-    # vocabulary paired it with another random encoder than the one it was fitted on
-    seed_everything((cluster or ClusterConfig()).seed)
+    # random weights (--weights random) from seed 0, as extract and evaluate draw them by default:
+    # unseeded, a re-run reusing the cached vocabulary paired it with another random encoder
+    seed_everything(0)
     model = load_model(weights=model_conf.weights, config=model_conf)
     model.set_precision(conf.precision)
+    reused = Path(out).is_file()
     alpha, _ = build_vocabulary(model, ds.database, cluster or ClusterConfig(), cache_file=out, progress=progress,
                                 hint="write the new one to another --out, or delete it")
     if checkpoint_out is not None:
         _write_checkpoint(model, Path(checkpoint_out))
-    return {"vocabulary": str(out), "alpha": alpha, "num_images": ds.num_database, "precision": model.precision,
+    return {"vocabulary": str(out), "reused": reused, "alpha": alpha, "num_images": ds.num_database, "precision": model.precision,
             "checkpoint": str(checkpoint_out) if checkpoint_out else None}
 
 

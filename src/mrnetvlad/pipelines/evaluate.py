@@ -200,9 +200,10 @@ def check_results_name(json_path: Path) -> None:
     """A results file's name ends in ``.json``: its predictions and patch files are named from
     what comes before (``r.json`` -> ``r.BR.predictions.npz``), so ``run.txt`` and ``run.json``
     (or ``run``) overwrote each other's predictions."""
-    if json_path.suffix != ".json":
-        raise MRNetVLADError(f"results file {json_path}: expected a name ending in .json (the predictions beside it are "
-                             f"named from it), e.g. {json_path.with_name(json_path.name + '.json')}")
+    if json_path.name in ("", ".", "..") or json_path.suffix.lower() != ".json" or json_path.stem in ("", "."):
+        example = f", e.g. {json_path.with_name(json_path.name + '.json')}" if json_path.name not in ("", ".", "..") else ""
+        raise MRNetVLADError(f"results file {str(json_path)!r}: expected a file name ending in .json (the predictions "
+                             f"beside it are named from it){example}")
 
 
 def predictions_beside(json_path: Path) -> Callable[[str], Path]:

@@ -172,11 +172,13 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
                              "--checkpoint-out M.pth` makes one of ImageNet weights and a k-means vocabulary)")
     out = Path(out) if out is not None else default_out(conf.checkpoint, conf.variant, size)
     check_writable_dir(out, "export")
+    images = None  # the calibration images, listed before anything is exported (a bad folder left the .onnx)
+    if conf.int8_calibration is not None:
+        images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]
     model = make_model("auto", conf.checkpoint, conf.scales, conf.resize)
     export_onnx(model, conf.variant, size, out, conf.opset)
     result = {"onnx": str(out), "variant": conf.variant, "size": list(size), "dim": model.descriptor_dim(conf.variant)}
-    if conf.int8_calibration is not None:
-        images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]
+    if images is not None:
         variants = (conf.variant, *EXTRA_OUTPUTS.get(conf.variant, ()))
         int8 = quantise_int8(out, images, size, int8_path(out), {v: model_fingerprint(model, v) for v in variants})
         result["int8"] = str(int8)

@@ -26,7 +26,7 @@ from mrnetvlad.describe import KeptLevels, describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.feature_parts import PartWriter, extraction_lock, read_stamps, stamp
-from mrnetvlad.io.features import check_compatible, check_prefix
+from mrnetvlad.io.features import check_compatible, check_prefix, read_config
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import (
     ModelSettings,
@@ -35,6 +35,7 @@ from mrnetvlad.pipelines.common import (
     seed_everything,
 )
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
+from mrnetvlad.training.vocabulary_key import cache_key, key_difference
 
 log = logging.getLogger(__name__)
 
@@ -79,13 +80,17 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     kept = None
     if conf.checkpoint is None:
-        if conf.vocabulary and vocab_file.is_file():
+        cluster = replace(conf.cluster, batch_size=conf.batch_size)
+        own = not conf.vocabulary and _made_with(out, vocab_file, model, paths, cluster)
+        if (conf.vocabulary or own) and vocab_file.is_file():
+            if own:
+                log.info("extract: the folder changed since %s was made; its own vocabulary %s is used as it is",
+                         out.name, vocab_file.name)
             load_vocabulary_file(model, vocab_file)
         else:
             # one encoder pass per image: the vocabulary pass's maps are aggregated, not re-encoded
             # (in batches of the extraction's size: the kept maps are those a second pass would give)
-            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=replace(conf.cluster, batch_size=conf.batch_size),
-                                     keep_levels=True, progress=progress)
+            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=cluster, keep_levels=True, progress=progress)
     names = [conf.prefix + p.relative_to(images_dir).as_posix() for p in paths]
     fingerprint = model_fingerprint(model, conf.variant)
     run_config = {
@@ -105,6 +110,9 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     if out.is_file():
         check_compatible(out, run_config)
         held = read_stamps(out)
+        if any(s is None for s in held.values()):
+            log.warning("feature file %s: made before image stamps were recorded, so images changed since cannot be "
+                        "told; delete it to describe every image again", out)
     # an image changed since its descriptor was made is described again; one gone is dropped
     now = dict(zip(names, stamps, strict=True))
     changed = {n for n, s in held.items() if n in now and s is not None and s != now[n]}
@@ -129,6 +137,21 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     finally:
         bar.close()  # an error message then starts on its own line
     return writer.finalise(len(batches), drop=changed | gone), fingerprint
+
+
+def _made_with(out: Path, vocab_file: Path, model, paths: list[Path], cluster: ClusterConfig) -> bool:
+    """Whether ``out`` exists and was made with its own vocabulary cache ``vocab_file`` fitted
+    with these settings on other images (the folder changed since): its re-run then uses that
+    vocabulary as it is, so that changed, added and removed images are brought up to date (a new
+    vocabulary would make a new model, whose file this is not). Other settings are still refused."""
+    if not (out.is_file() and vocab_file.is_file() and (read_config(out) or {}).get("vocabulary") == vocab_file.name):
+        return False
+    try:
+        with np.load(vocab_file, allow_pickle=False) as data:
+            stored = str(data["key"])
+    except (OSError, KeyError, ValueError):
+        return False
+    return key_difference(stored, cache_key(model, paths, cluster)) == "images"
 
 
 def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,9 +50,12 @@ class Ranking:
 
 
 def rank(q_names: list[str], q_desc: np.ndarray, db_names: list[str], db_desc: np.ndarray, top_k: int,
-         same_set: bool, index: str = "flat", index_params: dict | None = None) -> Ranking:
-    """Each query's ``top_k`` database matches; with ``same_set`` (queries and database are one
-    collection) a query's own entry (equal name) is left out."""
+         own: Sequence[int] | None = None, index: str = "flat", index_params: dict | None = None) -> Ranking:
+    """Each query's ``top_k`` database matches; ``own``: per query the database row of the query's
+    own image (-1: none; queries and database share images), which is left out."""
+    if own is not None and all(int(o) < 0 for o in own):
+        own = None
+    same_set = own is not None
     if int(top_k) < 1:
         raise MRNetVLADError(f"top_k: expected >= 1, got {top_k}")
     if q_desc.shape[1] != db_desc.shape[1]:
@@ -62,7 +66,7 @@ def rank(q_names: list[str], q_desc: np.ndarray, db_names: list[str], db_desc: n
     sims, idx, info = search_with_info(db_desc, q_desc, min(k + int(same_set), len(db_names)), index=index,
                                        index_params=index_params)
     if same_set:
-        keep = np.array([[int(j) < 0 or db_names[int(j)] != q_names[i] for j in row] for i, row in enumerate(idx)])
+        keep = np.array([[int(j) != int(own[i]) for j in row] for i, row in enumerate(idx)])
         idx = np.stack([row[m][:k] for row, m in zip(idx, keep, strict=True)]) if len(idx) else idx[:, :k]
         sims = np.stack([row[m][:k] for row, m in zip(sims, keep, strict=True)]) if len(sims) else sims[:, :k]
     rows = [(q_names[i], db_names[int(j)], float(s)) for i in range(len(q_names))
@@ -78,7 +82,9 @@ def main(conf: PairsConfig | dict | None, queries: Path, database: Path, out: Pa
     check_writable_dir(Path(out), "pairs file")
     qf, dbf = load_feature_pair(queries, database)
     same_file = os.path.samefile(qf.path, dbf.path)
-    ranking = rank(qf.names, qf.descriptors, dbf.names, dbf.descriptors, conf.top_k, same_file, conf.index,
+    row_of = {n: j for j, n in enumerate(dbf.names)}
+    own = [row_of.get(n, -1) for n in qf.names] if same_file else None  # one file: a query is not its own pair
+    ranking = rank(qf.names, qf.descriptors, dbf.names, dbf.descriptors, conf.top_k, own, conf.index,
                    conf.index_params)
     collisions = 0 if same_file else len(set(qf.names) & set(dbf.names))
     if collisions:

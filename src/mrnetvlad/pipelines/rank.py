@@ -30,7 +30,12 @@ from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.io.pairs import write_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
-from mrnetvlad.pipelines.common import ModelSettings, ensure_vocabulary, seed_everything
+from mrnetvlad.pipelines.common import (
+    ModelSettings,
+    check_pyramid_fits,
+    ensure_vocabulary,
+    seed_everything,
+)
 from mrnetvlad.pipelines.pairs import Ranking, rank
 from mrnetvlad.retrieval.search import check_index
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
@@ -93,16 +98,18 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
         load_vocabulary_file(model, vocab)
     v = conf.variant
     check_index(conf.index, len(db_paths), model.descriptor_dim(v), conf.index_params)  # before any work
+    check_pyramid_fits(model, [v])
     if conf.checkpoint is None and not from_file:
         kept = ensure_vocabulary(model, db_paths, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, db_paths, (v,), conf.batch_size, kept, progress=progress, desc="database")[v]
     q = describe_paths(model, q_paths, (v,), conf.batch_size, progress=progress, desc="queries")[v]
     root = common_folder([*q_paths, *db_paths])
     q_names, db_names = relative_names(q_paths, root), relative_names(db_paths, root)
-    # names are relative to one folder, so a query that is also a database image (the same folder,
-    # or the queries' folder inside the database's) has its own name there: not matched with itself
-    same = os.path.samefile(queries_dir, database_dir) or not set(q_names).isdisjoint(db_names)
-    ranking = rank(q_names, q, db_names, db, conf.top_k, same, conf.index, conf.index_params)
+    # a query that is also a database image (the same folder, the queries' folder inside the
+    # database's, either through a symlink) is not matched with itself: found by its real path
+    row_of = {os.path.realpath(p): j for j, p in enumerate(db_paths)}
+    own = [row_of.get(os.path.realpath(p), -1) for p in q_paths]
+    ranking = rank(q_names, q, db_names, db, conf.top_k, own, conf.index, conf.index_params)
     fingerprint = model_fingerprint(model, v)
     doc = ranking_document(ranking, q_names, db_names, v, fingerprint,
                            {**to_dict(conf), "queries_dir": str(queries_dir), "database_dir": str(database_dir),

@@ -32,6 +32,16 @@ def images_digest(paths: Sequence[Path]) -> str:
     return h.hexdigest()[:16]
 
 
+def encoder_digest(model) -> str:
+    """A digest of the encoder's weights (a random encoder's identity: ``cluster`` and ``extract``
+    drew theirs from different seeds, and one's vocabulary was reused with the other's encoder)."""
+    h = hashlib.sha256()
+    for key, t in sorted(model.encoder.state_dict().items()):
+        h.update(key.encode())
+        h.update(t.detach().cpu().float().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def cache_key(model, paths: Sequence[Path], conf) -> str:
     """The key of a vocabulary of ``model`` fitted on ``paths`` with clustering settings ``conf``."""
     info = {
@@ -46,6 +56,8 @@ def cache_key(model, paths: Sequence[Path], conf) -> str:
     }
     if getattr(model.config, "scale_clusters", None) is not None:  # absent: shared keys unchanged
         info["scale_clusters"] = list(model.config.scale_clusters)
+    if str(info["weights"]).startswith("random"):  # "random (untrained)" names no one encoder: its weights do
+        info["encoder"] = encoder_digest(model)
     return json.dumps(info, sort_keys=True, default=str)
 
 
