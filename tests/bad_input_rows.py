@@ -316,6 +316,11 @@ def _map_add_big_frame(w: World, d: Path) -> list[str]:
     return ["map", "add", str(m), str(d / "new"), "--metadata", str(d / "meta.csv")]
 
 
+def _empty(folder: Path) -> Path:
+    folder.mkdir(parents=True)
+    return folder
+
+
 def _npz(path: Path) -> Path:
     np.savez(path, predictions=np.zeros((2, 3), dtype=np.int64))
     return path
@@ -421,6 +426,11 @@ CASES: list[Case] = [
          lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a name ending in .json")),
     Case("map-metadata-range", "map add --metadata with a frame SQLite cannot store (a traceback before)",
          _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
+    Case("results-dot", "evaluate --json . (no file name: a traceback before)",
+         lambda w, d: _small_vprbench("--json", ".")(w, d), ("results file '.'", "a file name ending in .json")),
+    Case("export-calibration-empty", "export --int8-calibration of a folder without images (refused before the .onnx is written)",
+         lambda w, d: ["export", "--checkpoint", str(w.checkpoint), "--resize", "64x48", "--int8-calibration",
+                       str(_empty(d / "cal")), "--out", str(d / "new" / "m.onnx")], ("calibration folder", "no image files")),
     Case("output-is-folder", "extract --out an existing folder (refused before any work, not at the final rename)",
          _output_folder, ("feats: is a folder", "give a file name")),
     Case("output-slash", "extract --out new/ (a folder's name for a file)",

@@ -192,3 +192,6 @@ def test_the_cache_key_names_the_images_not_the_path_typed(tmp_path, monkeypatch
     assert same_key(json.dumps(old, sort_keys=True), key)
     write_random_images(paths[0].parent, 1, seed=9, size=(60, 40))  # the first image replaced: another size
     assert not same_key(key, cache_key(model, paths, conf))
+    random_a, random_b = (MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 48], "weights": "random"})
+                          for _ in range(2))  # two random encoders: "random (untrained)" names neither
+    assert cache_key(random_a, paths, conf) != cache_key(random_b, paths, conf)

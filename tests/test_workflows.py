@@ -251,6 +251,13 @@ def test_rank_without_labels_and_exports(places, tmp_path):
     assert code == 0, err
     doc = json.loads((tmp_path / "inside" / "predictions.json").read_text())
     assert not any(m["name"] == q["name"] for q in doc["queries"] for m in q["matches"]), doc["queries"][0]
+    os.symlink(places / "db", tmp_path / "dblink")  # the same folder under another name: found by its real path
+    code, _, err = run_cli(["rank", str(tmp_path / "dblink"), str(places / "db"), "--out", str(tmp_path / "link"),
+                            "--grid-queries", "0", *MODEL])
+    assert code == 0, err
+    doc = json.loads((tmp_path / "link" / "predictions.json").read_text())
+    base = lambda n: n.rsplit("/", 1)[-1]  # noqa: E731 - every image of the fixture is distinct
+    assert not any(base(m["name"]) == base(q["name"]) for q in doc["queries"] for m in q["matches"])
 
 
 def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog):
