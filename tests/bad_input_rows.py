@@ -423,7 +423,7 @@ CASES: list[Case] = [
          _features_swapped, ("ref.h5", "the dataset's database side", "given as its query descriptors",
                              "QUERIES.h5,DATABASE.h5")),
     Case("results-name", "evaluate --json run.txt (its predictions were named like run.json's, and replaced them)",
-         lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a name ending in .json")),
+         lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a file name ending in .json")),
     Case("map-metadata-range", "map add --metadata with a frame SQLite cannot store (a traceback before)",
          _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
     Case("results-dot", "evaluate --json . (no file name: a traceback before)",
