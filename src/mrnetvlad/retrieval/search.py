@@ -24,9 +24,8 @@ of) the database. Index types (:mod:`mrnetvlad.retrieval.indexes`) are registere
 The parameters used are returned by :func:`search_with_info` / :func:`resolve_index_config` (for
 the results); :func:`check_index` refuses an unusable index before any descriptor is made.
 
-``k`` larger than the database is clamped to the database size (the returned arrays then have
-``num_database`` columns). Compressed indices may find fewer than ``k`` candidates for a query;
-those slots hold index ``-1`` and similarity ``-inf`` (scoring ignores them).
+``k`` larger than the database is clamped to its size (``num_database`` columns). Compressed indices
+may find fewer than ``k`` candidates: those slots hold index ``-1``, similarity ``-inf`` (not scored).
 """
 
 from __future__ import annotations
@@ -72,8 +71,7 @@ def _row_norms(x: np.ndarray, label: str) -> np.ndarray:
 def normalize_chunk(x: np.ndarray, label: str = "descriptors") -> np.ndarray:
     """A float32, row-L2-normalised copy of ``x`` (zero rows stay zero)."""
     x = np.ascontiguousarray(x, dtype=np.float32)
-    if not x.flags.writeable:  # a float32 map's read-only memmap: torch warned on every map info/verify/merge
-        x = x.copy()
+    x = x if x.flags.writeable else x.copy()  # a read-only memmap (a float32 map): torch warned on each use
     # numpy's masked divide is replaced by torch's (8x faster in all on 688128-D rows)
     n = torch.from_numpy(_row_norms(x, label))
     return (torch.from_numpy(x) / torch.where(n > 0, n, torch.ones_like(n))).numpy()
