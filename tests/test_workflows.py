@@ -273,6 +273,15 @@ def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog)
     assert res["recalls"]["1"] == 1.0 and res["fingerprint"] == read_fingerprint(feats)
     cfg = res["config"]  # the settings the file was made with, not evaluate's defaults (640x480, auto)
     assert (cfg["resize"], cfg["weights"], cfg["scales"]) == ("64x48", "random", "1,2"), cfg
+    import shutil  # a file of a folder above the dataset (names P/query/..): found by the tail of each name
+
+    shutil.copytree(places, tmp_path / "up" / "P")
+    assert run_cli(["extract", str(tmp_path / "up"), "--out", str(tmp_path / "up.h5"), *MODEL])[0] == 0
+    code, _, err = run_cli(["evaluate", "--dataset", f"traverses:{tmp_path / 'up/P/query'},{tmp_path / 'up/P/db'},0",
+                            "--features", f"{tmp_path / 'up.h5'},{tmp_path / 'up.h5'}", "--json",
+                            str(tmp_path / "up.json"), "--bootstrap", "0"])
+    assert code == 0, err
+    assert json.loads((tmp_path / "up.json").read_text())["recalls"]["1"] == 1.0
     with np.load(tmp_path / res["predictions_file"]) as z:  # dataset-relative names, not absolute paths
         assert z["query_names"][0] == "query/00.png" and z["database_names"][0] == "db/00.png"
     code, _, err = run_cli(["export-predictions", str(tmp_path / "r.json"), "--format", "kapture", "--out",

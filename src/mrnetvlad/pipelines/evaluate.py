@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -258,31 +259,36 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
         return score_and_write(dataset, outputs, conf, json_path, reranker)
 
 
-def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None) -> list[int]:
+def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None,
+                real_root: Path | None = None) -> list[int]:
     """The row of ``features`` holding each of ``paths`` (one side of a dataset).
 
     Names are tried in this order, the first rule that finds every image of the side wins:
     the file's prefix (``extract --prefix``) + the image's path relative to the folder holding
     all images of its side (what ``extract SIDE_FOLDER --prefix P`` names it), then prefix +
     the path relative to ``root`` (the folder of all the dataset's images: what ``extract
-    ROOT`` names it, e.g. ``query/0001.jpg``). Otherwise each image is looked up by the one
-    name ending in ``/`` + its side-relative path (a file prefixed otherwise).
+    ROOT`` names it, e.g. ``query/0001.jpg``), as given and with symlinks resolved (``real_root``). Otherwise each
+    image is looked up by the one name that is, or ends in ``/`` +, its path relative to ``root``
+    (a file of a parent folder: ``ds/query/0001.jpg``), else its side-relative path.
     """
     index = {n: i for i, n in enumerate(features.names)}
     rel = relative_names(paths)
     rules = [[features.prefix + r for r in rel]]
+    under_root = []
     if root is not None:
-        rules.append([features.prefix + r for r in relative_names(paths, root)])
+        under_root = relative_names([os.path.realpath(p) for p in paths], real_root or os.path.realpath(root))
+        rules += [[features.prefix + r for r in relative_names(paths, root)], [features.prefix + r for r in under_root]]
     for names in rules:
         rows = [index.get(n) for n in names]
         if None not in rows:
             return [int(r) for r in rows]
-    by_tail: dict[str, list[int]] = {}
+    by_tail: dict[str, set[int]] = {}
     for i, n in enumerate(features.names):
         parts = n.split("/")
-        for k in range(1, len(parts)):
-            by_tail.setdefault("/".join(parts[k:]), []).append(i)
-    hits = [by_tail.get(r, []) for r in rel]
+        for k in range(len(parts)):
+            by_tail.setdefault("/".join(parts[k:]), set()).add(i)
+    hits = [next((sorted(by_tail[c]) for c in (*under_root[j:j + 1], rel[j]) if len(by_tail.get(c, ())) == 1),
+                 sorted(by_tail.get(rel[j], ()))) for j in range(len(paths))]
     bad = next((j for j, h in enumerate(hits) if len(h) != 1), None)
     if bad is not None:
         what = "has no descriptor named" if not hits[bad] else "has several descriptors ending in"
@@ -328,8 +334,9 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
                             " ".join("--variant " + v for v in conf.variants))
     check_sides(dataset, qf, dbf)
     root = common_folder([*dataset.queries, *dataset.database])
-    q = qf.descriptors[match_names(dataset.queries, qf, "query", root)]
-    db = dbf.descriptors[match_names(dataset.database, dbf, "database", root)]
+    real_root = common_folder([os.path.realpath(p) for p in [*dataset.queries, *dataset.database]])  # symlinks resolved
+    q = qf.descriptors[match_names(dataset.queries, qf, "query", root, real_root)]
+    db = dbf.descriptors[match_names(dataset.database, dbf, "database", root, real_root)]
     model = (dbf.config or {}).get("model") or {}
     size = model.get("resize")
     info = {"features": parts, "model": model or None, "vocabulary": (dbf.config or {}).get("vocabulary"),
