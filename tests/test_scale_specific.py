@@ -141,7 +141,7 @@ def test_build_vocabulary_per_level_and_cache(tmp_path):
         assert torch.allclose(pa.conv.weight, pb.conv.weight)
     # a shared-vocabulary model with the same K does not take the scale-specific cache (nor replace it)
     shared = MRNetVLAD({"num_clusters": 5, "scales": "1,2", "resize": [64, 48], "weights": "random"})
-    with pytest.raises(MRNetVLADError, match="fitted on other scale_clusters"):
+    with pytest.raises(MRNetVLADError, match="fitted on other (encoder, )?scale_clusters"):
         build_vocabulary(shared, paths, conf, cache_file=tmp_path / "v.npz", progress=False)
     assert not bool(shared.pool.initialised)
     build_vocabulary(shared, paths, conf, cache_file=tmp_path / "shared.npz", progress=False)
