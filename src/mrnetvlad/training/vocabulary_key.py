@@ -34,11 +34,14 @@ def images_digest(paths: Sequence[Path]) -> str:
 
 def encoder_digest(model) -> str:
     """A digest of the encoder's weights (a random encoder's identity: ``cluster`` and ``extract``
-    drew theirs from different seeds, and one's vocabulary was reused with the other's encoder)."""
+    drew theirs from different seeds, and one's vocabulary was reused with the other's encoder).
+    Up to 4096 evenly spaced values per tensor: two random draws differ in every value (0.12 s
+    for all of VGG-16's, paid by every k-means of a random model, against ~1 ms)."""
     h = hashlib.sha256()
     for key, t in sorted(model.encoder.state_dict().items()):
-        h.update(key.encode())
-        h.update(t.detach().cpu().float().contiguous().numpy().tobytes())
+        flat = t.detach().reshape(-1)
+        h.update(f"{key}{tuple(t.shape)}".encode())
+        h.update(flat[:: max(1, flat.numel() // 4096)].cpu().float().numpy().tobytes())
     return h.hexdigest()[:16]
 
 
