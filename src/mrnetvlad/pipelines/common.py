@@ -141,16 +141,19 @@ def ensure_vocabulary(
     conf: ClusterConfig | None = None,
     keep_levels: bool = False,
     progress: bool = True,
+    cache_key: str | None = None,
 ) -> KeptLevels | None:
     """Fit a k-means vocabulary on ``images`` unless the model already has one.
 
     ``keep_levels``: return the images' feature maps from that pass, for :func:`describe_paths`
-    to aggregate without encoding them again (None when nothing was kept).
+    to aggregate without encoding them again (None when nothing was kept). ``cache_key``: the
+    cache's key when the caller has made it already (:func:`mrnetvlad.training.vocabulary_key.cache_key`).
     """
     if bool(model.pool.initialised):
         return None
     log.info("no trained vocabulary: k-means on %d database images", len(images))
-    _, kept = build_vocabulary(model, images, conf, cache_file=cache_file, keep_levels=keep_levels, progress=progress)
+    _, kept = build_vocabulary(model, images, conf, cache_file=cache_file, keep_levels=keep_levels, progress=progress,
+                               cache_key=cache_key)
     return KeptLevels(kept, model) if kept else None
 
 

@@ -35,7 +35,7 @@ from mrnetvlad.pipelines.common import (
     seed_everything,
 )
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
-from mrnetvlad.training.vocabulary_key import cache_key, key_difference
+from mrnetvlad.training.vocabulary_key import cache_key, differs_only_in_images
 
 log = logging.getLogger(__name__)
 
@@ -79,18 +79,20 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     check_pyramid_fits(model, [conf.variant])
     vocab_file = Path(conf.vocabulary) if conf.vocabulary else out.with_name(out.name + ".vocabulary.npz")
     kept = None
-    if conf.checkpoint is None:
+    if conf.checkpoint is None and conf.vocabulary and vocab_file.is_file():
+        load_vocabulary_file(model, vocab_file)
+    elif conf.checkpoint is None:
         cluster = replace(conf.cluster, batch_size=conf.batch_size)
-        own = not conf.vocabulary and _made_with(out, vocab_file, model, paths, cluster)
-        if (conf.vocabulary or own) and vocab_file.is_file():
-            if own:
-                log.info("extract: the folder changed since %s was made; its own vocabulary %s is used as it is",
-                         out.name, vocab_file.name)
+        key = cache_key(model, paths, cluster)  # made once: stats every image (and hashes a random encoder)
+        if not conf.vocabulary and _made_with(out, vocab_file, key):
+            log.info("extract: the folder changed since %s was made; its own vocabulary %s is used as it is",
+                     out.name, vocab_file.name)
             load_vocabulary_file(model, vocab_file)
         else:
             # one encoder pass per image: the vocabulary pass's maps are aggregated, not re-encoded
             # (in batches of the extraction's size: the kept maps are those a second pass would give)
-            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=cluster, keep_levels=True, progress=progress)
+            kept = ensure_vocabulary(model, paths, cache_file=vocab_file, conf=cluster, keep_levels=True, progress=progress,
+                                     cache_key=key)
     names = [conf.prefix + p.relative_to(images_dir).as_posix() for p in paths]
     fingerprint = model_fingerprint(model, conf.variant)
     run_config = {
@@ -139,9 +141,9 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     return writer.finalise(len(batches), drop=changed | gone), fingerprint
 
 
-def _made_with(out: Path, vocab_file: Path, model, paths: list[Path], cluster: ClusterConfig) -> bool:
+def _made_with(out: Path, vocab_file: Path, key: str) -> bool:
     """Whether ``out`` exists and was made with its own vocabulary cache ``vocab_file`` fitted
-    with these settings on other images (the folder changed since): its re-run then uses that
+    with the settings of ``key`` on other images (the folder changed since): its re-run then uses that
     vocabulary as it is, so that changed, added and removed images are brought up to date (a new
     vocabulary would make a new model, whose file this is not). Other settings are still refused."""
     if not (out.is_file() and vocab_file.is_file() and (read_config(out) or {}).get("vocabulary") == vocab_file.name):
@@ -151,7 +153,7 @@ def _made_with(out: Path, vocab_file: Path, model, paths: list[Path], cluster: C
             stored = str(data["key"])
     except (OSError, KeyError, ValueError):
         return False
-    return key_difference(stored, cache_key(model, paths, cluster)) == "images"
+    return differs_only_in_images(stored, key)
 
 
 def _extract_batches(model, conf: ExtractConfig, writer: PartWriter, todo: list[int], batches: list[list[int]],

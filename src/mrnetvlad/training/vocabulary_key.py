@@ -86,6 +86,14 @@ def same_key(stored: str, key: str) -> bool:
     return a == b and (first_a == first_b or (bool(first_a) and str(Path(first_a).resolve()) == first_b))
 
 
+def differs_only_in_images(stored: str, key: str) -> bool:
+    """Whether two keys agree on every setting and differ in the images (the folder changed)."""
+    a, b = _fields(stored), _fields(key)
+    if a is None or b is None or same_key(stored, key):
+        return False
+    return all(a.get(k) == b.get(k) for k in set(a) | set(b) if k not in IMAGE_FIELDS)
+
+
 def key_difference(old: str, new: str) -> str:
     """Which settings two cache keys differ in (``images`` for the image set), for the error."""
     a, b = _fields(old), _fields(new)
