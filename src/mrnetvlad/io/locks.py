@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mrnetvlad.errors import Conflict, NotPermitted
-from mrnetvlad.io.modes import missing_folders, remove_empty, settle
+from mrnetvlad.io.modes import make_folders, open_for_update, remove_empty
 
 
 @contextlib.contextmanager
@@ -32,11 +32,7 @@ def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iter
             another user, read-only storage).
     """
     try:
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-            settle(path)
-        except FileExistsError:
-            fd = os.open(path, os.O_RDWR)
+        fd = open_for_update(path)
     except OSError as err:
         raise NotPermitted(f"{what}: this user cannot change it ({err.strerror}: {path})") from None
     try:
@@ -68,8 +64,7 @@ def folder_lock(folder: Path, what: str, busy: Callable[[str], str], keep: Calla
     writing) is taken back: a ``scratch`` folder whole (its temporary files too), an output folder
     only its lock; then the folders made for it, where empty. A refused run leaves no folder.
     """
-    made = missing_folders(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    made = make_folders(folder)
     with writer_lock(folder / "lock", what, busy):
         try:
             yield

@@ -81,6 +81,17 @@ def settle(path: str | Path, is_dir: bool = False) -> None:
             os.chown(path, folder[1], folder[2])
 
 
+def open_for_update(path: str | Path) -> int:
+    """A read-write descriptor of ``path``, the file made (with :func:`settle`'s mode) when it
+    is missing; ``OSError`` as ``os.open`` raises it."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return os.open(path, os.O_RDWR)
+    settle(path)
+    return fd
+
+
 def make_folders(folder: str | Path) -> list[Path]:
     """``mkdir -p`` whose new folders get :func:`folder_mode` (and, as root in a shared folder,
     its owner); returns the folders it made, deepest first (for :func:`remove_empty`)."""

@@ -28,7 +28,7 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError, NotPermitted
 from mrnetvlad.io import atomic_path, write_json
-from mrnetvlad.io.modes import remove_empty, settle
+from mrnetvlad.io.modes import open_for_update, remove_empty, settle
 from mrnetvlad.maps.metadata import FIELDS
 
 FORMAT = "mrnetvlad-map"
@@ -214,13 +214,9 @@ def append_descriptors(root: Path, name: str, dtype: str, dim: int, count: int, 
     path = Path(root) / name
     keep = count * dim * np.dtype(np_dtype).itemsize
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-        settle(path)  # a new file: the map's mode, not the umask's
-    except FileExistsError:
-        try:
-            fd = os.open(path, os.O_RDWR)
-        except PermissionError:
-            raise NotPermitted(f"map {root}: this user cannot change it (Permission denied: {path})") from None
+        fd = open_for_update(path)  # a new file gets the map's mode, not the umask's
+    except PermissionError:
+        raise NotPermitted(f"map {root}: this user cannot change it (Permission denied: {path})") from None
     with os.fdopen(fd, "r+b") as fh:
         fh.truncate(keep)
         fh.seek(keep)
