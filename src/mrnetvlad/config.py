@@ -39,6 +39,11 @@ def parse_resize(text: str | None) -> tuple[int, int] | None:
     return (w, h)
 
 
+def format_resize(size) -> str | None:
+    """(width, height) -> ``"640x480"`` (None: the image's own size), :func:`parse_resize`'s inverse."""
+    return f"{size[0]}x{size[1]}" if size else None
+
+
 def check_variant(variant: str) -> str:
     """Return ``variant`` if it is one of BR, BR+MLR, BR+SPC, else raise naming the field."""
     if variant not in VARIANTS:

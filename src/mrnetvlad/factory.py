@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from mrnetvlad.config import from_dict, to_dict
+from mrnetvlad.config import format_resize, from_dict, to_dict
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io.file_cache import file_identity
 from mrnetvlad.models.checkpoint import read_checkpoint
@@ -51,7 +51,7 @@ def _has_non_finite(t: torch.Tensor) -> bool:
 
 
 def _size(resize) -> str:
-    return f"{resize[0]}x{resize[1]}" if resize else "native size"
+    return format_resize(resize) or "native size"
 
 
 def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelConfig | dict | None = None,

@@ -184,10 +184,9 @@ def run_info(args) -> int:
         print(json.dumps(doc, indent=2))
         return 0
     model = doc["model"]
-    rows = doc["index_file_rows"]
-    since = f" (its file holds {rows}, {doc['images'] - rows} added since)" if rows is not None and rows < doc["images"] else ""
+    since = index_tail(doc)
     print(f"map {doc['map']}: {doc['images']} images, {doc['variant']} {doc['dim']}-D {doc['dtype']}, "
-          f"index {doc['index']['factory']}{since}, threshold {doc['threshold']}")
+          f"index {doc['index']['factory']}{f' (its {since})' if since else ''}, threshold {doc['threshold']}")
     print(f"model {doc['model_fingerprint']}: {model['backbone']} K={model['num_clusters']} resize={model['resize']} "
           f"scales={model['scales']} weights={model['weights']}")
     sizes = doc["sizes_bytes"]
@@ -196,13 +195,18 @@ def run_info(args) -> int:
     return 0
 
 
+def index_tail(doc: dict) -> str:
+    """``file holds N, M added since`` for a compressed map whose index file lags its images
+    (``map info``'s and ``map verify``'s document), else ''."""
+    rows = doc["index_file_rows"]
+    return f"file holds {rows}, {doc['images'] - rows} added since" if rows is not None and rows < doc["images"] else ""
+
+
 def run_verify(args) -> int:
     from mrnetvlad.pipelines.maps import verify
 
     doc = verify(args.map)
-    notes = []
-    if doc["index_file_rows"] is not None and doc["index_file_rows"] != doc["images"]:
-        notes.append(f"its index file holds {doc['index_file_rows']}, {doc['images'] - doc['index_file_rows']} added since")
+    notes = [f"its index {since}"] if (since := index_tail(doc)) else []
     if doc["uncommitted_bytes"]:
         notes.append(f"{doc['uncommitted_bytes']} bytes of an interrupted write, dropped by the next writer")
     print(f"map {args.map}: ok, {doc['images']} images" + (f" ({'; '.join(notes)})" if notes else ""))

@@ -221,8 +221,8 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
     maps = order_parts([open_data_only(Path(p)) for p in parts])
     first = maps[0]
     for m in maps[1:]:
-        differ = sorted(k for k in {**first.manifest.get("model_config", {}), **m.manifest.get("model_config", {})}
-                        if first.manifest.get("model_config", {}).get(k) != m.manifest.get("model_config", {}).get(k))
+        a, b = first.manifest.get("model_config", {}), m.manifest.get("model_config", {})
+        differ = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
         with_settings = (f" (their models differ in {', '.join(differ)})" if differ else
                          " (their settings agree: their weights or vocabularies differ)")
         check_same_model(first.fingerprint, m.fingerprint, f"map {first.root}", f"map {m.root}{with_settings}")

@@ -23,7 +23,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import check_at_least, check_variant, from_dict, parse_resize, to_dict
+from mrnetvlad.config import (
+    check_at_least,
+    check_variant,
+    format_resize,
+    from_dict,
+    parse_resize,
+    to_dict,
+)
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
@@ -338,13 +345,12 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     q = qf.descriptors[match_names(dataset.queries, qf, "query", root, real_root)]
     db = dbf.descriptors[match_names(dataset.database, dbf, "database", root, real_root)]
     model = (dbf.config or {}).get("model") or {}
-    size = model.get("resize")
     info = {"features": parts, "model": model or None, "vocabulary": (dbf.config or {}).get("vocabulary"),
             "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint},
             # the settings the files were made with, not this command's defaults (nothing was described here)
             "weights": model.get("weights"), "checkpoint": (dbf.config or {}).get("checkpoint"),
             "backbone": model.get("backbone"), "scales": model.get("scales"),
-            "resize": f"{size[0]}x{size[1]}" if size else None}
+            "resize": format_resize(model.get("resize"))}
     if qf.precision != dbf.precision:  # allowed and said (load_feature_pair); recorded
         info["query_precision"] = qf.precision
     conf.variants = [variant]
