@@ -208,8 +208,8 @@ def check_results_name(json_path: Path) -> None:
     """A results file's name ends in ``.json``: its predictions and patch files are named from
     what comes before (``r.json`` -> ``r.BR.predictions.npz``), so ``run.txt`` and ``run.json``
     (or ``run``) overwrote each other's predictions."""
-    if json_path.name in ("", ".", "..") or json_path.suffix.lower() != ".json" or json_path.stem in ("", "."):
-        example = f", e.g. {json_path.with_name(json_path.name + '.json')}" if json_path.name not in ("", ".", "..") else ""
+    if json_path.suffix.lower() != ".json" or json_path.stem == ".":  # `.`, `..` and `.json` have no suffix
+        example = f", e.g. {json_path.with_name(json_path.name + '.json')}" if json_path.name not in ("", "..") else ""
         raise MRNetVLADError(f"results file {str(json_path)!r}: expected a file name ending in .json (the predictions "
                              f"beside it are named from it){example}")
 
@@ -294,8 +294,10 @@ def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path 
         parts = n.split("/")
         for k in range(len(parts)):
             by_tail.setdefault("/".join(parts[k:]), set()).add(i)
-    hits = [next((sorted(by_tail[c]) for c in (*under_root[j:j + 1], rel[j]) if len(by_tail.get(c, ())) == 1),
-                 sorted(by_tail.get(rel[j], ()))) for j in range(len(paths))]
+    hits = []
+    for j in range(len(paths)):  # the path under the dataset's folder first, then the side-relative one
+        tried = [sorted(by_tail.get(c, ())) for c in (*under_root[j:j + 1], rel[j])]
+        hits.append(next((h for h in tried if len(h) == 1), tried[-1]))
     bad = next((j for j, h in enumerate(hits) if len(h) != 1), None)
     if bad is not None:
         what = "has no descriptor named" if not hits[bad] else "has several descriptors ending in"
