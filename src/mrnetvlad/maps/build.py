@@ -23,7 +23,6 @@ import mrnetvlad.maps.store as store
 from mrnetvlad import __version__
 from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import Conflict, MRNetVLADError
-from mrnetvlad.io import atomic_path
 from mrnetvlad.io.modes import folder_mode, like_folder
 from mrnetvlad.maps.locks import file_lock
 from mrnetvlad.maps.map import Map, check_threshold
@@ -241,20 +240,10 @@ def merge_maps(parts: Sequence[str | Path], out: str | Path, index: str = "flat"
                         [{k: r.get(k) for k in FIELDS} for r in rows], index, index_params, settings["dtype"],
                         settings["image_root"], None, settings["threshold"], precision=settings["precision"],
                         patches=patches)
-    _copy_uploads(maps, merged.root)
+    # the parts' service uploads (thumbnails of images added over HTTP): the merged map lost them
+    uploads = [(name, m.root / store.UPLOADS / name) for m in maps for name in m.names()]
+    store.keep_uploads(merged.root, [(name, src) for name, src in uploads if src.is_file()])
     return merged
-
-
-def _copy_uploads(maps: Sequence[Map], out: Path) -> None:
-    """The parts' service uploads (the thumbnails of images added over HTTP) into the merged map;
-    the merged map lost them."""
-    with like_folder(out):
-        for m in maps:
-            for name in m.names():
-                src = m.root / store.UPLOADS / name
-                if src.is_file():
-                    with atomic_path(out / store.UPLOADS / name) as tmp:
-                        shutil.copyfile(src, tmp)
 
 
 def merged_settings(maps: Sequence[Map]) -> dict:

@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
+import shutil
 import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,8 +30,10 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError, NotPermitted
 from mrnetvlad.io import atomic_path, write_json
-from mrnetvlad.io.modes import open_for_update, remove_empty, settle
+from mrnetvlad.io.modes import like_folder, open_for_update, remove_empty, settle
 from mrnetvlad.maps.metadata import FIELDS
+
+log = logging.getLogger(__name__)
 
 FORMAT = "mrnetvlad-map"
 VERSION = 1
@@ -255,6 +259,19 @@ def committed_files(root: Path) -> set[str] | None:
 
 #: Where the service keeps the images added through it (for thumbnails), by name.
 UPLOADS = "uploads"
+
+
+def keep_uploads(root: Path, images: Sequence[tuple[str, Path]]) -> None:
+    """Copy ``(name, image file)`` into ``MAP/uploads/NAME`` (the service page's thumbnails), in
+    the map's mode. The map is committed already: a copy that fails costs the thumbnail only,
+    and is logged."""
+    with like_folder(root):
+        for name, src in images:
+            try:
+                with atomic_path(Path(root) / UPLOADS / name) as out:
+                    shutil.copyfile(src, out)
+            except (OSError, MRNetVLADError) as err:
+                log.warning("upload %s: kept in the map, but its thumbnail could not be saved (%s)", name, err)
 
 
 def remove_uploads(root: Path, names: Sequence[str]) -> None:

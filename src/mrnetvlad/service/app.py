@@ -31,7 +31,6 @@ from mrnetvlad.service.uploads import (
     ServiceError,
     SizeLimit,
     check_upload_targets,
-    keep_uploads,
     save_uploads,
     upload_folder,
 )
@@ -144,7 +143,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
                     added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
             except MRNetVLADError as err:
                 raise ServiceError(err.status, "images", str(err)) from None  # 409 a clash, 403 not ours to change
-            keep_uploads(m.root, uploads, names, [f.path for f in files])
+            store.keep_uploads(m.root, [(name, f.path) for name, f in zip(names, files, strict=True)])
         latencies.record("add", time.perf_counter() - start, len(files))
         return {"added": added, "images": m.count}
 

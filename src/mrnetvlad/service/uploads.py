@@ -3,18 +3,12 @@
 from __future__ import annotations
 
 import json
-import logging
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, load_image
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path
-from mrnetvlad.io.modes import like_folder
-
-log = logging.getLogger(__name__)
 
 
 class ServiceError(Exception):
@@ -129,14 +123,3 @@ def check_upload_targets(uploads: Path, names: list[str]) -> None:
             raise ServiceError(409, "images", f"images[{i}] {name!r}: clashes with the image {other!r} (one name "
                                "would be the folder of the other); rename it")
 
-
-def keep_uploads(root: Path, uploads: Path, names: list[str], paths: list[Path]) -> None:
-    """Copy the added images under ``uploads`` (the page's thumbnails), in the map's mode. The map
-    is committed already: a copy that fails costs the thumbnail only, and is logged."""
-    with like_folder(root):
-        for name, path in zip(names, paths, strict=True):
-            try:
-                with atomic_path(uploads / name) as out:
-                    shutil.copyfile(path, out)
-            except (OSError, MRNetVLADError) as err:
-                log.warning("upload %s: kept in the map, but its thumbnail could not be saved (%s)", name, err)
