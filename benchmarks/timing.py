@@ -75,10 +75,10 @@ SIZES = {
     ),
     "smoke": Sizes(
         "smoke", repeats=1, p1_batch=1, p1_image=(320, 240), p2_sizes=[(160, 160)], p2_images=[1], p3_images=2,
-        p3_resize=(160, 160), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
+        p3_resize=(64, 64), p4_database=2_000, p4_queries=200, p4_dim=256, p5_images=16, p5_nordland_step=600,
         p5_nordland_resize=(64, 32), p5_distractors=2_000, p5_pca=8, p5_query_repeat=2, p6_images=2,
         p6_extra_repeats=0, p6_resize=(160, 160), p7_image=(160, 128), p7_batch=1, p7_gemm=[256],
-        p8_nordland_step=150, p8_corridor_images=16, p8_corridor_resize=(96, 64), p8_nordland_resize=(64, 32),
+        p8_nordland_step=300, p8_corridor_images=8, p8_corridor_resize=(64, 48), p8_nordland_resize=(64, 32),
         p8_scales="1", p9_calibration=4, batch_size=2,
     ),
 }

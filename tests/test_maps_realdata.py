@@ -1,6 +1,7 @@
 """On Corridor: ``map query`` of the 111 queries against a map built from the 111 references gives
 the same top-5 and Recall@1 as ``evaluate`` with the same settings (random VGG-16 weights from
-the seed, K=64 fitted on the references, base resolution at the native 160x120, BR). And
+the seed, K=64 fitted on the references, BR, at 80x60: the equality holds at any size, and a
+quarter of the native 160x120 pixels took this test from 38 to 15 s). And
 ``serve`` answers /health and a 3-image /query on that map."""
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from mrnetvlad.client import Client
 from mrnetvlad.data.registry import load_dataset
 from tests.maps_fixtures import Server
 
-SETTINGS = ["--weights", "random", "--scales", "1", "--resize", "160x120", "--variant", "BR", "--seed", "0"]
+SETTINGS = ["--weights", "random", "--scales", "1", "--resize", "80x60", "--variant", "BR", "--seed", "0"]
 
 
 @pytest.mark.realdata

@@ -30,7 +30,7 @@ def test_table_writes_every_cell(data_dir, tmp_path, monkeypatch):
     """HOG and random-weights NetVLAD/MR-NetVLAD on a subsampled Corridor: every cell present."""
     monkeypatch.setenv("MRNETVLAD_DATA", str(data_dir))
     conf = TableConfig(datasets=["corridor"], methods=["hog", "netvlad", "mrnetvlad"], weights="random",
-                       resize={"corridor": "240x180"}, subsample={"corridor": 4}, bootstrap=50, precision="auto")
+                       resize={"corridor": "240x180"}, subsample={"corridor": 8}, bootstrap=50, precision="auto")
     cells = main(conf, tmp_path, progress=False)
     labels = {"HOG", "NetVLAD (NV)", "NV + SPC", "MR-NetVLAD BR", "MR-NetVLAD BR + SPC", "MR-NetVLAD BR + MLR"}
     assert set(cells["corridor"]) == labels
@@ -41,7 +41,7 @@ def test_table_writes_every_cell(data_dir, tmp_path, monkeypatch):
     png = tmp_path / "table.png"
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 5000
     data = json.loads((tmp_path / "table.json").read_text())
-    assert data["cells"]["corridor"]["HOG"]["num_queries"] == 28
+    assert data["cells"]["corridor"]["HOG"]["num_queries"] == 14
     # each cell names the precision its method ran in: HOG has no encoder, the model methods auto's choice
     assert data["cells"]["corridor"]["HOG"]["config"]["precision"] == "fp32"
     assert data["cells"]["corridor"]["MR-NetVLAD BR"]["config"]["precision"] == resolve_precision("auto")
