@@ -212,6 +212,22 @@ def test_cli_recall_on_our_file(tmp_path, capsys):
     assert "matches the file's recalls exactly" in capsys.readouterr().out
 
 
+def test_default_ns_are_those_the_predictions_reach(tmp_path, capsys):
+    """A run with 10 candidates per query: recall and compare score it at 1, 5, 10 as evaluate
+    did (recall refused it for Recall@20; compare printed R@20..100 as R@10's value)."""
+    ds = _dataset()
+    a = _evaluate(tmp_path / "a.json", ds, _predictions(ds, 0.7, 3))
+    b = _evaluate(tmp_path / "b.json", ds, _predictions(ds, 0.4, 4))
+    assert main(["recall", str(a), "--bootstrap", "0", "--json", str(tmp_path / "s.json")]) == 0
+    assert set(json.loads((tmp_path / "s.json").read_text())["recalls"]) == {"1", "5", "10"}
+    assert main(["compare", str(a), str(b), "--bootstrap", "10", "--json", str(tmp_path / "c.json")]) == 0
+    assert set(json.loads((tmp_path / "c.json").read_text())["difference"]) == {"1", "5", "10"}
+    capsys.readouterr()
+    for argv in (["recall", str(a)], ["compare", str(a), str(b)]):
+        assert main([*argv, "--ns", "1,20", "--bootstrap", "10"]) == 2
+        assert "hold 10 candidates per query; cannot compute Recall@20" in capsys.readouterr().err
+
+
 def test_cli_evaluate_then_recall_and_compare(tmp_path, capsys):
     """The commands end to end on a tiny VPR-Bench folder: evaluate writes, recall and compare read."""
     from PIL import Image

@@ -9,8 +9,11 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.recall import DEFAULT_NS
 
 
-def parse_ns(text: str) -> list[int]:
-    """``"1,5,10"`` -> ``[1, 5, 10]``; ``"1-100"`` -> ``[1, ..., 100]``."""
+def parse_ns(text: str | None) -> list[int] | None:
+    """``"1,5,10"`` -> ``[1, 5, 10]``; ``"1-100"`` -> ``[1, ..., 100]``; None stays None (each
+    run's own: the defaults its predictions reach)."""
+    if text is None:
+        return None
     out: list[int] = []
     try:
         for part in text.split(","):
@@ -29,8 +32,9 @@ def parse_ns(text: str) -> list[int]:
 
 def add_scoring_args(p: argparse.ArgumentParser) -> None:
     """--ns, --bootstrap, --seed."""
-    p.add_argument("--ns", default=",".join(str(n) for n in DEFAULT_NS),
-                   help="N values, e.g. 1,5,10 or 1-100")
+    p.add_argument("--ns", default=None,
+                   help="N values, e.g. 1,5,10 or 1-100 (default: those of "
+                   f"{','.join(str(n) for n in DEFAULT_NS)} the predictions reach)")
     p.add_argument("--bootstrap", type=int, default=10000,
                    help="bootstrap resamples for the 95%% intervals (0: none)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")

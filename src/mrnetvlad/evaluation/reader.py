@@ -65,6 +65,15 @@ class RunResults:
     def has_predictions(self) -> bool:
         return self.predictions is not None and self.positives is not None
 
+    @property
+    def width(self) -> int:
+        """Candidates per query in the predictions (the longest row; 0 without predictions)."""
+        if self.predictions is None:
+            return 0
+        if isinstance(self.predictions, np.ndarray) and self.predictions.ndim == 2:
+            return int(self.predictions.shape[1])
+        return max((len(row) for row in self.predictions), default=0)
+
 
 def _paper_label(path: Path) -> tuple[str, str]:
     dataset = path.name[: -len("_recall.json")] if path.name.endswith("_recall.json") else path.stem

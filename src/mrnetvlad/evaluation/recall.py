@@ -142,6 +142,16 @@ def recall_from_ranks(
     return out
 
 
+def check_ns_within(width: int, ns: Sequence[int]) -> None:
+    """Raise :class:`MRNetVLADError` unless every N of ``ns`` fits rankings of ``width``
+    candidates (a Recall@N past them would be a lower bound shown as a value)."""
+    too_big = [int(n) for n in ns if int(n) > width]
+    if too_big:
+        raise MRNetVLADError(
+            f"predictions hold {width} candidates per query; cannot compute Recall@{max(too_big)}"
+        )
+
+
 def recall_at_n(
     predictions: np.ndarray | Sequence[Sequence[int]],
     positives: Sequence[np.ndarray | Sequence[int]],
@@ -159,12 +169,7 @@ def recall_at_n(
         no_positives: ``"miss"`` (default), ``"exclude"`` or ``"error"``; see module doc.
     """
     rows = _rows(predictions)
-    width = max((r.size for r in rows), default=0)
-    too_big = [int(n) for n in ns if int(n) > width]
-    if too_big:
-        raise MRNetVLADError(
-            f"predictions hold {width} candidates per query; cannot compute Recall@{too_big[0]}"
-        )
+    check_ns_within(max((r.size for r in rows), default=0), ns)
     ranks = first_correct_rank(rows, positives, db_group_size)
     has_pos = np.array([np.asarray(p).size > 0 for p in positives], dtype=bool)
     return recall_from_ranks(ranks, ns, has_pos, no_positives)

@@ -12,13 +12,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.intervals import (
     DEFAULT_CONFIDENCE,
     DEFAULT_N_BOOT,
     bootstrap_recall_intervals,
 )
-from mrnetvlad.evaluation.recall import DEFAULT_NS, first_correct_rank, recall_from_ranks
+from mrnetvlad.evaluation.recall import (
+    DEFAULT_NS,
+    check_ns_within,
+    first_correct_rank,
+    recall_from_ranks,
+)
 
 INTERVAL_METHOD = "percentile bootstrap over queries"
 
@@ -70,10 +74,7 @@ def score_ranking(
         else max((len(p) for p in predictions), default=0)
     )
     ns = [int(n) for n in ns]
-    if any(n > width for n in ns):
-        raise MRNetVLADError(
-            f"predictions hold {width} candidates per query; cannot compute Recall@{max(ns)}"
-        )
+    check_ns_within(width, ns)
     ranks = first_correct_rank(predictions, positives, db_group_size)
     recalls = recall_from_ranks(ranks, ns)
     intervals = bootstrap_recall_intervals(ranks, ns, n_boot, confidence, seed) if n_boot > 0 else {}

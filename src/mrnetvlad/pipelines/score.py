@@ -31,6 +31,7 @@ from mrnetvlad.evaluation.pr import DEFAULT_PR_RECALLS, ranking_pr
 from mrnetvlad.evaluation.reader import RunResults, load_all_results, load_results
 from mrnetvlad.evaluation.recall import (
     DEFAULT_NS,
+    check_ns_within,
     first_correct_rank,
     recall_from_ranks,
 )
@@ -109,14 +110,24 @@ def dataset_ground_truth(spec: str, radius: float | None) -> tuple[list[np.ndarr
     return ds.positives, [str(q) for q in ds.queries], ds.db_group_size
 
 
+def default_ns(run: RunResults) -> tuple[int, ...]:
+    """The N a run is scored at when none are asked for: those of :data:`DEFAULT_NS` its
+    predictions reach (as ``evaluate`` prints them), or that a recalls-only file holds."""
+    if run.has_predictions:
+        return ns_within(run.width)
+    return tuple(n for n in DEFAULT_NS if str(n) in run.recalls) or DEFAULT_NS
+
+
 def rescore(
-    run: RunResults, ns: Sequence[int] = DEFAULT_NS, n_boot: int = DEFAULT_N_BOOT, seed: int = 0
+    run: RunResults, ns: Sequence[int] | None = None, n_boot: int = DEFAULT_N_BOOT, seed: int = 0
 ) -> dict:
-    """Recompute recalls (and intervals) of a loaded run from its predictions.
+    """Recompute recalls (and intervals) of a loaded run from its predictions (``ns``: None
+    for :func:`default_ns`).
 
     Adds ``"stored_recalls"`` (the file's own values at the same N) and ``"matches_stored"``.
     Runs without predictions (recalls-only paper files) return their stored values.
     """
+    ns = default_ns(run) if ns is None else ns
     if not run.has_predictions:
         missing = [str(n) for n in ns if str(n) not in run.recalls]
         if missing:
@@ -159,11 +170,12 @@ def _doc_for_json(run: RunResults, scored: dict) -> dict:
 def recall_file(
     path: str | Path,
     json_out: str | Path | None = None,
-    ns: Sequence[int] = DEFAULT_NS,
+    ns: Sequence[int] | None = None,
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
 ) -> tuple[str, dict]:
-    """Score a results file (ours or the paper's); optionally write the scores as JSON.
+    """Score a results file (ours or the paper's; ``ns`` None: each run's :func:`default_ns`);
+    optionally write the scores as JSON.
 
     A multi-variant results file is scored variant by variant (``FILE#VARIANT`` picks one);
     the document is then ``{"runs": [...]}``. Returns ``(table_text, document)``.
@@ -209,14 +221,18 @@ def check_same_queries(a: RunResults, b: RunResults) -> None:
 def compare_runs(
     a: RunResults,
     b: RunResults,
-    ns: Sequence[int] = DEFAULT_NS,
+    ns: Sequence[int] | None = None,
     n_boot: int = DEFAULT_N_BOOT,
     confidence: float = DEFAULT_CONFIDENCE,
     seed: int = 0,
 ) -> dict:
     """Per-N difference A - B with a paired bootstrap interval and an exact McNemar test on
-    R@1. Refuses runs on different queries."""
+    R@1 (``ns`` None: those of :data:`DEFAULT_NS` both runs' predictions reach). Refuses runs
+    on different queries, and N past either run's candidates."""
     check_same_queries(a, b)
+    width = min(a.width, b.width)
+    ns = ns_within(width) if ns is None else ns
+    check_ns_within(width, ns)
     ra = first_correct_rank(a.predictions, a.positives, a.db_group_size)
     rb = first_correct_rank(b.predictions, b.positives, b.db_group_size)
     recall_a, recall_b = recall_from_ranks(ra, ns), recall_from_ranks(rb, ns)
@@ -235,7 +251,7 @@ def compare_files(
     path_a: str | Path,
     path_b: str | Path,
     json_out: str | Path | None = None,
-    ns: Sequence[int] = DEFAULT_NS,
+    ns: Sequence[int] | None = None,
     n_boot: int = DEFAULT_N_BOOT,
     seed: int = 0,
 ) -> tuple[str, dict]:
