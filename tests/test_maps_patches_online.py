@@ -41,6 +41,7 @@ def test_service_reranks_and_adds_with_patches(patch_map, tmp_path: Path) -> Non
             with pytest.raises(ServiceError) as err:
                 c.query(queries[:1], rerank=spec)
             assert err.value.status == status and err.value.field == "rerank" and msg in str(err.value), spec
+            assert "--rerank" not in str(err.value), spec  # the form field, not the CLI flag
         assert digest(m_dir) == before
         # /add on a map with patches: the image commits with its patches, and re-ranked queries find it
         new = tmp_path / "n02.png"

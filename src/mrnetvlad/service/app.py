@@ -107,7 +107,8 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
             try:
                 rerank_settings = query_settings(m, rerank)
             except MRNetVLADError as err:
-                raise ServiceError(400, "rerank", str(err)) from None
+                # the CLI's messages name its flag; here the field is the form's
+                raise ServiceError(400, "rerank", str(err).replace("--rerank", "rerank")) from None
             if rerank_settings.k > settings.max_rerank_k:
                 raise ServiceError(422, "rerank", f"rerank k: expected 1..{settings.max_rerank_k}, "
                                                   f"got {rerank_settings.k}")
