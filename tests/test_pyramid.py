@@ -68,3 +68,12 @@ def test_too_small_image_error_names_size_and_largest_factor():
     check_image_size(240, 320, parse_scales("1-10"), 16)  # fits
     assert largest_usable_factor(120, 160, 16) == 7 and largest_usable_factor(240, 320, 16) == 15
     assert largest_usable_factor(10, 10, 16) == 0
+
+
+@pytest.mark.parametrize("spec,need", [("gaussian:2", 124), ("gaussian:sqrt2", 125)])
+def test_too_small_for_a_gaussian_pyramid_says_the_size_it_needs(spec, need):
+    """A Gaussian pyramid always goes down to 1/8: no stride factor to suggest, only a size."""
+    with pytest.raises(MRNetVLADError) as err:
+        check_image_size(need - 1, 200, parse_scales(spec), 16)
+    assert f"needs >= {need} px per side" in str(err.value) and "stride factor" not in str(err.value)
+    check_image_size(need, need, parse_scales(spec), 16)  # the size it names fits

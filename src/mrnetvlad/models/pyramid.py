@@ -130,12 +130,18 @@ def check_image_size(height: int, width: int, spec: PyramidSpec, stride: int, so
     for level in range(spec.num_levels):
         h, w = level_size(height, width, spec, level)
         if h < stride or w < stride:
-            usable = largest_usable_factor(height, width, stride)
-            name = spec.factors[level] if spec.mode == "stride" else f"1/{1 / spec.relative_scales()[level]:.3g}"
+            if spec.mode == "stride":
+                name = spec.factors[level]
+                hint = (f"the largest usable stride factor at this size is "
+                        f"{largest_usable_factor(height, width, stride)}; use --resize to enlarge or fewer --scales")
+            else:  # a Gaussian pyramid always goes down to its lowest scale: only the size can change
+                name = f"1/{1 / spec.relative_scales()[level]:.3g}"
+                need = math.ceil((stride - 0.5) / spec.relative_scales()[-1])
+                hint = (f"{spec} goes down to {1 / spec.relative_scales()[-1]:.3g}x smaller, so it needs >= {need} px "
+                        "per side; use --resize to enlarge or a stride pyramid (--scales 1-L)")
             raise MRNetVLADError(
                 f"{source}: {width}x{height} is too small for pyramid level {name} (its feature map "
-                f"would be empty: levels need >= {stride} px per side); the largest usable "
-                f"stride factor at this size is {usable}; use --resize to enlarge or fewer --scales"
+                f"would be empty: levels need >= {stride} px per side); {hint}"
             )
 
 
