@@ -76,6 +76,8 @@ def test_changed_and_removed_images_are_not_kept_as_done(image_dir, tmp_path):
     fresh = tmp_path / "fresh.h5"  # what an extraction of the folder as it is now gives
     main(conf(vocabulary=str(vocab)), image_dir, fresh, progress=False)
     assert np.array_equal(read_descriptors(out, ["im0.png"]), read_descriptors(fresh, ["im0.png"]))
+    # the dropped descriptors' space is given back (HDF5 keeps a deleted group's bytes)
+    assert out.stat().st_size <= fresh.stat().st_size * 1.05, (out.stat().st_size, fresh.stat().st_size)
 
 
 def test_refuses_other_configuration(image_dir, tmp_path):

@@ -136,15 +136,14 @@ class PartWriter:
         for stale in self.out.parent.glob(f".{self.out.name}.{'?' * 8}.h5.tmp"):
             stale.unlink(missing_ok=True)
         with atomic_path(self.out, ".h5.tmp") as tmp:
-            if self.out.is_file():
+            if self.out.is_file() and drop:
+                copy_without(self.out, tmp, drop)
+            elif self.out.is_file():
                 shutil.copyfile(self.out, tmp)
             with h5py.File(tmp, "a") as fh:
                 fh.attrs[CONFIG_ATTR] = json.dumps(self.config, sort_keys=True)
                 if self.fingerprint is not None:
                     fh.attrs[FINGERPRINT_ATTR] = self.fingerprint
-                for name in drop:
-                    if name in fh:
-                        del fh[name]
                 for b in range(num_batches):
                     part = self.part_path(b)
                     if not part.is_file():
@@ -162,3 +161,19 @@ class PartWriter:
                             written += 1
         shutil.rmtree(self.dir, ignore_errors=True)
         return written
+
+
+def copy_without(src: Path, dst: Path, drop: set[str] | frozenset[str]) -> None:
+    """Copy the feature file ``src`` to a new ``dst`` without the descriptors named in ``drop``.
+
+    HDF5 never gives back the space of a deleted group, so deleting in a copy left the file as
+    large as before on every re-run that dropped images; copying what is kept compacts it."""
+    with h5py.File(src, "r") as fin, h5py.File(dst, "w") as fout:
+        fout.attrs.update(fin.attrs)
+
+        def keep(path: str, obj) -> None:
+            if isinstance(obj, h5py.Group) and DATASET in obj and path not in drop:
+                parent, _, leaf = path.rpartition("/")
+                fin.copy(obj, fout.require_group(parent) if parent else fout, name=leaf)
+
+        fin.visititems(keep)
