@@ -316,6 +316,12 @@ def _map_add_big_frame(w: World, d: Path) -> list[str]:
     return ["map", "add", str(m), str(d / "new"), "--metadata", str(d / "meta.csv")]
 
 
+def _map_metadata_unknown(w: World, d: Path) -> list[str]:
+    m = _build_map(w, d)
+    (d / "meta.csv").write_text("name,latitude\n00.png,51.5\n0O.png,51.6\n")  # a misspelt name: nothing changes
+    return ["map", "metadata", str(m), str(d / "meta.csv")]
+
+
 def _empty(folder: Path) -> Path:
     folder.mkdir(parents=True)
     return folder
@@ -426,6 +432,9 @@ CASES: list[Case] = [
          lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a file name ending in .json")),
     Case("map-metadata-range", "map add --metadata with a frame SQLite cannot store (a traceback before)",
          _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
+    Case("map-metadata-unknown", "map metadata with a CSV naming an image the map does not hold",
+         _map_metadata_unknown, ("meta.csv", "line 3", "'0O.png'", "not among the images of map"),
+         keep=_map_files("manifest.json", "meta.sqlite")),
     Case("results-dot", "evaluate --json . (no file name: a traceback before)",
          lambda w, d: _small_vprbench("--json", ".")(w, d), ("results file '.'", "a file name ending in .json")),
     Case("export-calibration-empty", "export --int8-calibration of a folder without images (refused before the .onnx is written)",

@@ -243,3 +243,24 @@ def test_query_files_of_one_name_from_two_folders_keep_apart(world, tmp_path: Pa
                  "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert [q["name"] for q in doc["queries"]] == ["a/x.png", "b/x.png"]
+
+
+def test_metadata_is_set_in_place_and_seen_by_an_open_map(world, tmp_path: Path, capsys) -> None:
+    """``map metadata``: the CSV's columns of the images it lists change (an empty cell clears
+    one), other fields and images stay; a map opened before (a service) sees it on refresh."""
+    m_dir = tmp_path / "map"
+    (tmp_path / "meta.csv").write_text("name,latitude,longitude,sequence\n000.png,10,20,a\n001.png,11,21,a\n")
+    build(world, m_dir, "--metadata", str(tmp_path / "meta.csv"))
+    served = open_map(m_dir)
+    (tmp_path / "fix.csv").write_text("name,latitude,frame\n000.png,12.5,5\n001.png,,6\n004.png,-1,7\n")
+    assert main(["map", "metadata", str(m_dir), str(tmp_path / "fix.csv")]) == 0
+    assert "set latitude, frame of 3 images" in capsys.readouterr().out
+    assert served.refresh() is True
+    rows = {r["name"]: r for r in served.rows()}
+    assert (rows["000.png"]["latitude"], rows["000.png"]["longitude"], rows["000.png"]["frame"]) == (12.5, 20.0, 5)
+    assert (rows["001.png"]["latitude"], rows["001.png"]["sequence"], rows["001.png"]["frame"]) == (None, "a", 6)
+    assert (rows["004.png"]["latitude"], rows["004.png"]["longitude"]) == (-1.0, None)
+    assert rows["002.png"]["latitude"] is None and served.count == 10
+    assert verify_map(m_dir)["images"] == 10
+    hit = served.match(served.describe([world["refs"] / "000.png"]), ["q"], 1)[0]["matches"][0]
+    assert hit["name"] == "000.png" and hit["latitude"] == 12.5 and hit["frame"] == 5

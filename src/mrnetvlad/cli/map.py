@@ -1,4 +1,4 @@
-"""``mrnetvlad map build|add|query|info|verify|remove|merge|threshold``."""
+"""``mrnetvlad map build|add|query|info|verify|remove|merge|threshold|metadata``."""
 
 from __future__ import annotations
 
@@ -111,6 +111,12 @@ def register(sub) -> None:
                    "(evaluate --sequence L --target-precision P reports one)")
     _sequence_args(t, "the threshold is on the best sequence score of these settings (map query --sequence L ...)")
     t.set_defaults(func=run_threshold)
+
+    e = cmds.add_parser("metadata", help="set the metadata of images already in a map from a CSV")
+    e.add_argument("map", type=Path, help="the map directory")
+    e.add_argument("csv", type=Path, help="CSV with a 'name' column and the fields to set (docs/maps.md); an empty "
+                   "cell clears that field, fields not in the header stay")
+    e.set_defaults(func=run_metadata)
 
 
 def _sequence_args(p, what: str) -> None:
@@ -238,4 +244,12 @@ def run_threshold(args) -> int:
     value = threshold(args.map, None if args.clear else (args.score if seq else args.similarity), seq)
     what = f"sequence threshold ({seq.resolved().method}, L={seq.length})" if seq else "threshold"
     print(f"map {args.map}: {what} {value}")
+    return 0
+
+
+def run_metadata(args) -> int:
+    from mrnetvlad.pipelines.maps import set_metadata
+
+    columns, n = set_metadata(args.map, args.csv)
+    print(f"map {args.map}: set {', '.join(columns)} of {n} images")
     return 0

@@ -25,8 +25,8 @@ from mrnetvlad.config import check_variant, to_dict
 from mrnetvlad.errors import Conflict, MRNetVLADError
 from mrnetvlad.io.modes import folder_mode, like_folder
 from mrnetvlad.maps.locks import file_lock
-from mrnetvlad.maps.map import Map, check_threshold
-from mrnetvlad.maps.metadata import FIELDS, check_name
+from mrnetvlad.maps.map import Map
+from mrnetvlad.maps.metadata import FIELDS, check_name, check_threshold
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.maps.patches import (
     PatchData,

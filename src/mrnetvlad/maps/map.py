@@ -24,7 +24,7 @@ from mrnetvlad.errors import Conflict, MRNetVLADError
 from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps.index import add_rows, index_is_due, load_index
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
-from mrnetvlad.maps.metadata import check_name, public_fields
+from mrnetvlad.maps.metadata import check_name, check_threshold, public_fields
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.models.precision import say_mixed_precision
 from mrnetvlad.retrieval.search import normalize_chunk, search_index
@@ -324,21 +324,13 @@ class Map:
             store.write_index_file(self.root, index_name, fidx)
         rows = [snap.rows[i] for i in keep]
         extra = {k: v for hook in REWRITE_HOOKS for k, v in hook(self, keep, gen).items()}
-        con = store.connect(self.root)
-        try:
-            con.execute("BEGIN IMMEDIATE")
+
+        def replace_rows(con: sqlite3.Connection) -> None:
             con.execute("DELETE FROM images")
             store.insert_rows(con, 0, [r["name"] for r in rows], rows)
-            store.write_state(con, count=len(rows), generation=gen, descriptors=desc_name, index=index_name,
-                              index_count=len(rows), threshold=threshold, **extra)
-            con.execute("COMMIT")
-        except sqlite3.DatabaseError as err:
-            raise store.db_error(self.root, err) from None
-        finally:
-            con.close()
-        new = self._load_snapshot()
-        with self._rw.write():
-            self._snap = new
+
+        self._commit(replace_rows, count=len(rows), descriptors=desc_name, index=index_name, index_count=len(rows),
+                     threshold=threshold, **extra)
         store.remove_stale(self.root, {desc_name, index_name or ""})
 
     def remove(self, names: Sequence[str]) -> int:
@@ -357,21 +349,33 @@ class Map:
         """Store (or clear, with None) the accept threshold on the best match's similarity."""
         check_threshold(similarity)
         with self.writer():
-            con = store.connect(self.root)
-            try:
-                con.execute("BEGIN IMMEDIATE")
-                store.write_state(con, threshold=None if similarity is None else float(similarity),
-                                  generation=self._snap.generation + 1)
-                con.execute("COMMIT")
-            finally:
-                con.close()
-            self.refresh()
+            self._commit(threshold=None if similarity is None else float(similarity))
 
+    def set_metadata(self, records: dict[str, dict], columns: Sequence[str]) -> int:
+        """Set ``columns`` of the named images' metadata to ``records[name]`` (a field it lacks is
+        cleared), all in one commit; an unknown name changes nothing. Returns how many changed."""
+        with self.writer():
+            have = {r["name"] for r in self._snap.rows}
+            missing = [n for n in records if n not in have]
+            if missing:
+                raise MRNetVLADError(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
+            self._commit(lambda con: store.update_rows(con, columns, records))
+        return len(records)
 
-def check_threshold(similarity: float | None) -> None:
-    """An accept threshold is a cosine similarity in [-1, 1] (None: no threshold)."""
-    if similarity is not None and not -1.0 <= float(similarity) <= 1.0:
-        raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {similarity}")
+    def _commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state) -> None:
+        """``change(con)`` and ``state`` as the next generation in one transaction, then loaded (inside :meth:`writer`)."""
+        con = store.connect(self.root)
+        try:
+            con.execute("BEGIN IMMEDIATE")
+            if change is not None:
+                change(con)
+            store.write_state(con, generation=self._snap.generation + 1, **state)
+            con.execute("COMMIT")
+        except sqlite3.DatabaseError as err:
+            raise store.db_error(self.root, err) from None
+        finally:
+            con.close()
+        self.refresh()
 
 
 def open_map(root: str | Path, device: str = "cpu", precision: str | None = None) -> Map:

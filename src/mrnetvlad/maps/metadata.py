@@ -29,6 +29,7 @@ import json
 import math
 import re
 import unicodedata
+from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -133,12 +134,25 @@ def public_fields(row: dict) -> dict:
     return out
 
 
+def check_threshold(similarity: float | None) -> None:
+    """An accept threshold is a cosine similarity in [-1, 1] (None: no threshold)."""
+    if similarity is not None and not -1.0 <= float(similarity) <= 1.0:
+        raise MRNetVLADError(f"threshold: expected a cosine similarity in [-1, 1], got {similarity}")
+
+
 def read_metadata_csv(path: Path, names: list[str]) -> list[dict]:
     """Metadata of ``names`` (in that order) from a CSV with a ``name`` column.
 
     Images the CSV does not list get no metadata; a CSV row naming no image is an error (a
     misspelt name would otherwise be dropped silently).
     """
+    by_name = read_metadata_table(path, names)[1]
+    return [by_name.get(n, {}) for n in names]
+
+
+def read_metadata_table(path: Path, names: Sequence[str], among: str = "the images given") -> tuple[list[str], dict[str, dict]]:
+    """The metadata columns a CSV with a ``name`` column gives (its header's fields) and the
+    checked fields of each image it lists, by name; a row naming none of ``names`` is an error."""
     path = Path(path)
     try:
         with open(path, newline="", encoding="utf-8") as fh:
@@ -159,9 +173,9 @@ def read_metadata_csv(path: Path, names: list[str]) -> list[dict]:
         if name in by_name:
             raise MRNetVLADError(f"metadata {path}: line {line} repeats name {name!r}")
         if name not in wanted:
-            raise MRNetVLADError(f"metadata {path}: line {line} names {name!r}, which is not among the images given")
+            raise MRNetVLADError(f"metadata {path}: line {line} names {name!r}, which is not among {among}")
         by_name[name] = clean_fields(row, f"metadata {path} line {line}")
-    return [by_name.get(n, {}) for n in names]
+    return [f for f in FIELDS if f in (reader.fieldnames or ())], by_name
 
 
 def parse_metadata_json(text: str | None, names: list[str], what: str = "metadata") -> tuple[list[str], list[dict]]:

@@ -184,6 +184,16 @@ def insert_rows(con: sqlite3.Connection, start: int, names: list[str], metadata:
                     [(start + i, n, *(m.get(k) for k in FIELDS)) for i, (n, m) in enumerate(zip(names, metadata))])
 
 
+def update_rows(con: sqlite3.Connection, columns: Sequence[str], records: dict[str, dict]) -> None:
+    """Set ``columns`` of the images named in ``records`` (None where a record lacks one), inside
+    the caller's transaction."""
+    if not columns:
+        return
+    sets = ", ".join(f"{c} = ?" for c in columns)
+    con.executemany(f"UPDATE images SET {sets} WHERE name = ?",
+                    [(*(r.get(c) for c in columns), name) for name, r in records.items()])
+
+
 # -- descriptors and index -----------------------------------------------------------------------
 def descriptor_file(dtype: str, generation: int) -> str:
     return f"descriptors.{generation}.{DTYPES[dtype][1]}"

@@ -32,7 +32,7 @@ from mrnetvlad.maps import (
     verify_map,
 )
 from mrnetvlad.maps.build import check_map_settings, check_new_map
-from mrnetvlad.maps.metadata import read_metadata_csv
+from mrnetvlad.maps.metadata import FIELDS, read_metadata_csv, read_metadata_table
 from mrnetvlad.maps.patches import add_with_patches, has_patches
 from mrnetvlad.maps.sequence import (
     SequenceSettings,
@@ -338,6 +338,19 @@ def remove(map_path: Path, names: Sequence[str]) -> int:
     if not names:
         raise MRNetVLADError("map remove: give at least one name")
     return open_map(map_path).remove(list(names))
+
+
+def set_metadata(map_path: Path, csv_path: Path) -> tuple[list[str], int]:
+    """``map metadata``: set the metadata of images already in the map from a CSV with a ``name``
+    column (the fields in its header; an empty cell clears one; other fields stay). Returns the
+    fields set and how many images changed."""
+    m = open_map(map_path)
+    columns, records = read_metadata_table(Path(csv_path), m.names(), among=f"the images of map {map_path}")
+    if not columns:
+        raise MRNetVLADError(f"metadata {csv_path}: no metadata column beside 'name' (expected any of {', '.join(FIELDS)})")
+    if not records:
+        raise MRNetVLADError(f"metadata {csv_path}: lists no image")
+    return columns, m.set_metadata(records, columns)
 
 
 def threshold(map_path: Path, similarity: float | None, sequence: SequenceSettings | None = None) -> float | None:
