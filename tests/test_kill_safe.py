@@ -120,6 +120,25 @@ def test_stale_parts_of_a_changed_folder_are_redone(tmp_path: Path) -> None:
     assert not writer.done(0, ["a.png", "c.png"])
 
 
+@pytest.mark.parametrize("name", ["f[1].h5", "x" * 220 + ".h5"])
+def test_assembly_removes_the_temporary_file_a_killed_one_left(tmp_path: Path, name: str) -> None:
+    """The next assembly removes a killed one's temporary h5 (SIGKILL skips its cleanup), also for
+    a name with glob characters and one long enough to get a shortened temporary name (both were
+    left for ever), and never another output's."""
+    from mrnetvlad.io import temp_prefix
+    from mrnetvlad.io.feature_parts import PartWriter
+
+    out = tmp_path / name
+    stale = tmp_path / f"{temp_prefix(out)}abcd1234.h5.tmp"
+    other = tmp_path / f"{temp_prefix(tmp_path / ('b' + name))}abcd1234.h5.tmp"
+    stale.write_bytes(b"killed")
+    other.write_bytes(b"another output's")
+    writer = PartWriter(out, {"a": 1})
+    writer.write(0, ["a.png"], np.zeros((1, 4), np.float32))
+    assert writer.finalise(1) == 1
+    assert not stale.exists() and other.exists() and out.is_file()
+
+
 def test_checkpoint_write_interrupted_keeps_previous(tmp_path: Path, monkeypatch) -> None:
     """torch.save failing halfway (disk full, kill) never replaces the good checkpoint."""
     from mrnetvlad.models import checkpoint as ckmod

@@ -47,6 +47,14 @@ def check_writable_dir(path: Path, what: str = "output", folder: bool = False) -
         raise MRNetVLADError(f"{what} {path}: cannot write in {existing} ({reason})") from None
 
 
+def temp_prefix(path: Path) -> str:
+    """How :func:`atomic_path`'s temporary files for ``path`` begin (8 random characters and the
+    suffix follow). A name near NAME_MAX (255 bytes) gets a shorter one: `.NAME.XXXXXXXX.tmp` was
+    too long."""
+    name = path.name if len(path.name.encode()) <= 200 else path.name.encode()[:200].decode(errors="ignore")
+    return f".{name}."
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success it replaces ``path``.
@@ -61,9 +69,7 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
     path = Path(path)
     try:
         made = make_folders(path.parent)
-        # a name near NAME_MAX (255 bytes) has a shorter temporary one: `.NAME.XXXXXXXX.tmp` was too long
-        stem = path.name if len(path.name.encode()) <= 200 else path.name.encode()[:200].decode(errors="ignore")
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{stem}.", suffix=suffix or ".tmp")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=suffix or ".tmp")
         os.close(fd)
     except OSError as err:
         raise MRNetVLADError(f"output {path}: cannot write in {path.parent} ({err.strerror})") from None

@@ -15,6 +15,7 @@ instead of keeping their old descriptors as done, and drops those no longer in t
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import shutil
@@ -25,7 +26,7 @@ import h5py
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path
+from mrnetvlad.io import atomic_path, temp_prefix
 from mrnetvlad.io.features import (
     CONFIG_ATTR,
     DATASET,
@@ -133,7 +134,7 @@ class PartWriter:
         written = 0
         # Temporary files of an earlier assembly that was killed (SIGKILL skips their cleanup);
         # mkstemp's 8 random characters, so that another output's (`OUT.b.h5`) are not taken.
-        for stale in self.out.parent.glob(f".{self.out.name}.{'?' * 8}.h5.tmp"):
+        for stale in self.out.parent.glob(f"{glob.escape(temp_prefix(self.out))}{'?' * 8}.h5.tmp"):
             stale.unlink(missing_ok=True)
         with atomic_path(self.out, ".h5.tmp") as tmp:
             if self.out.is_file() and drop:
