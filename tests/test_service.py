@@ -147,3 +147,31 @@ def test_add_then_query_finds_it(served) -> None:
     assert c.health()["images"] == 11 and c.stats()["images"] == 11  # seen without a query first
     assert main(["map", "remove", str(served["map"]), "sub/renamed.png"]) == 0  # its kept upload goes too
     assert not (served["map"] / "uploads" / "sub").exists() and c.health()["images"] == 10
+
+
+def test_metadata_changes_in_place_all_or_none(served) -> None:
+    """POST /metadata sets the given fields of named images (null clears one, others stay); a name
+    the map does not hold is 404 and changes nothing; `map metadata` of another process is seen."""
+    c, m_dir = served["client"], served["map"]
+    q = served["refs"][:2]
+    assert c.set_metadata([{"name": "000.png", "latitude": 35.5, "sequence": "day"},
+                           {"name": "001.png", "frame": 3}]) == {"changed": 2, "images": c.health()["images"]}
+    first = [h["matches"][0] for h in c.query(q, top_k=1)["queries"]]
+    assert (first[0]["name"], first[0]["latitude"], first[0]["sequence"]) == ("000.png", 35.5, "day")
+    assert (first[1]["name"], first[1]["frame"]) == ("001.png", 3)
+    assert c.set_metadata([{"name": "000.png", "latitude": None}])["changed"] == 1
+    hit = c.query(q[:1], top_k=1)["queries"][0]["matches"][0]
+    assert "latitude" not in hit and hit["sequence"] == "day"
+    before = digest(m_dir)
+    for records, status, msg in [([{"name": "000.png", "frame": 1}, {"name": "nope.png", "frame": 2}], 404, "'nope.png'"),
+                                 ([{"name": "000.png", "colour": "red"}], 400, "unknown field 'colour'"),
+                                 ([{"name": "000.png"}], 400, "no field to set"),
+                                 ([{"name": "000.png", "latitude": 91}], 400, "out of range"), ([], 400, "JSON list")]:
+        with pytest.raises(ServiceError) as err:
+            c.set_metadata(records)
+        assert (err.value.status, err.value.field) == (status, "metadata") and msg in err.value.error, records
+    assert digest(m_dir) == before
+    csv = served["root"] / "fix.csv"
+    csv.write_text("name,sequence\n000.png,night\n")
+    assert main(["map", "metadata", str(m_dir), str(csv)]) == 0  # another process
+    assert c.query(q[:1], top_k=1)["queries"][0]["matches"][0]["sequence"] == "night"

@@ -5,6 +5,7 @@
 >>> c.health()                                   # {"status": "ok", "images": 111}
 >>> doc = c.query(["q1.jpg", "q2.jpg"], top_k=5)  # {"queries": [{"name", "matches", "accepted"}, ...], ...}
 >>> c.add(["new.jpg"], metadata=[{"sequence": "run2", "frame": 7}])   # {"added": 1, "images": 112}
+>>> c.set_metadata([{"name": "new.jpg", "latitude": 35.68, "longitude": 139.76}])  # {"changed": 1, ...}
 """
 
 from __future__ import annotations
@@ -85,3 +86,9 @@ class Client:
         fields = {} if metadata is None else {"metadata": json.dumps(list(metadata))}
         body, kind = encode_multipart(images, fields)
         return self._request("/add", body, kind)
+
+    def set_metadata(self, records: Sequence[dict]) -> dict:
+        """Change the metadata of images in the map: one dict per image, its ``name`` and the
+        fields to set (None clears one; fields not given stay). All or none."""
+        body, kind = encode_multipart([], {"metadata": json.dumps(list(records))})
+        return self._request("/metadata", body, kind)

@@ -41,6 +41,13 @@ class Conflict(MRNetVLADError):
     status = 409
 
 
+class NotFound(MRNetVLADError):
+    """It names something that is not there: an image name the map does not hold (the service
+    answers 404)."""
+
+    status = 404
+
+
 class NotPermitted(MRNetVLADError):
     """This user may not change it: another user's files, or read-only storage (the service
     answers 403)."""

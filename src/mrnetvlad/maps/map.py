@@ -20,7 +20,7 @@ import numpy as np
 
 import mrnetvlad.maps.store as store
 from mrnetvlad.describe import describe_paths
-from mrnetvlad.errors import Conflict, MRNetVLADError
+from mrnetvlad.errors import Conflict, MRNetVLADError, NotFound
 from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps.index import add_rows, index_is_due, load_index
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
@@ -351,15 +351,15 @@ class Map:
         with self.writer():
             self._commit(threshold=None if similarity is None else float(similarity))
 
-    def set_metadata(self, records: dict[str, dict], columns: Sequence[str]) -> int:
-        """Set ``columns`` of the named images' metadata to ``records[name]`` (a field it lacks is
-        cleared), all in one commit; an unknown name changes nothing. Returns how many changed."""
+    def set_metadata(self, records: dict[str, dict]) -> int:
+        """Set the metadata fields of each record (by image name; None clears a field, fields it
+        lacks stay), all in one commit; an unknown name changes nothing. Returns how many changed."""
         with self.writer():
             have = {r["name"] for r in self._snap.rows}
             missing = [n for n in records if n not in have]
             if missing:
-                raise MRNetVLADError(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
-            self._commit(lambda con: store.update_rows(con, columns, records))
+                raise NotFound(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
+            self._commit(lambda con: store.update_rows(con, records))
         return len(records)
 
     def _commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state) -> None:

@@ -197,3 +197,25 @@ def parse_metadata_json(text: str | None, names: list[str], what: str = "metadat
         records.append(clean_fields(record, where))
         out_names.append(check_name(record.get("name", name), f"{where}.name"))
     return out_names, records
+
+
+def parse_metadata_updates(text: str | None, what: str = "metadata") -> dict[str, dict]:
+    """Metadata changes from a JSON list of objects, each with the ``name`` of an image and the
+    fields to set (null clears one; fields it does not give stay): ``{name: {field: value}}``."""
+    try:
+        data = json.loads(text or "")
+    except ValueError as err:
+        raise MRNetVLADError(f"{what}: not valid JSON ({err})") from None
+    if not isinstance(data, list) or not data:
+        raise MRNetVLADError(f"{what}: expected a JSON list of objects, each with a name and the fields to set")
+    out: dict[str, dict] = {}
+    for i, record in enumerate(data):
+        where = f"{what}[{i}]"
+        fields = clean_fields(record, where)  # also refuses a non-object and unknown fields
+        name = check_name(record.get("name"), f"{where}.name")
+        if name in out:
+            raise MRNetVLADError(f"{where}.name: {name!r} is given twice")
+        if not set(record) - {"name"}:
+            raise MRNetVLADError(f"{where}: no field to set beside name (expected any of {', '.join(FIELDS)})")
+        out[name] = {k: fields.get(k) for k in FIELDS if k in record}
+    return out

@@ -184,14 +184,16 @@ def insert_rows(con: sqlite3.Connection, start: int, names: list[str], metadata:
                     [(start + i, n, *(m.get(k) for k in FIELDS)) for i, (n, m) in enumerate(zip(names, metadata))])
 
 
-def update_rows(con: sqlite3.Connection, columns: Sequence[str], records: dict[str, dict]) -> None:
-    """Set ``columns`` of the images named in ``records`` (None where a record lacks one), inside
-    the caller's transaction."""
-    if not columns:
-        return
-    sets = ", ".join(f"{c} = ?" for c in columns)
-    con.executemany(f"UPDATE images SET {sets} WHERE name = ?",
-                    [(*(r.get(c) for c in columns), name) for name, r in records.items()])
+def update_rows(con: sqlite3.Connection, records: dict[str, dict]) -> None:
+    """Set the metadata fields each record of ``records`` (by image name) has, None clearing one,
+    inside the caller's transaction (field names: :data:`FIELDS`, checked by the caller)."""
+    by_fields: dict[tuple[str, ...], list[tuple]] = {}
+    for name, record in records.items():
+        keys = tuple(k for k in FIELDS if k in record)
+        by_fields.setdefault(keys, []).append((*(record[k] for k in keys), name))
+    for keys, rows in by_fields.items():
+        if keys:
+            con.executemany(f"UPDATE images SET {', '.join(f'{k} = ?' for k in keys)} WHERE name = ?", rows)
 
 
 # -- descriptors and index -----------------------------------------------------------------------

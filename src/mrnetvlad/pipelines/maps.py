@@ -350,7 +350,7 @@ def set_metadata(map_path: Path, csv_path: Path) -> tuple[list[str], int]:
         raise MRNetVLADError(f"metadata {csv_path}: no metadata column beside 'name' (expected any of {', '.join(FIELDS)})")
     if not records:
         raise MRNetVLADError(f"metadata {csv_path}: lists no image")
-    return columns, m.set_metadata(records, columns)
+    return columns, m.set_metadata({name: {c: fields.get(c) for c in columns} for name, fields in records.items()})
 
 
 def threshold(map_path: Path, similarity: float | None, sequence: SequenceSettings | None = None) -> float | None:

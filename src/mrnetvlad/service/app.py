@@ -1,4 +1,4 @@
-"""The FastAPI app over one map: /health, /query, /add, /stats, the page and its thumbnails.
+"""The FastAPI app over one map: /health, /query, /add, /metadata, /stats, the page and its thumbnails.
 
 The map (and its model) is opened once. Queries run concurrently (FastAPI runs these handlers
 in its thread pool); adds are one at a time (the map's writer thread lock and file lock). Both
@@ -24,7 +24,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.maps import Map, map_info, store
-from mrnetvlad.maps.metadata import check_name, parse_metadata_json
+from mrnetvlad.maps.metadata import check_name, parse_metadata_json, parse_metadata_updates
 from mrnetvlad.pipelines.map_patches import query_settings
 from mrnetvlad.pipelines.maps import add_images, match_document
 from mrnetvlad.service.uploads import (
@@ -147,6 +147,17 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
             store.keep_uploads(m.root, [(name, f.path) for name, f in zip(names, files, strict=True)])
         latencies.record("add", time.perf_counter() - start, len(files))
         return {"added": added, "images": m.count}
+
+    @app.post("/metadata")
+    def metadata(metadata: Annotated[str | None, Form()] = None) -> dict:
+        """Change the metadata of images in the map: ``metadata`` a JSON list of objects, each
+        with a ``name`` and the fields to set (null clears one), all or none."""
+        try:
+            records = parse_metadata_updates(metadata)
+            changed = m.set_metadata(records)
+        except MRNetVLADError as err:
+            raise ServiceError(err.status, "metadata", str(err)) from None  # 404 a name not in the map
+        return {"changed": changed, "images": m.count}
 
     @app.get("/stats")
     def stats() -> dict:
