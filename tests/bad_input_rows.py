@@ -316,6 +316,11 @@ def _map_add_big_frame(w: World, d: Path) -> list[str]:
     return ["map", "add", str(m), str(d / "new"), "--metadata", str(d / "meta.csv")]
 
 
+def _results_fifo(w: World, d: Path) -> list[str]:
+    os.mkfifo(d / "run.json")  # renaming over it replaced it (so was `--out /dev/stdout`)
+    return _small_vprbench("--json", str(d / "run.json"))(w, d)
+
+
 def _map_metadata_unknown(w: World, d: Path) -> list[str]:
     m = _build_map(w, d)
     (d / "meta.csv").write_text("name,latitude\n00.png,51.5\n0O.png,51.6\n")  # a misspelt name: nothing changes
@@ -432,6 +437,8 @@ CASES: list[Case] = [
          lambda w, d: _small_vprbench("--json", str(d / "run.txt"))(w, d), ("run.txt", "expected a file name ending in .json")),
     Case("map-metadata-range", "map add --metadata with a frame SQLite cannot store (a traceback before)",
          _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
+    Case("output-fifo", "evaluate --json naming a FIFO (the results replaced it; --out /dev/stdout replaced the link)",
+         _results_fifo, ("run.json", "is a FIFO, not a regular file")),
     Case("map-metadata-unknown", "map metadata with a CSV naming an image the map does not hold",
          _map_metadata_unknown, ("meta.csv", "line 3", "'0O.png'", "not among the images of map"),
          keep=_map_files("manifest.json", "meta.sqlite")),

@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import os
+import stat
 from pathlib import Path
 
 import h5py
@@ -335,6 +336,24 @@ def test_files_respect_the_umask(umask, mode, places, tmp_path):
         os.umask(old)
     for name in ("a.txt", "b.json", "c.h5", "d.npz", "e.h5", "e.h5.vocabulary.npz"):
         assert (tmp_path / name).stat().st_mode & 0o777 == mode, name
+
+
+def test_writes_go_through_symlinks_and_refuse_special_files(tmp_path):
+    """An output that is a symlink keeps the link and replaces the file it points to (the rename
+    replaced the link itself); a FIFO or a device is refused and left as it is."""
+    (tmp_path / "real").mkdir()
+    (tmp_path / "real" / "p.txt").write_text("old\n")
+    (tmp_path / "link.txt").symlink_to("real/p.txt")
+    (tmp_path / "dangling.txt").symlink_to("made/x.txt")
+    atomic_write_text(tmp_path / "link.txt", "new\n")
+    atomic_write_text(tmp_path / "dangling.txt", "d\n")
+    assert (tmp_path / "link.txt").is_symlink() and (tmp_path / "real" / "p.txt").read_text() == "new\n"
+    assert (tmp_path / "dangling.txt").is_symlink() and (tmp_path / "made" / "x.txt").read_text() == "d\n"
+    os.mkfifo(tmp_path / "fifo")
+    for path, kind in ((tmp_path / "fifo", "a FIFO"), (Path("/dev/null"), "a character device")):
+        with pytest.raises(MRNetVLADError, match=f"is {kind}, not a regular file"):
+            atomic_write_text(path, "x")
+    assert stat.S_ISFIFO(os.stat(tmp_path / "fifo").st_mode) and stat.S_ISCHR(os.stat("/dev/null").st_mode)
 
 
 def test_cluster_records_its_precision_and_seeds_like_evaluate(places, tmp_path, caplog):

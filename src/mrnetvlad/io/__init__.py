@@ -14,6 +14,7 @@ import contextlib
 import errno
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,6 +34,8 @@ def check_writable_dir(path: Path, what: str = "output", folder: bool = False) -
     path = Path(path)
     if not folder and path.is_dir():  # else the work is done, then the final rename fails
         raise MRNetVLADError(f"{what} {path}: is a folder; give a file name (e.g. {path / 'NAME'})")
+    if not folder:
+        path = write_target(path, what)
     existing = path if folder else path.parent
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
@@ -45,6 +48,25 @@ def check_writable_dir(path: Path, what: str = "output", folder: bool = False) -
     except OSError as err:
         reason = "a file is in the way of the folder" if isinstance(err, (FileExistsError, NotADirectoryError)) else err.strerror
         raise MRNetVLADError(f"{what} {path}: cannot write in {existing} ({reason})") from None
+
+
+_SPECIAL = {stat.S_IFIFO: "a FIFO", stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device",
+            stat.S_IFSOCK: "a socket"}
+
+
+def write_target(path: Path, what: str = "output") -> Path:
+    """The file a write to ``path`` replaces: the file a symlink points to (the link stays, as
+    ``open()`` would keep it), refusing a FIFO, a device or a socket (renaming over one replaced
+    it: ``--out /dev/stdout`` as root replaced the machine's ``/dev/stdout`` link)."""
+    path = Path(path)
+    try:
+        kind = _SPECIAL.get(stat.S_IFMT(os.stat(path).st_mode))
+    except OSError:  # not there (yet), or a dangling link: its target is made
+        kind = None
+    if kind:
+        raise MRNetVLADError(f"{what} {path}: is {kind}, not a regular file; give a file name (atomic writes "
+                             "replace the file they write)")
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
 def temp_prefix(path: Path) -> str:
@@ -66,7 +88,7 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
     written once (a vocabulary cache): the temporary file is hard-linked to ``path``, and
     ``FileExistsError`` is raised when another process made ``path`` in the meantime (where the
     file system has no hard links: replaced unless it exists)."""
-    path = Path(path)
+    path = write_target(Path(path))
     try:
         made = make_folders(path.parent)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=suffix or ".tmp")
