@@ -3,6 +3,7 @@ the paper's files."""
 
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
@@ -70,7 +71,8 @@ def test_evaluate_file_reloads(tmp_path):
     assert doc["num_queries"] == 40 and doc["predictions_file"] == "run.BR.predictions.npz"
     assert doc["config"]["bootstrap"] == 300 and doc["config"]["dataset"] == "toy"
     assert set(doc) == {"format", "version", "dataset", "variant", "method", "recalls", "intervals", "num_queries",
-                        "num_database", "descriptor_dim", "fingerprint", "index", "predictions_file", "config",
+                        "num_database", "descriptor_dim", "fingerprint", "index", "predictions_file",
+                        "predictions_sha256", "config",
                         "auc_pr", "recall_at_100_precision", "precision_at_recall", "pr_curve"}
     run = load_results(out)
     assert run.source == "mrnetvlad" and run.has_predictions and run.version == 1
@@ -226,6 +228,45 @@ def test_default_ns_are_those_the_predictions_reach(tmp_path, capsys):
     for argv in (["recall", str(a)], ["compare", str(a), str(b)]):
         assert main([*argv, "--ns", "1,20", "--bootstrap", "10"]) == 2
         assert "hold 10 candidates per query; cannot compute Recall@20" in capsys.readouterr().err
+
+
+def test_predictions_of_another_run_or_broken_are_one_line(tmp_path, capsys):
+    """A predictions file replaced by another run's (copied over, or a second run to the same --json)
+    was scored as this run's (recall said DIFFERS, exit 0; compare and export took it); a broken one
+    was a traceback; kapture's score column was written as 0.000000 when no similarities were kept."""
+    ds = _dataset()
+    a = _evaluate(tmp_path / "a.json", ds, _predictions(ds, 0.7, 3))
+    b = _evaluate(tmp_path / "b.json", ds, _predictions(ds, 0.4, 4))
+    npz = tmp_path / "a.BR.predictions.npz"
+    good = npz.read_bytes()
+    capsys.readouterr()
+
+    def refused(argv, *msg):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "Traceback" not in err and all(m in err for m in msg), err
+
+    npz.write_bytes((tmp_path / "b.BR.predictions.npz").read_bytes())
+    for argv in (["recall", str(a)], ["compare", str(a), str(b), "--bootstrap", "10"],
+                 ["export-predictions", str(a), "--out", str(tmp_path / "p.txt")]):
+        refused(argv, str(npz), "is not the one", "a.json")
+    npz.write_bytes(good[:1000])
+    doc = json.loads(a.read_text())
+    del doc["predictions_sha256"]  # a file of an earlier release: no digest, still read with care
+    a.write_text(json.dumps(doc))
+    refused(["recall", str(a)], str(npz), "cannot read")
+    arrays = dict(np.load(io.BytesIO(good)))
+    arrays["indices"] = np.where(arrays["indices"] == 0, np.nan, arrays["indices"])
+    with open(npz, "wb") as fh:
+        np.savez(fh, **arrays)
+    refused(["export-predictions", str(a), "--out", str(tmp_path / "p.txt")], "'indices' must be", "integer")
+    arrays = dict(np.load(io.BytesIO(good)))
+    del arrays["similarities"]
+    with open(npz, "wb") as fh:
+        np.savez(fh, **arrays)
+    refused(["export-predictions", str(a), "--format", "kapture", "--out", str(tmp_path / "k.txt")], "no similarities")
+    assert main(["export-predictions", str(a), "--format", "hloc", "--out", str(tmp_path / "h.txt")]) == 0
+    assert not (tmp_path / "p.txt").exists() and not (tmp_path / "k.txt").exists()
 
 
 def test_cli_evaluate_then_recall_and_compare(tmp_path, capsys):

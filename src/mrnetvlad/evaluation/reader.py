@@ -16,7 +16,10 @@ no dataset itself.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,23 +127,32 @@ def _load_paper(path: Path, doc: dict) -> RunResults:
     )
 
 
-def load_predictions(path: str | Path) -> dict:
-    """Arrays of a predictions ``.npz`` (``positives`` rebuilt as a list), no pickle allowed.
+def load_predictions(path: str | Path, sha256: str | None = None, results: Path | None = None) -> dict:
+    """Arrays of a predictions ``.npz`` (``positives`` rebuilt as a list), no pickle allowed;
+    ``sha256``: the digest the ``results`` file recorded for it (another file is refused).
 
     Older files name ``indices`` ``predictions`` and ``query_names`` ``queries``; both are read.
     """
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        raw = path.read_bytes()
+        if sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
+            raise MRNetVLADError(f"predictions file {path}: is not the one {results} was written with (its SHA-256 "
+                                 "differs: another run's, or a second run wrote it meanwhile); run evaluate again")
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError as err:
         raise MRNetVLADError(f"predictions file {path}: not found") from err
-    except (OSError, ValueError) as err:
-        raise MRNetVLADError(f"predictions file {path}: cannot read ({err})") from err
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise MRNetVLADError(f"predictions file {path}: cannot read ({err or type(err).__name__})") from None
     if "indices" not in data and "predictions" in data:
         data["indices"] = data.pop("predictions")
     if "indices" not in data:
         raise MRNetVLADError(f"predictions file {path}: no 'indices' (or 'predictions') array")
+    ind = data["indices"]
+    if ind.ndim != 2 or not np.issubdtype(ind.dtype, np.integer):
+        raise MRNetVLADError(f"predictions file {path}: 'indices' must be a (queries, k) array of integer database "
+                             f"indices, got {ind.dtype} of shape {ind.shape}")
     if "query_names" not in data and "queries" in data:
         data["query_names"] = data.pop("queries")
     if "positives_flat" in data:
@@ -190,7 +202,7 @@ def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
         return run
     pf = Path(ref)
     pf = pf if pf.is_absolute() else path.parent / pf
-    data = load_predictions(pf)
+    data = load_predictions(pf, doc.get("predictions_sha256"), path)
     run.predictions = data["indices"]
     run.similarities = data.get("similarities")
     run.db_group_size = int(data.get("db_group_size", 1))

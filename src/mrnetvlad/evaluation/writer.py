@@ -9,6 +9,7 @@ documented in ``docs/results.md``. One variant's scores are one *entry*
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -72,6 +73,17 @@ def write_predictions(
     return Path(path)
 
 
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (hex): results record their predictions file's, so that a
+    predictions file of another run (copied over, or written by a second run to the same
+    ``--json`` meanwhile) is refused instead of scored."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def variant_entry(
     *,
     dataset: str,
@@ -88,6 +100,7 @@ def variant_entry(
     fingerprint: str | None = None,
     rerank: dict | None = None,
     pr: dict | None = None,
+    predictions_sha256: str | None = None,
 ) -> dict:
     """The results entry of one variant (the keys of ``docs/results.md``, in that order).
 
@@ -99,6 +112,7 @@ def variant_entry(
     ``global_predictions_file``, ``rerank`` (settings and costs), placed before ``config``.
     ``pr``: the precision-recall fields placed after
     ``intervals`` (``evaluation.pr.pr_summary``: ``auc_pr``, ``recall_at_100_precision``, ...).
+    ``predictions_sha256``: the predictions file's :func:`file_sha256`, checked when it is read.
     """
     entry = {
         "dataset": str(dataset),
@@ -114,6 +128,8 @@ def variant_entry(
         "index": index,
         "predictions_file": predictions_file,
     }
+    if predictions_sha256 is not None:
+        entry["predictions_sha256"] = predictions_sha256
     if rerank is not None:
         entry.update(rerank_fields(**rerank))
     entry["config"] = config

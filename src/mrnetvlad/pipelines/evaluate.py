@@ -163,6 +163,7 @@ def variant_results(run: VariantRun, dataset: Dataset, predictions_file: Path | 
         descriptor_dim=run.dim, index=run.index_info,
         predictions_file=predictions_file.name if predictions_file else None, config={**to_dict(conf), **extra},
         fingerprint=fingerprint, rerank=rerank, pr=run.pr,
+        predictions_sha256=writer.file_sha256(predictions_file) if predictions_file else None,
     )
 
 

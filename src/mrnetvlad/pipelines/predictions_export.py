@@ -26,12 +26,15 @@ def _ranking_rows(path: Path, doc: dict) -> list[list[PairRow]]:
         raise MRNetVLADError(f"{path}: not a valid {RANKING_FORMAT} file ({type(err).__name__}: {err})") from None
 
 
-def _results_rows(spec: str | Path) -> list[list[PairRow]]:
+def _results_rows(spec: str | Path, with_score: bool = False) -> list[list[PairRow]]:
     run = load_results(spec)
     if run.predictions is None or run.query_names is None or run.database_names is None:
         raise MRNetVLADError(f"{run.path}: its predictions carry no image names (a paper file, or written without "
                              "them); re-run `mrnetvlad evaluate` to export it")
     sims = run.similarities
+    if with_score and sims is None:  # every score was written as 0.000000
+        raise MRNetVLADError(f"{run.path}: its predictions hold no similarities, which this format's score column "
+                             "needs; export it as hloc or patchnetvlad (no score), or re-run `mrnetvlad evaluate`")
     rows = []
     for i, (name, preds) in enumerate(zip(run.query_names, run.predictions, strict=True)):
         row = []
@@ -46,9 +49,10 @@ def _results_rows(spec: str | Path) -> list[list[PairRow]]:
     return rows
 
 
-def load_ranked_pairs(spec: str | Path) -> list[list[PairRow]]:
+def load_ranked_pairs(spec: str | Path, with_score: bool = False) -> list[list[PairRow]]:
     """Per query, its ranked ``(query, database, similarity)`` rows from ``spec``: a
-    ``rank`` predictions.json, or a results file of ours (``FILE#VARIANT`` picks a variant)."""
+    ``rank`` predictions.json, or a results file of ours (``FILE#VARIANT`` picks a variant);
+    ``with_score``: the similarities are needed (refused when the file has none)."""
     path, _ = split_variant(spec)
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -56,17 +60,17 @@ def load_ranked_pairs(spec: str | Path) -> list[list[PairRow]]:
         doc = None  # the results reader says what is wrong with it
     if isinstance(doc, dict) and doc.get("format") == RANKING_FORMAT:
         return _ranking_rows(path, doc)
-    return _results_rows(spec)
+    return _results_rows(spec, with_score)
 
 
 def main(spec: str | Path, out: Path, fmt: str = "hloc", top_k: int | None = None, root: str | None = None) -> dict:
     """Write the predictions of ``spec`` to ``out`` in ``fmt``; ``top_k`` keeps that many per
     query (default all stored). Returns a summary (``num_queries``, ``num_pairs``, ``out``)."""
-    pair_format(fmt)
+    form = pair_format(fmt)
     if top_k is not None and int(top_k) < 1:
         raise MRNetVLADError(f"top_k: expected >= 1, got {top_k}")
     check_writable_dir(Path(out), "pairs file")
-    per_query = load_ranked_pairs(spec)
+    per_query = load_ranked_pairs(spec, form.with_score)
     rows = [r for q in per_query for r in (q if top_k is None else q[: int(top_k)])]
     if root:
         base = str(root).rstrip("/") + "/"
