@@ -26,3 +26,21 @@ def test_a_refused_training_leaves_no_folder(tmp_path):
     with pytest.raises(MRNetVLADError):
         train_pipeline.main(conf, tmp_path / "new" / "run", progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_finished_run_is_not_replaced_and_datasets_are_recorded_absolute(tmp_path, monkeypatch):
+    """`train --out R` over R's finished run replaced its checkpoints and history; and the training
+    dataset was recorded as given, so `fit-pca` and `--resume` from another folder read other images."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "last.pth").write_bytes(b"a finished run")
+    conf = tiny_train_config(train=False, dataset="traverses:q,db,0")
+    with pytest.raises(MRNetVLADError, match=r"holds a training run \(last.pth\).*--resume .*run`"):
+        train_pipeline.main(conf, tmp_path / "run", progress=False)
+    assert (tmp_path / "run" / "last.pth").read_bytes() == b"a finished run"
+    seen = {}
+    monkeypatch.setattr(train_pipeline, "_run", lambda conf, *a: seen.setdefault("conf", conf))
+    train_pipeline.main(tiny_train_config(train=False, dataset="traverses:q,db,0", test_dataset="vprbench:t"),
+                        tmp_path / "other", progress=False)
+    assert (seen["conf"].dataset, seen["conf"].test_dataset, seen["conf"].val_dataset) == (
+        f"traverses:{tmp_path / 'q'},{tmp_path / 'db'},0", f"vprbench:{tmp_path / 't'}", None)

@@ -17,6 +17,7 @@ import torch
 from PIL import Image
 
 from mrnetvlad.cli.main import main as cli
+from mrnetvlad.data.registry import absolute_spec
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path, atomic_write_text, write_json
 from mrnetvlad.io.features import FINGERPRINT_ATTR, check_prefix, list_names, read_fingerprint
@@ -259,6 +260,18 @@ def test_rank_without_labels_and_exports(places, tmp_path):
     doc = json.loads((tmp_path / "link" / "predictions.json").read_text())
     base = lambda n: n.rsplit("/", 1)[-1]  # noqa: E731 - every image of the fixture is distinct
     assert not any(base(m["name"]) == base(q["name"]) for q in doc["queries"] for m in q["matches"])
+
+
+def test_a_relative_dataset_is_recorded_absolute(places, tmp_path, monkeypatch):
+    """`evaluate --dataset traverses:query,db` recorded the spec as given, so `plot matches` and the
+    ground truth of a later `recall` from another folder read other images (or none)."""
+    monkeypatch.chdir(places)
+    code, _, err = run_cli(["evaluate", "--dataset", "traverses:query,db,0", "--method", "hog", "--json",
+                            str(tmp_path / "r.json"), "--bootstrap", "0"])
+    assert code == 0, err
+    assert json.loads((tmp_path / "r.json").read_text())["config"]["dataset"] == \
+        f"traverses:{places / 'query'},{places / 'db'},0"
+    assert absolute_spec("corridor") == "corridor" and absolute_spec("vprbench:/a/../b") == "vprbench:/b"
 
 
 def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog):

@@ -49,6 +49,7 @@ class DatasetFormat:
     reader: Reader
     min_parts: int
     max_parts: int
+    values: tuple[str, ...] = ()  # the form's parts that are not paths (traverses' TOLERANCE)
 
 
 #: Every registered spec kind by name (filled by :func:`register_format`).
@@ -63,16 +64,17 @@ def _arity(form: str) -> tuple[int, int]:
     return n_req, n_req + optional.count(",")
 
 
-def register_format(kind: str, form: str, reader: Reader) -> DatasetFormat:
+def register_format(kind: str, form: str, reader: Reader, values: tuple[str, ...] = ()) -> DatasetFormat:
     """Make ``KIND:ARGS`` specs load with ``reader``; returns the entry.
 
     ``form`` documents the arguments, ``[,OPTIONAL]`` parts in brackets (the part counts are read
-    from it). Re-registering a kind replaces it.
+    from it); every part is a path except those named in ``values``. Re-registering a kind
+    replaces it.
     """
     if not kind.isidentifier() or len(kind) < 2 or form.partition(":")[0] != kind:
         raise MRNetVLADError(f"dataset format {kind!r}: form {form!r} must start with '{kind}:'")
     lo, hi = _arity(form)
-    entry = DatasetFormat(kind, form, reader, lo, hi)
+    entry = DatasetFormat(kind, form, reader, lo, hi, tuple(values))
     DATASET_FORMATS[kind] = entry
     return entry
 
@@ -108,7 +110,7 @@ def frames_of(radius: float) -> int:
 
 
 register_format("vprbench", "vprbench:DIR", read_vprbench)
-register_format("traverses", "traverses:QUERY_DIR,DB_DIR[,TOLERANCE]", _read_traverses_spec)
+register_format("traverses", "traverses:QUERY_DIR,DB_DIR[,TOLERANCE]", _read_traverses_spec, values=("TOLERANCE",))
 register_format("csv", "csv:QUERY_CSV,DB_CSV", read_csv_pair)
 register_format("utm", "utm:QUERY_DIR,DB_DIR", read_utm_folders)
 register_format("mat", "mat:FILE.mat[,IMAGE_ROOT]", read_netvlad_mat)
@@ -116,6 +118,20 @@ register_format("patchnetvlad", "patchnetvlad:QUERY_LIST,DB_LIST,GT.npz[,IMAGE_R
 
 #: The spec forms of the built-in formats (kept for callers that list them).
 SPEC_FORMS = spec_forms()
+
+
+def absolute_spec(spec: str) -> str:
+    """``spec`` with its paths made absolute (named datasets as they are): what a run records, so
+    that a later command from another folder reads the same images (``traverses:q,db`` recorded
+    as given was read against the reader's folder: other images, or none)."""
+    kind, sep, rest = spec.strip().partition(":")
+    entry = DATASET_FORMATS.get(kind) if sep and len(kind) > 1 else None
+    if entry is None:
+        return spec
+    names = [n.strip(" []") for n in entry.form.partition(":")[2].split(",")]
+    parts = [p.strip() for p in rest.split(",")]
+    return f"{kind}:" + ",".join(p if not p or (i < len(names) and names[i] in entry.values) else os.path.abspath(p)
+                                 for i, p in enumerate(parts))
 
 
 def read_spec(kind: str, rest: str, radius: float | None = None, check_images: bool = True) -> Dataset:

@@ -32,7 +32,7 @@ from mrnetvlad.config import (
     to_dict,
 )
 from mrnetvlad.data.dataset import Dataset
-from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.data.registry import absolute_spec, load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
@@ -247,6 +247,7 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     writes ``json_path`` (see :func:`score_and_write`). Returns the results document."""
     conf = from_dict(EvaluateConfig, conf)
     conf.validate()  # here too: a baseline builds no model (build_model checks the rest)
+    conf.dataset = absolute_spec(conf.dataset)  # as recorded: recall, plot read it from any folder
     for v in conf.variants:
         check_variant(v)
     parse_resize(conf.resize)

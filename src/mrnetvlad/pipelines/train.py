@@ -22,7 +22,7 @@ import torch
 
 from mrnetvlad.config import from_dict, load_preset, load_yaml, to_dict
 from mrnetvlad.data.dataset import Dataset
-from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.data.registry import absolute_spec, load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
@@ -270,6 +270,9 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
     ``out_dir/last.pth``. Returns the results dict."""
     conf = from_dict(TrainConfig, conf)
     out_dir = Path(out_dir)
+    if not resume:  # recorded absolute: fit-pca and --resume from another folder read the same images
+        conf.dataset, conf.val_dataset, conf.test_dataset = (
+            None if d is None else absolute_spec(d) for d in (conf.dataset, conf.val_dataset, conf.test_dataset))
     if dist[0] != 0:  # DDP: the other ranks write nothing
         return _run(conf, out_dir, resume, progress, dist, step_callback)
     check_writable_dir(out_dir / "last.pth", "output folder")
@@ -282,6 +285,9 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
 
     # two trainings into one folder overwrote each other's checkpoints
     with folder_lock(out_dir, f"output folder {out_dir}", busy, keep=wrote):
+        if not resume and (out_dir / "last.pth").exists():  # a second `train --out R` replaced R's run
+            raise MRNetVLADError(f"output folder {out_dir}: holds a training run (last.pth); continue it with "
+                                 f"`mrnetvlad train --resume {out_dir}`, or give another --out")
         return _run(conf, out_dir, resume, progress, dist, step_callback)
 
 
