@@ -7,6 +7,8 @@ import json
 import numpy as np
 import torch
 
+from mrnetvlad.describe import describe_paths
+from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.whitening import fit_pca_whitening
 from mrnetvlad.pipelines import fit_pca as fit_pca_pipeline
@@ -56,6 +58,28 @@ def test_pca_fitted_on_training_database_only(tmp_path, monkeypatch):
     _, b_test, _, _ = fit_pca_whitening(raw_test, 3)
     assert not np.allclose(np.abs(got_b), np.abs(b_test), atol=1e-3)
     assert torch.is_tensor(data["state_dict"]["whitening.BR_MLR.proj.weight"])
+
+
+def test_br_mlr_whitening_keeps_the_pyramid_it_was_fitted_on(tmp_path, monkeypatch):
+    """A run trained at scales 1 and tested at 1,2 (the shipped pitts30k-l1 preset: 1 and 1-10) had
+    its BR+MLR PCA fitted at 1,2 but the checkpoint described BR+MLR at 1: evaluate of it gave
+    another R@1 than the run's own test. The model now keeps the pyramid its whitening belongs to."""
+    train = make_tiny_set(tmp_path / "train", n=5, seed=1)
+    model = tiny_model(scales="1")
+    ckpt = tmp_path / "model.pth"
+    save_checkpoint(model, ckpt, train_config=json.dumps({"dataset": "T", "frames": None, "test_scales": "1,2"}))
+    monkeypatch.setattr(train_pipeline, "load_split", lambda spec, frames: train)
+    fit_pca_pipeline.main({"dim": 3, "variants": ["BR", "BR+MLR"]}, ckpt, progress=False)
+    fitted = load_checkpoint(ckpt)
+    assert fitted.config.scales == "1,2"
+    got = describe_paths(fitted, train.database, ["BR+MLR"], progress=False)["BR+MLR"]
+    for scales, same in (("1,2", True), ("1", False)):  # described on the pyramid its PCA was fitted on
+        with fitted.scales_set_to(scales):
+            other = describe_paths(fitted, train.database, ["BR+MLR"], progress=False)["BR+MLR"]
+        assert np.allclose(got, other, atol=1e-6) == same, scales
+    save_checkpoint(tiny_model(scales="1"), ckpt)  # BR alone: the pyramid is not the whitening's business
+    fit_pca_pipeline.main({"dim": 3, "variants": ["BR"], "dataset": "T"}, ckpt, progress=False)
+    assert load_checkpoint(ckpt).config.scales == "1"
 
 
 def test_fit_pca_on_a_checkpoint_of_an_untrained_run(tmp_path):

@@ -12,6 +12,7 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.model import MRNetVLAD, whitening_key
+from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.models.whitening import PCAWhitening
 from mrnetvlad.training.feature_cache import PrefixCache
 
@@ -49,6 +50,13 @@ def fit_pca(
         model.set_whitening(v, layer)
         dims[v] = layer.out_dim
         log.info("pca %s: %d -> %d dims on %d training database images", v, layer.in_dim, layer.out_dim, len(train_database))
+    if "BR+MLR" in variants and scales is not None and parse_scales(scales) != parse_scales(model.config.scales):
+        # BR+MLR's whitening belongs to the pyramid it was fitted on: the model keeps that pyramid, so
+        # that extract / evaluate of the checkpoint describe BR+MLR as the run's test did (they used the
+        # training pyramid: another R@1 than the run's results.json, without a word)
+        log.info("pca: the model's pyramid is now %s (its BR+MLR whitening was fitted on it; it was %s)",
+                 scales, model.config.scales)
+        model.set_scales(scales)
     return dims
 
 
