@@ -321,6 +321,12 @@ def _results_fifo(w: World, d: Path) -> list[str]:
     return _small_vprbench("--json", str(d / "run.json"))(w, d)
 
 
+def _train_variant_typo(w: World, d: Path) -> list[str]:
+    (d / "t.yaml").write_text("model: {num_clusters: 4, resize: [64, 48], weights: random}\n"
+                              "dataset: traverses:a,b\ntest_variants: [BRX]\n")
+    return ["train", "--config", str(d / "t.yaml"), "--out", str(d / "run")]
+
+
 def _map_metadata_unknown(w: World, d: Path) -> list[str]:
     m = _build_map(w, d)
     (d / "meta.csv").write_text("name,latitude\n00.png,51.5\n0O.png,51.6\n")  # a misspelt name: nothing changes
@@ -439,6 +445,14 @@ CASES: list[Case] = [
          _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
     Case("output-fifo", "evaluate --json naming a FIFO (the results replaced it; --out /dev/stdout replaced the link)",
          _results_fifo, ("run.json", "is a FIFO, not a regular file")),
+    Case("fit-pca-dim-zero", "fit-pca --dim 0 (wrote an empty PCA; evaluate of it was a ZeroDivisionError)",
+         lambda w, d: ["fit-pca", "--checkpoint", str(w.checkpoint), "--dim", "0", "--out", str(d / "p.pth")],
+         ("dim", ">= 1, got 0")),
+    Case("train-variant-typo", "train with test_variants: [BRX] in its YAML (refused only after training, unnamed)",
+         _train_variant_typo, ("test_variants", "unknown 'BRX'"), keep=("t.yaml",)),
+    Case("map-build-int8", "map build --precision int8 (the map was built, then every query and add failed)",
+         lambda w, d: ["map", "build", str(w.images), "--out", str(d / "m"), *w.model(), "--precision", "int8"],
+         ("precision", "keeps no int8 graph")),
     Case("map-metadata-unknown", "map metadata with a CSV naming an image the map does not hold",
          _map_metadata_unknown, ("meta.csv", "line 3", "'0O.png'", "not among the images of map"),
          keep=_map_files("manifest.json", "meta.sqlite")),

@@ -44,3 +44,21 @@ def test_a_finished_run_is_not_replaced_and_datasets_are_recorded_absolute(tmp_p
                         tmp_path / "other", progress=False)
     assert (seen["conf"].dataset, seen["conf"].test_dataset, seen["conf"].val_dataset) == (
         f"traverses:{tmp_path / 'q'},{tmp_path / 'db'},0", f"vprbench:{tmp_path / 't'}", None)
+
+
+def test_resume_with_fewer_epochs_than_done_is_refused(tmp_path):
+    """`train --resume R --epochs 3` of a run at epoch 6 exited 0 and recorded 3 epochs."""
+    import json
+
+    from mrnetvlad.cli.main import main as cli
+    from mrnetvlad.config import to_dict
+    from mrnetvlad.models.checkpoint import save_checkpoint
+    from test_training_utils import tiny_model
+
+    (tmp_path / "run").mkdir()
+    conf = to_dict(tiny_train_config(dataset=f"traverses:{tmp_path / 'q'},{tmp_path / 'd'},0", epochs=6))
+    save_checkpoint(tiny_model(), tmp_path / "run" / "last.pth", train_config=json.dumps(conf),
+                    train_state={"epoch": 6})
+    before = (tmp_path / "run" / "last.pth").read_bytes()
+    assert cli(["train", "--resume", str(tmp_path / "run"), "--epochs", "3"]) == 2
+    assert (tmp_path / "run" / "last.pth").read_bytes() == before

@@ -16,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("a", help="results JSON A (FILE#VARIANT for a multi-variant file)")
     p.add_argument("b", help="results JSON B")
     p.add_argument("--json", type=output_file, default=None, help="write the comparison to this JSON file")
-    add_scoring_args(p)
+    add_scoring_args(p, min_bootstrap=1)  # the paired intervals need resamples
     p.set_defaults(func=run)
 
 

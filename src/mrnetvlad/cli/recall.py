@@ -20,6 +20,8 @@ def parse_ns(text: str | None) -> list[int] | None:
             part = part.strip()
             if "-" in part:
                 lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:  # said "expected N values >= 1"
+                    raise MRNetVLADError(f"--ns '{text}': range {part} goes down; expected LOW-HIGH, e.g. 1-100")
                 out.extend(range(lo, hi + 1))
             elif part:
                 out.append(int(part))
@@ -30,13 +32,27 @@ def parse_ns(text: str | None) -> list[int] | None:
     return out
 
 
-def add_scoring_args(p: argparse.ArgumentParser) -> None:
-    """--ns, --bootstrap, --seed."""
+def at_least(low: int):
+    """An argparse type: an integer >= ``low`` (``--bootstrap -5`` was taken as 0)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def add_scoring_args(p: argparse.ArgumentParser, min_bootstrap: int = 0) -> None:
+    """--ns, --bootstrap (at least ``min_bootstrap``), --seed."""
     p.add_argument("--ns", default=None,
                    help="N values, e.g. 1,5,10 or 1-100 (default: those of "
                    f"{','.join(str(n) for n in DEFAULT_NS)} the predictions reach)")
-    p.add_argument("--bootstrap", type=int, default=10000,
-                   help="bootstrap resamples for the 95%% intervals (0: none)")
+    p.add_argument("--bootstrap", type=at_least(min_bootstrap), default=10000,
+                   help="bootstrap resamples for the 95%% intervals" + (" (0: none)" if min_bootstrap == 0 else ""))
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
 
 

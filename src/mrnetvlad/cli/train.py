@@ -37,7 +37,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from mrnetvlad.config import load_preset, load_yaml
     from mrnetvlad.errors import MRNetVLADError, UnusedSetting
-    from mrnetvlad.pipelines.train import TrainConfig, main, read_train_config
+    from mrnetvlad.pipelines.train import TrainConfig, main, read_epoch, read_train_config
     from mrnetvlad.training.distributed import distributed_context
 
     if args.resume is not None:
@@ -51,6 +51,10 @@ def run(args) -> int:
                                 "(its last.pth)", ", ".join(given))
         base = read_train_config(Path(args.resume) / "last.pth")
         conf = conf_from_args(TrainConfig, args, base=base)
+        done = read_epoch(Path(args.resume) / "last.pth")
+        if done is not None and conf.epochs < done:  # it exited 0 and recorded the smaller count
+            raise MRNetVLADError(f"epochs: run {args.resume} has already trained {done} epochs; give --epochs >= {done} "
+                                 "(the total to reach)")
         out = Path(args.resume)
     else:
         if args.out is None:

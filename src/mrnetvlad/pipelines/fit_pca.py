@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import from_dict
+from mrnetvlad.config import check_at_least, from_dict
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.models.checkpoint import read_checkpoint
@@ -33,6 +33,7 @@ def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Pa
          progress: bool = True) -> dict:
     """Fit PCA per variant on the training database; writes ``out`` (default: in place)."""
     conf = from_dict(FitPCAConfig, conf)
+    check_at_least(conf, dim=1, batch_size=1)  # dim 0 wrote an empty PCA (then a ZeroDivisionError)
     dataset, frames, dim, variants, scales, batch_size = (
         conf.dataset, conf.frames, conf.dim, tuple(conf.variants), conf.scales, conf.batch_size)
     from mrnetvlad.pipelines.train import load_split

@@ -76,6 +76,12 @@ class MapBuildConfig(ModelSettings):
     patches: str | None = None  # store patch descriptors ("KEY=VALUE,..." of the --rerank description keys)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
+    def validate(self) -> None:
+        super().validate()
+        if self.precision == "int8":  # the map was built, then every query and add failed: no graph in it
+            raise MRNetVLADError("precision: a map describes with the model.pth it keeps, and keeps no int8 graph "
+                                 "(its queries and adds would fail); build it with fp32, bf16 or auto")
+
 
 @dataclass
 class MapAddConfig:

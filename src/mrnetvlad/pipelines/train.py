@@ -20,7 +20,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mrnetvlad.config import from_dict, load_preset, load_yaml, to_dict
+from mrnetvlad.config import (
+    check_at_least,
+    check_variant,
+    from_dict,
+    load_preset,
+    load_yaml,
+    to_dict,
+)
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.data.registry import absolute_spec, load_dataset
 from mrnetvlad.describe import describe_paths
@@ -80,6 +87,13 @@ class TrainConfig(TrainerConfig):
     def validate(self) -> None:
         super().validate()
         self.cluster.validate()
+        check_at_least(self, pca_dim=1, bootstrap=0)  # else found after training (pca_dim 0: a traceback)
+        for name in ("test_variants", "pca_variants"):  # a typo failed after training, with no field named
+            for v in getattr(self, name):
+                try:
+                    check_variant(v)
+                except MRNetVLADError as err:
+                    raise MRNetVLADError(f"{name}: {err}") from None
         if self.cache_frozen_prefix and self.random_resize:
             raise MRNetVLADError("random_resize: cannot be combined with cache_frozen_prefix")
         scale_clusters = getattr(self.model, "scale_clusters", None)
@@ -136,6 +150,12 @@ def read_train_config(checkpoint: str | Path) -> dict:
     if not isinstance(conf, dict):
         raise MRNetVLADError(f"checkpoint {checkpoint}: {TRAIN_CONFIG_KEY} holds no JSON training config")
     return conf
+
+
+def read_epoch(checkpoint: str | Path) -> int | None:
+    """The epochs a run's ``last.pth`` has trained (None when it records none)."""
+    state = read_checkpoint(checkpoint).get("train_state")
+    return int(state["epoch"]) if isinstance(state, dict) and "epoch" in state else None
 
 
 # -- datasets -----------------------------------------------------------------------------------
