@@ -82,6 +82,28 @@ def test_br_mlr_whitening_keeps_the_pyramid_it_was_fitted_on(tmp_path, monkeypat
     assert load_checkpoint(ckpt).config.scales == "1"
 
 
+def test_a_second_fit_into_one_checkpoint_is_refused(tmp_path, monkeypatch):
+    """Two fit-pca runs into one checkpoint at once: the second's write dropped the first's PCA."""
+    import pytest
+
+    from mrnetvlad.errors import Conflict
+    from mrnetvlad.io.locks import update_lock
+
+    train = make_tiny_set(tmp_path / "train", n=5, seed=1)
+    ckpt = tmp_path / "model.pth"
+    save_checkpoint(tiny_model(), ckpt)
+    monkeypatch.setattr(train_pipeline, "load_split", lambda spec, frames: train)
+    before = ckpt.read_bytes()
+    with update_lock(ckpt, "first"), pytest.raises(Conflict, match="another process is writing into it"):
+        fit_pca_pipeline.main({"dim": 3, "variants": ["BR"], "dataset": "T"}, ckpt, progress=False)
+    assert ckpt.read_bytes() == before
+    fit_pca_pipeline.main({"dim": 3, "variants": ["BR"], "dataset": "T"}, ckpt, tmp_path / "other.pth", progress=False)
+    with update_lock(ckpt, "first"):  # the lock is the file's own: after a replace, the new file is locked
+        fit_pca_pipeline.main({"dim": 3, "variants": ["BR"], "dataset": "T"}, tmp_path / "other.pth", progress=False)
+    fit_pca_pipeline.main({"dim": 3, "variants": ["BR+MLR"], "dataset": "T"}, ckpt, progress=False)
+    assert set(read_checkpoint(ckpt)["whitening"]) == {"BR_MLR"} and not list(tmp_path.glob("*.lock"))
+
+
 def test_fit_pca_on_a_checkpoint_of_an_untrained_run(tmp_path):
     """``train: false`` records its config in best.pth the same way training does (JSON), so
     ``fit-pca`` finds the training set there (it once failed with a traceback)."""

@@ -83,3 +83,31 @@ def parts_folder_lock(parts: Path, pattern: str, what: str, busy: Callable[[str]
     holds no part (files matching ``pattern``), kept with its parts for the re-run otherwise."""
     return folder_lock(parts, what, busy, keep=lambda f: any(f.glob(pattern)), scratch=True)
 
+
+@contextlib.contextmanager
+def update_lock(path: str | Path, busy: str) -> Iterator[None]:
+    """Hold the lock of an existing file that is read, changed and written back in place (a
+    checkpoint ``fit-pca`` appends to): a flock on the file itself, so no lock file is left beside
+    it. Taken on the file the path names now (one replaced while this waited is locked anew).
+
+    Raises:
+        Conflict: ``busy`` when another process holds it.
+    """
+    path = Path(path)
+    while True:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            os.close(fd)
+            if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
+            raise Conflict(busy) from None
+        held, now = os.fstat(fd), os.stat(path)
+        if (held.st_dev, held.st_ino) == (now.st_dev, now.st_ino):
+            break
+        os.close(fd)  # the holder before us replaced it: lock the new file
+    try:
+        yield
+    finally:
+        os.close(fd)

@@ -6,6 +6,7 @@ The training set is the one recorded in the checkpoint's training config (``data
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,6 +14,7 @@ from pathlib import Path
 from mrnetvlad.config import check_at_least, from_dict
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.factory import load_checkpoint
+from mrnetvlad.io.locks import update_lock
 from mrnetvlad.models.checkpoint import read_checkpoint
 from mrnetvlad.training.pca import append_pca, fit_pca
 
@@ -50,7 +52,11 @@ def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Pa
         dataset, frames = tc["dataset"], frames if frames is not None else tc.get("frames")
         scales = scales or tc.get("test_scales")
     train_set = load_split(dataset, frames)
-    model = load_checkpoint(checkpoint)
-    dims = fit_pca(model, train_set.database, variants, dim, scales, None, batch_size, progress)
-    path = append_pca(checkpoint, model, out)
+    in_place = out is None or Path(out).resolve() == Path(checkpoint).resolve()
+    # two fits into one checkpoint at once: the second's write dropped the first's whitening
+    busy = f"checkpoint {checkpoint}: another process is writing into it (a second fit-pca?); wait for it to end"
+    with update_lock(checkpoint, busy) if in_place else contextlib.nullcontext():
+        model = load_checkpoint(checkpoint)
+        dims = fit_pca(model, train_set.database, variants, dim, scales, None, batch_size, progress)
+        path = append_pca(checkpoint, model, out)
     return {"checkpoint": str(path), "dims": dims, "train_database": train_set.num_database, "dataset": dataset}
