@@ -52,6 +52,22 @@ def test_yaml_then_given_flags(tmp_path):
     assert plain == ExtractConfig()
 
 
+def test_a_checkpoint_is_described_at_its_size_unless_told(tmp_path):
+    """`evaluate --checkpoint M` of a model made at 64x32 described at the 640x480 default (one log
+    line; another R@1 than the run's test); the checkpoint's size now, a flag or YAML still wins."""
+    from mrnetvlad.models.checkpoint import save_checkpoint
+    from mrnetvlad.models.model import MRNetVLAD
+
+    ckpt = tmp_path / "m.pth"
+    save_checkpoint(MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [64, 32]}), ckpt)
+    base = ["evaluate", "--dataset", "corridor", "--checkpoint", str(ckpt)]
+    assert conf_from_args(EvaluateConfig, parse(base)).resize == "64x32"
+    assert conf_from_args(EvaluateConfig, parse([*base, "--resize", "640x480"])).resize == "640x480"
+    (tmp_path / "c.yaml").write_text("resize: 320x160\n")
+    assert conf_from_args(EvaluateConfig, parse([*base, "--config", str(tmp_path / "c.yaml")])).resize == "320x160"
+    assert conf_from_args(ExtractConfig, parse(["extract", "imgs", "--out", "f.h5"])).resize == "640x480"
+
+
 def test_unknown_yaml_key_is_one_line(tmp_path, capsys):
     yml = tmp_path / "bad.yaml"
     yml.write_text("variant: BR\nresise: 32x24\n")

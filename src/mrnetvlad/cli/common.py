@@ -79,7 +79,8 @@ def add_model_args(p: argparse.ArgumentParser, resize_default: str | None = "640
         ("--checkpoint", {"default": None, "help": "trained mrnetvlad checkpoint (vocabulary and PCA included)"}),
         ("--scales", {"default": None, "help": "pyramid for BR+MLR: '1-10' (the default), '1,2,4', 'gaussian:2', "
                       "'gaussian:sqrt2'"}),
-        ("--resize", {"default": resize_default, "help": "resize images to WxH before describing ('none' keeps sizes)"}),
+        ("--resize", {"default": resize_default, "help": "resize images to WxH before describing ('none' keeps sizes; "
+                      "with --checkpoint: the size it was made at unless given)"}),
         ("--batch-size", {"type": int, "default": 8, "help": "images per forward pass"}),
         ("--skip-small-levels", {"action": "store_true",
                                  "help": "skip pyramid levels too small for a conv5_3 map instead of failing"}),
@@ -218,6 +219,7 @@ def conf_from_args(conf_class: type[T], args: argparse.Namespace, command: str |
             flag = "--" + name.replace("_", "-")
             raise MRNetVLADError(f"{command}: {flag} is required (or set {name} in --config/--preset)")
     defaults = conf_class()
+    resize_set = "resize" in data or "resize" in explicit  # by the YAML, the stored config or the flag
     for dest, value in vars(args).items():
         path = _target(conf_class, dest) if dest not in (EXPLICIT, REQUIRED) else None
         if path is None:
@@ -233,11 +235,28 @@ def conf_from_args(conf_class: type[T], args: argparse.Namespace, command: str |
             old = node.get(path[-1], getattr(defaults, path[-1], {}) if len(path) == 1 else {})
             value = {**(old or {}), **value}
         node[path[-1]] = value
+    if not resize_set and data.get("checkpoint") and \
+            "resize" in {f.name for f in dataclasses.fields(conf_class)}:
+        made_at = checkpoint_resize(data["checkpoint"])
+        if made_at is not None:  # a checkpoint's runs describe at its size unless told otherwise (640x480 was taken)
+            data["resize"] = made_at
     conf = from_dict(conf_class, data)
     validate = getattr(conf, "validate", None)
     if callable(validate):
         validate()
     return conf
+
+
+def checkpoint_resize(path: str | Path) -> str | None:
+    """The input size a checkpoint was made at (``"WxH"``, or ``"none"`` for native sizes); None
+    when the file cannot be read (the command itself then says why)."""
+    from mrnetvlad.models.checkpoint import read_checkpoint
+
+    try:
+        size = (read_checkpoint(path).get("config") or {}).get("resize")
+    except (MRNetVLADError, OSError, RuntimeError, ValueError):
+        return None
+    return "none" if not size else f"{int(size[0])}x{int(size[1])}"
 
 
 def explicit_dests(parser: argparse.ArgumentParser, argv: list[str]) -> set[str]:
