@@ -103,8 +103,16 @@ def test_hand_computed_tiny_case():
     assert recall_at_100_precision(curve) == 0.25
     assert precision_at_recall(curve, 0.5) == 0.75
     assert precision_at_recall(curve, 0.9) is None
-    assert threshold_for_precision(np.array([0.9, 0.8, 0.7, 0.6]), np.array([1, 0, 1, 1]), 0.75) == (0.6, 0.75)
-    assert threshold_for_precision(np.array([0.9, 0.8, 0.7, 0.6]), np.array([1, 0, 1, 1]), 0.8) == (0.9, 0.25)
+    # halfway to the first score rejected (1e-3 below the lowest when all are accepted): the
+    # boundary score itself was rejected again by a map, its float16 descriptors moving it
+    assert threshold_for_precision(np.array([0.9, 0.8, 0.7, 0.6]), np.array([1, 0, 1, 1]), 0.75) == \
+        pytest.approx((0.5995, 0.75))
+    assert threshold_for_precision(np.array([0.9, 0.8, 0.7, 0.6]), np.array([1, 0, 1, 1]), 0.8) == \
+        pytest.approx((0.85, 0.25))
+    sims, right = np.array([0.9, 0.8, 0.7, 0.6]), np.array([True, False, True, True])
+    thr, _ = threshold_for_precision(sims, right, 0.8)
+    moved = sims + np.array([-1e-6, 0, 0, 0])  # the boundary match stored in float16: still accepted
+    assert ((moved >= thr) == (sims >= thr)).all() and (sims >= thr).tolist() == [True, False, False, False]
     thr, rec = threshold_for_precision(np.array([0.9, 0.8]), np.array([0, 1]), 1.0)
     assert thr == float("inf") and rec == 0.0
 

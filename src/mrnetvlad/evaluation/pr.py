@@ -16,8 +16,10 @@ Definitions (those of the VPR tutorial of Schubert et al. 2023, ``evaluation/met
 * precision at recall ``r``: the highest precision of a point whose recall is ``>= r``
   (``None`` when the curve never reaches ``r``).
 
-:func:`threshold_for_precision` turns a target precision into an accept threshold: the lowest
-threshold whose accepted set reaches the target, i.e. the one with the most recall.
+:func:`threshold_for_precision` turns a target precision into an accept threshold: the largest
+accepted set that reaches the target (the most recall), its threshold halfway between the last
+score it accepts and the first it rejects (the boundary score itself was rejected again by a map,
+whose float16 descriptors give it in its last digits).
 """
 
 from __future__ import annotations
@@ -129,16 +131,24 @@ def check_target_precision(target: float) -> float:
     return value
 
 
+#: Below the lowest score, where no lower one bounds the threshold: more than float16 storage
+#: moves a cosine similarity (~1e-6 .. 1e-4).
+LOWEST_MARGIN = 1e-3
+
+
 def curve_threshold_for_precision(curve: PRCurve, target: float) -> tuple[float, float, float]:
-    """``(threshold, recall, precision)`` of the lowest threshold whose precision is at least
-    ``target``; ``(inf, 0.0, 1.0)`` when none is (accept nothing)."""
+    """``(threshold, recall, precision)`` of the largest accepted set whose precision is at least
+    ``target``, the threshold halfway to the next lower score (:data:`LOWEST_MARGIN` below the
+    lowest); ``(inf, 0.0, 1.0)`` when none is (accept nothing)."""
     target = check_target_precision(target)
     ok = np.flatnonzero(curve.true_accepts >= target * (curve.true_accepts + curve.false_accepts) - 1e-9)
     ok = ok[ok > 0]  # point 0 accepts nothing
     if not ok.size:
         return math.inf, 0.0, 1.0
     i = int(ok.max())  # thresholds fall along the curve: the last point that qualifies recalls most
-    return float(curve.threshold[i]), float(curve.recall[i]), float(curve.precision[i])
+    score = float(curve.threshold[i])
+    below = float(curve.threshold[i + 1]) if i + 1 < len(curve.threshold) else score - LOWEST_MARGIN
+    return (score + below) / 2, float(curve.recall[i]), float(curve.precision[i])
 
 
 def threshold_for_precision(best_similarity: np.ndarray, correct: np.ndarray, target: float,

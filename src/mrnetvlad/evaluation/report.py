@@ -41,7 +41,8 @@ def format_loop_closure(variants: dict[str, dict]) -> str:
         for what, e in (("single frame", r), *((f"{s['method']} L={n}", s) for n, s in (r.get("sequence") or {}).items())):
             a = e.get("accept_threshold")
             if a:
-                thr = "none reaches it" if a["threshold"] is None else f"accept similarity >= {a['threshold']:.6g}"
+                score = "similarity" if what == "single frame" else "sequence score"  # --score S for a sequence
+                thr = "none reaches it" if a["threshold"] is None else f"accept {score} >= {a['threshold']:.7g}"
                 lines.append(f"{v} {what}: precision {a['target_precision']:g}: {thr} (recall {100 * a['recall']:.1f}%, "
                              f"precision {100 * a['precision']:.1f}%)")
         mm = r.get("multi_match")
