@@ -214,7 +214,7 @@ def _evaluate(traverse: Path, out: Path, *extra: str, dataset: str | None = None
                     "--bootstrap", "20", "--json", str(out / "r.json"), *extra])
 
 
-def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path):
+def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path, monkeypatch):
     code, out, err = _evaluate(traverse, tmp_path, "--sequence", "3", "--seq-method", "seqmatch",
                                "--target-precision", "0.5", "--multi-match", "--seq-centre")
     assert code == 0, err
@@ -226,12 +226,15 @@ def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path):
     z = np.load(tmp_path / seq["predictions_file"])
     assert z["indices"].shape[0] == 8 and np.all(np.diff(z["similarities"], axis=1) <= 0)
     assert "seqmatch L=3" in out and "AUC" in out
-    code, _, err = _evaluate(traverse, tmp_path, "--save-similarity", str(tmp_path / "S.npy"))
+    monkeypatch.chdir(tmp_path)
+    code, _, err = _evaluate(traverse, tmp_path, "--save-similarity", "S.npy")
     assert code == 0, err
     S = np.load(tmp_path / "S.npy")
     pred = np.load(tmp_path / "r.BR.predictions.npz")
     assert S.dtype == np.float32 and S.shape == (8, 8)
     assert np.allclose(S.max(1), pred["similarities"][:, 0], atol=1e-5)
+    # recorded absolute: a relative --save-similarity is the working folder's, not the JSON's
+    assert json.loads((tmp_path / "r.json").read_text())["similarity_file"] == str(tmp_path / "S.npy")
     assert run_cli(["plot", "pr", str(tmp_path / "r.json"), "--out", str(tmp_path / "pr.png")])[0] == 0
     assert (tmp_path / "pr.png").stat().st_size > 1000
 

@@ -17,6 +17,7 @@ is one error line and nothing is written.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -167,7 +168,7 @@ def loop_closure_fields(dataset: Dataset, variant: str, queries: np.ndarray, dat
         with atomic_path(out, ".npy") as tmp:
             with open(tmp, "wb") as fh:
                 np.save(fh, sim)
-        extra["similarity_file"] = str(out)
+        extra["similarity_file"] = os.path.abspath(out)  # given relative to the working folder, not to the JSON's
     if loop.multi_match:
         extra["multi_match"] = pr_summary(multi_match_curve(sim, dataset.positives), loop.precision_at_recalls,
                                           loop.target_precision)
