@@ -239,6 +239,11 @@ def test_rank_without_labels_and_exports(places, tmp_path):
         lines = f.read_text().splitlines()
         assert len(lines) == header + 2 * N
         assert read_pairs(f, fmt)[0][:2] == ("query/00.png", first["matches"][0]["name"])
+    # a second run into the same folder drawing no figure: the first run's is not left beside it
+    code, _, err = run_cli(["rank", str(places / "db"), str(places / "query"), "--out", str(out), "--top-k", "3",
+                            "--grid-queries", "0", *MODEL])
+    assert code == 0, err
+    assert not (out / "matches.png").exists()
     # one folder ranked against itself: no query is its own match; --precision reaches the encoder
     code, _, err = run_cli(["rank", str(places / "db"), str(places / "db"), "--out", str(tmp_path / "self"),
                             "--grid-queries", "0", "--precision", "bf16", *MODEL])

@@ -117,6 +117,9 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     write_pairs(out / "pairs.txt", ranking.rows, "hloc")
     if conf.grid_queries > 0:
         _draw_grid(q_paths, db_paths, q_names, db_names, ranking, out / "matches.png", conf.grid_queries, v)
+    elif (out / "matches.png").is_file():  # an earlier run's figure beside this run's predictions
+        (out / "matches.png").unlink()
+        log.info("rank: removed %s of an earlier run (--grid-queries 0 draws none)", out / "matches.png")
     write_json(out / "predictions.json", doc)
     log.info("rank: %d queries x %d database images, top-%d, model %s; wrote %s", len(q_names), len(db_names),
              ranking.index_info["k"], fingerprint, out)
