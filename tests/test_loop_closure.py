@@ -244,6 +244,9 @@ def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path, monke
     (["--sequence", "9"], "longer than the traverse"),
     (["--sequence", "3", "--velocities", "0,1"], "velocities: 0.0 is not > 0"),
     (["--sequence", "3", "--velocities", ""], "velocities: empty"),
+    (["--sequence", "3", "--velocities", "1,1"], "velocities: 1 is given twice"),  # taken and recorded as [1, 1]
+    (["--sequence", "3", "--seq-method", "seqmatch", "--seq-window", "5"],  # recorded, never used
+     "seqmatch enhances no contrast"),
     (["--sequence", "3", "--save-similarity", "S.npy"], "cannot be combined"),
     (["--target-precision", "0"], "outside (0, 1]"),
     (["--target-precision", "1.5"], "outside (0, 1]"),

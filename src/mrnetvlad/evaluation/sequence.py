@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 
 
 @dataclass(frozen=True)
@@ -65,8 +65,12 @@ DEFAULT_METHOD = "seqslam"
 
 def check_sequence_asked(lengths: Sequence[int] | int | None, method: str, velocities: Sequence[float] | None,
                          window: int, centre: bool = False) -> None:
-    """Refuse sequence-matching settings given without a sequence length: nothing would use them."""
+    """Refuse sequence-matching settings given without a sequence length, and a window for a
+    method that enhances no contrast: nothing would use them (they were recorded as if used)."""
     if lengths:
+        if window != DEFAULT_WINDOW and method in SEQUENCE_METHODS and not SEQUENCE_METHODS[method].enhance:
+            raise UnusedSetting("seq_window", f"{method} enhances no contrast (its window is seqslam's)",
+                                f"--seq-window {window}")
         return
     given = [f"--seq-method {method}" if method != DEFAULT_METHOD else None,
              None if velocities is None else "--velocities " + ",".join(f"{float(v):g}" for v in velocities),
@@ -100,6 +104,9 @@ def check_sequence_settings(lengths: Sequence[int], velocities: Sequence[float] 
         bad = [v for v in velocities if not (float(v) > 0 and np.isfinite(float(v)))]
         if bad:
             raise MRNetVLADError(f"velocities: {bad[0]} is not > 0 (database frames per query frame)")
+        twice = [v for i, v in enumerate(velocities) if float(v) in map(float, velocities[:i])]
+        if twice:
+            raise MRNetVLADError(f"velocities: {float(twice[0]):g} is given twice")
     if window < 1:
         raise MRNetVLADError(f"seq_window: {window} must be >= 1 frame")
 

@@ -102,8 +102,9 @@ def check_loop_closure(loop: LoopClosureConfig, dataset: Dataset | None = None, 
         return
     if loop.sequence:
         if not is_ordered_frames(dataset):
-            raise MRNetVLADError(f"sequence: dataset '{dataset.name}' is not ordered frames (sequence matching needs "
-                                 "traverses: traverses:, nordland64, corridor, ...)")
+            raise MRNetVLADError(f"sequence: dataset '{dataset.name}' is not ordered frames: its format gives no frame "
+                                 "order (sequence matching needs a traverses: spec, or a named dataset of traverses: "
+                                 "nordland64, corridor, ...)")
         check_sequence_settings(loop.sequence, loop.velocities, dataset.num_queries, dataset.num_database,
                                 loop.seq_window)
     if needs_similarity(loop):
