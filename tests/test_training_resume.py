@@ -54,6 +54,22 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
         assert key in data
 
 
+def test_history_records_the_lr_each_epoch_ran_at(tmp_path):
+    """With lr_step 1 the log and history said 0.005 for an epoch run at 0.01 (read after the step)."""
+    ds = make_tiny_set(tmp_path / "img", n=4)
+    conf = tiny_train_config(epochs=2, cache_refresh=100, batch_queries=2, lr=0.01, lr_step=1, lr_gamma=0.5)
+    model = tiny_model(seed=1)
+    prefix = prepare_prefix(conf, model, [ds], progress=False)
+    init_vocabulary(model, prefix, ds.database)
+    seen = []
+    trainer = Trainer(conf, model, ds, tmp_path / "run", prefix=prefix, progress=False,
+                      step_callback=lambda t, step: seen.append((t.epoch + 1, t.optimizer.param_groups[0]["lr"])),
+                      extras=train_config_record(conf))
+    history = trainer.fit()
+    ran = dict(seen)  # epoch -> the lr its steps used
+    assert [h["lr"] for h in history] == [ran[1], ran[2]] == pytest.approx([0.01, 0.005])
+
+
 def test_trainer_needs_only_its_own_settings(tmp_path):
     """The trainer runs from a bare TrainerConfig (no run fields); checkpoint extras are the caller's."""
     ds = make_tiny_set(tmp_path / "img", n=4)

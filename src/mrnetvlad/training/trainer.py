@@ -312,10 +312,11 @@ class Trainer:
             return self.history
         while self.epoch < conf.epochs:
             t0 = time.perf_counter()
+            lr = self.optimizer.param_groups[0]["lr"]  # the epoch's own (it was read after the step: the next one's)
             stats = self.train_epoch()
             self.scheduler.step()
             self.epoch += 1
-            stats.update(epoch=self.epoch, lr=self.optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t0, 1))
+            stats.update(epoch=self.epoch, lr=lr, seconds=round(time.perf_counter() - t0, 1))
             improved = False
             if self.val_fn is not None:
                 recalls = self.val_fn(self.model)
