@@ -453,6 +453,8 @@ CASES: list[Case] = [
     Case("map-build-int8", "map build --precision int8 (the map was built, then every query and add failed)",
          lambda w, d: ["map", "build", str(w.images), "--out", str(d / "m"), *w.model(), "--precision", "int8"],
          ("precision", "keeps no int8 graph")),
+    Case("convert-own-checkpoint", "convert of a mrnetvlad checkpoint (\"missing weight 'features.0.weight'\" before)",
+         lambda w, d: ["convert", str(w.checkpoint), "--out", str(d / "c.pth")], ("is a mrnetvlad checkpoint already",)),
     Case("map-metadata-unknown", "map metadata with a CSV naming an image the map does not hold",
          _map_metadata_unknown, ("meta.csv", "line 3", "'0O.png'", "not among the images of map"),
          keep=_map_files("manifest.json", "meta.sqlite")),

@@ -114,7 +114,14 @@ def test_unsafe_pickle_needs_trust(tmp_path):
     assert load_checkpoint(tmp_path / "out.pth").config.num_clusters == K
 
 
-def test_scales_from_flags():
+def test_scales_from_flags(tmp_path):
     assert scales_from_flags({"density_L": 10}) == "1-10"
     assert scales_from_flags({"density_L": [1, 2, 4]}) == "1,2,4"
     assert scales_from_flags({}) is None
+    # 2.7 became 1-2 and true 1-1; a flags.json holding a list was an AttributeError
+    for bad in ({"density_L": 2.7}, {"density_L": True}, {"density_L": 0}, {"density_L": [1, 2.5]}):
+        with pytest.raises(MRNetVLADError, match="density_L"):
+            scales_from_flags(bad)
+    (tmp_path / "flags.json").write_text("[1, 2]")
+    with pytest.raises(MRNetVLADError, match="expected a JSON object"):
+        scales_from_flags(tmp_path / "flags.json")

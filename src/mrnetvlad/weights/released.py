@@ -28,6 +28,7 @@ import torch
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import load_torch_file
+from mrnetvlad.models.checkpoint import FORMAT as CHECKPOINT_FORMAT
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
@@ -53,6 +54,9 @@ def load_foreign(path: str | Path, trust: bool = False) -> dict:
     else:
         data = load_torch_file(path, "checkpoint", hint="if you trust its source, pass --trust-checkpoint "
                                "(unpickling can run code from the file)")
+    if isinstance(data, dict) and data.get("format") == CHECKPOINT_FORMAT:  # was "missing weight 'features.0...'"
+        raise MRNetVLADError(f"checkpoint {path}: is a mrnetvlad checkpoint already (nothing to convert); use it "
+                             "as --checkpoint")
     state = data.get("state_dict", data) if isinstance(data, dict) else None
     if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
         raise MRNetVLADError(f"checkpoint {path}: holds no state dict")
@@ -72,14 +76,22 @@ def scales_from_flags(flags: str | Path | dict | None) -> str | None:
             flags = json.loads(Path(flags).read_text())
         except (OSError, ValueError) as err:
             raise MRNetVLADError(f"flags {flags}: cannot read JSON ({type(err).__name__})") from None
+    if not isinstance(flags, dict):  # a JSON list was an AttributeError
+        raise MRNetVLADError(f"flags: expected a JSON object (the release's flags.json), got {type(flags).__name__}")
     value = flags.get("density_L")
     if value is None:
         return None
+
+    def level(v: object) -> int:  # 2.7 became 1-2 and true 1-1
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise MRNetVLADError(f"flags: density_L {value!r}: expected an integer L >= 1 or a list of them")
+        return v
+
     if isinstance(value, (list, tuple)):
-        return ",".join(str(int(v)) for v in value)
+        return ",".join(str(level(v)) for v in value)
     if isinstance(value, str) and not value.strip().isdigit():
         return value
-    return f"1-{int(value)}"
+    return f"1-{level(int(value) if isinstance(value, str) else value)}"
 
 
 def convert_state(state: dict, wpca: dict | None = None, scales: str | None = None, source: str = "checkpoint",
