@@ -445,7 +445,7 @@ CASES: list[Case] = [
          _map_add_big_frame, ("meta.csv", "frame", "out of range"), keep=_map_files("manifest.json", "meta.sqlite")),
     Case("output-fifo", "evaluate --json naming a FIFO (the results replaced it; --out /dev/stdout replaced the link)",
          _results_fifo, ("run.json", "is a FIFO, not a regular file")),
-    Case("fit-pca-dim-zero", "fit-pca --dim 0 (wrote an empty PCA; evaluate of it was a ZeroDivisionError)",
+    Case("fit-pca-dim-zero", "fit-pca --dim 0 (it made an empty PCA; evaluate of it was a ZeroDivisionError)",
          lambda w, d: ["fit-pca", "--checkpoint", str(w.checkpoint), "--dim", "0", "--out", str(d / "p.pth")],
          ("dim", ">= 1, got 0")),
     Case("train-variant-typo", "train with test_variants: [BRX] in its YAML (refused only after training, unnamed)",

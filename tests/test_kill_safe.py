@@ -4,6 +4,7 @@ uninterrupted run; an interrupted checkpoint write never replaces the previous g
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -73,7 +74,7 @@ def test_extract_survives_sigkill(tmp_path: Path) -> None:
     parts = run_dir / "feats.h5.parts"
     rng = np.random.default_rng(1234)
     log = []
-    for k in range(KILLS):
+    for k in range(KILLS + 3):
         p = subprocess.Popen(_cmd(images, out, vocab), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         # random moment: after the start-up (parts folder exists), within a reference run's length
         # (the run has started computing: a new part file appeared)
@@ -91,11 +92,19 @@ def test_extract_survives_sigkill(tmp_path: Path) -> None:
         n_parts = len(list(parts.glob("batch_*.npz"))) if parts.exists() else 0
         log.append((k, round(delay, 2), state, n_parts, out.exists()))
         if state != "killed":
-            break
+            if sum(1 for entry in log if entry[2] == "killed") >= 3 or k >= KILLS:
+                break
+            # it finished before three kills (the kill moments are random; a loaded machine shifts
+            # them): the next rounds start the file again
+            out.unlink(missing_ok=True)
+            shutil.rmtree(parts, ignore_errors=True)
+            continue
         # whatever survives a kill is complete: part files load, the h5 (if any) opens
         for part in parts.glob("batch_*.npz"):
             with np.load(part) as z:
                 assert len(z["names"]) == len(z["descriptors"]) == 2
+        if k >= KILLS - 1 and sum(1 for entry in log if entry[2] == "killed") >= 3:
+            break
     print(f"extraction phase {phase:.2f} s; kill log (round, delay s after start-up, state, part files, h5 present):", log)
     assert sum(1 for entry in log if entry[2] == "killed") >= 3, log
     proc = subprocess.run(_cmd(images, out, vocab), env=_env(), capture_output=True, text=True, timeout=300)
