@@ -235,8 +235,7 @@ def conf_from_args(conf_class: type[T], args: argparse.Namespace, command: str |
             old = node.get(path[-1], getattr(defaults, path[-1], {}) if len(path) == 1 else {})
             value = {**(old or {}), **value}
         node[path[-1]] = value
-    if not resize_set and data.get("checkpoint") and \
-            "resize" in {f.name for f in dataclasses.fields(conf_class)}:
+    if not resize_set and data.get("checkpoint") and _takes_one_resize(conf_class):
         made_at = checkpoint_resize(data["checkpoint"])
         if made_at is not None:  # a checkpoint's runs describe at its size unless told otherwise (640x480 was taken)
             data["resize"] = made_at
@@ -245,6 +244,12 @@ def conf_from_args(conf_class: type[T], args: argparse.Namespace, command: str |
     if callable(validate):
         validate()
     return conf
+
+
+def _takes_one_resize(conf_class: type) -> bool:
+    """Whether the config has one ``resize`` string (``table``'s is a mapping per dataset)."""
+    field = next((f for f in dataclasses.fields(conf_class) if f.name == "resize"), None)
+    return field is not None and "dict" not in str(field.type)
 
 
 def checkpoint_resize(path: str | Path) -> str | None:
