@@ -45,6 +45,9 @@ def test_table_writes_every_cell(data_dir, tmp_path, monkeypatch):
     # each cell names the precision its method ran in: HOG has no encoder, the model methods auto's choice
     assert data["cells"]["corridor"]["HOG"]["config"]["precision"] == "fp32"
     assert data["cells"]["corridor"]["MR-NetVLAD BR"]["config"]["precision"] == resolve_precision("auto")
+    # a model's cells name it, as evaluate's results do (they were null); HOG is no mrnetvlad model
+    assert len(data["cells"]["corridor"]["MR-NetVLAD BR"]["fingerprint"]) == 16
+    assert data["cells"]["corridor"]["HOG"]["fingerprint"] is None
     assert (data["format"], data["version"]) == ("mrnetvlad-results", 1)
     runs = {r.label: r for r in load_all_results(tmp_path / "table.json")}
     assert runs["table corridor/HOG"].recalls == cells["corridor"]["HOG"]["recalls"]

@@ -24,4 +24,9 @@ def test_nordland64_smoke_chain(data_dir, tmp_path, monkeypatch):
 
     ckpt = read_checkpoint(tmp_path / "best.pth")
     assert set(ckpt["whitening"]) == {"BR", "BR_MLR"}
+    from mrnetvlad.factory import load_checkpoint
+    from mrnetvlad.models.fingerprint import model_fingerprint
+
+    best = load_checkpoint(tmp_path / "best.pth")  # the test's model is what the checkpoint describes (it was null)
+    assert {v: e["fingerprint"] for v, e in res["test"].items()} == {v: model_fingerprint(best, v) for v in res["test"]}
     assert len(res["history"]) == 2

@@ -160,7 +160,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
                 for o in outs.values():
                     resolved = (o.info.get("model") or {}).get("weights_resolved")
                 o.info = {"method": ev.method, "describe_seconds": wall, "note": o.info.get("note", ""),
-                          **{k: o.info[k] for k in ("precision", "skipped_levels") if o.info.get(k)},
+                          **{k: o.info[k] for k in ("precision", "skipped_levels", "fingerprints") if o.info.get(k)},
                           **({"weights_resolved": resolved} if resolved else {})}
                 return outs
 

@@ -38,6 +38,7 @@ from mrnetvlad.io import check_writable_dir
 from mrnetvlad.io.locks import folder_lock
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.config import ModelConfig
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.pipelines.common import seed_everything
@@ -178,7 +179,7 @@ def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None
 
 
 def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bootstrap: int = 0, seed: int = 0,
-          variant: str = "BR") -> dict:
+          variant: str = "BR", fingerprint: str | None = None) -> dict:
     """The results entry (``docs/results.md``) of query vs database descriptors, scored exactly
     as ``mrnetvlad evaluate`` scores them (exact search, Recall@N of ``ns`` within the database)."""
     from mrnetvlad.evaluation.writer import variant_entry
@@ -191,6 +192,7 @@ def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bo
         dataset=dataset.name, variant=variant, method="mrnetvlad", recalls=run.recalls, intervals=run.intervals,
         num_queries=dataset.num_queries, num_database=dataset.num_database, descriptor_dim=run.dim,
         index=run.index_info, predictions_file=None, config={"bootstrap": bootstrap, "seed": seed, "recall_ns": list(ns)},
+        fingerprint=fingerprint,
     )
 
 
@@ -204,7 +206,8 @@ def evaluate(model: MRNetVLAD, dataset: Dataset, variants: Sequence[str], scales
                             prefix.view(model, dataset.database) if prefix else None, progress=progress, desc="database")
         q = describe_paths(model, dataset.queries, variants, batch_size,
                            prefix.view(model, dataset.queries) if prefix else None, progress=progress, desc="queries")
-    return {v: score(dataset, q[v], db[v], ns, bootstrap, seed, v) for v in variants}
+        fingerprints = {v: model_fingerprint(model, v) for v in variants}  # as evaluate records (it was null)
+    return {v: score(dataset, q[v], db[v], ns, bootstrap, seed, v, fingerprints[v]) for v in variants}
 
 
 def training_variant(model: MRNetVLAD) -> str:
