@@ -122,9 +122,16 @@ def test_int8_missing_graph_names_the_command(tiny_checkpoint, tmp_path, capsys)
 @pytest.mark.skipif(not HAVE_INT8 and not os.environ.get("CI"), reason="OpenVINO/NNCF not installed (pip install 'mrnetvlad[int8]')")
 def test_int8_graph_runs_where_present(tiny_checkpoint, tmp_path, capfd):
     ckpt, db = tiny_checkpoint
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "64x48", "--int8-calibration", str(db)])
+    old = os.umask(0o077)  # a private export: OpenVINO wrote its cache blobs 0440 whatever the umask
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            cli(["export", "--checkpoint", str(ckpt), "--variant", "BR", "--resize", "64x48", "--int8-calibration",
+                 str(db)])
+    finally:
+        os.umask(old)
+    blobs = [p for p in (ckpt.parent / "m.BR.64x48.int8.cache").iterdir() if p.is_file()]
+    assert blobs and all(p.stat().st_mode & 0o077 == 0 for p in blobs), [oct(p.stat().st_mode) for p in blobs]
     out, err = capfd.readouterr()
     assert "INFO:nncf" not in out + err  # NNCF's line per unquantised op is not the user's business
     # the tracer's shape-check warnings: constant at the exported size

@@ -11,6 +11,7 @@ writable (``export`` makes it): compiling again takes 0.04 instead of 0.10-0.14 
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -18,6 +19,7 @@ from pathlib import Path
 import torch
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.modes import current_umask
 
 
 def int8_graph_path(checkpoint: str | Path, variant: str, width: int, height: int) -> Path:
@@ -62,12 +64,19 @@ def compile_graph(path: Path, fingerprints: dict[str, str]):
             raise MRNetVLADError(f"precision int8: the int8 graph {path} {why}; export it again with `mrnetvlad export "
                                  f"--checkpoint CHECKPOINT --int8-calibration DATABASE_DIR`")
     cache = compile_cache_dir(path)
-    if cache.is_dir() and os.access(cache, os.W_OK):
+    cached = cache.is_dir() and os.access(cache, os.W_OK)
+    if cached:
         core.set_property({"CACHE_DIR": str(cache)})
     # OpenVINO runs what is not quantised in bf16 on CPUs with AMX unless told otherwise: the VLAD
     # products and normalisations in bf16 cost 0.9 points of Corridor BR+MLR R@1 (f32: no
     # measurable time, 0.161 vs 0.179 s for 8 images at 320x240)
-    return core.compile_model(str(path), "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"})
+    compiled = core.compile_model(str(path), "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"})
+    if cached:  # OpenVINO writes its blobs 0440 whatever the umask (under umask 077 the group could read them)
+        for blob in cache.iterdir():
+            with contextlib.suppress(OSError):  # another user's blob stays as it is
+                if blob.is_file() and blob.stat().st_uid == os.geteuid():
+                    os.chmod(blob, 0o444 & ~current_umask())
+    return compiled
 
 
 class Int8Graphs:
