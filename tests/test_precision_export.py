@@ -134,6 +134,7 @@ def test_int8_graph_runs_where_present(tiny_checkpoint, tmp_path, capfd):
     assert blobs and all(p.stat().st_mode & 0o077 == 0 for p in blobs), [oct(p.stat().st_mode) for p in blobs]
     out, err = capfd.readouterr()
     assert "INFO:nncf" not in out + err  # NNCF's line per unquantised op is not the user's business
+    assert "━" not in out + err and "Statistics collection" not in out + err  # nor its progress bars in a log
     # the tracer's shape-check warnings: constant at the exported size
     assert not [w for w in caught if issubclass(w.category, torch.jit.TracerWarning)]
     assert (ckpt.parent / "m.BR.64x48.int8.xml").is_file() and (ckpt.parent / "m.BR.64x48.int8.bin").is_file()

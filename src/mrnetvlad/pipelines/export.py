@@ -9,9 +9,12 @@ images the user gives (the database's); its descriptors are close to, not equal 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import os
 import shutil
+import sys
 import tempfile
 import warnings
 from dataclasses import dataclass
@@ -125,9 +128,12 @@ def quantise_int8(fp32_path: Path, images: list[Path], size: tuple[int, int], ou
     nncf_log = logging.getLogger("nncf")
     level = nncf_log.level
     nncf_log.setLevel(max(level, logging.WARNING))
+    # NNCF draws its progress bars (rich) on stdout: in a log or a pipe they were text lines
+    quiet = contextlib.nullcontext() if sys.stdout.isatty() else contextlib.redirect_stdout(io.StringIO())
     try:
-        quantised = nncf.quantize(model, nncf.Dataset(batches), subset_size=len(batches),
-                                  ignored_scope=nncf.IgnoredScope(types=keep_fp32, names=on_image))
+        with quiet:
+            quantised = nncf.quantize(model, nncf.Dataset(batches), subset_size=len(batches),
+                                      ignored_scope=nncf.IgnoredScope(types=keep_fp32, names=on_image))
     finally:
         nncf_log.setLevel(level)
     for variant, fingerprint in fingerprints.items():
