@@ -107,6 +107,9 @@ def test_multi_variant_file_has_the_version_at_the_top(tmp_path):
     runs = load_all_results(out)
     assert [r.label for r in runs] == ["run BR", "run BR+MLR"] and all(r.version == 1 for r in runs)
     assert load_results(f"{out}#BR+MLR").recalls == doc["variants"]["BR+MLR"]["recalls"]
+    assert load_results(f"{out}#br+mlr").recalls == doc["variants"]["BR+MLR"]["recalls"]  # the spelling is plain
+    with pytest.raises(MRNetVLADError, match=r"holds variants BR, BR\+MLR; #BR\+SPC is not one of them"):
+        load_results(f"{out}#BR+SPC")
 
 
 @pytest.mark.parametrize("fields,msg", [

@@ -311,9 +311,12 @@ def load_results(path: str | Path, variant: str | None = None,
         if variant is None and len(names) == 1:
             variant = names[0]
         if variant not in entries:
-            raise MRNetVLADError(
-                f"{path}: holds variants {', '.join(names)}; choose one as {path}#VARIANT"
-            )
+            same = [n for n in names if variant is not None and n.lower() == variant.lower()]
+            if len(same) == 1:  # #br for BR: the spelling is unambiguous
+                variant = same[0]
+            else:
+                given = f"#{variant} is not one of them; " if variant is not None else ""
+                raise MRNetVLADError(f"{path}: holds variants {', '.join(names)}; {given}choose one as {path}#VARIANT")
         return _load_ours(path, entries[variant], f"{path.stem} {variant}", version, ground_truth)
     if variant is not None and variant != doc.get("variant"):  # one run: #VARIANT must name it
         held = f"variant {doc['variant']}" if doc.get("variant") else "one run of no variant"
