@@ -262,5 +262,16 @@ def test_metadata_is_set_in_place_and_seen_by_an_open_map(world, tmp_path: Path,
     assert (rows["004.png"]["latitude"], rows["004.png"]["longitude"]) == (-1.0, None)
     assert rows["002.png"]["latitude"] is None and served.count == 10
     assert verify_map(m_dir)["images"] == 10
+    # refused, nothing changed: a short line (its missing cells cleared those fields), a column given
+    # twice (the last one was stored); a byte-order mark (Excel's UTF-8) is read as UTF-8
+    for text, msg in (("name,latitude,frame\n000.png,1\n", "line 2 has fewer values than the header"),
+                      ("name,latitude,latitude\n000.png,1,2\n", "column 'latitude' appears twice")):
+        (tmp_path / "bad.csv").write_text(text)
+        assert main(["map", "metadata", str(m_dir), str(tmp_path / "bad.csv")]) == 2
+        assert msg in capsys.readouterr().err
+    (tmp_path / "bom.csv").write_bytes(b"\xef\xbb\xbfname,sequence\n002.png,b\n")
+    assert main(["map", "metadata", str(m_dir), str(tmp_path / "bom.csv")]) == 0
+    assert served.refresh() and {r["name"]: r for r in served.rows()}["002.png"]["sequence"] == "b"
+    assert {r["name"]: r for r in served.rows()}["000.png"]["latitude"] == 12.5
     hit = served.match(served.describe([world["refs"] / "000.png"]), ["q"], 1)[0]["matches"][0]
     assert hit["name"] == "000.png" and hit["latitude"] == 12.5 and hit["frame"] == 5

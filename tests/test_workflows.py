@@ -277,6 +277,15 @@ def test_a_relative_dataset_is_recorded_absolute(places, tmp_path, monkeypatch):
     assert json.loads((tmp_path / "r.json").read_text())["config"]["dataset"] == \
         f"traverses:{places / 'query'},{places / 'db'},0"
     assert absolute_spec("corridor") == "corridor" and absolute_spec("vprbench:/a/../b") == "vprbench:/b"
+    # --json through a symlink: the predictions lie beside the file it names (they were beside the link)
+    (tmp_path / "real").mkdir()
+    (tmp_path / "real" / "r.json").write_text("{}")
+    (tmp_path / "link.json").symlink_to(tmp_path / "real" / "r.json")
+    code, _, err = run_cli(["evaluate", "--dataset", "traverses:query,db,0", "--method", "hog", "--json",
+                            str(tmp_path / "link.json"), "--bootstrap", "0"])
+    assert code == 0, err
+    assert (tmp_path / "link.json").is_symlink() and (tmp_path / "real" / "r.BR.predictions.npz").is_file()
+    assert run_cli(["recall", str(tmp_path / "real" / "r.json")])[0] == 0
 
 
 def test_evaluate_features_one_parent_file_and_exports(places, tmp_path, caplog):

@@ -155,10 +155,13 @@ def read_metadata_table(path: Path, names: Sequence[str], among: str = "the imag
     checked fields of each image it lists, by name; a row naming none of ``names`` is an error."""
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: Excel's UTF-8 starts with a BOM
             reader = csv.DictReader(fh)
             if not reader.fieldnames or "name" not in reader.fieldnames:
                 raise MRNetVLADError(f"metadata {path}: expected a header row with a 'name' column")
+            twice = [c for i, c in enumerate(reader.fieldnames) if c in reader.fieldnames[:i]]
+            if twice:  # the last one was stored
+                raise MRNetVLADError(f"metadata {path}: column {twice[0]!r} appears twice in the header")
             rows = list(reader)
     except OSError as err:
         raise MRNetVLADError(f"metadata {path}: cannot read ({err.strerror})") from None
@@ -169,6 +172,8 @@ def read_metadata_table(path: Path, names: Sequence[str], among: str = "the imag
     for line, row in enumerate(rows, start=2):
         if None in row:
             raise MRNetVLADError(f"metadata {path}: line {line} has more values than the header")
+        if None in row.values():  # a truncated line: its missing cells would clear those fields
+            raise MRNetVLADError(f"metadata {path}: line {line} has fewer values than the header")
         name = check_name(row.get("name"), f"metadata {path} line {line}: name")
         if name in by_name:
             raise MRNetVLADError(f"metadata {path}: line {line} repeats name {name!r}")

@@ -36,7 +36,7 @@ from mrnetvlad.data.registry import absolute_spec, load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
-from mrnetvlad.io import check_writable_dir
+from mrnetvlad.io import check_writable_dir, write_target
 from mrnetvlad.io.features import FeatureFile
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import model_fingerprint
@@ -256,6 +256,10 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     if json_path is not None:
         check_results_name(Path(json_path))
         check_writable_dir(Path(json_path), "results file")
+        # through a symlink: the predictions go beside the file it names, which records them relative to itself
+        json_path = write_target(Path(json_path), "results file")
+    if conf.checkpoint:  # recorded as the dataset is: readable from another folder
+        conf.checkpoint = os.path.abspath(conf.checkpoint)
     reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
     check_loop_closure(conf.loop, dataset)
