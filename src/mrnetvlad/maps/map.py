@@ -329,7 +329,7 @@ class Map:
             con.execute("DELETE FROM images")
             store.insert_rows(con, 0, [r["name"] for r in rows], rows)
 
-        self._commit(replace_rows, count=len(rows), descriptors=desc_name, index=index_name, index_count=len(rows),
+        self.commit(replace_rows, count=len(rows), descriptors=desc_name, index=index_name, index_count=len(rows),
                      threshold=threshold, **extra)
         store.remove_stale(self.root, {desc_name, index_name or ""})
 
@@ -349,7 +349,7 @@ class Map:
         """Store (or clear, with None) the accept threshold on the best match's similarity."""
         check_threshold(similarity)
         with self.writer():
-            self._commit(threshold=None if similarity is None else float(similarity))
+            self.commit(threshold=None if similarity is None else float(similarity))
 
     def set_metadata(self, records: dict[str, dict]) -> int:
         """Set the metadata fields of each record (by image name; None clears a field, fields it
@@ -359,11 +359,12 @@ class Map:
             missing = [n for n in records if n not in have]
             if missing:
                 raise NotFound(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
-            self._commit(lambda con: store.update_rows(con, records))
+            self.commit(lambda con: store.update_rows(con, records))
         return len(records)
 
-    def _commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state) -> None:
-        """``change(con)`` and ``state`` as the next generation in one transaction, then loaded (inside :meth:`writer`)."""
+    def commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state) -> None:
+        """``change(con)`` and ``state`` as the next generation in one transaction, then loaded (call
+        inside :meth:`writer`; stores beside the map's own, its sequence thresholds, commit this way)."""
         con = store.connect(self.root)
         try:
             con.execute("BEGIN IMMEDIATE")

@@ -20,7 +20,6 @@ null, and a query with fewer than L frames seen is never accepted (false).
 from __future__ import annotations
 
 import math
-import sqlite3
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -184,13 +183,4 @@ def set_sequence_threshold(m: Map, settings: SequenceSettings, score: float | No
         kept = [t for t in sequence_thresholds(m) if {k: t.get(k) for k in key} != key]
         if score is not None:
             kept.append({**key, "score": float(score)})
-        con = store.connect(m.root)
-        try:
-            con.execute("BEGIN IMMEDIATE")
-            store.write_state(con, **{STATE_KEY: kept}, generation=m.generation + 1)
-            con.execute("COMMIT")
-        except sqlite3.DatabaseError as err:
-            raise store.db_error(m.root, err) from None
-        finally:
-            con.close()
-        m.refresh()
+        m.commit(**{STATE_KEY: kept})
