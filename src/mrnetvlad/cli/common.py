@@ -249,7 +249,7 @@ def conf_from_args(conf_class: type[T], args: argparse.Namespace, command: str |
 def _takes_one_resize(conf_class: type) -> bool:
     """Whether the config has one ``resize`` string (``table``'s is a mapping per dataset)."""
     field = next((f for f in dataclasses.fields(conf_class) if f.name == "resize"), None)
-    return field is not None and "dict" not in str(field.type)
+    return field is not None and isinstance(field.default, str | None)
 
 
 def checkpoint_resize(path: str | Path) -> str | None:

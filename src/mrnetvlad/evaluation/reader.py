@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.evaluation.recall import prediction_width
 from mrnetvlad.evaluation.writer import RESULTS_FORMAT, RESULTS_VERSION
 
 #: The precision-recall keys of an entry kept in :attr:`RunResults.pr` (``docs/results.md``).
@@ -71,11 +72,7 @@ class RunResults:
     @property
     def width(self) -> int:
         """Candidates per query in the predictions (the longest row; 0 without predictions)."""
-        if self.predictions is None:
-            return 0
-        if isinstance(self.predictions, np.ndarray) and self.predictions.ndim == 2:
-            return int(self.predictions.shape[1])
-        return max((len(row) for row in self.predictions), default=0)
+        return 0 if self.predictions is None else prediction_width(self.predictions)
 
 
 def _paper_label(path: Path) -> tuple[str, str]:

@@ -142,6 +142,13 @@ def recall_from_ranks(
     return out
 
 
+def prediction_width(predictions: np.ndarray | Sequence[Sequence[int]]) -> int:
+    """Candidates per query of a ranking: its columns, or the longest row of a list of lists."""
+    if isinstance(predictions, np.ndarray) and predictions.ndim == 2:
+        return int(predictions.shape[1])
+    return max((len(row) for row in predictions), default=0)
+
+
 def check_ns_within(width: int, ns: Sequence[int]) -> None:
     """Raise :class:`MRNetVLADError` unless every N of ``ns`` fits rankings of ``width``
     candidates (a Recall@N past them would be a lower bound shown as a value)."""
@@ -169,7 +176,7 @@ def recall_at_n(
         no_positives: ``"miss"`` (default), ``"exclude"`` or ``"error"``; see module doc.
     """
     rows = _rows(predictions)
-    check_ns_within(max((r.size for r in rows), default=0), ns)
+    check_ns_within(prediction_width(rows), ns)
     ranks = first_correct_rank(rows, positives, db_group_size)
     has_pos = np.array([np.asarray(p).size > 0 for p in positives], dtype=bool)
     return recall_from_ranks(ranks, ns, has_pos, no_positives)

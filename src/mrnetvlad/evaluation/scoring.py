@@ -21,6 +21,7 @@ from mrnetvlad.evaluation.recall import (
     DEFAULT_NS,
     check_ns_within,
     first_correct_rank,
+    prediction_width,
     recall_from_ranks,
 )
 
@@ -69,12 +70,8 @@ def score_ranking(
         n_boot: bootstrap resamples over queries; 0 skips the intervals.
         confidence, seed: of the bootstrap.
     """
-    width = (
-        predictions.shape[1] if isinstance(predictions, np.ndarray) and predictions.ndim == 2
-        else max((len(p) for p in predictions), default=0)
-    )
     ns = [int(n) for n in ns]
-    check_ns_within(width, ns)
+    check_ns_within(prediction_width(predictions), ns)
     ranks = first_correct_rank(predictions, positives, db_group_size)
     recalls = recall_from_ranks(ranks, ns)
     intervals = bootstrap_recall_intervals(ranks, ns, n_boot, confidence, seed) if n_boot > 0 else {}

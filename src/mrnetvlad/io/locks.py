@@ -20,6 +20,17 @@ from mrnetvlad.errors import Conflict, NotPermitted
 from mrnetvlad.io.modes import make_folders, open_for_update, remove_empty
 
 
+def _try_lock(fd: int) -> bool:
+    """Take the exclusive flock of ``fd`` without waiting; False when another holder has it."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as err:
+        if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise
+        return False
+    return True
+
+
 @contextlib.contextmanager
 def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iterator[None]:
     """Hold the lock on ``path`` (created if missing, with the mode of :func:`mrnetvlad.io.modes.settle`:
@@ -36,13 +47,9 @@ def writer_lock(path: str | Path, what: str, busy: Callable[[str], str]) -> Iter
     except OSError as err:
         raise NotPermitted(f"{what}: this user cannot change it ({err.strerror}: {path})") from None
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as err:
-            if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise
+        if not _try_lock(fd):
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
-            raise Conflict(busy(holder or "?")) from None
+            raise Conflict(busy(holder or "?"))
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         try:
@@ -97,12 +104,13 @@ def update_lock(path: str | Path, busy: str) -> Iterator[None]:
     while True:
         fd = os.open(path, os.O_RDONLY)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as err:
+            locked = _try_lock(fd)
+        except OSError:
             os.close(fd)
-            if err.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise
-            raise Conflict(busy) from None
+            raise
+        if not locked:
+            os.close(fd)
+            raise Conflict(busy)
         held, now = os.fstat(fd), os.stat(path)
         if (held.st_dev, held.st_ino) == (now.st_dev, now.st_ino):
             break
