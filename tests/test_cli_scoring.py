@@ -272,6 +272,27 @@ def test_predictions_of_another_run_or_broken_are_one_line(tmp_path, capsys):
     assert not (tmp_path / "p.txt").exists() and not (tmp_path / "k.txt").exists()
 
 
+def test_outputs_that_are_inputs_are_refused(tmp_path, capsys):
+    """`recall a.json --json a.json` replaced the run with its scores (the run was gone); the
+    same for compare, plot and export-predictions over the results or its predictions file."""
+    ds = _dataset()
+    a = _evaluate(tmp_path / "a.json", ds, _predictions(ds, 0.7, 3))
+    b = _evaluate(tmp_path / "b.json", ds, _predictions(ds, 0.4, 4))
+    npz = tmp_path / "a.BR.predictions.npz"
+    (tmp_path / "link.json").symlink_to(a)
+    before = {f: f.read_bytes() for f in (a, b, npz)}
+    capsys.readouterr()
+    for argv in (["recall", str(a), "--json", str(a)], ["recall", f"{a}#BR", "--json", str(npz)],
+                 ["recall", str(a), "--json", str(tmp_path / "link.json")],
+                 ["compare", str(a), str(b), "--json", str(b)], ["plot", "recall", str(a), "--out", str(a)],
+                 ["plot", "pr", str(a), "--out", str(npz)], ["export-predictions", str(a), "--out", str(npz)]):
+        assert main([*argv, *{"recall": ["--bootstrap", "0"], "compare": ["--bootstrap", "10"]}.get(argv[0], [])]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert "which this command reads" in err and "\n" not in err, err
+    assert {f: f.read_bytes() for f in (a, b, npz)} == before
+    assert main(["recall", str(a), "--bootstrap", "0", "--json", str(tmp_path / "s.json")]) == 0
+
+
 def test_cli_evaluate_then_recall_and_compare(tmp_path, capsys):
     """The commands end to end on a tiny VPR-Bench folder: evaluate writes, recall and compare read."""
     from PIL import Image

@@ -275,3 +275,27 @@ def test_metadata_is_set_in_place_and_seen_by_an_open_map(world, tmp_path: Path,
     assert {r["name"]: r for r in served.rows()}["000.png"]["latitude"] == 12.5
     hit = served.match(served.describe([world["refs"] / "000.png"]), ["q"], 1)[0]["matches"][0]
     assert hit["name"] == "000.png" and hit["latitude"] == 12.5 and hit["frame"] == 5
+
+
+def test_commands_that_describe_nothing_leave_the_model_unloaded(world, tmp_path: Path, capsys, monkeypatch) -> None:
+    """``map info / threshold / metadata / remove`` edit the manifest or SQLite only: they loaded
+    the map's model (VGG-16 weights) for nothing, and failed on a model file they never use."""
+    import mrnetvlad.maps.map as map_module
+
+    m_dir = build(world, tmp_path / "map")
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("the model was loaded")
+
+    monkeypatch.setattr(map_module, "load_map_model", refuse)
+    (tmp_path / "meta.csv").write_text("name,frame\n000.png,3\n")
+    for argv in (["info", str(m_dir)], ["threshold", str(m_dir), "--similarity", "0.5"],
+                 ["metadata", str(m_dir), str(tmp_path / "meta.csv")], ["remove", str(m_dir), "009.png"]):
+        assert main(["map", *argv]) == 0, argv
+    capsys.readouterr()
+    monkeypatch.undo()
+    info = verify_map(m_dir)
+    assert info["images"] == 9
+    m = open_map(m_dir)
+    assert m.threshold == 0.5 and {r["name"]: r for r in m.rows()}["000.png"]["frame"] == 3
+

@@ -64,6 +64,12 @@ class RunResults:
     version: int | None = None  # None: the paper's file or an unversioned one of ours
     # precision-recall fields of the entry (auc_pr, recall_at_100_precision, pr_curve, sequence, ...)
     pr: dict = field(default_factory=dict)
+    predictions_path: Path | None = None  # the predictions file the run was read with
+
+    @property
+    def files(self) -> tuple[Path, ...]:
+        """The files the run was read from (results JSON, its predictions)."""
+        return (self.path,) if self.predictions_path is None else (self.path, self.predictions_path)
 
     @property
     def has_predictions(self) -> bool:
@@ -200,6 +206,7 @@ def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
     pf = Path(ref)
     pf = pf if pf.is_absolute() else path.parent / pf
     data = load_predictions(pf, doc.get("predictions_sha256"), path)
+    run.predictions_path = pf
     run.predictions = data["indices"]
     run.similarities = data.get("similarities")
     run.db_group_size = int(data.get("db_group_size", 1))

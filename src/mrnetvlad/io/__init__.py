@@ -69,6 +69,16 @@ def write_target(path: Path, what: str = "output") -> Path:
     return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
+def check_not_input(path: Path, inputs, what: str = "output") -> None:
+    """Refuse an output that is one of the files the command reads (``recall R.json --json
+    R.json`` replaced the run's own results with its scores; the run was gone)."""
+    target = write_target(Path(path), what)
+    for src in inputs:
+        with contextlib.suppress(OSError):
+            if src is not None and os.path.samefile(target, src):
+                raise MRNetVLADError(f"{what} {path}: is {src}, which this command reads; give another file")
+
+
 def temp_prefix(path: Path) -> str:
     """How :func:`atomic_path`'s temporary files for ``path`` begin (8 random characters and the
     suffix follow). A name near NAME_MAX (255 bytes) gets a shorter one: `.NAME.XXXXXXXX.tmp` was

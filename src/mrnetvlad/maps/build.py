@@ -187,7 +187,8 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
 
 
 def open_data_only(root: Path) -> Map:
-    """A map opened for its descriptors and rows, without loading its model (for merging)."""
+    """A map opened for its descriptors and rows, without loading its model (merging, info,
+    remove, threshold, metadata: none describes an image)."""
     return Map(root, store.read_manifest(root), model=None)
 
 

@@ -205,8 +205,8 @@ class Map:
     def match(self, descriptors: np.ndarray, names: Sequence[str], k: int) -> list[dict]:
         """Query results ``{"name", "matches": [{"name", "similarity", <metadata>}], "accepted"}``.
 
-        ``accepted`` is whether the best similarity reaches the map's threshold (None when the
-        map has no threshold).
+        ``accepted`` is whether the best similarity, as reported (6 decimals), reaches the map's
+        threshold (None when the map has no threshold): a client reading the JSON gets the same answer.
         """
         with self._rw.read():
             snap = self._snap

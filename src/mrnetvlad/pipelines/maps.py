@@ -31,7 +31,7 @@ from mrnetvlad.maps import (
     read_feature_file,
     verify_map,
 )
-from mrnetvlad.maps.build import check_map_settings, check_new_map
+from mrnetvlad.maps.build import check_map_settings, check_new_map, open_data_only
 from mrnetvlad.maps.metadata import FIELDS, read_metadata_csv, read_metadata_table
 from mrnetvlad.maps.patches import add_with_patches, has_patches
 from mrnetvlad.maps.sequence import (
@@ -331,7 +331,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
 
 def info(map_path: Path) -> dict:
     """``map info``: images, model, index, sizes."""
-    return map_info(open_map(map_path))
+    return map_info(open_data_only(Path(map_path)))
 
 
 def verify(map_path: Path) -> dict:
@@ -343,14 +343,14 @@ def remove(map_path: Path, names: Sequence[str]) -> int:
     """``map remove``: drop images by name (all or none)."""
     if not names:
         raise MRNetVLADError("map remove: give at least one name")
-    return open_map(map_path).remove(list(names))
+    return open_data_only(Path(map_path)).remove(list(names))
 
 
 def set_metadata(map_path: Path, csv_path: Path) -> tuple[list[str], int]:
     """``map metadata``: set the metadata of images already in the map from a CSV with a ``name``
     column (the fields in its header; an empty cell clears one; other fields stay). Returns the
     fields set and how many images changed."""
-    m = open_map(map_path)
+    m = open_data_only(Path(map_path))  # SQLite only: the model is not loaded
     columns, records = read_metadata_table(Path(csv_path), m.names(), among=f"the images of map {map_path}")
     if not columns:
         raise MRNetVLADError(f"metadata {csv_path}: no metadata column beside 'name' (expected any of {', '.join(FIELDS)})")
@@ -362,7 +362,7 @@ def set_metadata(map_path: Path, csv_path: Path) -> tuple[list[str], int]:
 def threshold(map_path: Path, similarity: float | None, sequence: SequenceSettings | None = None) -> float | None:
     """``map threshold``: store (None: clear) the accept threshold; returns it. With
     ``sequence``, ``similarity`` is the threshold on the best sequence score of those settings."""
-    m = open_map(map_path)
+    m = open_data_only(Path(map_path))
     if sequence is not None:
         set_sequence_threshold(m, sequence, similarity)
         return sequence_threshold(m, sequence)

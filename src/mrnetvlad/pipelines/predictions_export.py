@@ -14,7 +14,7 @@ from pathlib import Path
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.reader import load_results, split_variant
-from mrnetvlad.io import check_writable_dir
+from mrnetvlad.io import check_not_input, check_writable_dir
 from mrnetvlad.io.pairs import PairRow, pair_format, write_pairs
 from mrnetvlad.pipelines.rank import RANKING_FORMAT
 
@@ -26,8 +26,10 @@ def _ranking_rows(path: Path, doc: dict) -> list[list[PairRow]]:
         raise MRNetVLADError(f"{path}: not a valid {RANKING_FORMAT} file ({type(err).__name__}: {err})") from None
 
 
-def _results_rows(spec: str | Path, with_score: bool = False) -> list[list[PairRow]]:
+def _results_rows(spec: str | Path, with_score: bool = False, out: Path | None = None) -> list[list[PairRow]]:
     run = load_results(spec)
+    if out is not None:
+        check_not_input(out, run.files, "--out")
     if run.predictions is None or run.query_names is None or run.database_names is None:
         raise MRNetVLADError(f"{run.path}: its predictions carry no image names (a paper file, or written without "
                              "them); re-run `mrnetvlad evaluate` to export it")
@@ -49,18 +51,21 @@ def _results_rows(spec: str | Path, with_score: bool = False) -> list[list[PairR
     return rows
 
 
-def load_ranked_pairs(spec: str | Path, with_score: bool = False) -> list[list[PairRow]]:
+def load_ranked_pairs(spec: str | Path, with_score: bool = False, out: Path | None = None) -> list[list[PairRow]]:
     """Per query, its ranked ``(query, database, similarity)`` rows from ``spec``: a
     ``rank`` predictions.json, or a results file of ours (``FILE#VARIANT`` picks a variant);
-    ``with_score``: the similarities are needed (refused when the file has none)."""
+    ``with_score``: the similarities are needed (refused when the file has none); ``out``: the
+    file to be written, refused when it is one of those read."""
     path, _ = split_variant(spec)
+    if out is not None:
+        check_not_input(out, [path], "--out")
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         doc = None  # the results reader says what is wrong with it
     if isinstance(doc, dict) and doc.get("format") == RANKING_FORMAT:
         return _ranking_rows(path, doc)
-    return _results_rows(spec, with_score)
+    return _results_rows(spec, with_score, out)
 
 
 def main(spec: str | Path, out: Path, fmt: str = "hloc", top_k: int | None = None, root: str | None = None) -> dict:
@@ -70,7 +75,7 @@ def main(spec: str | Path, out: Path, fmt: str = "hloc", top_k: int | None = Non
     if top_k is not None and int(top_k) < 1:
         raise MRNetVLADError(f"top_k: expected >= 1, got {top_k}")
     check_writable_dir(Path(out), "pairs file")
-    per_query = load_ranked_pairs(spec, form.with_score)
+    per_query = load_ranked_pairs(spec, form.with_score, Path(out))
     rows = [r for q in per_query for r in (q if top_k is None else q[: int(top_k)])]
     if root:
         base = str(root).rstrip("/") + "/"

@@ -42,7 +42,7 @@ from mrnetvlad.evaluation.scoring import (
     ns_within,
     score_ranking,
 )
-from mrnetvlad.io import atomic_write_text
+from mrnetvlad.io import atomic_write_text, check_not_input
 from mrnetvlad.retrieval.search import search_with_info
 
 
@@ -181,6 +181,8 @@ def recall_file(
     the document is then ``{"runs": [...]}``. Returns ``(table_text, document)``.
     """
     runs = load_all_results(path, dataset_ground_truth)
+    if json_out is not None:
+        check_not_input(Path(json_out), [f for r in runs for f in r.files], "--json")
     tables, docs = [], []
     for run in runs:
         scored = rescore(run, ns, n_boot, seed)
@@ -256,8 +258,10 @@ def compare_files(
     seed: int = 0,
 ) -> tuple[str, dict]:
     """Load two results files, compare them, optionally write the comparison JSON."""
-    cmp = compare_runs(load_results(path_a, ground_truth=dataset_ground_truth),
-                       load_results(path_b, ground_truth=dataset_ground_truth), ns, n_boot, seed=seed)
+    a, b = (load_results(p, ground_truth=dataset_ground_truth) for p in (path_a, path_b))
+    if json_out is not None:
+        check_not_input(Path(json_out), a.files + b.files, "--json")
+    cmp = compare_runs(a, b, ns, n_boot, seed=seed)
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(cmp, indent=2) + "\n")
     return format_compare_table(cmp), cmp
@@ -271,7 +275,9 @@ def plot_recall_files(
         raise MRNetVLADError("plot recall: give at least one results file")
     runs: dict[str, dict[str, float]] = {}
     bands: dict[str, dict] = {}
-    for run in (r for p in paths for r in load_all_results(p, dataset_ground_truth)):
+    loaded = [r for p in paths for r in load_all_results(p, dataset_ground_truth)]
+    check_not_input(Path(out), [f for r in loaded for f in r.files], "--out")
+    for run in loaded:
         label = run.label
         if run.dataset and run.dataset not in label:
             label = f"{label} [{run.dataset}]"
@@ -300,16 +306,17 @@ def plot_pr_files(paths: Sequence[str | Path], out: str | Path, title: str | Non
     if not paths:
         raise MRNetVLADError("plot pr: give at least one results file")
     curves: dict[str, dict] = {}
-    for path in paths:
-        for run in load_all_results(path, dataset_ground_truth):
-            label = run.label if not run.dataset or run.dataset in run.label else f"{run.label} [{run.dataset}]"
-            found = pr_curves_of(run, label)
-            if not found:
-                raise MRNetVLADError(f"{run.path}: {run.label} has no precision-recall curve (written before "
-                                     "evaluate recorded one, or a paper file); re-run evaluate")
-            for lb, c in found.items():
-                base, i = lb, 2
-                while lb in curves:
-                    lb, i = f"{base} #{i}", i + 1
-                curves[lb] = c
+    loaded = [r for p in paths for r in load_all_results(p, dataset_ground_truth)]
+    check_not_input(Path(out), [f for r in loaded for f in r.files], "--out")
+    for run in loaded:
+        label = run.label if not run.dataset or run.dataset in run.label else f"{run.label} [{run.dataset}]"
+        found = pr_curves_of(run, label)
+        if not found:
+            raise MRNetVLADError(f"{run.path}: {run.label} has no precision-recall curve (written before "
+                                 "evaluate recorded one, or a paper file); re-run evaluate")
+        for lb, c in found.items():
+            base, i = lb, 2
+            while lb in curves:
+                lb, i = f"{base} #{i}", i + 1
+            curves[lb] = c
     return plot_pr_curves(curves, out, title=title)
