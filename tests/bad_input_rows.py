@@ -294,6 +294,12 @@ def _output_folder(w: World, d: Path) -> list[str]:
     return _extract(w.images, d / "feats", w)
 
 
+def _output_is_image(w: World, d: Path) -> list[str]:
+    for i in range(3):
+        save_png(d / "in" / f"{i:02d}.png", i)
+    return ["extract", str(d / "in"), "--out", str(d / "in" / "00.png"), "--weights", "random", *MODEL]
+
+
 def _one_run_results(d: Path) -> Path:
     from mrnetvlad.evaluation.writer import RESULTS_FORMAT
 
@@ -465,6 +471,8 @@ CASES: list[Case] = [
                        str(_empty(d / "cal")), "--out", str(d / "new" / "m.onnx")], ("calibration folder", "no image files")),
     Case("output-is-folder", "extract --out an existing folder (refused before any work, not at the final rename)",
          _output_folder, ("feats: is a folder", "give a file name")),
+    Case("output-is-image", "extract --out one of the images it describes (k-means ran and its vocabulary was left)",
+         _output_is_image, ("in/00.png", "not a readable h5 file"), keep=("in/00.png",)),
     Case("output-slash", "extract --out new/ (a folder's name for a file)",
          lambda w, d: ["extract", str(w.images), "--out", f"{d / 'new'}/", *w.model()],
          ("--out", "ends with '/'", "give a file name")),

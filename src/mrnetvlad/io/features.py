@@ -72,7 +72,7 @@ def read_config(path: Path) -> dict | None:
         with h5py.File(path, "r") as fh:
             raw = fh.attrs.get(CONFIG_ATTR)
     except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
-        raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
+        raise _open_error(path, err) from None
     if raw is None:
         return None
     try:
@@ -101,7 +101,7 @@ def each_descriptor(path: Path, read: Callable[[h5py.Dataset], T]) -> dict[str, 
         with h5py.File(path, "r") as fh:
             fh.visititems(visit)
     except (OSError, RuntimeError, KeyError, ValueError) as err:  # h5py raises all of these on corrupt files
-        raise MRNetVLADError(f"feature file {path}: not a readable h5 file ({err})") from None
+        raise _open_error(path, err) from None
     return found
 
 

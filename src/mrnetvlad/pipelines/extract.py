@@ -66,6 +66,8 @@ def main(conf: ExtractConfig | dict | None, images_dir: Path, out: Path, progres
     images_dir, out = Path(images_dir), Path(out)
     paths = list_images(images_dir, recursive=True)
     check_writable_dir(out, "feature file")
+    if out.is_file():  # extract adds to it: a file in the way (an image given as --out) is refused before k-means
+        read_config(out)
     with extraction_lock(out):  # before k-means: a second extract to this file is refused at once
         written, fingerprint = _extract(conf, images_dir, paths, out, progress)
     log.info("extract: wrote %d new descriptors to %s (model %s)", written, out, fingerprint)
