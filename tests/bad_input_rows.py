@@ -300,6 +300,30 @@ def _output_is_image(w: World, d: Path) -> list[str]:
     return ["extract", str(d / "in"), "--out", str(d / "in" / "00.png"), "--weights", "random", *MODEL]
 
 
+def _pairs_over_queries(w: World, d: Path) -> list[str]:
+    assert main(_extract(w.images, d / "q.h5", w)) == 0
+    return ["pairs", "--queries", str(d / "q.h5"), "--db", str(d / "q.h5"), "--out", str(d / "q.h5")]
+
+
+def _vocabulary_not_npz(w: World, d: Path) -> list[str]:
+    (d / "v.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(range(256)))
+    return ["extract", str(w.images), "--out", str(d / "f.h5"), "--weights", "random", *MODEL, "--vocabulary", str(d / "v.h5")]
+
+
+def _features_stale(w: World, d: Path) -> list[str]:
+    folder = _vprbench(d, [[0], [1]])
+    for side in ("query", "ref"):
+        assert main(_extract(folder / side, d / f"{side}.h5", w, "--prefix", f"{side}/")) == 0
+    save_png(folder / "query" / "01.png", 99, size=(32, 24))  # the image changes after the extract
+    return ["evaluate", "--dataset", f"vprbench:{folder}", "--features", f"{d / 'query.h5'},{d / 'ref.h5'}"]
+
+
+def _sweep_over_results(w: World, d: Path) -> list[str]:
+    _one_run_results(d)  # d/run.json: `--out d/run.png` wrote its numbers over it
+    return ["plot", "resolution", "--dataset", f"vprbench:{_vprbench(d, [[0], [1]])}", "--factors", "1", *w.model(),
+            "--out", str(d / "run.png")]
+
+
 def _one_run_results(d: Path) -> Path:
     from mrnetvlad.evaluation.writer import RESULTS_FORMAT
 
@@ -473,6 +497,23 @@ CASES: list[Case] = [
          _output_folder, ("feats: is a folder", "give a file name")),
     Case("output-is-image", "extract --out one of the images it describes (k-means ran and its vocabulary was left)",
          _output_is_image, ("in/00.png", "not a readable h5 file"), keep=("in/00.png",)),
+    Case("pairs-out-is-input", "pairs --out the query feature file it reads (replaced by a text file)",
+         _pairs_over_queries, ("--out", "q.h5", "which this command reads"), keep=("q.h5",)),
+    Case("export-out-not-onnx", "export --out m.pth (the trained checkpoint was replaced by the graph)",
+         lambda w, d: ["export", "--checkpoint", str(w.checkpoint), "--resize", "64x48", "--out", str(d / "m.pth")],
+         ("--out", "m.pth", "expected an .onnx file name")),
+    Case("extract-variant-twice", "extract --variant BR+SPC --variant BR (the last was kept, only BR written)",
+         lambda w, d: _extract(w.images, d / "f.h5", w, "--variant", "BR+SPC", "--variant", "BR"),
+         ("--variant", "given twice")),
+    Case("vocabulary-not-npz", "extract --vocabulary of a file that is not a .npz (numpy spoke of unsafe pickles)",
+         _vocabulary_not_npz, ("vocabulary", "v.h5", "not a .npz file"), keep=("v.h5",)),
+    Case("features-stale", "evaluate --features whose images changed since the extract (scored with the old descriptors)",
+         _features_stale, ("query.h5", "changed since", "extract them again"), keep=("query.h5", "ref.h5")),
+    Case("sweep-over-results", "plot resolution --out run.png beside a results file run.json (its numbers replaced it)",
+         _sweep_over_results, ("run.json", "holds something else"), keep=("run.json",)),
+    Case("threshold-seqmatch-window", "map threshold --seq-method seqmatch --seq-window 7 (stored as if used)",
+         lambda w, d: ["map", "threshold", str(_build_map(w, d)), "--sequence", "2", "--seq-method", "seqmatch",
+                       "--seq-window", "7", "--score", "1"], ("seq_window", "enhances no contrast")),
     Case("output-slash", "extract --out new/ (a folder's name for a file)",
          lambda w, d: ["extract", str(w.images), "--out", f"{d / 'new'}/", *w.model()],
          ("--out", "ends with '/'", "give a file name")),

@@ -132,6 +132,7 @@ def test_backbone_recipe(tmp_path):
             self.finish()
 
     model = MRNetVLAD({"backbone": "toy-test", "num_clusters": 2, "scales": "1,2", "resize": None})
+    model.pool.initialised.fill_(True)  # random centres as test values (an unfitted vocabulary is refused)
     with torch.inference_mode():
         out = model.describe_batch(torch.rand(2, 3, 16, 16), ("BR", "BR+MLR"))
     assert out["BR+MLR"].shape == (2, 16)

@@ -50,6 +50,8 @@ def test_yaml_then_given_flags(tmp_path):
     assert conf.dtype == "float16" and conf.weights == "auto"
     plain = conf_from_args(ExtractConfig, parse(["extract", "imgs", "--out", "o.h5"]))
     assert plain == ExtractConfig()
+    yml.write_text("resize: [80, 60]\n")  # as a train YAML's model.resize is written: refused before
+    assert conf_from_args(ExtractConfig, parse(["extract", "imgs", "--out", "o.h5", "--config", str(yml)])).resize == "80x60"
 
 
 def test_a_checkpoint_is_described_at_its_size_unless_told(tmp_path):

@@ -197,12 +197,13 @@ def test_interrupted_write_leaves_the_last_commit(world, tmp_path: Path) -> None
     with open(desc, "ab") as fh:
         fh.write(b"\x07" * 1000)
     (m_dir / "index.9.faiss").write_bytes(b"partial")
-    assert verify_map(m_dir)["uncommitted_bytes"] == 1000
+    left = verify_map(m_dir)
+    assert left["uncommitted_bytes"] == 1000 and left["uncommitted_files"] == ["index.9.faiss"]
     assert open_map(m_dir).count == 10
     assert main(["map", "add", str(m_dir), str(world["new"])]) == 0
     assert desc.stat().st_size == 13 * m.dim * 2 and not (m_dir / "index.9.faiss").exists()
     assert verify_map(m_dir) == {"map": str(m_dir), "images": 13, "generation": 1, "uncommitted_bytes": 0, "index_file_rows": None,
-                               "ok": True}
+                               "uncommitted_files": [], "uncommitted_file_bytes": 0, "ok": True}
 
 
 def test_store_layout_constants_name_real_files(world, tmp_path: Path) -> None:
@@ -299,3 +300,46 @@ def test_commands_that_describe_nothing_leave_the_model_unloaded(world, tmp_path
     m = open_map(m_dir)
     assert m.threshold == 0.5 and {r["name"]: r for r in m.rows()}["000.png"]["frame"] == 3
 
+
+
+def test_query_outputs_stay_out_of_the_map_and_apart(world, tmp_path: Path, capsys) -> None:
+    """``map query --pairs MAP/model.pth`` (or ``--json MAP/manifest.json``) destroyed the map;
+    ``--json o.txt --pairs o.txt`` kept only the pairs, both reported written."""
+    m_dir = build(world, tmp_path / "map")
+    before = digest(m_dir)
+    q = world["ref_paths"][1]
+    capsys.readouterr()
+    for extra, msg in ((["--pairs", str(m_dir / "model.pth")], "lies inside"),
+                       (["--json", str(m_dir / "manifest.json")], "lies inside"),
+                       (["--json", str(tmp_path / "o.txt"), "--pairs", str(tmp_path / "o.txt")], "is also --json"),
+                       (["--json", str(q)], "which this command reads")):
+        assert main(["map", "query", str(m_dir), str(q), *extra]) == 2, extra
+        assert msg in capsys.readouterr().err
+    assert digest(m_dir) == before and not (tmp_path / "o.txt").exists()
+
+
+def test_verify_info_and_sequence_threshold_keys(world, tmp_path: Path, capsys) -> None:
+    """``verify`` names files an interrupted write left (a 7 MB descriptors file was not
+    mentioned); ``info`` lists sequence thresholds (only --json did); velocities in another
+    order are the same search (they found another threshold, or none)."""
+    from mrnetvlad.maps.sequence import SequenceSettings, _same_key
+
+    m_dir = build(world, tmp_path / "map", "--metadata", str(_frames_csv(tmp_path, 10)))
+    (m_dir / "descriptors.99.f16").write_bytes(b"\0" * 4096)  # as a remove killed before its commit leaves
+    capsys.readouterr()
+    assert main(["map", "verify", str(m_dir)]) == 0
+    assert "1 file(s) of an interrupted write (4096 bytes: descriptors.99.f16)" in capsys.readouterr().out
+    assert main(["map", "threshold", str(m_dir), "--sequence", "3", "--velocities", "1.25,1,0.8", "--score", "1.5"]) == 0
+    capsys.readouterr()
+    assert main(["map", "info", str(m_dir)]) == 0
+    assert "sequence threshold: seqslam L=3 velocities=0.8,1,1.25 window=10 score 1.5" in capsys.readouterr().out
+    a, b = SequenceSettings(3, velocities=(1.25, 1.0, 0.8)), SequenceSettings(3, velocities=(0.8, 1.0, 1.25))
+    assert a.key() == b.key()
+    assert _same_key({**a.key(), "velocities": [1.25, 1.0, 0.8], "score": 1.0}, b.key())  # stored before the sort
+    assert not (m_dir / "descriptors.99.f16").exists()  # the threshold's commit removed it
+
+
+def _frames_csv(tmp_path: Path, n: int) -> Path:
+    path = tmp_path / "frames.csv"
+    path.write_text("name,frame\n" + "".join(f"{i:03d}.png,{i}\n" for i in range(n)))
+    return path

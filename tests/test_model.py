@@ -94,6 +94,7 @@ def test_checkpoint_errors(tiny_model, tmp_path):
 
 def test_small_image_for_scales_is_a_clear_error(tiny_model):
     model = MRNetVLAD({"num_clusters": 4, "scales": "1-10", "resize": None, "weights": "random"})
+    model.pool.initialised.fill_(True)  # random centres: the size is refused before any is used
     with pytest.raises(MRNetVLADError, match="too small"):
         model(torch.rand(1, 3, 48, 64), "BR+MLR")
     skipping = MRNetVLAD({"num_clusters": 4, "scales": "1-10", "resize": None, "skip_small_levels": True})

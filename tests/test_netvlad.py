@@ -201,6 +201,7 @@ def test_model_passes_spc_regions():
     torch.manual_seed(0)
     cover = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [80, 48], "weights": "random"}).eval()
     paper = MRNetVLAD({"num_clusters": 4, "scales": "1", "resize": [80, 48], "weights": "random", "spc_regions": "paper"})
+    cover.pool.initialised.fill_(True)  # random centres as test values: the two region rules are compared
     paper.load_state_dict(cover.state_dict())
     x = torch.rand(1, 3, 48, 80)  # a 3x5 conv5 map: "paper" drops row 2 of the 2x2 grid
     with torch.inference_mode():

@@ -85,6 +85,7 @@ def _tiny_model() -> MRNetVLAD:
     model = MRNetVLAD({"num_clusters": 4, "scales": "1-3", "resize": None}).eval()
     with torch.no_grad():
         model.pool.conv.weight.mul_(10)
+    model.pool.initialised.fill_(True)  # its random centres as test values: the paths are compared, not recalls
     return model
 
 

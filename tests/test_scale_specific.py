@@ -91,8 +91,15 @@ def _model(**kw) -> MRNetVLAD:
     return MRNetVLAD(ModelConfig(**base))
 
 
+def _with_random_centres(model: MRNetVLAD) -> MRNetVLAD:
+    """Random centres as test values (describing refuses an unfitted vocabulary)."""
+    for pool in model.pool.pools:
+        pool.initialised.fill_(True)
+    return model
+
+
 def test_model_descriptor_sizes_and_norm():
-    model = _model().eval()
+    model = _with_random_centres(_model()).eval()
     assert isinstance(model.pool, ScaleSpecificNetVLAD) and model.scale_specific
     x = torch.rand(2, 3, 48, 64)
     with torch.no_grad():

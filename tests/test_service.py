@@ -13,6 +13,7 @@ import pytest
 
 from mrnetvlad.cli.main import main
 from mrnetvlad.client import Client, ServiceError
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.maps.locks import file_lock
 from tests.maps_fixtures import Server, digest, tiny_checkpoint, write_place_images
 
@@ -82,6 +83,11 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
          400, "metadata"),  # parts under 255 bytes, the whole over the limit: an OSError, a 500
         ("add", [("ok.png", img)], {"metadata": '[{"frame": 99999999999999999999}]'}, 400, "metadata"),  # SQLite's
         ("add", [], {}, 400, "images"),
+        ("add", [("", img)], {}, 400, "images"),  # stored as 'upload-0', a name nobody gave
+        ("add", [("ok.png", img)], {"metadata": '[{"frame": "7"}]'}, 400, "metadata"),  # stored as 7
+        ("add", [("ok.png", img)], {"metadata": '[{"sequence": 5}]'}, 400, "metadata"),  # stored as '5'
+        ("query", [("q.png", img)], {"rerank": "patches:global_weight=nan"}, 400, "rerank"),  # the global order
+        ("query", [("q.png", img)], {"rerank": "patches:iterations=99999999999"}, 400, "rerank"),  # 2.9 TiB: a 500
     ]
     from mrnetvlad.client import encode_multipart
 
@@ -175,3 +181,30 @@ def test_metadata_changes_in_place_all_or_none(served) -> None:
     csv.write_text("name,sequence\n000.png,night\n")
     assert main(["map", "metadata", str(m_dir), str(csv)]) == 0  # another process
     assert c.query(q[:1], top_k=1)["queries"][0]["matches"][0]["sequence"] == "night"
+
+
+def test_query_names_apart_and_map_state_errors_as_json(served, tmp_path: Path) -> None:
+    """Uploads a/x.png and b/x.png both came back as x.png; a map with no images answered a
+    text 500 (409 JSON now), and a broken map 500 (503 JSON, no field blamed)."""
+    c, img = served["client"], _png(served["queries"][0])
+    names = [q["name"] for q in c.query([("a/x.png", img), ("b/x.png", img), ("x.png", img), ("x.png", img)])["queries"]]
+    assert names == ["a/x.png", "b/x.png", "x.png", "x.png#2"]
+    import shutil
+
+    empty = tmp_path / "empty"
+    shutil.copytree(served["map"], empty)
+    from mrnetvlad.maps.build import open_data_only
+
+    assert main(["map", "remove", str(empty), *open_data_only(empty).names()]) == 0
+    with Server(empty) as server:
+        client = Client(server.url, timeout=60)
+        with pytest.raises(ServiceError) as err:
+            client.query([("q.png", img)])
+        assert err.value.status == 409 and "holds no images" in err.value.error
+        (empty / "meta.sqlite").write_bytes(b"not a database" * 100)
+        for call in (client.health, lambda: client.add([("n.png", img)])):
+            with pytest.raises(ServiceError) as err:
+                call()
+            assert err.value.status == 503 and err.value.field is None and "meta.sqlite" in err.value.error
+    with pytest.raises(MRNetVLADError, match="quotes, backslashes or control characters"):
+        c.add([('x.png"; name="top_k', img)])  # rewrote the form: 400 "no image uploaded"

@@ -415,3 +415,61 @@ def test_cluster_records_its_precision_and_seeds_like_evaluate(places, tmp_path,
         code, _, err = run_cli([*argv, "--precision", "int8"])
         assert code == 2 and what in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "v8.npz").exists() and not (tmp_path / "c.png").exists()
+
+
+def test_second_commands_read_what_the_first_left(places, two_files, tmp_path, caplog):
+    """Between commands: rank's output inside its database folder was read as a database image
+    (31 of 30); `table` reused the cache of other images whose folders had the same names;
+    an extract resumed with the checkpoint typed another way was refused; a traverse missing
+    a frame was paired by position without a word."""
+    import shutil
+
+    db = tmp_path / "photos"
+    shutil.copytree(places / "db", db)
+    for _ in range(2):
+        code, _, err = run_cli(["rank", str(db), str(db), "--out", str(db / "rank"), "--top-k", "2",
+                                "--vocabulary", str(two_files["vocab"]), *MODEL])
+        assert code == 0, err
+        doc = json.loads((db / "rank" / "predictions.json").read_text())
+        assert doc["num_database"] == N and doc["num_queries"] == N  # matches.png of the first run left out
+    a, b = tmp_path / "a" / "winter", tmp_path / "b" / "winter"  # both datasets are winter-vs-summer
+    for root, shift in ((tmp_path / "a", 0), (tmp_path / "b", 3)):
+        for side in ("winter", "summer"):
+            (root / side).mkdir(parents=True)
+            for i in range(N):
+                shutil.copy(places / "db" / f"{(i + shift) % N:02d}.png", root / side / f"{i:02d}.png")
+    recalls = []
+    caplog.set_level("INFO")
+    for root in (a.parent, b.parent):
+        spec = f"traverses:{root / 'winter'},{root / 'summer'}"
+        code, _, err = run_cli(["table", "--dataset", spec, "--methods", "hog", "--out", str(tmp_path / "tb")])
+        assert code == 0, err
+        recalls.append(json.loads((tmp_path / "tb" / "table.json").read_text()))
+    assert "reused" not in caplog.text  # other images: described again
+    ckpt = tmp_path / "m.pth"
+    save_checkpoint(_fitted(two_files), ckpt)
+    out = tmp_path / "ck.h5"
+    assert run_cli(["extract", str(places / "db"), "--checkpoint", str(ckpt), "--out", str(out), "--resize", "64x48"])[0] == 0
+    old = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        code, _, err = run_cli(["extract", str(places / "db"), "--checkpoint", "m.pth", "--out", "ck.h5", "--resize", "64x48"])
+    finally:
+        os.chdir(old)
+    assert code == 0, err
+    (b / "03.png").unlink()
+    shutil.copy(places / "db" / "00.png", b / "09.png")  # one frame missing, one more at the end
+    caplog.clear()
+    from mrnetvlad.data.registry import load_dataset
+
+    load_dataset(f"traverses:{b},{b.parent / 'summer'}")
+    assert "are at other positions" in caplog.text and "paired by sorted position" in caplog.text
+
+
+def _fitted(two_files) -> MRNetVLAD:
+    from mrnetvlad.pipelines.common import make_model
+    from mrnetvlad.training.clustering import load_vocabulary_file
+
+    model = make_model("random", None, "1,2", "64x48")
+    load_vocabulary_file(model, two_files["vocab"])
+    return model

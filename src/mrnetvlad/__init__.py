@@ -3,7 +3,9 @@
 The public API in one import::
 
     from mrnetvlad import describe_paths, load_model
+    from mrnetvlad.pipelines.common import ensure_vocabulary
     model = load_model(weights="auto")          # ImageNet VGG-16, k-means vocabulary to fit
+    ensure_vocabulary(model, database_paths)    # describing before it is refused (random centres)
     descs = describe_paths(model, paths, ["BR+MLR"])["BR+MLR"]
 """
 

@@ -18,6 +18,8 @@ import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
+from mrnetvlad.errors import MRNetVLADError
+
 
 class ServiceError(Exception):
     """The service refused a request: HTTP ``status``, its ``error`` message and ``field``."""
@@ -34,8 +36,12 @@ def encode_multipart(files: Sequence[Image], fields: dict[str, str]) -> tuple[by
     """A multipart/form-data body: ``files`` in field ``images``, then the text ``fields``."""
     boundary = uuid.uuid4().hex
     parts: list[bytes] = []
-    for item in files:
+    for i, item in enumerate(files):
         name, data = (item[0], item[1]) if isinstance(item, tuple) else (Path(item).name, Path(item).read_bytes())
+        if any(c in name for c in '"\\') or any(ord(c) < 32 or ord(c) == 127 for c in name):
+            # sent as is, "a\r\nX: y.jpg" was stored as '"a' and 'x.jpg"; name="top_k' rewrote the form
+            raise MRNetVLADError(f"images[{i}] {name!r}: a name with quotes, backslashes or control characters "
+                                 "cannot be sent in a form; rename it")
         kind = mimetypes.guess_type(name)[0] or "application/octet-stream"
         parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="images"; filename="{name}"\r\n'
                      f"Content-Type: {kind}\r\n\r\n".encode() + data + b"\r\n")

@@ -7,6 +7,8 @@ results JSON), and refuses unknown or ill-typed fields with an error naming the 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import re
 import types
 import typing
@@ -83,8 +85,11 @@ def _coerce(tp: Any, value: Any, name: str) -> Any:
             return value
         raise MRNetVLADError(f"{name}: expected true/false, got {value!r}")
     if tp in (int, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        # numbers.Real: numpy's scalars too (np.int64(8) became an object no safe loader reads)
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise MRNetVLADError(f"{name}: expected a number, got {value!r}")
+        if math.isnan(value) or (tp is int and math.isinf(value)):  # int(nan) was a ValueError traceback
+            raise MRNetVLADError(f"{name}: expected {'an integer' if tp is int else 'a number'}, got {value!r}")
         if tp is int and float(value) != int(value):
             raise MRNetVLADError(f"{name}: expected an integer, got {value!r}")
         return tp(value)

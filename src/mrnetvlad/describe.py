@@ -18,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 from mrnetvlad.data.images import check_batch_size, iter_batches, should_prefetch
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.model import MRNetVLAD
 
 
@@ -32,18 +33,22 @@ class EncodedLevels(Protocol):
 
 
 class KeptLevels:
-    """Per-image maps kept from vocabulary fitting: ``{index: [level maps (1, D, h, w)]}``."""
+    """Per-image maps kept from vocabulary fitting: ``{index: [level maps (1, D, h, w)]}``;
+    ``paths``: the images they are of, in index order (checked by :func:`describe_paths`)."""
 
-    def __init__(self, maps: dict[int, list[torch.Tensor]], model: MRNetVLAD) -> None:
+    def __init__(self, maps: dict[int, list[torch.Tensor]], model: MRNetVLAD,
+                 paths: Sequence[str | Path] | None = None) -> None:
         self.maps = maps
         self.model = model
+        self.paths = None if paths is None else [Path(p) for p in paths]
 
     def __contains__(self, index: object) -> bool:
         return index in self.maps
 
     def subset(self, indices: Sequence[int]) -> KeptLevels:
         """The maps of ``indices``, renumbered 0.. in that order (for describing a batch)."""
-        return KeptLevels({j: self.maps[i] for j, i in enumerate(indices) if i in self.maps}, self.model)
+        return KeptLevels({j: self.maps[i] for j, i in enumerate(indices) if i in self.maps}, self.model,
+                          None if self.paths is None else [self.paths[i] for i in indices])
 
     def levels(self, indices: Sequence[int], multires: bool) -> list[torch.Tensor]:
         num = len(self.maps[indices[0]])
@@ -72,8 +77,19 @@ def describe_paths(
     batch holds images of one size). ``whiten=False`` leaves out a fitted PCA (the raw
     descriptor training mines on); ``dtype`` is the returned arrays' type.
     """
+    if isinstance(paths, (str, Path)):  # one file's name was described character by character
+        raise MRNetVLADError(f"paths: expected a list of image files, got one {type(paths).__name__} {str(paths)!r}")
+    if isinstance(variants, str):  # "BR" was the variants "B" and "R"
+        raise MRNetVLADError(f"variants: expected a list such as [{variants!r}], got the string {variants!r}")
+    if not np.issubdtype(np.dtype(dtype), np.floating):  # an integer array held zeros
+        raise MRNetVLADError(f"dtype: expected a floating type (float32, float16), got {np.dtype(dtype)}")
     paths = [Path(p) for p in paths]
-    check_batch_size(batch_size)  # before the first batch, also where every image was encoded already
+    kept_for = getattr(encoded, "paths", None)
+    if kept_for is not None and kept_for != paths:  # the maps were matched by row: another list got them
+        raise MRNetVLADError(f"encoded: the feature maps given are of {len(kept_for)} other images (first "
+                             f"{kept_for[0] if kept_for else 'none'}); describe the paths they were kept for")
+    check_batch_size(batch_size)
+    model.check_vocabulary()  # before the first batch, also where every image was encoded already
     was_training = model.training
     model.eval()
     try:

@@ -48,6 +48,13 @@ class NotFound(MRNetVLADError):
     status = 404
 
 
+class Unavailable(MRNetVLADError):
+    """The files behind the request are broken or gone (a corrupt map database, a map folder
+    removed while served): not the request's fault (the service answers 503)."""
+
+    status = 503
+
+
 class NotPermitted(MRNetVLADError):
     """This user may not change it: another user's files, or read-only storage (the service
     answers 403)."""

@@ -6,6 +6,7 @@ The one place that knows both the model (``models``) and where weights come from
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from mrnetvlad.models.checkpoint import read_checkpoint
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.fingerprint import note_file_source
 from mrnetvlad.models.model import MRNetVLAD
+from mrnetvlad.models.preprocessing import PreprocessingConfig
 from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.models.whitening import PCAWhitening
 from mrnetvlad.weights.resolve import resolve_weights
@@ -29,7 +31,19 @@ FIXED_BY_CHECKPOINT = ("num_clusters", "encoder_dim", "vlad_bias", "backbone")
 RUNTIME_SETTINGS = ("scales", "resize", "skip_small_levels", "trainable")
 
 
-def _check_overrides(conf: ModelConfig, over: dict, source: str | Path) -> None:
+def _check_overrides(conf: ModelConfig, over: dict, source: str | Path, asked: bool = True) -> None:
+    """Refuse what a checkpoint fixes, asked otherwise. ``asked``: ``over`` holds only the fields
+    a caller set (a dict; a whole ``ModelConfig`` holds every default too): another field, e.g.
+    ``spc_regions``, was dropped without a word."""
+    if asked:
+        held = to_dict(conf)
+        for key, value in over.items():
+            if key not in held:
+                raise MRNetVLADError(f"config.{key}: unknown field, expected one of {sorted(held)}")
+            if key not in (*RUNTIME_SETTINGS, *FIXED_BY_CHECKPOINT, "scale_clusters") and value is not None \
+                    and value != held[key]:
+                raise MRNetVLADError(f"checkpoint {source}: holds {key}={held[key]!r}, but {value!r} was asked (a "
+                                     f"checkpoint fixes it; only {', '.join(RUNTIME_SETTINGS)} can be changed)")
     for fixed in FIXED_BY_CHECKPOINT:
         if over.get(fixed) is not None and over[fixed] != getattr(conf, fixed):
             raise MRNetVLADError(f"checkpoint {source}: has {fixed}={getattr(conf, fixed)}, but {over[fixed]} was asked")
@@ -65,7 +79,7 @@ def model_from_checkpoint_dict(data: dict, source: str | Path, overrides: ModelC
     conf = from_dict(ModelConfig, data.get("config"), prefix="config.")
     if overrides is not None:
         over = to_dict(overrides) if isinstance(overrides, ModelConfig) else dict(overrides)
-        _check_overrides(conf, over, source)
+        _check_overrides(conf, over, source, asked=not isinstance(overrides, ModelConfig))
         if "resize" in over and conf.resize and over["resize"] != conf.resize:  # allowed (a test-time setting), said
             log.info("checkpoint %s: made at %s; describing at %s (--resize; give --resize %s to describe at its "
                      "size)", source, _size(conf.resize), _size(over["resize"]), _size(conf.resize))
@@ -129,13 +143,22 @@ def load_model(
             ones: scales, resize, skip_small_levels, trainable).
         fold_preprocessing: fold Caffe-style preprocessing of Keras weights into conv1_1.
         device: torch device.
+
+    The model comes back in eval mode (a ResNet-50's batch-norm statistics moved with every
+    ``model(x)`` in training mode); training switches it to train mode itself.
     """
+    device = check_device(device)
     if checkpoint is not None:
-        return load_checkpoint(checkpoint, overrides=config).to(device)
-    conf = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else config
+        return load_checkpoint(checkpoint, overrides=config).to(device).eval()
+    conf = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else copy.deepcopy(config)
     resolved = resolve_weights(weights, fold=fold_preprocessing, backbone=conf.backbone)
     if resolved.checkpoint is not None:
-        return model_from_checkpoint_dict(resolved.checkpoint, resolved.path, overrides=config).to(device)
+        return model_from_checkpoint_dict(resolved.checkpoint, resolved.path, overrides=config).to(device).eval()
+    asked = conf.preprocessing if (config.get("preprocessing") is not None if isinstance(config, dict)
+                                   else conf.preprocessing != PreprocessingConfig()) else None
+    if asked is not None and asked != resolved.preprocessing:  # replaced without a word before
+        raise MRNetVLADError(f"config.preprocessing: the weights {resolved.label()} are read with "
+                             f"{resolved.preprocessing.to_dict()}, but {asked.to_dict()} was asked (it belongs to the weights)")
     conf.preprocessing = resolved.preprocessing
     conf.weights = "random" if resolved.path is None else (str(weights) if weights not in (None, "") else "auto")
     conf.weights_resolved = resolved.label()
@@ -143,4 +166,18 @@ def load_model(
     if resolved.state_dict is not None:
         model.encoder.load_features_state_dict(resolved.state_dict, str(resolved.path))
     log.info("encoder weights: %s", resolved.label())
-    return model.to(device)
+    return model.to(device).eval()
+
+
+def check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a torch device this machine has, else one line (torch raised an
+    AssertionError for ``cuda`` without CUDA and a RuntimeError for ``gpu0``)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise MRNetVLADError(f"device: unknown {device!r}, expected e.g. 'cpu' or 'cuda:0'") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise MRNetVLADError(f"device: {device!r} asked, but this machine has no CUDA device (use 'cpu')")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise MRNetVLADError(f"device: {device!r} asked, but this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return dev

@@ -10,7 +10,9 @@ Each method is registered once with :func:`register_method` (below; the recipe f
     for start, scores in method.iter_similarity(q, db):   # float32 [chunk, Ndb]
         ...
 
-``gem`` needs the encoder it pools: ``get_method("gem", encoder=vgg16_conv5_3)``. NetVLAD and
+``gem`` needs the encoder it pools: ``get_method("gem", encoder=load_model())`` (a mrnetvlad
+model: its encoder and its input normalisation; a bare encoder module pools inputs normalised
+with ``conf`` mean/std unless ``normalize=`` is given). NetVLAD and
 NV+SPC are variants of the mrnetvlad model itself, not baselines here.
 
 The VPR-Bench techniques AlexNet, AMOSNet, HybridNet, CALC and RegionVLAD need their authors'

@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from mrnetvlad.config import from_dict
 from mrnetvlad.errors import MRNetVLADError
 
 
@@ -58,7 +59,7 @@ def build_config(config_class: type, conf: Any, method: str) -> Any:
             raise MRNetVLADError(
                 f"{method} config: unknown field {unknown[0]!r}, expected one of {sorted(names)}"
             )
-        cfg = config_class(**conf)
+        cfg = from_dict(config_class, conf, prefix=f"{method} config: ")  # typed: {"whiten": "no"} was true
     else:
         raise MRNetVLADError(
             f"{method} config: expected a dict or {config_class.__name__}, got {type(conf).__name__}"

@@ -114,8 +114,10 @@ class GeMMethod(BaselineMethod):
     """GeM pooling (p=3, learnable) of an encoder's feature map, L2-normalised.
 
     Args:
-        encoder: ``nn.Module`` mapping normalised ``(B, 3, H, W)`` to ``(B, feature_dim, h, w)``
-            (the model's VGG-16 conv5_3 encoder in the pipeline).
+        encoder: a loaded mrnetvlad model (its encoder, in its precision, and its own input
+            normalisation and feature dim are used: ``get_method("gem", encoder=load_model())``),
+            or an ``nn.Module`` mapping normalised ``(B, 3, H, W)`` to ``(B, feature_dim, h, w)``
+            (then ``normalize`` or ``conf.mean``/``std`` say how its input is normalised).
         conf: :class:`GeMConfig` or a dict of overrides.
         normalize: optional callable applied to RGB ``(B, 3, H, W)`` tensors in [0, 1] instead of
             ``(x - mean) / std`` (e.g. the model's own ``Normalize`` for Caffe weights).
@@ -132,6 +134,13 @@ class GeMMethod(BaselineMethod):
         normalize: Callable[[torch.Tensor], torch.Tensor] | None = None,
         whitening: nn.Linear | None = None,
     ) -> None:
+        if hasattr(encoder, "encoder_at_precision") and hasattr(encoder, "normalize_input"):
+            # a whole model: the encoder alone was pooled after torchvision's normalisation, also
+            # for Caffe-style weights (R@1 51.4 -> 48.6 on Corridor)
+            if normalize is None:
+                normalize = encoder.normalize_input
+            conf = {"feature_dim": encoder.encoder.out_dim, **(conf or {})} if not isinstance(conf, GeMConfig) else conf
+            encoder = encoder.encoder_at_precision()
         super().__init__(conf)
         if not isinstance(encoder, nn.Module):
             raise MRNetVLADError(

@@ -18,7 +18,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
 
-from mrnetvlad.config import VARIANTS, from_dict, load_preset, load_yaml
+from mrnetvlad.config import (
+    VARIANTS,
+    format_resize,
+    from_dict,
+    load_preset,
+    load_yaml,
+    parse_resize,
+)
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import backbone_names
 from mrnetvlad.models.precision import COMMAND_PRECISIONS
@@ -99,9 +106,21 @@ def add_vocabulary_seed_arg(p: argparse.ArgumentParser, aliases: tuple[str, ...]
                    f"sampled and where k-means starts (default {ClusterConfig().seed})")
 
 
+class _Once(argparse.Action):
+    """An option that takes one value: given twice is refused (``--variant BR+SPC --variant BR``
+    kept the last, where commands that take several variants take both)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if getattr(namespace, f"_{self.dest}_given", False):
+            parser.error(f"{option_string}: given twice; this command takes one")
+        setattr(namespace, f"_{self.dest}_given", True)
+        setattr(namespace, self.dest, values)
+
+
 def add_variant_arg(p: argparse.ArgumentParser, default: str = "BR") -> None:
-    """--variant (one of :data:`mrnetvlad.config.VARIANTS`)."""
-    p.add_argument("--variant", default=default, choices=list(VARIANTS), help="descriptor variant")
+    """--variant (one of :data:`mrnetvlad.config.VARIANTS`, once)."""
+    p.add_argument("--variant", default=default, choices=list(VARIANTS), action=_Once,
+                   help="descriptor variant (one)")
 
 
 # -- presets --------------------------------------------------------------------------------------
@@ -208,6 +227,11 @@ def conf_from_args(conf_class: type[T], args: argparse.Namespace, command: str |
         data = dict(base)
     else:
         data, source = settings_source(args, command)
+    if isinstance(data.get("resize"), list) and _takes_one_resize(conf_class):  # [80, 60], as a train YAML writes it
+        try:
+            data["resize"] = format_resize(parse_resize(data["resize"])) or "none"
+        except (MRNetVLADError, TypeError, ValueError):
+            raise MRNetVLADError(f"{source}: resize: expected WIDTHxHEIGHT or [WIDTH, HEIGHT], got {data['resize']!r}") from None
     if source is not None:
         try:
             from_dict(conf_class, data)

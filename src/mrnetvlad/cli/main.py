@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Iterator
 
@@ -86,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"mrnetvlad {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `mrnetvlad map info M | head -1`: the reader left; no traceback
+        with contextlib.suppress(OSError, ValueError):  # and none at exit, when stdout is flushed again
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13  # as a shell reports SIGPIPE
     return int(result) if isinstance(result, int) else 0
 
 

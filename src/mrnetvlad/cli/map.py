@@ -143,8 +143,9 @@ def _sequence_settings(args):
     from mrnetvlad.maps.sequence import SequenceSettings
 
     vel = _velocities(args.velocities)
+    # refused, not dropped: settings without --sequence, a seqmatch window (map threshold stored it)
+    check_sequence_asked(args.sequence, args.seq_method, vel, args.seq_window)
     if args.sequence is None:
-        check_sequence_asked(None, args.seq_method, vel, args.seq_window)  # refused, not dropped
         return None
     return SequenceSettings(args.sequence, args.seq_method, None if vel is None else tuple(vel), args.seq_window)
 
@@ -195,6 +196,12 @@ def run_info(args) -> int:
           f"index {doc['index']['factory']}{f' (its {since})' if since else ''}, threshold {doc['threshold']}")
     print(f"model {doc['model_fingerprint']}: {model['backbone']} K={model['num_clusters']} resize={model['resize']} "
           f"scales={model['scales']} weights={model['weights']}")
+    for t in doc["sequence_thresholds"]:  # docs/maps.md: info lists them (only --json did)
+        window = f" window={t['window']}" if t.get("window") is not None else ""
+        print(f"sequence threshold: {t['method']} L={t['length']} velocities={','.join(f'{v:g}' for v in t['velocities'])}"
+              f"{window} score {t['score']}")
+    if doc["patches"]:
+        print("patches: " + ", ".join(f"{k}={v}" for k, v in doc["patches"].items()))
     sizes = doc["sizes_bytes"]
     print("sizes: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items())
           + f"; {doc['bytes_per_image']:.0f} bytes per image (without the model)")
@@ -215,6 +222,9 @@ def run_verify(args) -> int:
     notes = [f"its index {since}"] if (since := index_tail(doc)) else []
     if doc["uncommitted_bytes"]:
         notes.append(f"{doc['uncommitted_bytes']} bytes of an interrupted write, dropped by the next writer")
+    if doc["uncommitted_files"]:
+        notes.append(f"{len(doc['uncommitted_files'])} file(s) of an interrupted write ({doc['uncommitted_file_bytes']} "
+                     f"bytes: {', '.join(doc['uncommitted_files'][:3])}), removed by the next change")
     print(f"map {args.map}: ok, {doc['images']} images" + (f" ({'; '.join(notes)})" if notes else ""))
     return 0
 

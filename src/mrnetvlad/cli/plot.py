@@ -81,7 +81,7 @@ def run_resolution(args) -> int:
     res = resolution_sensitivity(conf, args.out)
     for v, r in res["recall_at_1"].items():
         print(f"{v:<8} " + "  ".join(f"x{f:g}: {100 * x:.1f}" for f, x in zip(res["factors"], r)))
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
     return 0
 
 

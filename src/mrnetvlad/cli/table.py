@@ -54,7 +54,7 @@ def run(args) -> int:
     from mrnetvlad.pipelines.table import main
 
     for k, v in (args.subsample or {}).items():
-        if not v.isdigit() or int(v) < 1:
+        if not v.isdecimal() or int(v) < 1:
             raise MRNetVLADError(f"--subsample: {k}={v} is not a positive integer")
     args.subsample = {k: int(v) for k, v in (args.subsample or {}).items()}
     given = dataset_args(args.datasets, args.dataset_specs)

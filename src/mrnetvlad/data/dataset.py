@@ -17,6 +17,19 @@ import numpy as np
 from mrnetvlad.errors import MRNetVLADError
 
 
+def positive_indices(positives, query: int) -> np.ndarray:
+    """One query's correct database indices as int64; refused: a boolean mask (its False/True
+    became indices 0 and 1) and non-integer numbers (1.5 became 1)."""
+    a = np.asarray(positives)
+    if a.dtype == bool:
+        raise MRNetVLADError(f"positives of query {query}: a boolean mask; give the indices of the correct "
+                             "database images (np.flatnonzero(mask))")
+    if a.size and a.dtype.kind not in "iu":
+        if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or not np.array_equal(a, np.round(a)):
+            raise MRNetVLADError(f"positives of query {query}: expected integer database indices, got {a.reshape(-1)[:5]}")
+    return a.astype(np.int64).reshape(-1)
+
+
 @dataclass
 class Dataset:
     """Queries, database and ground truth of one evaluation (or training) set.
@@ -47,7 +60,7 @@ class Dataset:
     def __post_init__(self) -> None:
         self.queries = [Path(p) for p in self.queries]
         self.database = [Path(p) for p in self.database]
-        self.positives = [np.asarray(p, dtype=np.int64).reshape(-1) for p in self.positives]
+        self.positives = [positive_indices(p, i) for i, p in enumerate(self.positives)]
         self.validate()
 
     @property

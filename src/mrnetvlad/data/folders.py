@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,8 @@ from mrnetvlad.data.common import (
 )
 from mrnetvlad.data.dataset import Dataset
 from mrnetvlad.errors import MRNetVLADError
+
+log = logging.getLogger(__name__)
 
 
 def read_traverses(
@@ -39,6 +42,7 @@ def read_traverses(
             f"traverses: {query_dir} has {len(queries)} images but {db_dir} has "
             f"{len(database)}; aligned traverses need the same number of frames"
         )
+    _say_misaligned(queries, database, Path(query_dir), Path(db_dir))
     n = len(database)
     idx = np.arange(n, dtype=np.int64)
     positives = [np.arange(max(0, i - tolerance), min(n, i + tolerance + 1)) for i in range(n)]
@@ -59,6 +63,20 @@ def read_traverses(
             "ordered_frames": True,
         },
     )
+
+
+def _say_misaligned(queries: list[Path], database: list[Path], query_dir: Path, db_dir: Path) -> None:
+    """Warn where the traverses share file names but not positions: a frame missing on one side
+    and one extra at the end paired every later frame with its neighbour's place, silently."""
+    q = [p.relative_to(query_dir).as_posix() for p in queries]
+    db = [p.relative_to(db_dir).as_posix() for p in database]
+    where = {name: i for i, name in enumerate(db)}
+    moved = [(i, name, where[name]) for i, name in enumerate(q) if where.get(name, i) != i]
+    if moved:
+        i, name, j = moved[0]
+        log.warning("traverses: %d file name(s) of %s are at other positions in %s (%s is frame %d there, %d here); "
+                    "frames are paired by sorted position, so a frame missing on one side shifts the rest",
+                    len(moved), query_dir, db_dir, name, j, i)
 
 
 def parse_utm_name(path: str | Path) -> tuple[float, float]:

@@ -91,15 +91,20 @@ def _to_rgb(img: Image.Image, path: Path) -> Image.Image:
         raise MRNetVLADError(f"image {path}: cannot convert mode {img.mode} to RGB") from err
 
 
-def load_image(path: str | Path) -> Image.Image:
-    """Open an image file as an 8-bit RGB PIL image, with a one-line error on any problem."""
-    path = Path(path)
+def image_file_size(path: str | Path) -> int:
+    """The size in bytes of an image file, with a one-line error where it is missing or unreadable."""
     try:
-        size = path.stat().st_size
+        return os.stat(path).st_size
     except FileNotFoundError:
         raise MRNetVLADError(f"image {path} does not exist") from None
     except OSError as err:
         raise MRNetVLADError(f"image {path}: cannot be read ({err.strerror})") from None
+
+
+def load_image(path: str | Path) -> Image.Image:
+    """Open an image file as an 8-bit RGB PIL image, with a one-line error on any problem."""
+    path = Path(path)
+    size = image_file_size(path)
     if path.is_dir():
         raise MRNetVLADError(f"image {path} is a folder, expected an image file")
     if size == 0:

@@ -138,8 +138,8 @@ LOWEST_MARGIN = 1e-3
 
 def curve_threshold_for_precision(curve: PRCurve, target: float) -> tuple[float, float, float]:
     """``(threshold, recall, precision)`` of the largest accepted set whose precision is at least
-    ``target``, the threshold halfway to the next lower score (:data:`LOWEST_MARGIN` below the
-    lowest); ``(inf, 0.0, 1.0)`` when none is (accept nothing)."""
+    ``target``, the threshold halfway to the next lower score (to one :data:`LOWEST_MARGIN` below
+    the lowest: half of it below); ``(inf, 0.0, 1.0)`` when none is (accept nothing)."""
     target = check_target_precision(target)
     ok = np.flatnonzero(curve.true_accepts >= target * (curve.true_accepts + curve.false_accepts) - 1e-9)
     ok = ok[ok > 0]  # point 0 accepts nothing

@@ -173,7 +173,7 @@ def _normalise_intervals(iv: object) -> dict | None:
         return None
     if isinstance(iv.get("recalls"), dict):
         return iv
-    bounds = {str(k): v for k, v in iv.items() if str(k).isdigit()}
+    bounds = {str(k): v for k, v in iv.items() if str(k).isdecimal()}
     return {"method": "bootstrap", "recalls": bounds} if bounds else None
 
 

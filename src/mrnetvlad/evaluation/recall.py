@@ -27,6 +27,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mrnetvlad.data.dataset import positive_indices
 from mrnetvlad.errors import MRNetVLADError
 
 DEFAULT_NS: tuple[int, ...] = (1, 5, 10, 20, 50, 100)
@@ -76,7 +77,7 @@ def first_correct_rank(
         raise MRNetVLADError(f"db_group_size must be >= 1, got {db_group_size}")
     out = np.full(len(rows), -1, dtype=np.int64)
     for q, (row, pos) in enumerate(zip(rows, positives, strict=True)):
-        pos = np.asarray(pos, dtype=np.int64).reshape(-1)
+        pos = positive_indices(pos, q)
         if not pos.size or not row.size:
             continue
         places, _ = _dedup_row(row, db_group_size)

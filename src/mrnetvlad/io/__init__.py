@@ -69,14 +69,32 @@ def write_target(path: Path, what: str = "output") -> Path:
     return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
-def check_not_input(path: Path, inputs, what: str = "output") -> None:
+def check_not_input(path: Path, inputs, what: str = "output", folders: Iterator[Path] | tuple = ()) -> None:
     """Refuse an output that is one of the files the command reads (``recall R.json --json
-    R.json`` replaced the run's own results with its scores; the run was gone)."""
+    R.json`` replaced the run's own results with its scores; the run was gone) or lies inside
+    one of ``folders`` (a map's: ``map query --pairs MAP/model.pth`` destroyed the map)."""
     target = write_target(Path(path), what)
     for src in inputs:
         with contextlib.suppress(OSError):
             if src is not None and os.path.samefile(target, src):
                 raise MRNetVLADError(f"{what} {path}: is {src}, which this command reads; give another file")
+    real = Path(os.path.realpath(target))
+    for folder in folders:
+        if Path(os.path.realpath(folder)) in real.parents:
+            raise MRNetVLADError(f"{what} {path}: lies inside {folder}, whose files this command reads; write it elsewhere")
+
+
+def check_distinct_outputs(outputs: dict[str, Path | None]) -> None:
+    """Refuse two outputs of one command that are one file (``--json out.txt --pairs out.txt``:
+    the second replaced the first, and both were reported written)."""
+    seen: dict[str, str] = {}
+    for flag, path in outputs.items():
+        if path is None:
+            continue
+        real = os.path.realpath(write_target(Path(path), flag))
+        if real in seen:
+            raise MRNetVLADError(f"{flag} {path}: is also {seen[real]}; give each output its own file")
+        seen[real] = flag
 
 
 def temp_prefix(path: Path) -> str:

@@ -133,8 +133,15 @@ LATER_KEYS = ("folder",)
 
 
 def as_recorded(old: dict, config: dict) -> dict:
-    """``config`` without the :data:`LATER_KEYS` that ``old`` (a file's, or a parts folder's) lacks."""
-    return {k: v for k, v in config.items() if k in old or k not in LATER_KEYS}
+    """``config`` without the :data:`LATER_KEYS` that ``old`` (a file's, or a parts folder's)
+    lacks, and with ``old``'s checkpoint path where both hold one model (one fingerprint): the
+    path is where the model was read, typed another way (``m.pth``, ``./m.pth``, absolute) or
+    from another folder, which refused the resume or the append."""
+    out = {k: v for k, v in config.items() if k in old or k not in LATER_KEYS}
+    if old.get("fingerprint") is not None and old.get("fingerprint") == out.get("fingerprint") \
+            and old.get("checkpoint") and out.get("checkpoint"):
+        out["checkpoint"] = old["checkpoint"]
+    return out
 
 
 def check_compatible(path: Path, config: dict) -> None:

@@ -66,18 +66,24 @@ def pair_format(name: str) -> PairFormat:
     return PAIR_FORMATS[name]
 
 
+def check_pair_names(names: Iterable[str], fmt: str = "hloc") -> None:
+    """Refuse a name a ``fmt`` pairs file cannot hold (before the work whose pairs it would be)."""
+    f = pair_format(fmt)
+    for name in names:
+        if f.bad_name(name):
+            holds = [g.name for g in PAIR_FORMATS.values() if not g.bad_name(name)]
+            raise MRNetVLADError(
+                f"image name {name!r}: a {f.name} pairs file cannot hold it (no {f.refuses} or line breaks in "
+                "names); rename the image" + (f" (formats that hold it: {', '.join(holds)})" if holds else "")
+            )
+
+
 def format_pairs(rows: Iterable[PairRow], fmt: str = "hloc") -> str:
     """The text of ``rows`` in format ``fmt`` (every line ends with a newline)."""
     f = pair_format(fmt)
     lines = list(f.header)
     for row in rows:
-        for name in row[:2]:
-            if f.bad_name(name):
-                holds = [g.name for g in PAIR_FORMATS.values() if not g.bad_name(name)]
-                raise MRNetVLADError(
-                    f"image name {name!r}: a {f.name} pairs file cannot hold it (no {f.refuses} or line breaks in "
-                    "names); rename the image" + (f" (formats that hold it: {', '.join(holds)})" if holds else "")
-                )
+        check_pair_names(row[:2], fmt)
         lines.append(f.line(row))
     return "".join(line + "\n" for line in lines)
 

@@ -198,7 +198,7 @@ class Map:
         with self._rw.read():
             snap = self._snap
             if snap.count == 0:
-                raise MRNetVLADError(f"map {self.root}: holds no images to match")
+                raise Conflict(f"map {self.root}: holds no images to match (add some first)")
             sims, idx = search_index(snap.index, descriptors, k)
         return [[(int(i), float(s)) for i, s in zip(ri, rs) if i >= 0] for ri, rs in zip(idx, sims)]
 
@@ -331,7 +331,6 @@ class Map:
 
         self.commit(replace_rows, count=len(rows), descriptors=desc_name, index=index_name, index_count=len(rows),
                      threshold=threshold, **extra)
-        store.remove_stale(self.root, {desc_name, index_name or ""})
 
     def remove(self, names: Sequence[str]) -> int:
         """Remove images by name (all or none: an unknown name changes nothing)."""
@@ -377,6 +376,7 @@ class Map:
         finally:
             con.close()
         self.refresh()
+        store.remove_stale(self.root, set())  # what the commit replaced, and what an interrupted write left
 
 
 def open_map(root: str | Path, device: str = "cpu", precision: str | None = None) -> Map:

@@ -92,8 +92,12 @@ def _pose(value: Any, what: str) -> str:
     return json.dumps(nums)
 
 
-def clean_fields(record: dict, what: str) -> dict:
-    """Metadata ``record`` checked and converted to column values (empty strings are None)."""
+def clean_fields(record: dict, what: str, typed: bool = False) -> dict:
+    """Metadata ``record`` checked and converted to column values (empty strings are None).
+
+    ``typed``: the record is JSON, whose values carry their type: a number field must be a JSON
+    number and a text field a string (``{"frame": "7"}`` was stored as 7, ``"sequence": 5`` as
+    ``'5'``). A CSV's cells are text, read as the field's type (``1_000`` is not an integer)."""
     if not isinstance(record, dict):
         raise MRNetVLADError(f"{what}: expected an object of metadata fields, got {type(record).__name__}")
     unknown = sorted(set(record) - set(FIELDS) - {"name"})
@@ -108,12 +112,17 @@ def clean_fields(record: dict, what: str) -> dict:
         if key == "pose":
             out[key] = _pose(value, where)
         elif kind == "TEXT":
-            if not isinstance(value, str | int | float) or isinstance(value, bool):  # {"a": 1} was stored as its repr
-                raise MRNetVLADError(f"{where}: expected text, got {type(value).__name__} {value!r}")
+            if not isinstance(value, str if typed else str | int | float) or isinstance(value, bool):
+                raise MRNetVLADError(f"{where}: expected text, got {type(value).__name__} {value!r}")  # {"a": 1}: its repr
             out[key] = str(value).strip()
         else:
             try:
-                num = float(value) if kind == "REAL" else int(str(value).strip())
+                if typed and (isinstance(value, str) or (kind == "INTEGER" and isinstance(value, float)
+                                                         and not value.is_integer())):
+                    raise TypeError
+                if isinstance(value, str) and "_" in value:  # int() and float() read "1_000" as 1000
+                    raise ValueError
+                num = float(value) if kind == "REAL" else int(value if typed else str(value).strip())
             except (TypeError, ValueError):
                 expected = "a number" if kind == "REAL" else "an integer"
                 raise MRNetVLADError(f"{where}: expected {expected}, got {value!r}") from None
@@ -199,7 +208,7 @@ def parse_metadata_json(text: str | None, names: list[str], what: str = "metadat
     out_names, records = [], []
     for i, (name, record) in enumerate(zip(names, data)):
         where = f"{what}[{i}]"
-        records.append(clean_fields(record, where))
+        records.append(clean_fields(record, where, typed=True))
         out_names.append(check_name(record.get("name", name), f"{where}.name"))
     return out_names, records
 
@@ -216,7 +225,7 @@ def parse_metadata_updates(text: str | None, what: str = "metadata") -> dict[str
     out: dict[str, dict] = {}
     for i, record in enumerate(data):
         where = f"{what}[{i}]"
-        fields = clean_fields(record, where)  # also refuses a non-object and unknown fields
+        fields = clean_fields(record, where, typed=True)  # also refuses a non-object and unknown fields
         name = check_name(record.get("name"), f"{where}.name")
         if name in out:
             raise MRNetVLADError(f"{where}.name: {name!r} is given twice")

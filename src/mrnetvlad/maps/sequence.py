@@ -61,10 +61,21 @@ class SequenceSettings:
         return SequenceSettings(int(self.length), m.name, tuple(float(v) for v in vel), int(self.window))
 
     def key(self) -> dict:
-        """What a stored sequence threshold is for (the window only where the method uses it)."""
+        """What a stored sequence threshold is for (the window only where the method uses it;
+        the velocities sorted: 1.25,1.0,0.8 is the same search as 0.8,1.0,1.25 and found
+        another threshold, or none)."""
         s = self.resolved()
-        return {"method": s.method, "length": s.length, "velocities": list(s.velocities),
+        return {"method": s.method, "length": s.length, "velocities": sorted(s.velocities),
                 "window": s.window if get_sequence_method(s.method).enhance else None}
+
+
+def _same_key(entry: dict, key: dict) -> bool:
+    """Whether a stored threshold ``entry`` is for ``key`` (entries stored before the velocities
+    were sorted are matched sorted)."""
+    got = {k: entry.get(k) for k in key}
+    if isinstance(got.get("velocities"), list):
+        got["velocities"] = sorted(got["velocities"])
+    return got == key
 
 
 def map_frames(m: Map) -> tuple[list[np.ndarray], str]:
@@ -168,7 +179,7 @@ def sequence_threshold(m: Map, settings: SequenceSettings) -> float | None:
     """The stored threshold on the best sequence score for these settings (None: none)."""
     key = settings.key()
     for t in sequence_thresholds(m):
-        if {k: t.get(k) for k in key} == key:
+        if _same_key(t, key):
             return float(t["score"])
     return None
 
@@ -180,7 +191,7 @@ def set_sequence_threshold(m: Map, settings: SequenceSettings, score: float | No
     if score is not None and not math.isfinite(float(score)):
         raise MRNetVLADError(f"score: expected a finite sequence score, got {score}")
     with m.writer():
-        kept = [t for t in sequence_thresholds(m) if {k: t.get(k) for k in key} != key]
+        kept = [t for t in sequence_thresholds(m) if not _same_key(t, key)]
         if score is not None:
             kept.append({**key, "score": float(score)})
         m.commit(**{STATE_KEY: kept})

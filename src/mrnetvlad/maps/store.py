@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mrnetvlad.errors import MRNetVLADError, NotPermitted
+from mrnetvlad.errors import MRNetVLADError, NotPermitted, Unavailable
 from mrnetvlad.io import atomic_path, write_json
 from mrnetvlad.io.modes import like_folder, open_for_update, remove_empty, settle
 from mrnetvlad.maps.metadata import FIELDS
@@ -95,7 +95,7 @@ def connect(root: Path, create: bool = False) -> sqlite3.Connection:
     connection that may write them while nothing else has them open."""
     path = Path(root) / DATABASE
     if not create and not path.is_file():
-        raise MRNetVLADError(f"map {root}: has no {DATABASE}")
+        raise Unavailable(f"map {root}: has no {DATABASE}")
     try:
         con = sqlite3.connect(path, timeout=30, isolation_level=None)
         con.execute("PRAGMA synchronous=FULL")
@@ -107,11 +107,11 @@ def connect(root: Path, create: bool = False) -> sqlite3.Connection:
             _leave_wal(con, path)
     except sqlite3.DatabaseError as err:
         if _in_wal_mode(path) and not os.access(path.parent, os.W_OK):
-            raise MRNetVLADError(
+            raise Unavailable(
                 f"map {root}: {DATABASE} cannot be read by this user ({err}): it is in WAL mode (maps built by an earlier "
                 f"mrnetvlad) and {root} is not writable here; have its owner run `mrnetvlad map verify {root}` once, "
                 "which converts it") from None
-        raise MRNetVLADError(f"map {root}: {DATABASE} is not a readable SQLite database ({err})") from None
+        raise Unavailable(f"map {root}: {DATABASE} is not a readable SQLite database ({err})") from None
     return con
 
 
@@ -139,8 +139,8 @@ def _leave_wal(con: sqlite3.Connection, path: Path) -> None:
 
 
 def db_error(root: Path, err: sqlite3.Error) -> MRNetVLADError:
-    """A one-line error for an SQLite failure on map ``root``."""
-    return MRNetVLADError(f"map {root}: {DATABASE} is corrupt or not a map database ({type(err).__name__}: {err})")
+    """A one-line error for an SQLite failure on map ``root`` (the service answers 503)."""
+    return Unavailable(f"map {root}: {DATABASE} is corrupt or not a map database ({type(err).__name__}: {err})")
 
 
 def read_state(con: sqlite3.Connection) -> dict:
@@ -297,16 +297,20 @@ def remove_uploads(root: Path, names: Sequence[str]) -> None:
         remove_empty([d for d in path.parents if d != base and d.is_relative_to(base)])
 
 
-def remove_stale(root: Path, keep: set[str]) -> None:
-    """Delete descriptor, index and patch files (and temporary files) that neither ``keep`` nor
-    the committed state names."""
+def stale_files(root: Path, keep: set[str] = frozenset()) -> list[Path]:
+    """Descriptor, index and patch files (and temporary files) that neither ``keep`` nor the
+    committed state names: what an interrupted write left (none when the state cannot be read)."""
     committed = committed_files(root)
     if committed is None:
-        return  # without the committed state nothing is known to be stale
+        return []  # without the committed state nothing is known to be stale
     keep = set(keep) | committed
-    for p in Path(root).iterdir():
-        stale = p.name.startswith(tuple("." + g for g in GENERATION_FILES)) or (
-            p.name.startswith(GENERATION_FILES) and p.name not in keep)
-        if stale and p.is_file():
-            with contextlib.suppress(OSError):
-                p.unlink()
+    return sorted(p for p in Path(root).iterdir() if p.is_file() and (
+        p.name.startswith(tuple("." + g for g in GENERATION_FILES)) or (
+            p.name.startswith(GENERATION_FILES) and p.name not in keep)))
+
+
+def remove_stale(root: Path, keep: set[str]) -> None:
+    """Delete the :func:`stale_files` (the writer does, under its lock)."""
+    for p in stale_files(root, keep):
+        with contextlib.suppress(OSError):
+            p.unlink()

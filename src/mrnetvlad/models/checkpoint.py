@@ -46,9 +46,33 @@ def checkpoint_dict(model: MRNetVLAD, **extra) -> dict:
     }
 
 
+_PLAIN = (str, int, float, bool, type(None))
+_TORCH = (torch.Tensor, torch.Size, torch.dtype, torch.device)
+
+
+def check_loadable(obj, where: str, path: str | Path) -> None:
+    """Refuse content ``torch.load(weights_only=True)`` will not read back (a numpy array or
+    scalar, a ``Path``): the file was written, replacing a good one, and then refused on load."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if type(k) not in _PLAIN:
+                raise MRNetVLADError(f"checkpoint {path}: key {k!r} of {where} is a {type(k).__name__}; give a string")
+            check_loadable(v, f"{where}.{k}", path)
+    elif isinstance(obj, (list, tuple)) and type(obj) in (list, tuple):
+        for i, v in enumerate(obj):
+            check_loadable(v, f"{where}[{i}]", path)
+    elif type(obj) not in _PLAIN and not isinstance(obj, _TORCH):
+        raise MRNetVLADError(f"checkpoint {path}: {where} is a {type(obj).__name__}, which a safe load refuses; "
+                             "give plain numbers, strings, lists, dicts or tensors")
+
+
 def save_checkpoint(model: MRNetVLAD, path: str | Path, **extra) -> Path:
-    """Write a checkpoint atomically (a crash never leaves a half-written file in its place)."""
+    """Write a checkpoint atomically (a crash never leaves a half-written file in its place),
+    refusing first what its safe loader would not read (:func:`check_loadable`)."""
     data = checkpoint_dict(model, **extra)
+    for key, value in data.items():
+        if key != "state_dict":
+            check_loadable(value, key, path)
     with atomic_path(path, ".pth.tmp") as tmp:
         torch.save(data, tmp)
     return Path(path)
@@ -57,6 +81,8 @@ def save_checkpoint(model: MRNetVLAD, path: str | Path, **extra) -> Path:
 def read_checkpoint(path: str | Path) -> dict:
     """Load a mrnetvlad checkpoint file with ``weights_only=True``; clear errors otherwise."""
     path = Path(path)
+    if path.is_dir():
+        raise MRNetVLADError(f"checkpoint {path}: is a folder, expected a checkpoint file (.pth)")
     if not path.is_file():
         raise MRNetVLADError(f"checkpoint {path} does not exist")
     data = load_torch_file(path, "checkpoint")

@@ -22,7 +22,8 @@ class ModelConfig:
     # D, read from the backbone (None until validated); a checkpoint records it.
     encoder_dim: int | None = None
     scales: str = "1-10"
-    resize: list[int] | None = field(default_factory=lambda: [640, 480])
+    # [W, H] (or "WxH" / "none", made a list by validate); None: each image's own size
+    resize: list[int] | str | None = field(default_factory=lambda: [640, 480])
     # Which backbone groups train (None: the backbone's default, conv4+conv5 for VGG-16).
     trainable: str | None = None
     vlad_bias: bool = False
@@ -68,7 +69,8 @@ class ModelConfig:
         if self.scale_clusters is not None:
             self._validate_scale_clusters(spec)
         if self.resize is not None:
-            self.resize = list(parse_resize(self.resize))
+            size = parse_resize(self.resize)
+            self.resize = list(size) if size else None
         self.preprocessing.validate()
 
     def _validate_scale_clusters(self, spec) -> None:

@@ -10,6 +10,7 @@ aggregates and the frozen-prefix cache stores).
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -57,6 +58,19 @@ def run_encoder(encoder: nn.Module, x: torch.Tensor, precision: str) -> torch.Te
     return out.contiguous() if out.dtype == torch.float32 else out.float().contiguous()
 
 
+def check_image_batch(images, source: str = "image") -> torch.Tensor:
+    """A (B, 3, H, W) float RGB batch in [0, 1], as a float32 tensor (float64/16 are converted);
+    refused: a numpy array, a uint8 batch (0..255 was normalised as if it were 0..1)."""
+    if not isinstance(images, torch.Tensor):
+        raise MRNetVLADError(f"{source}: expected a torch tensor (B, 3, H, W), got {type(images).__name__}")
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise MRNetVLADError(f"{source}: expected a (B, 3, H, W) image batch, got {tuple(images.shape)}")
+    if not images.is_floating_point():
+        raise MRNetVLADError(f"{source}: expected float RGB values in [0, 1], got {str(images.dtype).replace('torch.', '')} "
+                             "(a uint8 batch: divide it by 255)")
+    return images if images.dtype == torch.float32 else images.float()
+
+
 class EncoderAtPrecision(nn.Module):
     """An encoder that runs in a given precision (:func:`run_encoder`)."""
 
@@ -95,7 +109,8 @@ class MRNetVLAD(nn.Module):
         init) for a checkpoint to fill with ``load_state_dict(assign=True)``
         (:func:`mrnetvlad.factory.model_from_checkpoint_dict`)."""
         super().__init__()
-        config = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else config
+        # a copy: the caller's config stays theirs (two models of one config shared a pyramid)
+        config = from_dict(ModelConfig, config) if not isinstance(config, ModelConfig) else copy.deepcopy(config)
         config.validate()
         self.config = config
         # non-persistent buffers (computed from the config, never loaded): always built for real
@@ -232,8 +247,7 @@ class MRNetVLAD(nn.Module):
         order is the spec's; levels too small are an error or skipped (``skip_small``, default
         the config's ``skip_small_levels``; see :meth:`usable_levels`).
         """
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise MRNetVLADError(f"{source}: expected a (B, 3, H, W) image batch, got {tuple(images.shape)}")
+        images = check_image_batch(images, source)
         if part not in ("all", "prefix"):
             raise ValueError(f"part: expected 'all' or 'prefix', got {part!r}")
         spec = (spec or self.pyramid) if multires else BASE
@@ -252,6 +266,13 @@ class MRNetVLAD(nn.Module):
         methods that pool its map themselves (the GeM baseline); int8 graphs give no maps."""
         check_feature_precision(self.precision, "this method pools the encoder's feature map")
         return EncoderAtPrecision(self.encoder, self.precision)
+
+    def check_vocabulary(self) -> None:
+        """Refuse to describe before a vocabulary is fitted or loaded: the centres are random
+        then, and two models of the same weights gave the same image descriptors 0.77 apart."""
+        if not bool(self.pool.initialised):
+            raise MRNetVLADError("vocabulary: this model has none yet (its centres are random); fit one "
+                                 "(mrnetvlad.pipelines.common.ensure_vocabulary, `mrnetvlad cluster`) or load a checkpoint")
 
     def aggregate(self, levels: list[torch.Tensor], variant: str, base: torch.Tensor | None = None,
                   whiten: bool = True) -> torch.Tensor:
@@ -292,8 +313,9 @@ class MRNetVLAD(nn.Module):
             check_variant(v)
         if self.scale_specific and "BR+SPC" in variants:
             raise MRNetVLADError(SPC_SCALE_SPECIFIC)
+        self.check_vocabulary()
         if self.int8 is not None:
-            return self.int8.describe(images, variants)
+            return self.int8.describe(check_image_batch(images, source), variants)
         multires = "BR+MLR" in variants
         levels = self.encode_levels(images, multires=multires, source=source)
         base = None

@@ -254,8 +254,9 @@ class MultiResNetVLAD(nn.Module):
     def spc(self, feat: torch.Tensor, grids: tuple[int, ...] = SPC_GRIDS, regions: str = "cover") -> torch.Tensor:
         """BR+SPC descriptor (B, R*K*D): each region's VLAD intra-normalised, concatenated, L2.
 
-        A region holding no position (a ``"paper"`` cell of a map smaller than its grid) is a
-        zero block.
+        A region holding no position is a zero block: a ``"paper"`` cell of a map smaller than its
+        grid, or a ``"cover"`` one where the map has fewer positions per side than the finest grid
+        (a 3x5 map at 80x60 leaves 4 of the 4x4 cells empty).
         """
         return self.normalize(self.spc_region_sums(feat, grids, regions))
 

@@ -7,6 +7,7 @@ the weights (stored in checkpoints) and applies it as its first operation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -29,6 +30,11 @@ class PreprocessingConfig:
             raise MRNetVLADError(f"preprocessing.channel_order: expected RGB or BGR, got {self.channel_order!r}")
         if len(self.mean) != 3 or len(self.std) != 3 or any(s <= 0 for s in self.std):
             raise MRNetVLADError("preprocessing: mean and std need 3 values each, std > 0")
+        # a scale of 0 or NaN made every input NaN, and every image the same descriptor
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise MRNetVLADError(f"preprocessing.scale: expected a finite number > 0, got {self.scale}")
+        if not all(math.isfinite(v) for v in (*self.mean, *self.std)):
+            raise MRNetVLADError(f"preprocessing: mean and std must be finite, got {self.mean} and {self.std}")
 
     def to_dict(self) -> dict:
         return asdict(self)

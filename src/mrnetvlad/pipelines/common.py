@@ -154,7 +154,7 @@ def ensure_vocabulary(
     log.info("no trained vocabulary: k-means on %d database images", len(images))
     _, kept = build_vocabulary(model, images, conf, cache_file=cache_file, keep_levels=keep_levels, progress=progress,
                                cache_key=cache_key)
-    return KeptLevels(kept, model) if kept else None
+    return KeptLevels(kept, model, images) if kept else None
 
 
 def load_feature_pair(queries: str | Path, database: str | Path) -> tuple[FeatureFile, FeatureFile]:

@@ -90,7 +90,7 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     out = Path(out)
     check_writable_dir(out / "results.json", "demo output")
     ev = EvaluateConfig(
-        dataset=f"vprbench:{folder}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
+        dataset=f"vprbench:{Path(folder).resolve()}", variants=list(conf.variants),  # absolute, as evaluate records it resize=conf.resize, scales=conf.scales,
         weights=conf.weights, backbone=conf.backbone, precision=conf.precision, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
         skip_small_levels=conf.skip_small_levels, cluster=conf.cluster,
     )
@@ -108,7 +108,8 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     grid = out / "matches.png"
     draw_matches(dataset, runs[conf.drawn_variant()], grid, conf.grid_queries)
     results = write_results(out / "results.json", {
-        "dataset": "corridor",
+        # the Corridor layout's folder --data named (a copy or a subset of it is another dataset)
+        "dataset": "corridor" if data is None else ev.dataset,
         "variants": variants,
         "skipped_levels": extra.get("skipped_levels") or {},
         "wall_seconds": round(elapsed, 1),

@@ -32,11 +32,13 @@ from mrnetvlad.config import (
     to_dict,
 )
 from mrnetvlad.data.dataset import Dataset
+from mrnetvlad.data.images import image_file_size
 from mrnetvlad.data.registry import absolute_spec, load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
 from mrnetvlad.io import check_writable_dir, write_target
+from mrnetvlad.io.feature_parts import read_stamps
 from mrnetvlad.io.features import FeatureFile
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import model_fingerprint
@@ -272,6 +274,21 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
         return score_and_write(dataset, outputs, conf, json_path, reranker)
 
 
+def check_unchanged(paths: list[Path], features: FeatureFile, rows: list[int]) -> None:
+    """Refuse descriptors made from files of another size than the images now there (images
+    replaced since the extract were scored with their old descriptors: R@1 40.0 against 100.0
+    re-described). Sizes only: a copy (new modification times) of the same files is fine."""
+    stamps = read_stamps(features.path)
+    for path, row in zip(paths, rows, strict=True):
+        made = stamps.get(features.names[row])
+        if made is not None and made[0] != image_file_size(path):
+            changed = sum(1 for p, r in zip(paths, rows, strict=True)
+                          if (st := stamps.get(features.names[r])) is not None and st[0] != image_file_size(p))
+            raise MRNetVLADError(f"feature file {features.path}: {changed} of its descriptors were made from files that "
+                                 f"changed since (e.g. {path}: {made[0]} bytes then, {image_file_size(path)} now); "
+                                 "extract them again")
+
+
 def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None,
                 real_root: Path | None = None) -> list[int]:
     """The row of ``features`` holding each of ``paths`` (one side of a dataset).
@@ -350,8 +367,11 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     check_sides(dataset, qf, dbf)
     root = common_folder([*dataset.queries, *dataset.database])
     real_root = common_folder([os.path.realpath(p) for p in [*dataset.queries, *dataset.database]])  # symlinks resolved
-    q = qf.descriptors[match_names(dataset.queries, qf, "query", root, real_root)]
-    db = dbf.descriptors[match_names(dataset.database, dbf, "database", root, real_root)]
+    q_rows = match_names(dataset.queries, qf, "query", root, real_root)
+    db_rows = match_names(dataset.database, dbf, "database", root, real_root)
+    check_unchanged(dataset.queries, qf, q_rows)
+    check_unchanged(dataset.database, dbf, db_rows)
+    q, db = qf.descriptors[q_rows], dbf.descriptors[db_rows]
     model = (dbf.config or {}).get("model") or {}
     info = {"features": parts, "model": model or None, "vocabulary": (dbf.config or {}).get("vocabulary"),
             "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint},

@@ -26,7 +26,7 @@ from torch import nn
 from mrnetvlad.config import check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import iter_batches, list_images
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path, check_writable_dir
+from mrnetvlad.io import atomic_path, check_not_input, check_writable_dir
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.int8 import (
     EXTRA_OUTPUTS,
@@ -177,7 +177,10 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
         raise MRNetVLADError("checkpoint: export needs a fitted model; give --checkpoint M.pth (`mrnetvlad cluster "
                              "--checkpoint-out M.pth` makes one of ImageNet weights and a k-means vocabulary)")
     out = Path(out) if out is not None else default_out(conf.checkpoint, conf.variant, size)
+    if out.suffix.lower() != ".onnx":  # --out mm.pth replaced the trained checkpoint with the graph
+        raise MRNetVLADError(f"--out {out}: expected an .onnx file name")
     check_writable_dir(out, "export")
+    check_not_input(out, [conf.checkpoint], "--out")
     images = None  # the calibration images, listed before anything is exported (a bad folder left the .onnx)
     if conf.int8_calibration is not None:
         images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]

@@ -103,7 +103,7 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
         "prefix": conf.prefix,
         "variant": conf.variant,
         "model": to_dict(model.config),
-        "checkpoint": str(conf.checkpoint) if conf.checkpoint else None,
+        "checkpoint": str(Path(conf.checkpoint).resolve()) if conf.checkpoint else None,  # the file, from anywhere
         "vocabulary": None if conf.checkpoint else str(vocab_file.name),
         "precision": model.precision,
         "dtype": conf.dtype,

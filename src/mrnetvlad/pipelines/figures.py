@@ -11,6 +11,7 @@ cluster-assignment maps (supplementary figure).
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.models.precision import check_feature_precision
 from mrnetvlad.pipelines.common import (
     ModelSettings,
+    check_pyramid_fits,
     ensure_vocabulary,
     make_model,
     seed_everything,
@@ -51,6 +53,15 @@ class SensitivityConfig(ModelSettings):
     skip_small_levels: bool = True  # small factors drop the pyramid levels that no longer fit
 
 
+def _is_sweep(path: Path) -> bool:
+    """Whether ``path`` holds the numbers of an earlier sensitivity sweep (which a new one replaces)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and {"factors", "sizes", "recall_at_1"} <= set(doc)
+
+
 def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = True) -> dict:
     """Run the sweep; writes ``out`` (PNG) and ``out`` with suffix ``.json``; returns the results."""
     if not conf.factors or any(f <= 0 for f in conf.factors):
@@ -60,6 +71,11 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
         raise MRNetVLADError("resize: the sensitivity sweep needs a base resolution WxH")
     out = Path(out)
     check_writable_dir(out, "figure")
+    twin = out.with_suffix(".json")
+    check_writable_dir(twin, "figure's numbers")
+    if twin.is_file() and not _is_sweep(twin):  # `--out r1/run.png` replaced the run's results r1/run.json
+        raise MRNetVLADError(f"--out {out}: its numbers go to {twin}, which holds something else (not an earlier "
+                             "sweep); give another --out")
     seed_everything(conf.seed)
     dataset = load_dataset(conf.dataset)
     model = conf.build_model()
@@ -97,6 +113,7 @@ def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path,
                        precision=precision).eval()
     if bool(model.pool.initialised) and database:  # refused, not dropped
         raise UnusedSetting("database", f"checkpoint {checkpoint} holds its vocabulary", "--database")
+    check_pyramid_fits(model, ["BR+MLR"])  # every level is drawn: a pyramid too deep is refused before k-means
     if not bool(model.pool.initialised):
         if not database:
             raise MRNetVLADError("cluster plot: no trained vocabulary; give --checkpoint or --database DIR to fit one")

@@ -88,7 +88,9 @@ def query_settings(m: Map, spec: str) -> RerankSettings:
     """``--rerank patches[:KEY=VALUE,...]`` against the map's stored patches: description keys
     not given are the map's; sizes and levels given must be stored ones (a subset re-ranks with
     those only); strides, dim, whiten and the PCA sampling must be the map's."""
-    parse_rerank(spec)  # the spec as typed, checked first: errors then quote it, not the map's filled-in settings
+    # the spec as typed, checked first: errors then quote it, not the map's filled-in settings
+    # (its weights are counted against the map's sizes below, not the default three)
+    parse_rerank(spec, sizes_known=False)
     stored = map_settings(m)
     given = set(_given_keys(spec))
     if "cache" in given:

@@ -18,7 +18,13 @@ from mrnetvlad.data.images import IMAGE_EXTENSIONS, list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation.sequence import DEFAULT_METHOD, DEFAULT_WINDOW, check_sequence_asked
-from mrnetvlad.io import atomic_write_text, check_writable_dir, write_json
+from mrnetvlad.io import (
+    atomic_write_text,
+    check_distinct_outputs,
+    check_not_input,
+    check_writable_dir,
+    write_json,
+)
 from mrnetvlad.io.features import check_prefix
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.io.pairs import format_pairs
@@ -120,7 +126,7 @@ class MapQueryConfig:
 
 
 def _natural_key(name: str) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+    return [int(t) if t.isdecimal() else t for t in re.split(r"(\d+)", name)]
 
 
 #: How the query images are ordered into a stream: as given (a folder's images sorted by path),
@@ -280,9 +286,11 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     conf = from_dict(MapQueryConfig, conf)
     conf.validate()
     check_sequence_asked(conf.sequence, conf.seq_method, conf.velocities, conf.seq_window)
-    for p, what in ((json_path, "results file"), (pairs_path, "pairs file")):
+    check_distinct_outputs({"--json": json_path, "--pairs": pairs_path})
+    for p, what, flag in ((json_path, "results file", "--json"), (pairs_path, "pairs file", "--pairs")):
         if p is not None:
             check_writable_dir(Path(p), what)
+            check_not_input(Path(p), [*inputs, conf.features], flag, folders=(Path(map_path),))
     if conf.frame_order not in FRAME_ORDERS:
         raise MRNetVLADError(f"frame_order: unknown {conf.frame_order!r}, expected one of {', '.join(FRAME_ORDERS)}")
     if conf.sequence is not None and conf.rerank:

@@ -21,7 +21,7 @@ import numpy as np
 
 from mrnetvlad.config import from_dict
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import check_writable_dir
+from mrnetvlad.io import check_not_input, check_writable_dir
 from mrnetvlad.io.pairs import PairRow, pair_format, write_pairs
 from mrnetvlad.pipelines.common import load_feature_pair
 from mrnetvlad.retrieval.search import search_with_info
@@ -80,6 +80,7 @@ def main(conf: PairsConfig | dict | None, queries: Path, database: Path, out: Pa
     conf = from_dict(PairsConfig, conf)
     pair_format(conf.format)
     check_writable_dir(Path(out), "pairs file")
+    check_not_input(Path(out), [queries, database], "--out")  # --out q.h5 replaced the query features
     qf, dbf = load_feature_pair(queries, database)
     same_file = os.path.samefile(qf.path, dbf.path)
     row_of = {n: j for j, n in enumerate(dbf.names)}

@@ -26,9 +26,10 @@ from pathlib import Path
 from mrnetvlad.config import check_at_least, check_variant, from_dict, parse_resize, to_dict
 from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import describe_paths
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.io.names import common_folder, relative_names
-from mrnetvlad.io.pairs import write_pairs
+from mrnetvlad.io.pairs import check_pair_names, write_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import (
     ModelSettings,
@@ -77,6 +78,18 @@ def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], 
             "config": config, "queries": queries}
 
 
+def _outside(paths: list[Path], out: Path, what: str, folder: Path) -> list[Path]:
+    """``paths`` less those under the output folder (`rank photos photos --out photos/rank` took
+    the previous run's matches.png for a database image)."""
+    real = Path(os.path.realpath(out))
+    kept = [p for p in paths if real not in Path(os.path.realpath(p)).parents]
+    if len(kept) < len(paths):
+        log.info("rank: %d image(s) under the output folder %s left out of the %s", len(paths) - len(kept), out, what)
+    if not kept:
+        raise MRNetVLADError(f"{what} {folder}: no image files outside the output folder {out}")
+    return kept
+
+
 def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, out: Path = Path("outputs/rank"),
          progress: bool = True) -> dict:
     """Rank ``queries_dir`` against ``database_dir``; writes ``out/predictions.json``,
@@ -84,10 +97,13 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     conf = from_dict(RankConfig, conf)
     check_variant(conf.variant)
     parse_resize(conf.resize)
-    q_paths = list_images(queries_dir, "query folder", recursive=True)
-    db_paths = list_images(database_dir, "database folder", recursive=True)
     out = Path(out)
+    q_paths = _outside(list_images(queries_dir, "query folder", recursive=True), out, "query folder", queries_dir)
+    db_paths = _outside(list_images(database_dir, "database folder", recursive=True), out, "database folder", database_dir)
     check_writable_dir(out / "predictions.json", "rank output")
+    root = common_folder([*q_paths, *db_paths])
+    q_names, db_names = relative_names(q_paths, root), relative_names(db_paths, root)
+    check_pair_names([*q_names, *db_names], "hloc")  # its pairs.txt: refused after k-means and every image before
     seed_everything(conf.seed)
     model = conf.build_model()
     seed_everything(conf.seed)
@@ -103,8 +119,6 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
         kept = ensure_vocabulary(model, db_paths, vocab, conf.cluster, keep_levels=True, progress=progress)
     db = describe_paths(model, db_paths, (v,), conf.batch_size, kept, progress=progress, desc="database")[v]
     q = describe_paths(model, q_paths, (v,), conf.batch_size, progress=progress, desc="queries")[v]
-    root = common_folder([*q_paths, *db_paths])
-    q_names, db_names = relative_names(q_paths, root), relative_names(db_paths, root)
     # a query that is also a database image (the same folder, the queries' folder inside the
     # database's, either through a symlink) is not matched with itself: found by its real path
     row_of = {os.path.realpath(p): j for j, p in enumerate(db_paths)}

@@ -8,6 +8,7 @@ value is checked before anything is described (one error line each).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from mrnetvlad.errors import MRNetVLADError
@@ -55,6 +56,8 @@ class RerankSettings:
                 "dim": self.dim, "whiten": self.whiten, "pca_samples": self.pca_samples, "pca_images": self.pca_images}
 
 
+MAX_ITERATIONS = 100_000  # RANSAC hypotheses per pair (256 by default)
+
 _LISTS = {"sizes": int, "strides": int, "levels": int, "weights": float}
 _SCALARS = {"k": int, "dim": int, "pca_samples": int, "pca_images": int, "threshold": float, "iterations": int,
             "global_weight": float, "scoring": str, "model": str, "cache": str, "whiten": bool, "matmul_dtype": str}
@@ -66,13 +69,17 @@ def _value(key: str, text: str, kind: type):
             raise MRNetVLADError(f"--rerank {key}={text}: expected true or false")
         return text.lower() in ("true", "1", "yes")
     try:
-        return kind(text)
+        value = kind(text)
     except ValueError:
         raise MRNetVLADError(f"--rerank {key}={text}: expected {'an integer' if kind is int else 'a number'}") from None
+    if kind is float and not math.isfinite(value):  # global_weight=nan re-ranked into the global order, -inf reversed it
+        raise MRNetVLADError(f"--rerank {key}={text}: expected a finite number")
+    return value
 
 
-def parse_rerank(spec: str) -> RerankSettings:
-    """``patches[:KEY=VALUE,...]`` -> settings, every value checked (one error line each)."""
+def parse_rerank(spec: str, sizes_known: bool = True) -> RerankSettings:
+    """``patches[:KEY=VALUE,...]`` -> settings, every value checked (one error line each);
+    ``sizes_known`` False: the sizes are a map's, filled in later, so ``weights`` are counted then."""
     method, _, rest = spec.strip().partition(":")
     if method not in METHODS:
         raise MRNetVLADError(f"--rerank {spec!r}: unknown re-ranking {method!r}, expected {' or '.join(METHODS)}"
@@ -103,22 +110,25 @@ def parse_rerank(spec: str) -> RerankSettings:
         else:
             kw[key] = _value(key, items[0], _SCALARS[key])
     settings = RerankSettings(**kw)
-    check_settings(settings)
+    check_settings(settings, sizes_known or "sizes" in kw)
     return settings
 
 
-def check_settings(s: RerankSettings) -> None:
-    """Refuse settings that cannot run (before anything is described)."""
+def check_settings(s: RerankSettings, sizes_known: bool = True) -> None:
+    """Refuse settings that cannot run (before anything is described); ``sizes_known`` False
+    leaves the count of ``weights`` to be checked against sizes filled in later."""
     if s.k < 1:
         raise MRNetVLADError(f"--rerank k={s.k}: expected at least 1 candidate to re-rank")
     if len(s.strides) not in (1, len(s.sizes)):
         raise MRNetVLADError(f"--rerank strides={','.join(map(str, s.strides))}: expected one stride or one per size "
                              f"({len(s.sizes)})")
     s.spec()  # sizes, strides and levels
-    if s.weights and len(s.weights) != len(s.sizes):
+    if sizes_known and s.weights and len(s.weights) != len(s.sizes):
         raise MRNetVLADError(f"--rerank weights: expected one per size ({len(s.sizes)}), got {len(s.weights)}")
     if s.dim < 1 or s.pca_samples < 2 or s.pca_images < 1 or s.iterations < 1 or s.threshold <= 0:
         raise MRNetVLADError("--rerank: dim, pca_images, iterations and threshold must be positive, pca_samples >= 2")
+    if s.iterations > MAX_ITERATIONS:  # 99999999999 asked for 2.9 TiB, a MemoryError (a 500 in the service)
+        raise MRNetVLADError(f"--rerank iterations={s.iterations}: expected at most {MAX_ITERATIONS}")
     if s.scoring not in SCORINGS:
         raise MRNetVLADError(f"--rerank scoring={s.scoring}: expected one of {', '.join(SCORINGS)}")
     if s.model not in GEOMETRIC_MODELS:

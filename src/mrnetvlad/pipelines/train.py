@@ -257,6 +257,7 @@ def fit_vocabulary(model: MRNetVLAD, conf: TrainConfig, train_set: Dataset, pref
 def build_model(conf: TrainConfig) -> MRNetVLAD:
     """The model to train: encoder weights from ``conf.model.weights``, trainable layers set."""
     model = load_model(weights=conf.model.weights, config=conf.model, device=conf.device)
+    conf.model = model.config  # the run records the model's config as resolved (weights, D, trainable)
     model.encoder.set_trainable(conf.model.trainable)
     model.set_precision(conf.precision)
     return model

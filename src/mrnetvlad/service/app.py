@@ -31,6 +31,7 @@ from mrnetvlad.service.uploads import (
     ServiceError,
     SizeLimit,
     check_upload_targets,
+    query_names,
     save_uploads,
     upload_folder,
 )
@@ -78,6 +79,10 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
     async def _service_error(request: Request, err: ServiceError):
         return JSONResponse(err.body(), status_code=err.status)
 
+    @app.exception_handler(MRNetVLADError)
+    async def _map_error(request: Request, err: MRNetVLADError):  # an empty map (409), a broken one (503): JSON
+        return JSONResponse({"error": str(err), "field": None}, status_code=err.status)
+
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, err: StarletteHTTPException):
         return JSONResponse({"error": str(err.detail), "field": None}, status_code=err.status_code)
@@ -118,7 +123,7 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
             m.refresh()  # another process may have added images
             paths = [f.path for f in files]
             desc = m.describe(paths, settings.batch_size)
-            doc = match_document(m, desc, [Path(f.filename).name for f in files], paths, top_k, rerank_settings,
+            doc = match_document(m, desc, query_names(files), paths, top_k, rerank_settings,
                                  settings.batch_size)
         latencies.record("query+rerank" if rerank else "query", time.perf_counter() - start, len(files))
         return doc
@@ -131,19 +136,22 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
         with upload_folder() as tmp:
             files = save_uploads(images, Path(tmp))
             try:
-                names = [check_name(f.filename, f"images[{i}]") for i, f in enumerate(files)]
+                names = [check_name(f.filename, f"images[{i}]") if f.filename else "" for i, f in enumerate(files)]
             except MRNetVLADError as err:
                 raise ServiceError(400, "images", str(err)) from None
             try:
-                names, records = parse_metadata_json(metadata, names)
+                names, records = parse_metadata_json(metadata, names)  # a record's name replaces the file's
             except MRNetVLADError as err:
                 raise ServiceError(400, "metadata", str(err)) from None
+            if "" in names:  # stored as 'upload-0' before, a name nobody gave (and a 409 for the next)
+                raise ServiceError(400, "images", f"images[{names.index('')}]: sent without a file name; give one "
+                                   "(or a 'name' in metadata)")
             try:
                 with m.writer():
                     check_upload_targets(uploads, names)  # under the lock: no other add copies meanwhile
                     added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
-            except MRNetVLADError as err:
-                raise ServiceError(err.status, "images", str(err)) from None  # 409 a clash, 403 not ours to change
+            except MRNetVLADError as err:  # 409 a clash, 403 not ours to change, 503 a broken map (no field)
+                raise ServiceError(err.status, "images" if err.status < 500 else None, str(err)) from None
             store.keep_uploads(m.root, [(name, f.path) for name, f in zip(names, files, strict=True)])
         latencies.record("add", time.perf_counter() - start, len(files))
         return {"added": added, "images": m.count}
@@ -155,8 +163,8 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
         try:
             records = parse_metadata_updates(metadata)
             changed = m.set_metadata(records)
-        except MRNetVLADError as err:
-            raise ServiceError(err.status, "metadata", str(err)) from None  # 404 a name not in the map
+        except MRNetVLADError as err:  # 404 a name not in the map, 503 a broken map (no field)
+            raise ServiceError(err.status, "metadata" if err.status < 500 else None, str(err)) from None
         return {"changed": changed, "images": m.count}
 
     @app.get("/stats")

@@ -76,10 +76,25 @@ class _TooLarge(Exception):
 
 @dataclass
 class Upload:
-    """One uploaded image: its file name as sent, and where it was saved for decoding."""
+    """One uploaded image: its file name as sent ("" when none was), and where it was saved for decoding."""
 
     filename: str
     path: Path
+
+
+def query_names(files: list[Upload]) -> list[str]:
+    """The names a query's results carry: each upload's base name, or the names as sent where
+    base names repeat (``a/x.jpg`` and ``b/x.jpg`` both came back as ``x.jpg``), numbered
+    ``#2``... where even those do (``upload-I`` for a file sent without a name)."""
+    names = [PurePosixPath(f.filename).name or f"upload-{i}" for i, f in enumerate(files)]
+    if len(set(names)) < len(names):
+        names = [f.filename or n for f, n in zip(files, names, strict=True)]
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if seen[n] == 1 else f"{n}#{seen[n]}")
+    return out
 
 
 def save_uploads(files, folder: Path, field: str = "images") -> list[Upload]:
@@ -88,7 +103,7 @@ def save_uploads(files, folder: Path, field: str = "images") -> list[Upload]:
         raise ServiceError(400, field, f"{field}: no image uploaded (send one or more files in field '{field}')")
     out = []
     for i, f in enumerate(files):
-        name = f.filename or f"upload-{i}"
+        name = f.filename or ""  # as sent ("" none: an add refuses it, a query calls it upload-I)
         data = f.file.read()
         if not data:
             raise ServiceError(400, field, f"{field}[{i}] {name!r}: empty file")

@@ -228,7 +228,9 @@ def load_vocabulary_file(model, path: str | Path) -> float | list[float]:
         raise MRNetVLADError(text if text.startswith(f"vocabulary {path}") else
                              f"vocabulary {path}: does not fit the model ({text.split(': ', 1)[-1]})") from None
     except (OSError, KeyError, ValueError, TypeError) as err:
-        raise MRNetVLADError(f"vocabulary {path}: not a readable vocabulary .npz ({type(err).__name__}: {err})") from None
+        # numpy reads any non-npz file as a pickle, and talked of loading it unsafely
+        why = "not a .npz file" if "pickled" in str(err) else f"{type(err).__name__}: {err}"
+        raise MRNetVLADError(f"vocabulary {path}: not a readable vocabulary .npz ({why})") from None
     if stored_fp is not None and stored_fp != model_fingerprint(model):
         log.warning("vocabulary %s: fitted with other weights or settings (model %s, now %s): descriptors made now "
                     "do not match those made with it", path, stored_fp, model_fingerprint(model))

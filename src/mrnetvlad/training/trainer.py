@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import random
 import shutil
 import time
@@ -65,8 +66,13 @@ class TrainerConfig:
     def validate(self) -> None:
         self.mining.validate()
         check_at_least(self, epochs=1, batch_queries=1, cache_refresh=1, batch_size=1, lr_step=1, seed=0)
-        if self.lr <= 0:
-            raise MRNetVLADError(f"lr: expected > 0, got {self.lr}")
+        # torch's own checks came after k-means, as tracebacks (momentum -1), or never (lr NaN)
+        for name, value, ok, want in (("lr", self.lr, self.lr > 0, "> 0"),
+                                      ("momentum", self.momentum, self.momentum >= 0, ">= 0"),
+                                      ("weight_decay", self.weight_decay, self.weight_decay >= 0, ">= 0"),
+                                      ("lr_gamma", self.lr_gamma, self.lr_gamma > 0, "> 0")):
+            if not (math.isfinite(value) and ok):
+                raise MRNetVLADError(f"{name}: expected a finite number {want}, got {value}")
         if self.random_resize and any(int(f) < 1 for f in self.random_resize):
             raise MRNetVLADError("random_resize: factors must be >= 1")
 

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from mrnetvlad.data.images import image_file_size
 from mrnetvlad.io.names import relative_names
 
 #: Key fields that say which images (named "images" in the error).
@@ -28,7 +28,7 @@ def images_digest(paths: Sequence[Path]) -> str:
     """A digest of the images' names (relative to their common folder) and file sizes."""
     h = hashlib.sha256()
     for name, p in zip(relative_names(list(paths)), paths, strict=True):
-        h.update(f"{name}\0{os.stat(p).st_size}\n".encode("utf-8", "surrogateescape"))
+        h.update(f"{name}\0{image_file_size(p)}\n".encode("utf-8", "surrogateescape"))
     return h.hexdigest()[:16]
 
 

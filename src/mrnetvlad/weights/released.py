@@ -89,7 +89,7 @@ def scales_from_flags(flags: str | Path | dict | None) -> str | None:
 
     if isinstance(value, (list, tuple)):
         return ",".join(str(level(v)) for v in value)
-    if isinstance(value, str) and not value.strip().isdigit():
+    if isinstance(value, str) and not value.strip().isdecimal():
         return value
     return f"1-{level(int(value) if isinstance(value, str) else value)}"
 
