@@ -293,6 +293,23 @@ def test_outputs_that_are_inputs_are_refused(tmp_path, capsys):
     assert main(["recall", str(a), "--bootstrap", "0", "--json", str(tmp_path / "s.json")]) == 0
 
 
+def test_a_rerun_killed_before_its_results_keeps_the_earlier_run(tmp_path, caplog):
+    """A re-run to the same --json replaced each predictions file, then wrote the results: killed
+    in between, the earlier results named replaced predictions (refused: the run was lost)."""
+    ds = _dataset()
+    first = _predictions(ds, 0.7, 3)
+    run = _evaluate(tmp_path / "a.json", ds, first)
+    want = load_results(run).recalls
+    npz = tmp_path / "a.BR.predictions.npz"
+    write_predictions(npz, _predictions(ds, 0.2, 9), positives=ds.positives)  # the re-run's first write; killed here
+    again = load_results(run)
+    assert again.recalls == want and np.array_equal(again.predictions, first)
+    assert "replaced by a re-run that did not finish" in caplog.text
+    _evaluate(run, ds, _predictions(ds, 0.2, 9))  # a re-run that finishes: its own, and no copy left
+    assert load_results(run).recalls != want
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.BR.predictions.npz", "a.json"]
+
+
 def test_cli_evaluate_then_recall_and_compare(tmp_path, capsys):
     """The commands end to end on a tiny VPR-Bench folder: evaluate writes, recall and compare read."""
     from PIL import Image

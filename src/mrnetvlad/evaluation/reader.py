@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,7 +29,9 @@ import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.recall import prediction_width
-from mrnetvlad.evaluation.writer import RESULTS_FORMAT, RESULTS_VERSION
+from mrnetvlad.evaluation.writer import RESULTS_FORMAT, RESULTS_VERSION, previous_copy
+
+log = logging.getLogger(__name__)
 
 #: The precision-recall keys of an entry kept in :attr:`RunResults.pr` (``docs/results.md``).
 PR_KEYS = ("auc_pr", "recall_at_100_precision", "precision_at_recall", "accept_threshold", "pr_curve",
@@ -130,6 +133,16 @@ def _load_paper(path: Path, doc: dict) -> RunResults:
     )
 
 
+def _previous_bytes(path: Path, sha256: str) -> bytes | None:
+    """The bytes of ``path``'s kept copy (:func:`mrnetvlad.evaluation.writer.keep_previous`)
+    when they are those of ``sha256``."""
+    try:
+        raw = previous_copy(path).read_bytes()
+    except OSError:
+        return None
+    return raw if hashlib.sha256(raw).hexdigest() == sha256 else None
+
+
 def load_predictions(path: str | Path, sha256: str | None = None, results: Path | None = None) -> dict:
     """Arrays of a predictions ``.npz`` (``positives`` rebuilt as a list), no pickle allowed;
     ``sha256``: the digest the ``results`` file recorded for it (another file is refused).
@@ -139,6 +152,12 @@ def load_predictions(path: str | Path, sha256: str | None = None, results: Path 
     path = Path(path)
     try:
         raw = path.read_bytes()
+        if sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
+            kept = _previous_bytes(path, sha256)
+            if kept is not None:  # a re-run was killed before its results: this run's predictions are kept
+                log.warning("predictions file %s: replaced by a re-run that did not finish; reading the copy %s "
+                            "kept of the one %s names", path, previous_copy(path).name, results)
+                raw = kept
         if sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
             raise MRNetVLADError(f"predictions file {path}: is not the one {results} was written with (its SHA-256 "
                                  "differs: another run's, or a second run wrote it meanwhile); run evaluate again")

@@ -9,7 +9,10 @@ documented in ``docs/results.md``. One variant's scores are one *entry*
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import os
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -67,10 +70,31 @@ def write_predictions(
         arrays["query_names"] = np.asarray([str(n) for n in query_names], dtype=str)
     if database_names is not None:
         arrays["database_names"] = np.asarray([str(n) for n in database_names], dtype=str)
+    keep_previous(Path(path))
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
     return Path(path)
+
+
+def previous_copy(path: Path) -> Path:
+    """Where the predictions file an earlier run's results name is kept while a re-run writes
+    its own (:func:`keep_previous`): ``.NAME.prev`` beside it."""
+    return path.with_name(f".{path.name}.prev")
+
+
+def keep_previous(path: Path) -> None:
+    """Keep the predictions file ``path`` as :func:`previous_copy` before a re-run replaces it:
+    a re-run killed between its predictions and its results left the earlier results naming
+    replaced predictions (refused by their SHA-256: the earlier run was lost). The reader falls
+    back to the copy; :func:`write_results` removes it once the new results are written."""
+    if path.is_file():
+        prev = previous_copy(path)
+        prev.unlink(missing_ok=True)
+        try:
+            os.link(path, prev)  # the old bytes, no copy: the atomic write replaces the name only
+        except OSError:
+            shutil.copy2(path, prev)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -159,7 +183,21 @@ def results_document(body: dict) -> dict:
 
 
 def write_results(path: str | Path, body: dict) -> dict:
-    """Write ``results_document(body)`` as JSON atomically; returns that document."""
+    """Write ``results_document(body)`` as JSON atomically; returns that document. The earlier
+    run's predictions kept while this one wrote its own (:func:`keep_previous`) are removed."""
     doc = results_document(body)
     write_json(path, doc)
+    for name in _predictions_named(doc):
+        with contextlib.suppress(OSError):
+            previous_copy(Path(path).parent / name).unlink(missing_ok=True)
     return doc
+
+
+def _predictions_named(doc) -> list[str]:
+    """Every predictions file a results document names (variants, sequences, cells, global)."""
+    if isinstance(doc, dict):
+        return [v for k, v in doc.items() if k.endswith("predictions_file") and isinstance(v, str)] + [
+            n for v in doc.values() for n in _predictions_named(v)]
+    if isinstance(doc, list):
+        return [n for v in doc for n in _predictions_named(v)]
+    return []
