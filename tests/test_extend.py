@@ -106,6 +106,9 @@ def test_baseline_recipe(tmp_path, monkeypatch, request, capsys):
     assert "gridcolour" in method_names()
     assert ("gridcolour", "BR", "Grid colour") in table_rows()
     assert get_method("gridcolour", {"grid": 2}).describe([np.zeros((8, 8, 3), np.uint8)]).shape == (1, 12)
+    for conf, msg in (({"grid": 0}, "grid expected >= 1"), ({"grid": "2"}, "grid: expected a number")):
+        with pytest.raises(MRNetVLADError, match=msg):  # a ZeroDivisionError and a TypeError before
+            get_method("gridcolour", conf)
     colours = [(200, 20, 20), (20, 200, 20), (20, 20, 200), (200, 200, 20)]
     data = tmp_path / "vpr"
     for i, c in enumerate(colours):

@@ -132,8 +132,9 @@ def check_image_size(height: int, width: int, spec: PyramidSpec, stride: int, so
         if h < stride or w < stride:
             if spec.mode == "stride":
                 name = spec.factors[level]
-                hint = (f"the largest usable stride factor at this size is "
-                        f"{largest_usable_factor(height, width, stride)}; use --resize to enlarge or fewer --scales")
+                usable = largest_usable_factor(height, width, stride)
+                hint = (f"the largest usable stride factor at this size is {usable}; use --resize to enlarge or "
+                        "fewer --scales" if usable else "no level fits, even the base one; use --resize to enlarge")
             else:  # a Gaussian pyramid always goes down to its lowest scale: only the size can change
                 name = f"1/{1 / spec.relative_scales()[level]:.3g}"
                 need = math.ceil((stride - 0.5) / spec.relative_scales()[-1])

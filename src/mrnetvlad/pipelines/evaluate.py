@@ -88,6 +88,9 @@ class EvaluateConfig(ModelSettings):
         ``bootstrap`` >= 0: 0 is no intervals)."""
         super().validate()
         check_at_least(self, top_k=1, bootstrap=0)
+        twice = next((v for i, v in enumerate(self.variants) if v in self.variants[:i]), None)
+        if twice is not None:  # with --features, `--variant BR --variant BR` was "not used"
+            raise MRNetVLADError(f"variants: {twice} given twice")
 
 
 default_conf = to_dict(EvaluateConfig())

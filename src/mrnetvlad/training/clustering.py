@@ -169,7 +169,8 @@ def _say_precision(model, data, source: str | Path) -> None:
 
 
 # What a command that describes images can do with a cache fitted on other images or settings.
-DESCRIBE_HINT = "pass it as --vocabulary to describe these images with it, or delete it to fit a new one"
+DESCRIBE_HINT = ("pass it as --vocabulary to describe these images with it (without k-means settings such as "
+                 "--vocabulary-seed), or delete it to fit a new one")
 
 
 def load_cached_vocabulary(model, cache_file: str | Path | None, key: str,
