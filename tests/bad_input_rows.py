@@ -305,6 +305,12 @@ def _pairs_over_queries(w: World, d: Path) -> list[str]:
     return ["pairs", "--queries", str(d / "q.h5"), "--db", str(d / "q.h5"), "--out", str(d / "q.h5")]
 
 
+def _similarity_over_ground_truth(w: World, d: Path) -> list[str]:
+    folder = _vprbench(d, [[0], [1]])
+    return ["evaluate", "--dataset", f"vprbench:{folder}", *w.model(), "--save-similarity",
+            str(folder / "ground_truth_new.npy")]
+
+
 def _vocabulary_not_npz(w: World, d: Path) -> list[str]:
     (d / "v.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(range(256)))
     return ["extract", str(w.images), "--out", str(d / "f.h5"), "--weights", "random", *MODEL, "--vocabulary", str(d / "v.h5")]
@@ -511,6 +517,9 @@ CASES: list[Case] = [
          _features_stale, ("query.h5", "changed since", "extract them again"), keep=("query.h5", "ref.h5")),
     Case("sweep-over-results", "plot resolution --out run.png beside a results file run.json (its numbers replaced it)",
          _sweep_over_results, ("run.json", "holds something else"), keep=("run.json",)),
+    Case("similarity-over-ground-truth", "evaluate --save-similarity DS/ground_truth_new.npy (replaced the dataset's "
+         "ground truth)", _similarity_over_ground_truth, ("--save-similarity", "which this command reads"),
+         keep=("in/vpr/ground_truth_new.npy",)),
     Case("threshold-seqmatch-window", "map threshold --seq-method seqmatch --seq-window 7 (stored as if used)",
          lambda w, d: ["map", "threshold", str(_build_map(w, d)), "--sequence", "2", "--seq-method", "seqmatch",
                        "--seq-window", "7", "--score", "1"], ("seq_window", "enhances no contrast")),

@@ -72,10 +72,11 @@ def test_load_model_settings(world) -> None:
     was shared by every model built from it; asked preprocessing was replaced by the weights'."""
     ckpt = world["ckpt"]
     for config, msg in (({"spc_regions": "paper"}, "holds spc_regions='cover'"), ({"foo": 1}, "config.foo: unknown"),
-                        ({"weights": "auto"}, "holds weights='random'")):
+                        ({"preprocessing": CAFFE.to_dict()}, "holds preprocessing=")):
         with pytest.raises(MRNetVLADError, match=msg):
             load_model(checkpoint=ckpt, config=config)
     assert load_model(checkpoint=ckpt, config={"scales": "1,2,3", "spc_regions": "cover"}).pyramid.factors == (1, 2, 3)
+    assert load_model(checkpoint=ckpt, config={"weights": "auto", "weights_resolved": "x"}).config.weights == "random"
     cfg = ModelConfig(**SMALL)
     a, b = load_model(weights="random", config=cfg), load_model(weights="random", config=cfg)
     a.set_scales("1,2,3")

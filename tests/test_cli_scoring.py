@@ -302,12 +302,18 @@ def test_a_rerun_killed_before_its_results_keeps_the_earlier_run(tmp_path, caplo
     want = load_results(run).recalls
     npz = tmp_path / "a.BR.predictions.npz"
     write_predictions(npz, _predictions(ds, 0.2, 9), positives=ds.positives)  # the re-run's first write; killed here
+    write_predictions(npz, _predictions(ds, 0.4, 5), positives=ds.positives)  # a second re-run, killed too
     again = load_results(run)
     assert again.recalls == want and np.array_equal(again.predictions, first)
     assert "replaced by a re-run that did not finish" in caplog.text
     _evaluate(run, ds, _predictions(ds, 0.2, 9))  # a re-run that finishes: its own, and no copy left
     assert load_results(run).recalls != want
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.BR.predictions.npz", "a.json"]
+    two = {"BR": first, "BR+SPC": _predictions(ds, 0.5, 4)}
+    _evaluate(run, ds, two)
+    write_predictions(tmp_path / "a.BR_SPC.predictions.npz", first, positives=ds.positives)  # killed re-run
+    _evaluate(run, ds, {"BR": first})  # then one of BR only: the BR+SPC copy is no one's, removed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.BR.predictions.npz", "a.BR_SPC.predictions.npz", "a.json"]
 
 
 def test_cli_evaluate_then_recall_and_compare(tmp_path, capsys):

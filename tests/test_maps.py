@@ -336,7 +336,9 @@ def test_verify_info_and_sequence_threshold_keys(world, tmp_path: Path, capsys) 
     a, b = SequenceSettings(3, velocities=(1.25, 1.0, 0.8)), SequenceSettings(3, velocities=(0.8, 1.0, 1.25))
     assert a.key() == b.key()
     assert _same_key({**a.key(), "velocities": [1.25, 1.0, 0.8], "score": 1.0}, b.key())  # stored before the sort
-    assert not (m_dir / "descriptors.99.f16").exists()  # the threshold's commit removed it
+    (m_dir / "index.html").write_text("the user's")  # not a generation file: never reported, never removed
+    assert main(["map", "remove", str(m_dir), "009.png"]) == 0
+    assert not (m_dir / "descriptors.99.f16").exists() and (m_dir / "index.html").is_file()  # the remove swept it
 
 
 def _frames_csv(tmp_path: Path, n: int) -> Path:

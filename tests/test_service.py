@@ -85,7 +85,7 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
         ("add", [], {}, 400, "images"),
         ("add", [("", img)], {}, 400, "images"),  # stored as 'upload-0', a name nobody gave
         ("add", [("ok.png", img)], {"metadata": '[{"frame": "7"}]'}, 400, "metadata"),  # stored as 7
-        ("add", [("ok.png", img)], {"metadata": '[{"sequence": 5}]'}, 400, "metadata"),  # stored as '5'
+        ("add", [("ok.png", img)], {"metadata": '[{"latitude": "45"}]'}, 400, "metadata"),  # stored as 45.0
         ("query", [("q.png", img)], {"rerank": "patches:global_weight=nan"}, 400, "rerank"),  # the global order
         ("query", [("q.png", img)], {"rerank": "patches:iterations=99999999999"}, 400, "rerank"),  # 2.9 TiB: a 500
     ]

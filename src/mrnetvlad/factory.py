@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 # What a checkpoint fixes (a different value asked is an error) and what a run may change.
 FIXED_BY_CHECKPOINT = ("num_clusters", "encoder_dim", "vlad_bias", "backbone")
 RUNTIME_SETTINGS = ("scales", "resize", "skip_small_levels", "trainable")
+# Where encoder weights came from: a checkpoint holds its encoder, so these mean nothing beside one
+# (a dict copied from another model's config holds them).
+WEIGHT_RECORDS = ("weights", "weights_resolved")
 
 
 def _check_overrides(conf: ModelConfig, over: dict, source: str | Path, asked: bool = True) -> None:
@@ -40,8 +43,8 @@ def _check_overrides(conf: ModelConfig, over: dict, source: str | Path, asked: b
         for key, value in over.items():
             if key not in held:
                 raise MRNetVLADError(f"config.{key}: unknown field, expected one of {sorted(held)}")
-            if key not in (*RUNTIME_SETTINGS, *FIXED_BY_CHECKPOINT, "scale_clusters") and value is not None \
-                    and value != held[key]:
+            if key not in (*RUNTIME_SETTINGS, *FIXED_BY_CHECKPOINT, *WEIGHT_RECORDS, "scale_clusters") \
+                    and value is not None and value != held[key]:
                 raise MRNetVLADError(f"checkpoint {source}: holds {key}={held[key]!r}, but {value!r} was asked (a "
                                      f"checkpoint fixes it; only {', '.join(RUNTIME_SETTINGS)} can be changed)")
     for fixed in FIXED_BY_CHECKPOINT:

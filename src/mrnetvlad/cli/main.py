@@ -88,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mrnetvlad {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # `mrnetvlad map info M | head -1`: the reader left; no traceback
+        if args.debug:
+            raise
         with contextlib.suppress(OSError, ValueError):  # and none at exit, when stdout is flushed again
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + 13  # as a shell reports SIGPIPE

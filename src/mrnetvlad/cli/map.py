@@ -224,7 +224,7 @@ def run_verify(args) -> int:
         notes.append(f"{doc['uncommitted_bytes']} bytes of an interrupted write, dropped by the next writer")
     if doc["uncommitted_files"]:
         notes.append(f"{len(doc['uncommitted_files'])} file(s) of an interrupted write ({doc['uncommitted_file_bytes']} "
-                     f"bytes: {', '.join(doc['uncommitted_files'][:3])}), removed by the next change")
+                     f"bytes: {', '.join(doc['uncommitted_files'][:3])}), removed by the next add or remove")
     print(f"map {args.map}: ok, {doc['images']} images" + (f" ({'; '.join(notes)})" if notes else ""))
     return 0
 

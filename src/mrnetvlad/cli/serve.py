@@ -46,34 +46,42 @@ def run(args) -> int:
             raise MRNetVLADError(f"{flag}: expected >= 1, got {value}")
     if args.image_root is not None and not Path(args.image_root).is_dir():
         raise MRNetVLADError(f"--image-root {args.image_root}: not a folder (the map's images, for thumbnails)")
-    sock = listening_socket(args.host, args.port)  # before the map loads: a port in use is said at once
+    socks = listening_sockets(args.host, args.port)  # before the map loads: a port in use is said at once
     m = open_map(args.map, precision=args.precision)
     settings = ServiceSettings(max_upload_bytes=int(args.max_upload_mb * 1024 * 1024), max_top_k=args.max_top_k,
                                max_rerank_k=args.max_rerank_k,
                                image_root=str(args.image_root) if args.image_root else None, batch_size=args.batch_size)
     app = create_app(m, settings)
     print(f"serving map {args.map} ({m.count} images) on http://{args.host}:{args.port} (API docs at /docs)", flush=True)
-    uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
+    uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=socks)
     return 0
 
 
-def listening_socket(host: str, port: int) -> socket.socket:
-    """A socket bound to ``host:port`` for uvicorn to serve on; one line for a port out of range
-    (an OverflowError traceback) or in use (said after "serving ...", then exit 3)."""
+def listening_sockets(host: str, port: int) -> list[socket.socket]:
+    """Sockets bound to every address ``host`` names (``localhost``: 127.0.0.1 and ::1, as
+    uvicorn binds them) for uvicorn to serve on; one line for a port out of range (an
+    OverflowError traceback) or in use (said after "serving ...", then exit 3)."""
     from mrnetvlad.errors import MRNetVLADError
 
     if not 1 <= port <= 65535:
         raise MRNetVLADError(f"--port: expected 1..65535, got {port}")
     try:
-        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
     except socket.gaierror as err:
         raise MRNetVLADError(f"--host {host}: not an address to listen on ({err.strerror})") from None
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as err:
-        sock.close()
-        raise MRNetVLADError(f"--port {port}: cannot listen on {host}:{port} ({err.strerror})") from None
-    sock.set_inheritable(True)
-    return sock
+    socks: list[socket.socket] = []
+    for family, kind, proto, _, address in dict.fromkeys((i[0], i[1], i[2], None, i[4]) for i in infos):
+        sock = socket.socket(family, kind, proto)
+        socks.append(sock)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if family == socket.AF_INET6 and len(infos) > 1:  # ::1 beside 127.0.0.1: each its own
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+        try:
+            sock.bind(address)
+            sock.listen(2048)  # held from now: a second serve on the port is refused, not both bound
+        except OSError as err:
+            for s in socks:
+                s.close()
+            raise MRNetVLADError(f"--port {port}: cannot listen on {address[0]}:{port} ({err.strerror})") from None
+        sock.set_inheritable(True)
+    return socks

@@ -21,6 +21,8 @@ def positive_indices(positives, query: int) -> np.ndarray:
     """One query's correct database indices as int64; refused: a boolean mask (its False/True
     became indices 0 and 1) and non-integer numbers (1.5 became 1)."""
     a = np.asarray(positives)
+    if a.dtype == object:  # a list of Python ints kept as objects: their own type decides
+        a = np.asarray(a.tolist())
     if a.dtype == bool:
         raise MRNetVLADError(f"positives of query {query}: a boolean mask; give the indices of the correct "
                              "database images (np.flatnonzero(mask))")

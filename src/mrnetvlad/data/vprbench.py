@@ -94,5 +94,5 @@ def read_vprbench(folder: str | Path, name: str | None = None) -> Dataset:
         queries=queries,
         database=database,
         positives=positives,
-        meta={"format": "vprbench", "source": str(folder)},
+        meta={"format": "vprbench", "source": str(folder), "files": [str(gt_path)]},  # files read besides the images
     )

@@ -37,10 +37,16 @@ def _new_figure(width: float, height: float) -> Figure:
     return fig
 
 
-def _save(fig: Figure, out: str | Path) -> Path:
+def check_png_name(out: str | Path) -> Path:
+    """Refuse a figure name that is not ``.png`` (callers that work first check it before)."""
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise MRNetVLADError(f"plot output {out}: expected a .png file name")
+    return out
+
+
+def _save(fig: Figure, out: str | Path) -> Path:
+    out = check_png_name(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", bbox_inches="tight")
     return out

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 import shutil
 from collections.abc import Sequence
@@ -88,9 +89,10 @@ def keep_previous(path: Path) -> None:
     a re-run killed between its predictions and its results left the earlier results naming
     replaced predictions (refused by their SHA-256: the earlier run was lost). The reader falls
     back to the copy; :func:`write_results` removes it once the new results are written."""
-    if path.is_file():
-        prev = previous_copy(path)
-        prev.unlink(missing_ok=True)
+    prev = previous_copy(path)
+    # a copy there is of the last results written (each finished run removes it): a second run
+    # killed the same way, or one beside it, replaced it with its own predictions
+    if path.is_file() and not prev.exists():
         try:
             os.link(path, prev)  # the old bytes, no copy: the atomic write replaces the name only
         except OSError:
@@ -186,11 +188,19 @@ def write_results(path: str | Path, body: dict) -> dict:
     """Write ``results_document(body)`` as JSON atomically; returns that document. The earlier
     run's predictions kept while this one wrote its own (:func:`keep_previous`) are removed."""
     doc = results_document(body)
+    replaced = _predictions_named(_read_json(Path(path)))  # the earlier results' (a variant left out now too)
     write_json(path, doc)
-    for name in _predictions_named(doc):
+    for name in {*replaced, *_predictions_named(doc)}:
         with contextlib.suppress(OSError):
             previous_copy(Path(path).parent / name).unlink(missing_ok=True)
     return doc
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
 
 
 def _predictions_named(doc) -> list[str]:

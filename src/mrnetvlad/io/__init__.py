@@ -74,11 +74,10 @@ def check_not_input(path: Path, inputs, what: str = "output", folders: Iterator[
     R.json`` replaced the run's own results with its scores; the run was gone) or lies inside
     one of ``folders`` (a map's: ``map query --pairs MAP/model.pth`` destroyed the map)."""
     target = write_target(Path(path), what)
-    for src in inputs:
-        with contextlib.suppress(OSError):
-            if src is not None and os.path.samefile(target, src):
-                raise MRNetVLADError(f"{what} {path}: is {src}, which this command reads; give another file")
     real = Path(os.path.realpath(target))
+    for src in inputs:  # the same path (through links to it): a hard link is another name, which the rename keeps apart
+        if src is not None and Path(os.path.realpath(src)) == real:
+            raise MRNetVLADError(f"{what} {path}: is {src}, which this command reads; give another file")
     for folder in folders:
         if Path(os.path.realpath(folder)) in real.parents:
             raise MRNetVLADError(f"{what} {path}: lies inside {folder}, whose files this command reads; write it elsewhere")

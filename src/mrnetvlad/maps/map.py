@@ -331,6 +331,7 @@ class Map:
 
         self.commit(replace_rows, count=len(rows), descriptors=desc_name, index=index_name, index_count=len(rows),
                      threshold=threshold, **extra)
+        store.remove_stale(self.root, {desc_name, index_name or ""})
 
     def remove(self, names: Sequence[str]) -> int:
         """Remove images by name (all or none: an unknown name changes nothing)."""
@@ -376,7 +377,6 @@ class Map:
         finally:
             con.close()
         self.refresh()
-        store.remove_stale(self.root, set())  # what the commit replaced, and what an interrupted write left
 
 
 def open_map(root: str | Path, device: str = "cpu", precision: str | None = None) -> Map:

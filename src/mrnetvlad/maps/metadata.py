@@ -96,8 +96,9 @@ def clean_fields(record: dict, what: str, typed: bool = False) -> dict:
     """Metadata ``record`` checked and converted to column values (empty strings are None).
 
     ``typed``: the record is JSON, whose values carry their type: a number field must be a JSON
-    number and a text field a string (``{"frame": "7"}`` was stored as 7, ``"sequence": 5`` as
-    ``'5'``). A CSV's cells are text, read as the field's type (``1_000`` is not an integer)."""
+    number (``{"frame": "7"}`` was stored as 7); a text field takes a string or a number (an epoch
+    ``timestamp``, a ``utm_zone``), stored as its text. A CSV's cells are text, read as the
+    field's type (``1_000`` is not an integer)."""
     if not isinstance(record, dict):
         raise MRNetVLADError(f"{what}: expected an object of metadata fields, got {type(record).__name__}")
     unknown = sorted(set(record) - set(FIELDS) - {"name"})
@@ -112,7 +113,7 @@ def clean_fields(record: dict, what: str, typed: bool = False) -> dict:
         if key == "pose":
             out[key] = _pose(value, where)
         elif kind == "TEXT":
-            if not isinstance(value, str if typed else str | int | float) or isinstance(value, bool):
+            if not isinstance(value, str | int | float) or isinstance(value, bool):  # 1609459200, zone 33: text
                 raise MRNetVLADError(f"{where}: expected text, got {type(value).__name__} {value!r}")  # {"a": 1}: its repr
             out[key] = str(value).strip()
         else:
@@ -127,7 +128,8 @@ def clean_fields(record: dict, what: str, typed: bool = False) -> dict:
                 expected = "a number" if kind == "REAL" else "an integer"
                 raise MRNetVLADError(f"{where}: expected {expected}, got {value!r}") from None
             if isinstance(value, bool) or (kind == "REAL" and not math.isfinite(num)):
-                raise MRNetVLADError(f"{where}: expected a finite number, got {value!r}")
+                raise MRNetVLADError(f"{where}: expected {'a finite number' if kind == 'REAL' else 'an integer'}, "
+                                     f"got {value!r}")
             low, high = RANGES.get(key, (-(2**63), 2**63 - 1))  # SQLite's INTEGER: a larger one was a traceback
             if not low <= num <= high:
                 raise MRNetVLADError(f"{where}: {value!r} is out of range, expected {low:g} .. {high:g}")

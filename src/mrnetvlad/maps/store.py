@@ -21,6 +21,7 @@ import contextlib
 import json
 import logging
 import os
+import re
 import shutil
 import sqlite3
 from collections.abc import Sequence
@@ -297,16 +298,27 @@ def remove_uploads(root: Path, names: Sequence[str]) -> None:
         remove_empty([d for d in path.parents if d != base and d.is_relative_to(base)])
 
 
+#: The name of a generation file (``descriptors.3.f16``, ``index.4.faiss``, ``patches.2.h5``):
+#: only these are ever deleted as stale (``index.html`` beside them is the user's).
+GENERATION_NAME = re.compile(r"(?:descriptors\.(\d+)\.(?:f16|f32)|index\.(\d+)\.faiss|patches\.(\d+)\.h5)")
+
+
+def generation_of(name: str) -> int | None:
+    """The generation in a generation file's name, None for any other name."""
+    m = GENERATION_NAME.fullmatch(name)
+    return None if m is None else int(next(g for g in m.groups() if g is not None))
+
+
 def stale_files(root: Path, keep: set[str] = frozenset()) -> list[Path]:
-    """Descriptor, index and patch files (and temporary files) that neither ``keep`` nor the
-    committed state names: what an interrupted write left (none when the state cannot be read)."""
+    """Generation files (and their temporary files) that neither ``keep`` nor the committed state
+    names (none when the state cannot be read)."""
     committed = committed_files(root)
     if committed is None:
         return []  # without the committed state nothing is known to be stale
     keep = set(keep) | committed
+    temp = tuple("." + g for g in GENERATION_FILES)
     return sorted(p for p in Path(root).iterdir() if p.is_file() and (
-        p.name.startswith(tuple("." + g for g in GENERATION_FILES)) or (
-            p.name.startswith(GENERATION_FILES) and p.name not in keep)))
+        p.name.startswith(temp) or (generation_of(p.name) is not None and p.name not in keep)))
 
 
 def remove_stale(root: Path, keep: set[str]) -> None:

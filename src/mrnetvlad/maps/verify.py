@@ -21,8 +21,8 @@ def verify_map(root: str | Path) -> dict:
 
     Returns a summary (``images``, ``generation``, ``uncommitted_bytes``: the tail an interrupted
     write left after the committed descriptors, dropped by the next writer; ``uncommitted_files``
-    and their ``uncommitted_file_bytes``: files an interrupted write left that no commit names,
-    also removed by the next writer; ``index_file_rows``:
+    and their ``uncommitted_file_bytes``: files of a later generation that an interrupted write
+    left, removed by the next add or remove; ``index_file_rows``:
     the rows a compressed map's index file holds, the rest added from the descriptors when it is
     opened, None for an exact map).
     """
@@ -55,7 +55,9 @@ def verify_map(root: str | Path) -> dict:
     itemsize = np.dtype(store.DTYPES[manifest["dtype"]][0]).itemsize
     size = (root / opened.snapshot_descriptor_file()).stat().st_size
     index_rows = opened.snapshot_index_rows() if opened.snapshot_index_file() else None
-    stale = store.stale_files(root)  # an interrupted remove's rewritten descriptors (7 MB), unmentioned before
+    # files of a write after the committed generation that never committed (an interrupted remove's
+    # rewritten descriptors, 7 MB, went unmentioned); older ones may be a reader's (add keeps the last index)
+    stale = [p for p in store.stale_files(root) if (store.generation_of(p.name) or 0) > opened.generation]
     return {"map": str(root), "images": opened.count, "generation": opened.generation,
             "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), "index_file_rows": index_rows,
             "uncommitted_files": [p.name for p in stale], "uncommitted_file_bytes": sum(_size(p) for p in stale),

@@ -90,7 +90,8 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     out = Path(out)
     check_writable_dir(out / "results.json", "demo output")
     ev = EvaluateConfig(
-        dataset=f"vprbench:{Path(folder).resolve()}", variants=list(conf.variants),  # absolute, as evaluate records it resize=conf.resize, scales=conf.scales,
+        # the folder absolute, as evaluate records it
+        dataset=f"vprbench:{Path(folder).resolve()}", variants=list(conf.variants), resize=conf.resize, scales=conf.scales,
         weights=conf.weights, backbone=conf.backbone, precision=conf.precision, batch_size=conf.batch_size, top_k=100, seed=conf.seed,
         skip_small_levels=conf.skip_small_levels, cluster=conf.cluster,
     )

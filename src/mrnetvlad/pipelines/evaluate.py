@@ -37,7 +37,7 @@ from mrnetvlad.data.registry import absolute_spec, load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
-from mrnetvlad.io import check_writable_dir, write_target
+from mrnetvlad.io import check_not_input, check_writable_dir, write_target
 from mrnetvlad.io.feature_parts import read_stamps
 from mrnetvlad.io.features import FeatureFile
 from mrnetvlad.io.names import common_folder, relative_names
@@ -112,7 +112,7 @@ def model_descriptors(dataset: Dataset, conf: EvaluateConfig, progress: bool = T
     from_file = conf.checkpoint is None and vocab is not None and vocab.is_file()
     if from_file:
         load_vocabulary_file(model, vocab)  # read only: e.g. the vocabulary of another database
-        source = f"file {vocab.name}"
+        source = f"file {vocab.resolve()}"  # the file used, from anywhere (its name alone named none)
     for v in conf.variants:  # the index is refused before k-means or any image is described
         check_index(conf.index, dataset.num_database, model.descriptor_dim(v), conf.index_params)
     check_pyramid_fits(model, conf.variants)
@@ -268,6 +268,11 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
     check_loop_closure(conf.loop, dataset)
+    read = [*dataset.queries, *dataset.database, *dataset.meta.get("files", []),
+            *(str(conf.features).split(",") if conf.features else [])]
+    for out, flag in ((json_path, "--json"), (conf.loop.save_similarity, "--save-similarity")):
+        if out:  # --save-similarity DS/ground_truth_new.npy replaced the dataset's ground truth
+            check_not_input(Path(out), read, flag)
     # the patch files' locks before describing (a feature file's run describes nothing first)
     held = (reranker.writing([n for side in dataset_names(dataset) for n in side], conf.variants)
             if reranker is not None and not conf.features else contextlib.nullcontext())
@@ -376,7 +381,7 @@ def feature_file_descriptors(dataset: Dataset, conf: EvaluateConfig) -> dict[str
     check_unchanged(dataset.database, dbf, db_rows)
     q, db = qf.descriptors[q_rows], dbf.descriptors[db_rows]
     model = (dbf.config or {}).get("model") or {}
-    info = {"features": parts, "model": model or None, "vocabulary": (dbf.config or {}).get("vocabulary"),
+    info = {"features": [str(Path(p).resolve()) for p in parts], "model": model or None, "vocabulary": (dbf.config or {}).get("vocabulary"),
             "precision": dbf.precision, "fingerprints": {variant: dbf.fingerprint},
             # the settings the files were made with, not this command's defaults (nothing was described here)
             "weights": model.get("weights"), "checkpoint": (dbf.config or {}).get("checkpoint"),

@@ -25,7 +25,11 @@ from mrnetvlad.data.images import load_tensor
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
-from mrnetvlad.evaluation.plots import plot_base_resolution_sensitivity, plot_cluster_assignments
+from mrnetvlad.evaluation.plots import (
+    check_png_name,
+    plot_base_resolution_sensitivity,
+    plot_cluster_assignments,
+)
 from mrnetvlad.io import check_writable_dir, write_json
 from mrnetvlad.models.precision import check_feature_precision
 from mrnetvlad.pipelines.common import (
@@ -69,7 +73,7 @@ def resolution_sensitivity(conf: SensitivityConfig, out: Path, progress: bool = 
     base = parse_resize(conf.resize)
     if base is None:
         raise MRNetVLADError("resize: the sensitivity sweep needs a base resolution WxH")
-    out = Path(out)
+    out = check_png_name(out)  # before the sweep (--out sweep.json was refused after it)
     check_writable_dir(out, "figure")
     twin = out.with_suffix(".json")
     check_writable_dir(twin, "figure's numbers")
@@ -107,7 +111,7 @@ def cluster_assignments(image: Path, database: Sequence[Path] | None, out: Path,
     """Draw the hard centre assignment of each level's features of ``image`` (vocabulary from the
     checkpoint, or k-means on ``database`` images)."""
     check_feature_precision(precision, "the cluster plot draws encoder features")
-    out = Path(out)
+    out = check_png_name(out)
     check_writable_dir(out, "figure")
     model = make_model(weights, checkpoint, scales, resize, skip_small_levels=skip_small_levels, backbone=backbone,
                        precision=precision).eval()

@@ -179,7 +179,8 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
     kwargs, used = {}, {}
     if uses_encoder(method):  # a method pooling the encoder's feature map, in the run's precision
         model = conf.build_model(scales=None, skip_small_levels=False).eval()
-        kwargs = {"encoder": model}  # its encoder in its precision, its normalisation, its feature dim
+        kwargs = {"encoder": model.encoder_at_precision(), "normalize": model.normalize_input,
+                  "conf": {"feature_dim": model.encoder.out_dim}}
         used = {"precision": model.precision}
     impl = get_method(method, **kwargs)
 

@@ -79,14 +79,14 @@ def ranking_document(ranking: Ranking, q_names: list[str], db_names: list[str], 
 
 
 def _outside(paths: list[Path], out: Path, what: str, folder: Path) -> list[Path]:
-    """``paths`` less those under the output folder (`rank photos photos --out photos/rank` took
-    the previous run's matches.png for a database image)."""
-    real = Path(os.path.realpath(out))
-    kept = [p for p in paths if real not in Path(os.path.realpath(p)).parents]
+    """``paths`` less the figure rank itself writes (`rank photos photos --out photos/rank` took
+    the previous run's matches.png for a database image); other images under ``out`` stay."""
+    own = os.path.realpath(out / "matches.png")
+    kept = [p for p in paths if os.path.realpath(p) != own]
     if len(kept) < len(paths):
-        log.info("rank: %d image(s) under the output folder %s left out of the %s", len(paths) - len(kept), out, what)
+        log.info("rank: %s of an earlier run left out of the %s", out / "matches.png", what)
     if not kept:
-        raise MRNetVLADError(f"{what} {folder}: no image files outside the output folder {out}")
+        raise MRNetVLADError(f"{what} {folder}: no image files but rank's own {out / 'matches.png'}")
     return kept
 
 
