@@ -115,6 +115,8 @@ def test_hand_computed_tiny_case():
     assert ((moved >= thr) == (sims >= thr)).all() and (sims >= thr).tolist() == [True, False, False, False]
     thr, rec = threshold_for_precision(np.array([0.9, 0.8]), np.array([0, 1]), 1.0)
     assert thr == float("inf") and rec == 0.0
+    # of the sets with the most recall, the strictest: 0.7's false accept adds no recall (0.6995 took it)
+    assert threshold_for_precision(np.array([0.9, 0.8, 0.7]), np.array([1, 1, 0]), 0.6) == pytest.approx((0.75, 2 / 3))
 
 
 def test_ties_are_one_threshold():

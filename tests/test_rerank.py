@@ -276,6 +276,8 @@ def test_evaluate_rerank_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
                  f"patches:sizes=2,k=4,dim=6,pca_samples=40,pca_images=6,cache={pfile}", "--json", str(again)]) == 0
     doc2 = json.loads(again.read_text())
     assert doc2["global_recalls"] == doc["global_recalls"] and doc2["rerank"]["patches_per_image"] == 9
+    # the describing run re-ranks with the float16 patches it stores: as this run from its file does
+    assert (np.load(tmp_path / doc2["predictions_file"])["indices"] == rr).all()
     # an image missing from the patch file is described again with the file's PCA: same patches
     import h5py
 

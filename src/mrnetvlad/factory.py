@@ -49,7 +49,9 @@ def _check_overrides(conf: ModelConfig, over: dict, source: str | Path, asked: b
                                      f"checkpoint fixes it; only {', '.join(RUNTIME_SETTINGS)} can be changed)")
     for fixed in FIXED_BY_CHECKPOINT:
         if over.get(fixed) is not None and over[fixed] != getattr(conf, fixed):
-            raise MRNetVLADError(f"checkpoint {source}: has {fixed}={getattr(conf, fixed)}, but {over[fixed]} was asked")
+            why = "" if asked else " (a new model's setting; give the file as --checkpoint to use it whole)"
+            raise MRNetVLADError(f"checkpoint {source}: has {fixed}={getattr(conf, fixed)}, but {over[fixed]} was "
+                                 f"asked{why}")
     asked = over.get("scale_clusters")
     if asked is not None and list(asked) != list(conf.scale_clusters or []):
         have = "a shared vocabulary" if conf.scale_clusters is None else f"scale_clusters={conf.scale_clusters}"

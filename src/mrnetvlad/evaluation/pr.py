@@ -16,9 +16,9 @@ Definitions (those of the VPR tutorial of Schubert et al. 2023, ``evaluation/met
 * precision at recall ``r``: the highest precision of a point whose recall is ``>= r``
   (``None`` when the curve never reaches ``r``).
 
-:func:`threshold_for_precision` turns a target precision into an accept threshold: the largest
-accepted set that reaches the target (the most recall), its threshold halfway between the last
-score it accepts and the first it rejects (the boundary score itself was rejected again by a map,
+:func:`threshold_for_precision` turns a target precision into an accept threshold: of the
+accepted sets that reach the target, the one with the most recall and, among those, the fewest
+false accepts; its threshold halfway between the last score it accepts and the first it rejects (the boundary score itself was rejected again by a map,
 whose float16 descriptors give it in its last digits).
 """
 
@@ -137,15 +137,18 @@ LOWEST_MARGIN = 1e-3
 
 
 def curve_threshold_for_precision(curve: PRCurve, target: float) -> tuple[float, float, float]:
-    """``(threshold, recall, precision)`` of the largest accepted set whose precision is at least
-    ``target``, the threshold halfway to the next lower score (to one :data:`LOWEST_MARGIN` below
+    """``(threshold, recall, precision)`` of the smallest accepted set with the most recall whose
+    precision is at least ``target``, the threshold halfway to the next lower score (to one :data:`LOWEST_MARGIN` below
     the lowest: half of it below); ``(inf, 0.0, 1.0)`` when none is (accept nothing)."""
     target = check_target_precision(target)
     ok = np.flatnonzero(curve.true_accepts >= target * (curve.true_accepts + curve.false_accepts) - 1e-9)
     ok = ok[ok > 0]  # point 0 accepts nothing
     if not ok.size:
         return math.inf, 0.0, 1.0
-    i = int(ok.max())  # thresholds fall along the curve: the last point that qualifies recalls most
+    last = int(ok.max())  # thresholds fall along the curve: the last point that qualifies recalls most
+    # the strictest point of that recall: the false accepts after it add none (for loop closure each
+    # one does harm; the largest set took them: 80% precision where 100% had the same recall)
+    i = int(np.flatnonzero(curve.true_accepts == curve.true_accepts[last])[0])
     score = float(curve.threshold[i])
     below = float(curve.threshold[i + 1]) if i + 1 < len(curve.threshold) else score - LOWEST_MARGIN
     return (score + below) / 2, float(curve.recall[i]), float(curve.precision[i])

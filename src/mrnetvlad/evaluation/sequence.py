@@ -98,6 +98,9 @@ def check_sequence_settings(lengths: Sequence[int], velocities: Sequence[float] 
         if n > frames:
             raise MRNetVLADError(f"sequence: length {n} is longer than the traverse ({num_queries} queries, "
                                  f"{num_database} database frames)")
+    again = [n for i, n in enumerate(lengths) if n in lengths[:i]]
+    if again:  # ran once and was recorded twice
+        raise MRNetVLADError(f"sequence: length {again[0]} is given twice")
     if velocities is not None:
         if len(velocities) == 0:
             raise MRNetVLADError("velocities: empty, expected e.g. 0.8,1,1.25")

@@ -105,7 +105,8 @@ def temp_prefix(path: Path) -> str:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False) -> Iterator[Path]:
+def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False,
+                keep_mode: bool = False) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success it replaces ``path``.
 
     Whatever was written at the temporary path (by ``open``, h5py, ``np.savez``, ``torch.save``,
@@ -114,8 +115,13 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
     a failed write removes them again. ``exclusive``: never replace a file, for files that are
     written once (a vocabulary cache): the temporary file is hard-linked to ``path``, and
     ``FileExistsError`` is raised when another process made ``path`` in the meantime (where the
-    file system has no hard links: replaced unless it exists)."""
+    file system has no hard links: replaced unless it exists). ``keep_mode``: a file rewritten in
+    place keeps its own mode (``fit-pca`` of a 0600 checkpoint made it 0644 under umask 022)."""
     path = write_target(Path(path))
+    mode = None
+    if keep_mode:
+        with contextlib.suppress(OSError):
+            mode = stat.S_IMODE(os.stat(path).st_mode)
     try:
         made = make_folders(path.parent)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=suffix or ".tmp")
@@ -127,7 +133,10 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
         yield tmp_path
         with open(tmp_path, "rb+") as fh:  # make the bytes durable before the rename
             os.fsync(fh.fileno())
-        settle(tmp_path)  # mkstemp made it 0600
+        if mode is None:
+            settle(tmp_path)  # mkstemp made it 0600
+        else:
+            os.chmod(tmp_path, mode)
         if exclusive:
             _publish_once(tmp_path, path)
         else:

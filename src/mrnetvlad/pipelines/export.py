@@ -170,6 +170,8 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
     if conf.format != "onnx":
         raise MRNetVLADError(f"format: unknown {conf.format!r}, expected onnx")
     check_variant(conf.variant)
+    if conf.calibration_images < 1:  # -5 calibrated on all but the last five
+        raise MRNetVLADError(f"calibration_images: expected >= 1, got {conf.calibration_images}")
     size = parse_resize(conf.resize)
     if size is None:
         raise MRNetVLADError("resize: an exported graph has a fixed input size; give --resize WxH")

@@ -29,6 +29,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io.features import (
     DATASET,
     PATCH_DATASETS,
+    PATCH_DTYPES,
     patch_names,
     read_patch_file,
     write_patch_file,
@@ -155,6 +156,13 @@ def from_arrays(data: dict[str, np.ndarray]) -> PatchSet:
     return PatchSet(*(np.asarray(data[k]) for k in PATCH_DATASETS))
 
 
+def as_stored(p: PatchSet) -> PatchSet:
+    """``p`` in the types a patch file stores (float16 descriptors): the run that describes
+    re-ranks as every later run from its file does (6 of 111 Corridor orders differed)."""
+    return PatchSet(*(np.asarray(a, dtype=PATCH_DTYPES[k]) for k, a in zip(PATCH_DATASETS, (
+        p.descriptors, p.centres, p.sizes, p.levels), strict=True)))
+
+
 @dataclass
 class PatchStore:
     """Every image's patches by dataset-relative name, and the patch PCA."""
@@ -217,7 +225,8 @@ def load_or_describe(settings: RerankSettings, fingerprint: str | None, names: d
             for start in range(0, len(missing), PART_IMAGES):  # kill-safe: each chunk is kept as a part file
                 chunk = missing[start:start + PART_IMAGES]
                 chunk_kept = {i - start: maps for i, maps in kept.items() if start <= i < start + PART_IMAGES}
-                new = describe_patches(model, [names[n] for n in chunk], settings, pca, batch_size, chunk_kept, progress)
+                new = [as_stored(p) for p in describe_patches(model, [names[n] for n in chunk], settings, pca, batch_size,
+                                                              chunk_kept, progress)]
                 stored.update(zip(chunk, new, strict=True))
                 if parts is not None:
                     parts.mkdir(parents=True, exist_ok=True)

@@ -45,6 +45,7 @@ from mrnetvlad.pipelines.common import seed_everything
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 from mrnetvlad.training.feature_cache import PrefixCache
 from mrnetvlad.training.trainer import Trainer, TrainerConfig
+from mrnetvlad.training.vocabulary_key import images_digest
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +89,9 @@ class TrainConfig(TrainerConfig):
     def validate(self) -> None:
         super().validate()
         self.cluster.validate()
-        check_at_least(self, pca_dim=1, bootstrap=0)  # else found after training (pca_dim 0: a traceback)
+        check_at_least(self, pca_dim=1, bootstrap=0, num_threads=1)  # else found after training (pca_dim 0: a traceback)
+        if not self.recall_ns or min(self.recall_ns) < 1:  # found after k-means, without the field's name
+            raise MRNetVLADError(f"recall_ns: expected N values >= 1, got {self.recall_ns}")
         for name in ("test_variants", "pca_variants"):  # a typo failed after training, with no field named
             for v in getattr(self, name):
                 try:
@@ -170,6 +173,8 @@ def load_split(spec: str | None, frames: Sequence[int] | None) -> Dataset | None
         return dataset
     if not 2 <= len(frames) <= 3:
         raise MRNetVLADError(f"frames: expected [start, stop] or [start, stop, step], got {list(frames)}")
+    if len(frames) == 3 and int(frames[2]) < 1:  # np.arange with step 0: a ZeroDivisionError
+        raise MRNetVLADError(f"frames: the step must be >= 1, got {list(frames)}")
     qi, di = np.arange(*frames), np.arange(*frames)
     qi = qi[(qi >= 0) & (qi < dataset.num_queries)]
     di = di[(di >= 0) & (di < dataset.num_database)]
@@ -235,7 +240,9 @@ TRAIN_HINT = "set vocabulary to another file for the new one, or delete it"
 def vocabulary_from_prefix(model: MRNetVLAD, prefix: PrefixCache, paths: Sequence[Path], conf, progress: bool = True,
                            cache_file: str | Path | None = None) -> float | list[float]:
     """k-means vocabulary exactly like :func:`build_vocabulary`, its features from the prefix cache."""
-    key = f"prefix:{conf.key_fields()}:{model.config.scales}:{model.config.num_clusters}:{len(paths)}:{model.config.weights_resolved or model.config.weights}"
+    key = (f"prefix:{conf.key_fields()}:{model.config.scales}:{model.config.num_clusters}:{len(paths)}:"
+           f"{model.config.weights_resolved or model.config.weights}:{images_digest(paths)}")  # which images: another
+    # training set of as many images was given this vocabulary
     if model.config.scale_clusters is not None:  # shared-vocabulary keys unchanged
         key += f":scale_clusters={list(model.config.scale_clusters)}"
     alpha, _ = build_vocabulary(model, paths, conf, cache_file=cache_file, progress=progress,

@@ -32,6 +32,7 @@ from mrnetvlad.data.images import iter_batches, load_tensor
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
+from mrnetvlad.io.file_cache import file_identity
 from mrnetvlad.models.pyramid import PyramidSpec
 
 log = logging.getLogger(__name__)
@@ -71,14 +72,17 @@ class PrefixCache:
         self.levels: dict[str, torch.Tensor] = {}
 
     def key(self, model) -> str:
-        digest = hashlib.sha1("\n".join(self.paths).encode()).hexdigest()
+        # the files themselves (size, modification time), not their names alone: images replaced in
+        # place were read from an old cache (R@1 35.0 against 100.0 described again)
+        digest = hashlib.sha1("\n".join(f"{p}\0{file_identity(p)}" for p in self.paths).encode()).hexdigest()
         enc = hashlib.sha1()
         split = model.encoder.prefix_split
         for p in model.encoder.features[:split].parameters():
             enc.update(p.detach().cpu().float().numpy().tobytes()[:4096])
         return json.dumps({"paths": digest, "resize": self.resize, "split": split, "dtype": self.dtype,
                            "backbone": model.config.backbone, "weights": enc.hexdigest(),
-                           "prep": str(model.config.preprocessing)}, sort_keys=True)
+                           "prep": str(model.config.preprocessing),
+                           "precision": model.precision}, sort_keys=True)  # a bf16 run read fp32 maps
 
     def check_frozen(self, model) -> None:
         first = model.encoder.first_trainable_index()

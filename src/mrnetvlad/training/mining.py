@@ -51,8 +51,8 @@ class MiningConfig:
             raise MRNetVLADError("mining: num_negatives and num_neg_samples must be >= 1")
         if self.distance not in ("plain", "squared"):
             raise MRNetVLADError(f"mining.distance: expected plain or squared, got {self.distance!r}")
-        if self.margin < 0:
-            raise MRNetVLADError(f"mining.margin: expected >= 0, got {self.margin}")
+        if not (0 <= self.margin < math.inf):  # inf: an infinite loss, and "Infinity" in history.json (not JSON)
+            raise MRNetVLADError(f"mining.margin: expected a finite number >= 0, got {self.margin}")
 
 
 def effective_margin(margin: float, distance: str) -> float:

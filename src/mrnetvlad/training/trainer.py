@@ -65,7 +65,9 @@ class TrainerConfig:
 
     def validate(self) -> None:
         self.mining.validate()
-        check_at_least(self, epochs=1, batch_queries=1, cache_refresh=1, batch_size=1, lr_step=1, seed=0)
+        # patience 0 trained no epoch and reported success; queries_per_epoch -3 trained on all but 3
+        check_at_least(self, epochs=1, batch_queries=1, cache_refresh=1, batch_size=1, lr_step=1, seed=0, patience=1,
+                       queries_per_epoch=1)
         # torch's own checks came after k-means, as tracebacks (momentum -1), or never (lr NaN)
         for name, value, ok, want in (("lr", self.lr, self.lr > 0, "> 0"),
                                       ("momentum", self.momentum, self.momentum >= 0, ">= 0"),
@@ -323,7 +325,7 @@ class Trainer:
             self.scheduler.step()
             self.epoch += 1
             stats.update(epoch=self.epoch, lr=lr, seconds=round(time.perf_counter() - t0, 1))
-            improved = False
+            improved, r5 = False, self.best_r5
             if self.val_fn is not None:
                 recalls = self.val_fn(self.model)
                 stats["val"] = recalls
@@ -333,8 +335,8 @@ class Trainer:
                 improved = r5 > self.best_r5
             else:
                 improved = True
-            if improved:
-                self.best_r5 = float(stats.get("val", {}).get("5", self.best_r5))
+            if improved:  # the recall compared (R@5, else the largest N asked): without a "5", every epoch was best
+                self.best_r5 = r5
                 self.best_epoch, self.bad_epochs = self.epoch, 0
             else:
                 self.bad_epochs += 1
