@@ -311,6 +311,12 @@ def _similarity_over_ground_truth(w: World, d: Path) -> list[str]:
             str(folder / "ground_truth_new.npy")]
 
 
+def _copy(src: Path, dst: Path) -> Path:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_bytes(src.read_bytes())
+    return dst
+
+
 def _vocabulary_not_npz(w: World, d: Path) -> list[str]:
     (d / "v.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(range(256)))
     return ["extract", str(w.images), "--out", str(d / "f.h5"), "--weights", "random", *MODEL, "--vocabulary", str(d / "v.h5")]
@@ -520,6 +526,13 @@ CASES: list[Case] = [
     Case("similarity-over-ground-truth", "evaluate --save-similarity DS/ground_truth_new.npy (replaced the dataset's "
          "ground truth)", _similarity_over_ground_truth, ("--save-similarity", "which this command reads"),
          keep=("in/vpr/ground_truth_new.npy",)),
+    Case("convert-out-is-source", "convert SRC --out SRC (the released checkpoint was replaced)",
+         lambda w, d: ["convert", str(_copy(w.checkpoint, d / "src.pth")), "--out", str(d / "src.pth")],
+         ("--out", "src.pth", "which this command reads"), keep=("src.pth",)),
+    Case("calibration-images-negative", "export --calibration-images -5 (calibrated on all but the last five)",
+         lambda w, d: ["export", "--checkpoint", str(w.checkpoint), "--resize", "64x48", "--int8-calibration",
+                       str(w.images), "--calibration-images", "-5", "--out", str(d / "m.onnx")],
+         ("calibration_images", "expected >= 1")),
     Case("threshold-seqmatch-window", "map threshold --seq-method seqmatch --seq-window 7 (stored as if used)",
          lambda w, d: ["map", "threshold", str(_build_map(w, d)), "--sequence", "2", "--seq-method", "seqmatch",
                        "--seq-window", "7", "--score", "1"], ("seq_window", "enhances no contrast")),

@@ -141,3 +141,43 @@ def test_baselines_and_checkpoints(world, tmp_path: Path) -> None:
     fresh = load_model(weights="random", config=SMALL)
     with pytest.raises(MRNetVLADError, match="nope.png does not exist"):
         ensure_vocabulary(fresh, [*world["paths"][:3], tmp_path / "nope.png"], progress=False)
+
+
+def test_training_settings_and_caches(world, tmp_path: Path) -> None:
+    """Training settings refused before any work (patience 0 trained nothing and reported success;
+    queries_per_epoch -3 trained on all but 3; an infinite margin wrote "Infinity" into the
+    history); the prefix cache keyed on its files (images replaced in place were read from it);
+    an in-place rewrite keeps the checkpoint's mode (fit-pca made a 0600 model 0644)."""
+    import os
+
+    from mrnetvlad.pipelines.train import TrainConfig, load_split
+    from mrnetvlad.training.feature_cache import PrefixCache
+    from mrnetvlad.training.mining import MiningConfig
+    from tests.conftest import write_random_images as write
+
+    for field, value in (("patience", 0), ("queries_per_epoch", -3)):
+        with pytest.raises(MRNetVLADError, match=f"{field}: expected >= 1"):
+            TrainerConfig(**{field: value}).validate()
+    with pytest.raises(MRNetVLADError, match="mining.margin: expected a finite number"):
+        MiningConfig(margin=float("inf")).validate()
+    for kwargs, msg in (({"recall_ns": [0, 5]}, "recall_ns: expected N values >= 1"),
+                        ({"num_threads": -2}, "num_threads: expected >= 1")):
+        with pytest.raises(MRNetVLADError, match=msg):
+            TrainConfig(**kwargs).validate()
+    with pytest.raises(MRNetVLADError, match="the step must be >= 1"):
+        load_split("corridor", [0, 10, 0])
+    paths = write(tmp_path / "p", 2)
+    m = world["model"]
+    before = PrefixCache(paths, [64, 48]).key(m)
+    write(tmp_path / "p", 2, size=(32, 24), seed=7)  # the same names, other images
+    assert PrefixCache(paths, [64, 48]).key(m) != before
+    ckpt = save_checkpoint(m, tmp_path / "c.pth")
+    os.chmod(ckpt, 0o600)
+    old = os.umask(0o022)
+    try:
+        save_checkpoint(m, ckpt, keep_mode=True)
+        assert ckpt.stat().st_mode & 0o777 == 0o600
+        save_checkpoint(m, ckpt)
+        assert ckpt.stat().st_mode & 0o777 == 0o644  # a plain write follows the umask
+    finally:
+        os.umask(old)
