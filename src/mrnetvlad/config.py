@@ -46,6 +46,17 @@ def format_resize(size) -> str | None:
     return f"{size[0]}x{size[1]}" if size else None
 
 
+def first_repeat(values):
+    """The first value that appears earlier in ``values`` too (None when each is given once):
+    what "X given twice" refusals name."""
+    seen = []
+    for v in values:
+        if v in seen:
+            return v
+        seen.append(v)
+    return None
+
+
 def check_variant(variant: str) -> str:
     """Return ``variant`` if it is one of BR, BR+MLR, BR+SPC, else raise naming the field."""
     if variant not in VARIANTS:

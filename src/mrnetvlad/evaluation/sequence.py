@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from mrnetvlad.config import first_repeat
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 
 
@@ -98,18 +99,18 @@ def check_sequence_settings(lengths: Sequence[int], velocities: Sequence[float] 
         if n > frames:
             raise MRNetVLADError(f"sequence: length {n} is longer than the traverse ({num_queries} queries, "
                                  f"{num_database} database frames)")
-    again = [n for i, n in enumerate(lengths) if n in lengths[:i]]
-    if again:  # ran once and was recorded twice
-        raise MRNetVLADError(f"sequence: length {again[0]} is given twice")
+    again = first_repeat(lengths)
+    if again is not None:  # ran once and was recorded twice
+        raise MRNetVLADError(f"sequence: length {again} is given twice")
     if velocities is not None:
         if len(velocities) == 0:
             raise MRNetVLADError("velocities: empty, expected e.g. 0.8,1,1.25")
         bad = [v for v in velocities if not (float(v) > 0 and np.isfinite(float(v)))]
         if bad:
             raise MRNetVLADError(f"velocities: {bad[0]} is not > 0 (database frames per query frame)")
-        twice = [v for i, v in enumerate(velocities) if float(v) in map(float, velocities[:i])]
-        if twice:
-            raise MRNetVLADError(f"velocities: {float(twice[0]):g} is given twice")
+        twice = first_repeat([float(v) for v in velocities])
+        if twice is not None:
+            raise MRNetVLADError(f"velocities: {twice:g} is given twice")
     if window < 1:
         raise MRNetVLADError(f"seq_window: {window} must be >= 1 frame")
 

@@ -17,6 +17,7 @@ for. Entries of files that no longer exist are dropped at each write.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import sqlite3
 from pathlib import Path
@@ -42,6 +43,15 @@ def file_identity(path: str | Path) -> str | None:
     except OSError:
         return None
     return f"{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}"
+
+
+def files_digest(paths) -> str:
+    """A digest of files by real path and :func:`file_identity` (sizes, modification times): a
+    cache keyed on it is not reused for other files of the same names, or files changed in place."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(f"{os.path.realpath(p)}\0{file_identity(p)}\n".encode("utf-8", "surrogateescape"))
+    return h.hexdigest()[:16]
 
 
 def _connect(create: bool) -> sqlite3.Connection | None:

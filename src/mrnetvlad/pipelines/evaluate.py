@@ -26,6 +26,7 @@ from pathlib import Path
 from mrnetvlad.config import (
     check_at_least,
     check_variant,
+    first_repeat,
     format_resize,
     from_dict,
     parse_resize,
@@ -88,7 +89,7 @@ class EvaluateConfig(ModelSettings):
         ``bootstrap`` >= 0: 0 is no intervals)."""
         super().validate()
         check_at_least(self, top_k=1, bootstrap=0)
-        twice = next((v for i, v in enumerate(self.variants) if v in self.variants[:i]), None)
+        twice = first_repeat(self.variants)
         if twice is not None:  # with --features, `--variant BR --variant BR` was "not used"
             raise MRNetVLADError(f"variants: {twice} given twice")
 
@@ -287,14 +288,12 @@ def check_unchanged(paths: list[Path], features: FeatureFile, rows: list[int]) -
     replaced since the extract were scored with their old descriptors: R@1 40.0 against 100.0
     re-described). Sizes only: a copy (new modification times) of the same files is fine."""
     stamps = read_stamps(features.path)
-    for path, row in zip(paths, rows, strict=True):
-        made = stamps.get(features.names[row])
-        if made is not None and made[0] != image_file_size(path):
-            changed = sum(1 for p, r in zip(paths, rows, strict=True)
-                          if (st := stamps.get(features.names[r])) is not None and st[0] != image_file_size(p))
-            raise MRNetVLADError(f"feature file {features.path}: {changed} of its descriptors were made from files that "
-                                 f"changed since (e.g. {path}: {made[0]} bytes then, {image_file_size(path)} now); "
-                                 "extract them again")
+    changed = [(path, made[0], now) for path, row in zip(paths, rows, strict=True)
+               if (made := stamps.get(features.names[row])) is not None and made[0] != (now := image_file_size(path))]
+    if changed:
+        path, then, now = changed[0]
+        raise MRNetVLADError(f"feature file {features.path}: {len(changed)} of its descriptors were made from files that "
+                             f"changed since (e.g. {path}: {then} bytes then, {now} now); extract them again")
 
 
 def match_names(paths: list[Path], features: FeatureFile, side: str, root: Path | None = None,

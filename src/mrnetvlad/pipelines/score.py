@@ -167,6 +167,11 @@ def _doc_for_json(run: RunResults, scored: dict) -> dict:
     }
 
 
+def files_read(runs: Sequence[RunResults]) -> list[Path]:
+    """Every file the runs were read from (an output that is one of them is refused)."""
+    return [f for r in runs for f in r.files]
+
+
 def recall_file(
     path: str | Path,
     json_out: str | Path | None = None,
@@ -182,7 +187,7 @@ def recall_file(
     """
     runs = load_all_results(path, dataset_ground_truth)
     if json_out is not None:
-        check_not_input(Path(json_out), [f for r in runs for f in r.files], "--json")
+        check_not_input(Path(json_out), files_read(runs), "--json")
     tables, docs = [], []
     for run in runs:
         scored = rescore(run, ns, n_boot, seed)
@@ -260,7 +265,7 @@ def compare_files(
     """Load two results files, compare them, optionally write the comparison JSON."""
     a, b = (load_results(p, ground_truth=dataset_ground_truth) for p in (path_a, path_b))
     if json_out is not None:
-        check_not_input(Path(json_out), a.files + b.files, "--json")
+        check_not_input(Path(json_out), files_read([a, b]), "--json")
     cmp = compare_runs(a, b, ns, n_boot, seed=seed)
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(cmp, indent=2) + "\n")
@@ -276,7 +281,7 @@ def plot_recall_files(
     runs: dict[str, dict[str, float]] = {}
     bands: dict[str, dict] = {}
     loaded = [r for p in paths for r in load_all_results(p, dataset_ground_truth)]
-    check_not_input(Path(out), [f for r in loaded for f in r.files], "--out")
+    check_not_input(Path(out), files_read(loaded), "--out")
     for run in loaded:
         label = run.label
         if run.dataset and run.dataset not in label:
@@ -307,7 +312,7 @@ def plot_pr_files(paths: Sequence[str | Path], out: str | Path, title: str | Non
         raise MRNetVLADError("plot pr: give at least one results file")
     curves: dict[str, dict] = {}
     loaded = [r for p in paths for r in load_all_results(p, dataset_ground_truth)]
-    check_not_input(Path(out), [f for r in loaded for f in r.files], "--out")
+    check_not_input(Path(out), files_read(loaded), "--out")
     for run in loaded:
         label = run.label if not run.dataset or run.dataset in run.label else f"{run.label} [{run.dataset}]"
         found = pr_curves_of(run, label)

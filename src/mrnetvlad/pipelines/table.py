@@ -10,7 +10,6 @@ trained on Pittsburgh 30k) are printed beside ours, clearly labelled. Descriptor
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -25,7 +24,7 @@ from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir
-from mrnetvlad.io.file_cache import file_identity
+from mrnetvlad.io.file_cache import files_digest
 from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
 from mrnetvlad.pipelines.methods import (
@@ -77,14 +76,6 @@ class TableConfig:
     batch_size: int = 8
     bootstrap: int = 1000
     seed: int = 0
-
-
-def images_key(dataset) -> str:
-    """A digest of the dataset's image files: real paths, sizes and modification times."""
-    h = hashlib.sha256()
-    for p in [*dataset.queries, *dataset.database]:
-        h.update(f"{os.path.realpath(p)}\0{file_identity(p)}\n".encode("utf-8", "surrogateescape"))
-    return h.hexdigest()[:16]
 
 
 def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
@@ -160,7 +151,7 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
             key = {"dataset": dataset.name, "n": [dataset.num_queries, dataset.num_database], "method": method,
                    # which images these are (the name is made of folder names: traverses:nl/winter,nl/summer and
                    # traverses:nl2/winter,nl2/summer both were winter-vs-summer, and reused each other's cache)
-                   "images": images_key(dataset),
+                   "images": files_digest([*dataset.queries, *dataset.database]),
                    "variants": ev.variants, "resize": ev.resize, "weights": ev.weights, "backbone": ev.backbone,
                    "precision": ev.precision, "checkpoint": ev.checkpoint, "seed": conf.seed,
                    # `auto` weights follow MRNETVLAD_WEIGHTS: cached descriptors of another encoder were reused

@@ -32,7 +32,7 @@ from mrnetvlad.data.images import iter_batches, load_tensor
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import atomic_path
-from mrnetvlad.io.file_cache import file_identity
+from mrnetvlad.io.file_cache import files_digest
 from mrnetvlad.models.pyramid import PyramidSpec
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,7 @@ class PrefixCache:
     def key(self, model) -> str:
         # the files themselves (size, modification time), not their names alone: images replaced in
         # place were read from an old cache (R@1 35.0 against 100.0 described again)
-        digest = hashlib.sha1("\n".join(f"{p}\0{file_identity(p)}" for p in self.paths).encode()).hexdigest()
+        digest = files_digest(self.paths)
         enc = hashlib.sha1()
         split = model.encoder.prefix_split
         for p in model.encoder.features[:split].parameters():
