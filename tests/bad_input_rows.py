@@ -236,6 +236,18 @@ def _yaml_unknown_field(w: World, d: Path) -> list[str]:
     return ["train", "--config", str(d / "in" / "train.yaml"), "--out", str(d / "run")]
 
 
+def _yaml_twice(w: World, d: Path) -> list[str]:
+    (d / "in").mkdir(parents=True)
+    (d / "in" / "train.yaml").write_text("model:\n  num_clusters: 8\n  num_clusters: 16\n")
+    return ["train", "--config", str(d / "in" / "train.yaml"), "--out", str(d / "run")]
+
+
+def _rerank_over_top_k(w: World, d: Path) -> list[str]:
+    folder = _vprbench(d, [[0], [1]], n_query=2, n_ref=3)
+    return ["evaluate", "--dataset", f"vprbench:{folder}", "--json", str(d / "run.json"), *w.model(),
+            "--top-k", "2", "--rerank", "patches:k=3"]
+
+
 def _demo_int8(w: World, d: Path) -> list[str]:
     (d / "demo.yaml").write_text("precision: int8\n")
     return ["demo", "--config", str(d / "demo.yaml"), "--out", str(d / "demo")]
@@ -552,4 +564,8 @@ CASES: list[Case] = [
     Case("unknown-preset", "unknown training preset", _unknown_preset, ("preset", "no-such-preset", "nordland64-smoke")),
     Case("malformed-yaml", "malformed YAML training config", _bad_yaml, ("train.yaml", "not valid YAML")),
     Case("yaml-unknown-field", "YAML config with an unknown field", _yaml_unknown_field, ("num_clusterz", "unknown field")),
+    Case("yaml-key-twice", "YAML config with a key given twice (the later one ran)", _yaml_twice,
+         ("train.yaml", "'num_clusters' given twice (line 3)")),
+    Case("rerank-k-over-top-k", "evaluate --rerank patches:k=3 with --top-k 2 (re-ranked 2, silently)",
+         _rerank_over_top_k, ("--rerank k=3", "--top-k", "raise --top-k to 3")),
 ]

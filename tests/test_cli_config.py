@@ -256,3 +256,14 @@ def test_serve_refuses_at_start_what_would_fail_each_request(tmp_path, capsys, e
 
     assert main(["serve", str(tmp_path / "map"), *extra]) == 2
     assert msg in capsys.readouterr().err
+
+
+def test_yaml_key_twice_is_refused_and_merge_keys_still_override(tmp_path):
+    """PyYAML keeps the last of two equal keys: the first setting typed was dropped without a word."""
+    from mrnetvlad.config import load_yaml
+
+    (tmp_path / "m.yaml").write_text("base: &b {lr: 0.1, epochs: 2}\nrun:\n  <<: *b\n  lr: 0.01\n")
+    assert load_yaml(tmp_path / "m.yaml")["run"] == {"lr": 0.01, "epochs": 2}
+    (tmp_path / "t.yaml").write_text("model:\n  resize: 64x48\nlr: 0.1\nmodel:\n  resize: 80x60\n")
+    with pytest.raises(MRNetVLADError, match=r"t.yaml: not valid YAML \(key 'model' given twice \(line 4\)\)"):
+        load_yaml(tmp_path / "t.yaml")

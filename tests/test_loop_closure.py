@@ -241,6 +241,27 @@ def test_evaluate_sequence_pr_threshold_and_similarity(traverse, tmp_path, monke
     assert (tmp_path / "pr.png").stat().st_size > 1000
 
 
+def test_a_window_over_the_database_is_recorded_as_it_ran(traverse, tmp_path):
+    code, _, err = _evaluate(traverse, tmp_path, "--sequence", "3", "--seq-window", "20")
+    assert code == 0, err
+    seq = json.loads((tmp_path / "r.json").read_text())["sequence"]["3"]
+    assert seq["window"] == 7 and seq["window_asked"] == 20  # 8 database frames: 7 each side at most
+    code, _, err = _evaluate(traverse, tmp_path, "--sequence", "3", "--seq-window", "7")
+    seq7 = json.loads((tmp_path / "r.json").read_text())["sequence"]["3"]
+    assert code == 0 and seq7["window"] == 7 and "window_asked" not in seq7
+    assert seq7["recalls"] == seq["recalls"]  # the same search
+    # the sequence run is read as a run of its own (its predictions checked by their SHA-256)
+    code, out, err = run_cli(["recall", f"{tmp_path / 'r.json'}#seq3"])
+    assert code == 0 and "r BR seq3" in out and "matches the file's recalls exactly" in out, err
+    code, out, _ = run_cli(["compare", f"{tmp_path / 'r.json'}#BR", f"{tmp_path / 'r.json'}#BR/seq3"])
+    assert code == 0 and "8 paired queries" in out
+    code, _, err = run_cli(["recall", f"{tmp_path / 'r.json'}#BR/seq4"])
+    assert code == 2 and "holds sequence lengths 3, not seq4" in err
+    pred = tmp_path / seq7["predictions_file"]
+    pred.write_bytes(pred.read_bytes()[:-1] + b"x")
+    assert run_cli(["recall", f"{tmp_path / 'r.json'}#seq3"])[0] == 2
+
+
 @pytest.mark.parametrize("extra,words", [
     (["--sequence", "0"], "length 0"),
     (["--sequence", "9"], "longer than the traverse"),

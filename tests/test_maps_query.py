@@ -145,6 +145,34 @@ def test_sequence_threshold_is_stored_per_settings(frames, tmp_path: Path, capsy
     assert verify_map(m_dir)["ok"]
 
 
+def test_frame_order_of_build_and_add_and_the_out_of_order_warning(frames, tmp_path: Path, caplog) -> None:
+    import logging
+    import shutil
+
+    q, ckpt = frames["root"] / "q", str(frames["ckpt"])
+    plain, named = tmp_path / "plain", tmp_path / "named"
+    for m_dir, extra in ((plain, []), (named, ["--frame-order", "name"])):
+        assert main(["map", "build", str(q), "--out", str(m_dir), "--checkpoint", ckpt, "--resize", "64x48",
+                     *extra]) == 0
+    assert open_map(plain).names()[:4] == ["f0.png", "f1.png", "f10.png", "f11.png"]  # sorted by path
+    assert open_map(named).names() == [f"f{t}.png" for t in range(12)]
+    more = tmp_path / "more"
+    more.mkdir()
+    for t in (1, 10, 2):
+        shutil.copy(q / f"f{t}.png", more / f"g{t}.png")
+    assert main(["map", "add", str(named), str(more), "--frame-order", "name"]) == 0
+    assert open_map(named).names()[-3:] == ["g1.png", "g2.png", "g10.png"]
+    with caplog.at_level(logging.WARNING, logger="mrnetvlad"):
+        query_json(plain, q, tmp_path / "p.json", "--sequence", "3", "--frame-order", "name")
+        query_json(plain, q, tmp_path / "p2.json", "--sequence", "3", "--frame-order", "name")
+    said = [r.getMessage() for r in caplog.records if "insertion order" in r.getMessage()]
+    assert len(said) == 1 and "'f11.png' comes before 'f2.png'" in said[0], said  # once per map and process
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mrnetvlad"):
+        query_json(named, q, tmp_path / "n.json", "--sequence", "3", "--frame-order", "name")
+    assert not [r for r in caplog.records if "insertion order" in r.getMessage()]
+
+
 @pytest.mark.parametrize(("args", "msg"), [
     (["--sequence", "0"], "length 0 must be an integer >= 1"),
     (["--sequence", "13"], "longer than the map's longest sequence (12 frames"),

@@ -40,10 +40,12 @@ def test_a_finished_run_is_not_replaced_and_datasets_are_recorded_absolute(tmp_p
     assert (tmp_path / "run" / "last.pth").read_bytes() == b"a finished run"
     seen = {}
     monkeypatch.setattr(train_pipeline, "_run", lambda conf, *a: seen.setdefault("conf", conf))
-    train_pipeline.main(tiny_train_config(train=False, dataset="traverses:q,db,0", test_dataset="vprbench:t"),
-                        tmp_path / "other", progress=False)
+    train_pipeline.main(tiny_train_config(train=False, dataset="traverses:q,db,0", test_dataset="vprbench:t",
+                                          vocabulary="v.npz", prefix_cache="c/p.h5"), tmp_path / "other", progress=False)
     assert (seen["conf"].dataset, seen["conf"].test_dataset, seen["conf"].val_dataset) == (
         f"traverses:{tmp_path / 'q'},{tmp_path / 'db'},0", f"vprbench:{tmp_path / 't'}", None)
+    # the caches too: a resume from elsewhere fitted and wrote a second vocabulary there
+    assert (seen["conf"].vocabulary, seen["conf"].prefix_cache) == (str(tmp_path / "v.npz"), str(tmp_path / "c/p.h5"))
 
 
 def test_resume_with_fewer_epochs_than_done_is_refused(tmp_path):
@@ -61,4 +63,24 @@ def test_resume_with_fewer_epochs_than_done_is_refused(tmp_path):
                     train_state={"epoch": 6})
     before = (tmp_path / "run" / "last.pth").read_bytes()
     assert cli(["train", "--resume", str(tmp_path / "run"), "--epochs", "3"]) == 2
+    assert (tmp_path / "run" / "last.pth").read_bytes() == before
+
+
+def test_resume_with_another_seed_is_refused(tmp_path, capsys):
+    """`train --resume R --seed 5` recorded seed 5 while the run went on with last.pth's random state."""
+    import json
+
+    from mrnetvlad.cli.main import main as cli
+    from mrnetvlad.config import to_dict
+    from mrnetvlad.models.checkpoint import save_checkpoint
+    from test_training_utils import tiny_model
+
+    (tmp_path / "run").mkdir()
+    conf = to_dict(tiny_train_config(dataset=f"traverses:{tmp_path / 'q'},{tmp_path / 'd'},0", epochs=6, seed=3))
+    save_checkpoint(tiny_model(), tmp_path / "run" / "last.pth", train_config=json.dumps(conf),
+                    train_state={"epoch": 6})
+    before = (tmp_path / "run" / "last.pth").read_bytes()
+    assert cli(["train", "--resume", str(tmp_path / "run"), "--seed", "5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "(seed 3), so --seed 5 is not used" in err and "\n" not in err
     assert (tmp_path / "run" / "last.pth").read_bytes() == before

@@ -216,7 +216,7 @@ def test_pair_formats():
     assert format_pairs(rows, "kapture").count("a b.jpg") == 1  # spaces are fine in comma files
 
 
-def test_rank_without_labels_and_exports(places, tmp_path):
+def test_rank_without_labels_and_exports(places, tmp_path, monkeypatch):
     out = tmp_path / "rank"
     code, _, err = run_cli(["rank", str(places / "query"), str(places / "db"), "--out", str(out), "--top-k", "3",
                             "--grid-queries", "3", *MODEL])
@@ -244,6 +244,19 @@ def test_rank_without_labels_and_exports(places, tmp_path):
                             "--grid-queries", "0", *MODEL])
     assert code == 0, err
     assert not (out / "matches.png").exists()
+    # a third run whose figure fails: none of its outputs replaces the second run's
+    before = {n: (out / n).read_bytes() for n in ("predictions.json", "pairs.txt")}
+    import mrnetvlad.pipelines.rank as rank_pipeline
+
+    def broken(*a, **k):
+        raise MemoryError("figure")
+
+    monkeypatch.setattr(rank_pipeline, "_draw_grid", broken)
+    with pytest.raises(MemoryError):
+        rank_pipeline.main({"top_k": 2, "weights": "random", "resize": "64x48", "scales": "1,2",
+                            "grid_queries": 2}, places / "query", places / "db", out, progress=False)
+    assert {n: (out / n).read_bytes() for n in before} == before and sorted(p.name for p in out.iterdir()) == sorted(before)
+    monkeypatch.undo()
     # one folder ranked against itself: no query is its own match; --precision reaches the encoder
     code, _, err = run_cli(["rank", str(places / "db"), str(places / "db"), "--out", str(tmp_path / "self"),
                             "--grid-queries", "0", "--precision", "bf16", *MODEL])

@@ -167,15 +167,36 @@ def to_dict(obj: Any) -> dict:
     return dataclasses.asdict(obj)
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping: plain PyYAML keeps the
+    last, so a setting typed twice in a config would run with whichever came later, silently."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # '<<: *base' may be overridden
+                continue
+            key = self.construct_object(key_node, deep=True)
+            if not isinstance(key, (str, int, float, bool)):
+                continue
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (line {key_node.start_mark.line + 1})",
+                    key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_yaml(path: Path) -> dict:
-    """Read a YAML mapping with a clear error for a missing or malformed file."""
+    """Read a YAML mapping with a clear error for a missing or malformed file or a key given
+    twice."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as err:
         raise MRNetVLADError(f"{path}: cannot read config ({err.strerror})") from err
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as err:
         raise MRNetVLADError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
     if data is None:
@@ -197,4 +218,4 @@ def load_preset(name: str) -> dict:
     target = root / f"{name}.yaml"
     if not target.is_file():
         raise MRNetVLADError(f"preset: unknown {name!r}, expected one of {', '.join(list_presets()) or '(none)'}")
-    return yaml.safe_load(target.read_text()) or {}
+    return yaml.load(target.read_text(), Loader=_UniqueKeyLoader) or {}

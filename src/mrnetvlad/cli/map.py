@@ -53,6 +53,7 @@ def register(sub) -> None:
     b.add_argument("--patches", nargs="?", const="", default=None, metavar="KEY=VALUE,...",
                    help="also store patch descriptors for `map query --rerank` (keys: sizes, strides, levels, dim, "
                    "whiten, pca_samples, pca_images; the patch PCA is fitted on the map's images)")
+    _frame_order_arg(b, "the order the images are stored in, which --sequence matches along")
     add_config_args(b, MapBuildConfig, "map-build")
     b.set_defaults(func=run_build)
 
@@ -64,6 +65,7 @@ def register(sub) -> None:
     a.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     a.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")
     a.add_argument("--prefix", default="", help="prepended to every new name, e.g. night/ (names must be unique in a map)")
+    _frame_order_arg(a, "the order new images are appended in, which --sequence matches along")
     a.set_defaults(func=run_add)
 
     q = cmds.add_parser("query", help="top matches in the map of each query image (no ground truth)")
@@ -75,8 +77,7 @@ def register(sub) -> None:
     q.add_argument("--features", default=None, help="an h5 feature file of the map's model, instead of images")
     q.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     q.add_argument("--precision", choices=list(PRECISIONS), default=None, help="encoder arithmetic for new descriptors (default: the map's own)")
-    q.add_argument("--frame-order", default="given", metavar="|".join(FRAME_ORDERS),
-                   help="the query stream's order: as given (a folder: sorted by path) or by name, digits as numbers")
+    _frame_order_arg(q, "the query stream's order")
     _sequence_args(q, "match each query's last L frames of the stream against the map's ordered frames")
     q.add_argument("--rerank", default=None, metavar="patches[:KEY=VALUE,...]",
                    help="re-rank the top k by the map's stored patches (map build --patches), as evaluate --rerank")
@@ -117,6 +118,11 @@ def register(sub) -> None:
     e.add_argument("csv", type=Path, help="CSV with a 'name' column and the fields to set (docs/maps.md); an empty "
                    "cell clears that field, fields not in the header stay")
     e.set_defaults(func=run_metadata)
+
+
+def _frame_order_arg(p, what: str) -> None:
+    p.add_argument("--frame-order", default="given", metavar="|".join(FRAME_ORDERS),
+                   help=f"{what}: as given (a folder: sorted by path) or by name, digits as numbers (f2 before f10)")
 
 
 def _sequence_args(p, what: str) -> None:

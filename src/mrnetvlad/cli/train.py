@@ -50,6 +50,9 @@ def run(args) -> int:
             raise UnusedSetting(f"train --resume {args.resume}", "the run keeps the settings it was started with "
                                 "(its last.pth)", ", ".join(given))
         base = read_train_config(Path(args.resume) / "last.pth")
+        if args.seed is not None and args.seed != base.get("seed"):  # the random state is last.pth's: it never ran
+            raise UnusedSetting(f"train --resume {args.resume}", f"the run continues the random state of its last.pth "
+                                f"(seed {base.get('seed')})", f"--seed {args.seed}")
         conf = conf_from_args(TrainConfig, args, base=base)
         done = read_epoch(Path(args.resume) / "last.pth")
         if done is not None and conf.epochs < done:  # it exited 0 and recorded the smaller count

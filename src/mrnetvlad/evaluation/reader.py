@@ -20,6 +20,7 @@ import hashlib
 import io
 import json
 import logging
+import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -312,13 +313,49 @@ def split_variant(spec: str | Path) -> tuple[Path, str | None]:
     return Path(text), None
 
 
+_SEQUENCE_RUN = re.compile(r"(?:(?P<variant>.*)/)?seq(?P<length>\d+)")
+
+
+def _pick_entry(path: Path, doc: dict, variant: str | None, then: str = "") -> tuple[str | None, dict]:
+    """The name (None for a one-run file) and entry of ``variant`` in one of our results files."""
+    entries = _entries(doc)
+    if entries is None:
+        if variant is not None and variant != doc.get("variant"):  # one run: #VARIANT must name it
+            held = f"variant {doc['variant']}" if doc.get("variant") else "one run of no variant"
+            raise MRNetVLADError(f"{path}: holds {held}, not {variant}")
+        return None, doc
+    names = list(entries)
+    if variant is None and len(names) == 1:
+        variant = names[0]
+    if variant not in entries:
+        same = [n for n in names if variant is not None and n.lower() == variant.lower()]
+        if len(same) != 1:
+            given = f"#{variant} is not one of them; " if variant is not None else ""
+            raise MRNetVLADError(f"{path}: holds variants {', '.join(names)}; {given}choose one as {path}#VARIANT{then}")
+        variant = same[0]  # #br for BR: the spelling is unambiguous
+    return variant, entries[variant]
+
+
+def _sequence_run(path: Path, entry: dict, length: str, label: str | None, version: int | None,
+                  ground_truth: GroundTruthSource | None) -> RunResults:
+    """The sequence-matching run of length ``length`` recorded in a variant's ``entry``."""
+    seqs = entry.get("sequence") if isinstance(entry.get("sequence"), dict) else {}
+    if length not in seqs:
+        held = f"sequence lengths {', '.join(seqs)}" if seqs else "no sequence runs (evaluate --sequence L)"
+        raise MRNetVLADError(f"{path}: {label or 'its run'} holds {held}, not seq{length}")
+    base = {k: entry.get(k) for k in ("config", "num_queries", "fingerprint", "dataset") if entry.get(k) is not None}
+    name = f"{path.stem} {label or entry.get('variant') or 'run'} seq{length}"
+    return _load_ours(path, {**base, **seqs[length]}, name, version, ground_truth)
+
+
 def load_results(path: str | Path, variant: str | None = None,
                  ground_truth: GroundTruthSource | None = None) -> RunResults:
     """Read one run: our results JSON (with its predictions file) or a paper ``*_recall.json``.
 
     A file holding several variants (``{"variants": {"BR": {...}, ...}}``) needs ``variant``
     (or ``FILE#VARIANT``) unless it holds only one; a table's cells are named ``DATASET/LABEL``.
-    ``ground_truth``: see the module docstring.
+    ``VARIANT/seqL`` (``seqL`` alone in a one-variant file) is that variant's sequence-matching
+    run of length L (``evaluate --sequence L``). ``ground_truth``: see the module docstring.
     """
     path, v2 = split_variant(path)
     variant = variant or v2
@@ -328,23 +365,12 @@ def load_results(path: str | Path, variant: str | None = None,
             raise MRNetVLADError(f"{path}: a paper results file holds one run, not variants; drop #{variant}")
         return _load_paper(path, doc)
     version = _version(path, doc)
-    entries = _entries(doc)
-    if entries is not None:
-        names = list(entries)
-        if variant is None and len(names) == 1:
-            variant = names[0]
-        if variant not in entries:
-            same = [n for n in names if variant is not None and n.lower() == variant.lower()]
-            if len(same) == 1:  # #br for BR: the spelling is unambiguous
-                variant = same[0]
-            else:
-                given = f"#{variant} is not one of them; " if variant is not None else ""
-                raise MRNetVLADError(f"{path}: holds variants {', '.join(names)}; {given}choose one as {path}#VARIANT")
-        return _load_ours(path, entries[variant], f"{path.stem} {variant}", version, ground_truth)
-    if variant is not None and variant != doc.get("variant"):  # one run: #VARIANT must name it
-        held = f"variant {doc['variant']}" if doc.get("variant") else "one run of no variant"
-        raise MRNetVLADError(f"{path}: holds {held}, not {variant}")
-    return _load_ours(path, doc, None, version, ground_truth)
+    seq = None if variant is None else _SEQUENCE_RUN.fullmatch(variant)
+    if seq is not None and variant not in (_entries(doc) or {}):
+        name, entry = _pick_entry(path, doc, seq["variant"], f"/seq{seq['length']}")
+        return _sequence_run(path, entry, seq["length"], name, version, ground_truth)
+    name, entry = _pick_entry(path, doc, variant)
+    return _load_ours(path, entry, None if name is None else f"{path.stem} {name}", version, ground_truth)
 
 
 def load_all_results(path: str | Path, ground_truth: GroundTruthSource | None = None) -> list[RunResults]:

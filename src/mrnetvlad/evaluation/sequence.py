@@ -123,6 +123,12 @@ def distance_matrix(similarity: np.ndarray) -> np.ndarray:
     return np.sqrt(d, out=d)
 
 
+def window_used(window: int, num_database: int) -> int:
+    """The contrast window that runs: at most ``num_database - 1`` frames each side (a longer
+    one would mirror the traverse onto itself)."""
+    return max(0, min(int(window), int(num_database) - 1))
+
+
 def contrast_enhance(dist: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarray:
     """SeqSLAM's local contrast enhancement along the database axis: ``(d - mean) / std`` over
     the ``2 * window + 1`` database frames around each cell (mirrored at the traverse's ends)."""
@@ -131,7 +137,7 @@ def contrast_enhance(dist: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarr
     d = np.array(dist, dtype=np.float32)
     # centred per query first: the z-scores are the same and E[x^2] - E[x]^2 cancels less
     d -= d.mean(axis=1, keepdims=True)
-    size = 2 * min(int(window), d.shape[1] - 1) + 1
+    size = 2 * window_used(window, d.shape[1]) + 1
     mean = uniform_filter1d(d, size, axis=1, mode="mirror")
     var = uniform_filter1d(np.square(d), size, axis=1, mode="mirror")
     var -= np.square(mean)

@@ -4,6 +4,7 @@ pairs files store them (never absolute paths, which break when data moves)."""
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,3 +23,14 @@ def relative_names(paths: Sequence[str | Path], root: str | Path | None = None) 
         return []
     base = os.path.abspath(root if root is not None else common_folder(paths))
     return [Path(os.path.relpath(os.path.abspath(p), base)).as_posix() for p in paths]
+
+
+def natural_key(name: str) -> list:
+    """Sort key comparing digit runs as numbers (``f2`` before ``f10``), the rest as text."""
+    return [int(t) if t.isdecimal() else t for t in re.split(r"(\d+)", name)]
+
+
+def first_out_of_name_order(names: Sequence[str]) -> tuple[str, str] | None:
+    """The first two neighbours of ``names`` that :func:`natural_key` would swap (None when
+    the names are in that order)."""
+    return next(((a, b) for a, b in zip(names, names[1:]) if natural_key(b) < natural_key(a)), None)

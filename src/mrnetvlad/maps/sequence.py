@@ -19,6 +19,7 @@ null, and a query with fewer than L frames seen is never accepted (false).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from mrnetvlad.evaluation.sequence import (
     get_sequence_method,
     match_last_frames,
 )
+from mrnetvlad.io.names import first_out_of_name_order
 from mrnetvlad.maps.map import Map
 from mrnetvlad.maps.metadata import public_fields
 from mrnetvlad.retrieval.search import normalize_chunk
@@ -41,6 +43,7 @@ from mrnetvlad.retrieval.search import normalize_chunk
 #: The largest (L x map images) float32 similarity rows one query's sequence search holds
 #: (2^24 cells: 64 MiB; the search makes a few arrays of that size).
 MAX_SEQUENCE_CELLS = 2**24
+log = logging.getLogger(__name__)
 STATE_KEY = "sequence_thresholds"
 
 
@@ -103,6 +106,22 @@ def map_frames(m: Map) -> tuple[list[np.ndarray], str]:
     return out, "sequence,frame" if have else "insertion"
 
 
+_said: set[tuple[str, tuple[str, str]]] = set()
+
+
+def say_out_of_name_order(m: Map, rows: Sequence[dict], groups: Sequence[np.ndarray]) -> None:
+    """Warn when frames matched in insertion order are not in name order: a folder of f1 .. f10
+    built without ``--frame-order name`` stores f10 before f2, and its sequences run that way."""
+    for g in groups:
+        swapped = first_out_of_name_order([rows[int(i)]["name"] for i in g])
+        if swapped is not None and (str(m.root), swapped) not in _said:
+            _said.add((str(m.root), swapped))  # once per map and process: the service matches per request
+            log.warning("map %s: sequences run in insertion order, where %r comes before %r; if the names are the "
+                        "frame order, rebuild (or add) with --frame-order name, or set each image's 'frame' "
+                        "metadata (`map metadata`)", m.root, *swapped)
+            return
+
+
 def check_sequence(m: Map, settings: SequenceSettings, groups: Sequence[np.ndarray] | None = None) -> SequenceSettings:
     """Refuse (one line) a length < 1 or above the map's longest sequence, bad velocities or
     window, and a map too large for the dense similarity rows; returns the resolved settings."""
@@ -141,6 +160,8 @@ def sequence_match(m: Map, descriptors: np.ndarray, names: Sequence[str], settin
     groups, order = map_frames(m)
     s = check_sequence(m, settings, groups)
     rows = m.rows()
+    if order == "insertion":
+        say_out_of_name_order(m, rows, groups)
     searched = [g for g in groups if len(g) >= s.length]
     threshold = sequence_threshold(m, s)
     desc = np.asarray(descriptors)

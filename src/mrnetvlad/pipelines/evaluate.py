@@ -58,6 +58,7 @@ from mrnetvlad.pipelines.loop_closure import (
 )
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.pipelines.rerank import Reranker, make_reranker, model_of_settings
+from mrnetvlad.pipelines.rerank_settings import asked_keys, parse_rerank
 from mrnetvlad.pipelines.score import VariantRun, score_variant
 from mrnetvlad.retrieval.search import check_index
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
@@ -92,6 +93,10 @@ class EvaluateConfig(ModelSettings):
         twice = first_repeat(self.variants)
         if twice is not None:  # with --features, `--variant BR --variant BR` was "not used"
             raise MRNetVLADError(f"variants: {twice} given twice")
+        if self.rerank and "k" in asked_keys(self.rerank) and parse_rerank(self.rerank).k > self.top_k:
+            k = parse_rerank(self.rerank).k  # re-ranked only the --top-k kept, recorded as such
+            raise MRNetVLADError(f"--rerank k={k}: more candidates than the {self.top_k} predictions kept per query "
+                                 f"(--top-k); raise --top-k to {k} or lower k")
 
 
 default_conf = to_dict(EvaluateConfig())

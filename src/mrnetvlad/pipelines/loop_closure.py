@@ -44,6 +44,7 @@ from mrnetvlad.evaluation.sequence import (
     get_sequence_method,
     sequence_scores,
     top_k,
+    window_used,
 )
 from mrnetvlad.io import atomic_path, check_writable_dir
 
@@ -132,6 +133,12 @@ def similarity_path(path: str | Path, variant: str, several: bool) -> Path:
     return p.with_name(f"{p.stem}.{variant.replace('+', '_')}.npy") if several else p
 
 
+def window_fields(window: int, num_database: int) -> dict:
+    """The ``window`` that ran (clipped to the database), and ``window_asked`` where it was clipped."""
+    used = window_used(window, num_database)
+    return {"window": used, **({"window_asked": int(window)} if used != int(window) else {})}
+
+
 def sequence_entry(dataset: Dataset, similarity: np.ndarray, length: int, loop: LoopClosureConfig, k: int,
                    bootstrap: int, seed: int, predictions_file: Path | None) -> tuple[dict, np.ndarray, np.ndarray]:
     """The ``sequence`` sub-entry of one length, and its top-k predictions and scores."""
@@ -146,7 +153,8 @@ def sequence_entry(dataset: Dataset, similarity: np.ndarray, length: int, loop: 
     pr = ranking_pr(ranked.ranks, sims[:, 0], dataset.positives, loop.precision_at_recalls, loop.target_precision)
     entry = {
         "method": method.name, "length": int(length), "velocities": list(velocities),
-        **({"window": int(loop.seq_window)} if method.enhance else {}), "centred": bool(loop.seq_centre),
+        **(window_fields(loop.seq_window, similarity.shape[1]) if method.enhance else {}),
+        "centred": bool(loop.seq_centre),
         "recalls": ranked.recalls, "intervals": ranked.intervals, **pr,
         "predictions_file": predictions_file.name if predictions_file else None, "search_seconds": seconds,
     }
@@ -184,6 +192,7 @@ def loop_closure_fields(dataset: Dataset, variant: str, queries: np.ndarray, dat
             writer.write_predictions(pred_file, preds, sims, positives=dataset.positives,
                                      db_group_size=dataset.db_group_size,
                                      query_names=names[0] if names else None, database_names=names[1] if names else None)
+            entry["predictions_sha256"] = writer.file_sha256(pred_file)  # checked when `recall FILE#V/seqL` reads it
         seqs[str(length)] = entry
     if seqs:
         extra["sequence"] = seqs

@@ -8,7 +8,6 @@ map (:mod:`mrnetvlad.maps`). Every other command uses the map's own model.
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,7 @@ from mrnetvlad.io import (
     write_json,
 )
 from mrnetvlad.io.features import check_prefix
-from mrnetvlad.io.names import common_folder, relative_names
+from mrnetvlad.io.names import common_folder, natural_key, relative_names
 from mrnetvlad.io.pairs import format_pairs
 from mrnetvlad.maps import (
     Map,
@@ -80,10 +79,12 @@ class MapBuildConfig(ModelSettings):
     threshold: float | None = None
     shard: str | None = None  # "i/n": this machine's part of a sharded build
     patches: str | None = None  # store patch descriptors ("KEY=VALUE,..." of the --rerank description keys)
+    frame_order: str = "given"  # the order the images are stored in: given (sorted by path) | name (FRAME_ORDERS)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
     def validate(self) -> None:
         super().validate()
+        check_frame_order(self.frame_order)
         if self.precision == "int8":  # the map was built, then every query and add failed: no graph in it
             raise MRNetVLADError("precision: a map describes with the model.pth it keeps, and keeps no int8 graph "
                                  "(its queries and adds would fail); build it with fp32, bf16 or auto")
@@ -99,10 +100,12 @@ class MapAddConfig:
     precision: str | None = None  # the encoder's for new descriptors (None: the map's own)
     # prepended to every new name ("night/" keeps a second traverse's 0001.jpg apart from the map's)
     prefix: str = ""
+    frame_order: str = "given"  # the order new images are appended in (FRAME_ORDERS)
 
     def validate(self) -> None:
         check_at_least(self, batch_size=1)
         check_prefix(self.prefix)
+        check_frame_order(self.frame_order)
 
 
 @dataclass
@@ -123,18 +126,26 @@ class MapQueryConfig:
 
     def validate(self) -> None:
         check_at_least(self, top_k=1, batch_size=1, seed=0)
-
-
-def _natural_key(name: str) -> list:
-    return [int(t) if t.isdecimal() else t for t in re.split(r"(\d+)", name)]
+        check_frame_order(self.frame_order)
 
 
 #: How the query images are ordered into a stream: as given (a folder's images sorted by path),
 #: or by name with digit runs compared as numbers (``f2`` before ``f10``).
 FRAME_ORDERS: dict[str, Callable[[Sequence[str]], list[int]]] = {
     "given": lambda names: list(range(len(names))),
-    "name": lambda names: sorted(range(len(names)), key=lambda i: _natural_key(names[i])),
+    "name": lambda names: sorted(range(len(names)), key=lambda i: natural_key(names[i])),
 }
+
+
+def check_frame_order(order: str) -> None:
+    if order not in FRAME_ORDERS:
+        raise MRNetVLADError(f"frame_order: unknown {order!r}, expected one of {', '.join(FRAME_ORDERS)}")
+
+
+def in_frame_order(order: str, paths: Sequence[Path], names: Sequence[str]) -> tuple[list[Path], list[str]]:
+    """``paths`` and ``names`` in ``FRAME_ORDERS[order]`` of the names."""
+    idx = FRAME_ORDERS[order](names)
+    return [paths[i] for i in idx], [names[i] for i in idx]
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -186,6 +197,7 @@ def collect_images(inputs: Sequence[str | Path], image_root: Path | None = None)
 def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progress: bool = True) -> Map:
     """Describe every image under ``images_dir`` into a new map at ``out``."""
     conf = from_dict(MapBuildConfig, conf)
+    conf.validate()
     check_map_settings(conf.variant, conf.dtype, conf.threshold)
     parse_resize(conf.resize)
     shard = parse_shard(conf.shard)
@@ -201,7 +213,7 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     check_new_map(out)
     check_writable_dir(out, "map", folder=True)
     paths = list_images(images_dir, recursive=True)
-    names = [p.relative_to(images_dir).as_posix() for p in paths]
+    paths, names = in_frame_order(conf.frame_order, paths, [p.relative_to(images_dir).as_posix() for p in paths])
     if shard:
         part = shard_slice(len(paths), *shard)
         paths, names = paths[part], names[part]
@@ -250,7 +262,7 @@ def add(conf: MapAddConfig | dict | None, map_path: Path, inputs: Sequence[Path]
             names = [conf.prefix + n for n in names]
             metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
             return m.add(names, desc, metadata)
-        paths, names = collect_images(inputs, m.image_root)
+        paths, names = in_frame_order(conf.frame_order, *collect_images(inputs, m.image_root))
         names = m.check_new_names([conf.prefix + n for n in names])
         metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
         return add_images(m, paths, names, metadata, conf.batch_size)
@@ -291,8 +303,6 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         if p is not None:
             check_writable_dir(Path(p), what)
             check_not_input(Path(p), [*inputs, conf.features], flag, folders=(Path(map_path),))
-    if conf.frame_order not in FRAME_ORDERS:
-        raise MRNetVLADError(f"frame_order: unknown {conf.frame_order!r}, expected one of {', '.join(FRAME_ORDERS)}")
     if conf.sequence is not None and conf.rerank:
         raise MRNetVLADError("map query: --sequence and --rerank do not combine (re-ranking orders single-frame "
                              "matches); choose one")
@@ -318,8 +328,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         if len(set(names)) < len(names):  # q/0001.jpg and ref/0001.jpg were both "0001.jpg" in the results
             names = relative_names(paths)
             log.info("map query: query file names repeat; named relative to %s", common_folder(paths))
-        order = FRAME_ORDERS[conf.frame_order](names)
-        paths, names = [paths[i] for i in order], [names[i] for i in order]
+        paths, names = in_frame_order(conf.frame_order, paths, names)
         desc = m.describe(paths, conf.batch_size)
     top_k = int(conf.top_k)
     if seq is not None:

@@ -18,6 +18,7 @@ is not matched with itself.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ from mrnetvlad.config import check_at_least, check_variant, from_dict, parse_res
 from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import check_writable_dir, write_json
+from mrnetvlad.io import atomic_path, check_writable_dir, write_json
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.io.pairs import check_pair_names, write_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
@@ -128,13 +129,19 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     doc = ranking_document(ranking, q_names, db_names, v, fingerprint,
                            {**to_dict(conf), "queries_dir": str(queries_dir), "database_dir": str(database_dir),
                             "model": to_dict(model.config)}, model.precision)
-    write_pairs(out / "pairs.txt", ranking.rows, "hloc")
-    if conf.grid_queries > 0:
-        _draw_grid(q_paths, db_paths, q_names, db_names, ranking, out / "matches.png", conf.grid_queries, v)
-    elif (out / "matches.png").is_file():  # an earlier run's figure beside this run's predictions
+    if conf.grid_queries <= 0 and (out / "matches.png").is_file():  # an earlier run's figure beside this run's
         (out / "matches.png").unlink()
         log.info("rank: removed %s of an earlier run (--grid-queries 0 draws none)", out / "matches.png")
-    write_json(out / "predictions.json", doc)
+    # all three made first, then renamed into place, predictions.json last: a run killed or failing
+    # while writing (a figure that cannot be drawn) left a new pairs.txt beside the old predictions
+    with contextlib.ExitStack() as outputs:
+        doc_tmp = outputs.enter_context(atomic_path(out / "predictions.json", ".json"))
+        pairs_tmp = outputs.enter_context(atomic_path(out / "pairs.txt", ".txt"))
+        write_pairs(pairs_tmp, ranking.rows, "hloc")
+        if conf.grid_queries > 0:
+            png_tmp = outputs.enter_context(atomic_path(out / "matches.png", ".png"))
+            _draw_grid(q_paths, db_paths, q_names, db_names, ranking, png_tmp, conf.grid_queries, v)
+        write_json(doc_tmp, doc)
     log.info("rank: %d queries x %d database images, top-%d, model %s; wrote %s", len(q_names), len(db_names),
              ranking.index_info["k"], fingerprint, out)
     return doc

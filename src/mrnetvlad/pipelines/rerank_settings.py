@@ -77,9 +77,8 @@ def _value(key: str, text: str, kind: type):
     return value
 
 
-def parse_rerank(spec: str, sizes_known: bool = True) -> RerankSettings:
-    """``patches[:KEY=VALUE,...]`` -> settings, every value checked (one error line each);
-    ``sizes_known`` False: the sizes are a map's, filled in later, so ``weights`` are counted then."""
+def _given(spec: str) -> dict[str, list[str]]:
+    """The KEY=VALUE texts of a ``--rerank`` string, as typed (a list keeps its items)."""
     method, _, rest = spec.strip().partition(":")
     if method not in METHODS:
         raise MRNetVLADError(f"--rerank {spec!r}: unknown re-ranking {method!r}, expected {' or '.join(METHODS)}"
@@ -101,6 +100,13 @@ def parse_rerank(spec: str, sizes_known: bool = True) -> RerankSettings:
         else:
             raise MRNetVLADError(f"--rerank {spec!r}: expected KEY=VALUE pairs after 'patches:' (lists continue "
                                  f"over commas: sizes=2,5,8), got {token!r}")
+    return values
+
+
+def parse_rerank(spec: str, sizes_known: bool = True) -> RerankSettings:
+    """``patches[:KEY=VALUE,...]`` -> settings, every value checked (one error line each);
+    ``sizes_known`` False: the sizes are a map's, filled in later, so ``weights`` are counted then."""
+    values = _given(spec)
     kw: dict = {}
     for key, items in values.items():
         if key in _LISTS:
@@ -112,6 +118,11 @@ def parse_rerank(spec: str, sizes_known: bool = True) -> RerankSettings:
     settings = RerankSettings(**kw)
     check_settings(settings, sizes_known or "sizes" in kw)
     return settings
+
+
+def asked_keys(spec: str) -> set[str]:
+    """The keys a ``--rerank`` string sets itself (the others are defaults)."""
+    return set(_given(spec))
 
 
 def check_settings(s: RerankSettings, sizes_known: bool = True) -> None:

@@ -304,6 +304,9 @@ def main(conf: TrainConfig | dict, out_dir: str | Path, resume: bool = False, pr
     if not resume:  # recorded absolute: fit-pca and --resume from another folder read the same images
         conf.dataset, conf.val_dataset, conf.test_dataset = (
             None if d is None else absolute_spec(d) for d in (conf.dataset, conf.val_dataset, conf.test_dataset))
+        # the caches too: relative, a `--resume` from another folder fitted (and wrote) a second vocabulary there
+        conf.vocabulary, conf.prefix_cache = (None if f is None else os.path.abspath(f)
+                                              for f in (conf.vocabulary, conf.prefix_cache))
     if dist[0] != 0:  # DDP: the other ranks write nothing
         return _run(conf, out_dir, resume, progress, dist, step_callback)
     check_writable_dir(out_dir / "last.pth", "output folder")
