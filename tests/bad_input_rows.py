@@ -342,6 +342,15 @@ def _features_stale(w: World, d: Path) -> list[str]:
     return ["evaluate", "--dataset", f"vprbench:{folder}", "--features", f"{d / 'query.h5'},{d / 'ref.h5'}"]
 
 
+def _features_other_folder(w: World, d: Path) -> list[str]:
+    folder, other = _vprbench(d, [[0], [1]]), d / "other" / "query"
+    save_png(other / "00.png", 98, size=(32, 24))
+    save_png(other / "01.png", 99, size=(32, 24))  # the same names, other images
+    assert main(_extract(other, d / "query.h5", w, "--prefix", "query/")) == 0
+    assert main(_extract(folder / "ref", d / "ref.h5", w, "--prefix", "ref/")) == 0
+    return ["evaluate", "--dataset", f"vprbench:{folder}", "--features", f"{d / 'query.h5'},{d / 'ref.h5'}"]
+
+
 def _sweep_over_results(w: World, d: Path) -> list[str]:
     _one_run_results(d)  # d/run.json: `--out d/run.png` wrote its numbers over it
     return ["plot", "resolution", "--dataset", f"vprbench:{_vprbench(d, [[0], [1]])}", "--factors", "1", *w.model(),
@@ -533,6 +542,9 @@ CASES: list[Case] = [
          _vocabulary_not_npz, ("vocabulary", "v.h5", "not a .npz file"), keep=("v.h5",)),
     Case("features-stale", "evaluate --features whose images changed since the extract (scored with the old descriptors)",
          _features_stale, ("query.h5", "changed since", "extract them again"), keep=("query.h5", "ref.h5")),
+    Case("features-other-folder", "evaluate --features of another folder's images of the same names (said 'changed "
+         "since')", _features_other_folder, ("query.h5", "holds the images of", "other/query", "not those of"),
+         keep=("query.h5", "ref.h5")),
     Case("sweep-over-results", "plot resolution --out run.png beside a results file run.json (its numbers replaced it)",
          _sweep_over_results, ("run.json", "holds something else"), keep=("run.json",)),
     Case("similarity-over-ground-truth", "evaluate --save-similarity DS/ground_truth_new.npy (replaced the dataset's "

@@ -175,9 +175,8 @@ def test_training_settings_and_caches(world, tmp_path: Path) -> None:
     os.chmod(ckpt, 0o600)
     old = os.umask(0o022)
     try:
-        save_checkpoint(m, ckpt, keep_mode=True)
+        save_checkpoint(m, ckpt)  # written again: keeps its own mode, as open() would
         assert ckpt.stat().st_mode & 0o777 == 0o600
-        save_checkpoint(m, ckpt)
-        assert ckpt.stat().st_mode & 0o777 == 0o644  # a plain write follows the umask
+        assert save_checkpoint(m, tmp_path / "new.pth").stat().st_mode & 0o777 == 0o644  # a new file: the umask's
     finally:
         os.umask(old)

@@ -13,6 +13,7 @@ from PIL import Image
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io.features import list_names, read_config, read_descriptors
 from mrnetvlad.pipelines.extract import ExtractConfig, main
+from mrnetvlad.training.clustering import ClusterConfig
 
 
 @pytest.fixture()
@@ -59,6 +60,12 @@ def test_layout_and_resume(image_dir, tmp_path):
     again = sorted(list_names(out))
     assert again == sorted([*names, "im9.png"])
     assert np.array_equal(read_descriptors(out, names), first)
+    # another --batch-size batches the same features: the file's vocabulary serves it (it was refused
+    # as "fitted on other conf"); another k-means seed is named in the refusal
+    main(conf(batch_size=3), image_dir, out, progress=False)
+    assert vocab.read_bytes() == vocab_bytes and np.array_equal(read_descriptors(out, names), first)
+    with pytest.raises(MRNetVLADError, match=r"fitted on other cluster\.seed, images;"):
+        main(conf(cluster=ClusterConfig(seed=5)), image_dir, tmp_path / "alone.h5", progress=False)
 
 
 def test_changed_and_removed_images_are_not_kept_as_done(image_dir, tmp_path):

@@ -233,3 +233,5 @@ def test_bad_inputs_document_is_only_the_table() -> None:
     assert "wrote " not in text
     rows = [ln for ln in text.splitlines() if ln.startswith("| ") and not ln.startswith("| row ")]
     assert [r.split(" | ")[0][2:] for r in rows] == [c.id for c in T.CASES]
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert f"no partial output — {len(T.CASES)} cases, each a" in readme  # it said 32 when there were 81

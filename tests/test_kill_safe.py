@@ -130,22 +130,33 @@ def test_stale_parts_of_a_changed_folder_are_redone(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("name", ["f[1].h5", "x" * 220 + ".h5"])
-def test_assembly_removes_the_temporary_file_a_killed_one_left(tmp_path: Path, name: str) -> None:
-    """The next assembly removes a killed one's temporary h5 (SIGKILL skips its cleanup), also for
-    a name with glob characters and one long enough to get a shortened temporary name (both were
-    left for ever), and never another output's."""
-    from mrnetvlad.io import temp_prefix
+def test_a_write_removes_the_temporary_files_killed_writers_left(tmp_path: Path, name: str) -> None:
+    """The next write of an output removes a killed writer's temporary file (SIGKILL skips its
+    cleanup: a killed export left 59 MB), also for a name with glob characters and one long enough
+    to get a shortened temporary name, and never a running writer's or another output's."""
+    import subprocess
+    import sys
+
+    from mrnetvlad.io import _HOST, _short_name, atomic_write_text
     from mrnetvlad.io.feature_parts import PartWriter
 
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+
+    def temp(target: Path, pid: str) -> Path:
+        return tmp_path / f".{_short_name(target)}.{_HOST}-{pid}.abcd1234.h5.tmp"
+
     out = tmp_path / name
-    stale = tmp_path / f"{temp_prefix(out)}abcd1234.h5.tmp"
-    other = tmp_path / f"{temp_prefix(tmp_path / ('b' + name))}abcd1234.h5.tmp"
-    stale.write_bytes(b"killed")
-    other.write_bytes(b"another output's")
+    stale, running, other = temp(out, dead), temp(out, "1"), temp(tmp_path / ("b" + name), dead)
+    for p in (stale, running, other):
+        p.write_bytes(b"left")
     writer = PartWriter(out, {"a": 1})
     writer.write(0, ["a.png"], np.zeros((1, 4), np.float32))
     assert writer.finalise(1) == 1
-    assert not stale.exists() and other.exists() and out.is_file()
+    assert not stale.exists() and running.exists() and other.exists() and out.is_file()
+    stale.write_bytes(b"left")
+    atomic_write_text(tmp_path / ("b" + name), "x")  # any atomic write: here the other output's
+    assert stale.exists() and not other.exists() and running.exists()
 
 
 def test_checkpoint_write_interrupted_keeps_previous(tmp_path: Path, monkeypatch) -> None:

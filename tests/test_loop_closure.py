@@ -293,3 +293,17 @@ def test_bad_loop_closure_input_is_one_line_and_writes_nothing(traverse, tmp_pat
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert code == 2 and len(lines) == 1 and words in lines[0], err
     assert list(out.iterdir()) == []
+
+
+def test_equal_database_images_tie_exactly_in_the_similarity_matrix():
+    """A float32 GEMM summed two equal columns in different orders (1.2e-7 apart), so a duplicate
+    database image did not enter the multi-match curve together with its twin."""
+    from mrnetvlad.pipelines.loop_closure import similarity_matrix
+
+    rng = np.random.default_rng(0)
+    db = rng.normal(size=(700, 256)).astype(np.float32)
+    db[650] = db[5]
+    q = rng.normal(size=(600, 256)).astype(np.float32)
+    S = similarity_matrix(q, db)
+    assert S.dtype == np.float32 and np.array_equal(S[:, 5], S[:, 650])
+    np.testing.assert_allclose(S, q.astype(np.float64) @ db.astype(np.float64).T, rtol=1e-6, atol=1e-5)

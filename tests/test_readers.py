@@ -183,6 +183,9 @@ def test_positives_within_radius_inclusive():
     assert list(positives_within_radius(q, d, 25.0)[0]) == [0, 2]
     with pytest.raises(MRNetVLADError, match="radius"):
         positives_within_radius(q, d, 0)
+    # a 15-20-25 m triangle in UTM coordinates: sqrt computed a last bit above 25 was left out
+    q2, d2 = np.array([[524279.8, 4299045.2]]), np.array([[524299.8, 4299060.2]])
+    assert list(positives_within_radius(q2, d2, 25.0)[0]) == [0]
 
 
 # ---- NetVLAD dbStruct .mat ------------------------------------------------------------------
@@ -311,3 +314,17 @@ def test_real_patchnetvlad_pitts30k(reference_dir):
     assert d.size > 0 and d.max() <= 25.0
     all_d = np.linalg.norm(ds.db_positions - ds.query_positions[qi], axis=1)
     assert int((all_d <= 25.0).sum()) == ds.positives[qi].size
+
+
+def test_a_traverse_radius_of_zero_is_the_same_frame(tmp_path):
+    """`--radius 0` was refused while `traverses:Q,DB,0` ran: both are the same-frame tolerance."""
+    from conftest import write_random_images
+    from mrnetvlad.data.registry import load_dataset
+
+    write_random_images(tmp_path / "q", 4, seed=1)
+    write_random_images(tmp_path / "db", 4, seed=2)
+    spec = f"traverses:{tmp_path / 'q'},{tmp_path / 'db'}"
+    assert [list(p) for p in load_dataset(spec, radius=0).positives] == [[0], [1], [2], [3]]
+    assert [list(p) for p in load_dataset(spec + ",0").positives] == [[0], [1], [2], [3]]
+    with pytest.raises(MRNetVLADError, match=r"radius: expected >= 0"):
+        load_dataset(spec, radius=-1)

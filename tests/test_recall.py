@@ -72,6 +72,33 @@ def test_panorama_dedup_counts_places():
     idx, sims = dedup_predictions(preds, np.linspace(1, 0, 7)[None], db_group_size=12, k=4)
     assert idx.tolist() == [[0, 13, 40, -1]]
     assert sims[0, 3] == -np.inf and sims[0, 1] == pytest.approx(np.linspace(1, 0, 7)[2])
+    # 7 crops are 3 places: R@5 would be a lower bound shown as a value
+    with pytest.raises(MRNetVLADError, match=r"hold 3 distinct places \(of 12 entries each\) per query; cannot compute Recall@5"):
+        recall_at_n(preds, pos, ns=(5,), db_group_size=12)
+
+
+def test_evaluate_keeps_top_k_places_of_grouped_crops():
+    """100 crops of 12 per place were scored as R@20..R@100 although they held about 13 places."""
+    from types import SimpleNamespace
+
+    from mrnetvlad.data.dataset import Dataset
+    from mrnetvlad.pipelines.score import score_variant
+
+    rng = np.random.default_rng(0)
+    places, group, nq = 60, 12, 40
+    base = rng.normal(size=(places, 16))
+    db = np.repeat(base, group, 0) + 0.05 * rng.normal(size=(places * group, 16))
+    truth = rng.integers(0, places, nq)
+    q = base[truth] + 3 * rng.normal(size=(nq, 16))
+    db, q = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in (db, q))
+    ds = Dataset("grouped", [f"q{i}" for i in range(nq)], [f"d{i}" for i in range(places * group)],
+                 [np.arange(t * group, (t + 1) * group) for t in truth], db_group_size=group)
+    run = score_variant(ds, "BR", q.astype(np.float32), db.astype(np.float32),
+                        SimpleNamespace(top_k=20, index="flat", index_params={}, bootstrap=0, seed=0))
+    order = np.argsort(-(q @ db.T).reshape(nq, places, group).max(2), 1)  # places by their best crop
+    assert run.predictions.shape[1] == 20 * group and list(run.recalls) == ["1", "5", "10", "20"]
+    for n, r in run.recalls.items():
+        assert r == np.mean([truth[i] in order[i, :int(n)] for i in range(nq)]), n
 
 
 def test_recall_from_ranks_monotone():

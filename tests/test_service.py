@@ -99,6 +99,13 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
             urllib.request.urlopen(req, timeout=60)
         doc = json.loads(err.value.read())
         assert err.value.code == status and doc["field"] == field and doc["error"], (path, files, fields, doc)
+    # /metadata's list sent as a JSON body, not the form field: "not valid JSON" said of valid JSON
+    req = urllib.request.Request(served["server"].url + "/metadata", data=b'[{"name": "000.png", "frame": 1}]',
+                                 method="POST", headers={"Content-Type": "application/json"})
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=60)
+    doc = json.loads(err.value.read())
+    assert err.value.code == 422 and doc["field"] == "metadata" and "multipart form field 'metadata'" in doc["error"]
     with pytest.raises(ServiceError) as err:  # the client raises with the service's message
         c.add([("bad.png", b"GIF89a broken")])
     assert err.value.status == 400 and err.value.field == "images" and "bad.png" in err.value.error
@@ -206,5 +213,15 @@ def test_query_names_apart_and_map_state_errors_as_json(served, tmp_path: Path) 
             with pytest.raises(ServiceError) as err:
                 call()
             assert err.value.status == 503 and err.value.field is None and "meta.sqlite" in err.value.error
+        # the map rebuilt or copied anew at its path: the service answered from the old one, and its
+        # /add wrote the old model's descriptors into the new map
+        shutil.rmtree(empty)
+        shutil.copytree(served["map"], empty)
+        before = digest(empty)
+        for call in (client.health, lambda: client.add([("n.png", img)]), lambda: client.query([("q.png", img)])):
+            with pytest.raises(ServiceError) as err:
+                call()
+            assert err.value.status == 503 and "was replaced since it was opened" in err.value.error
+        assert digest(empty) == before
     with pytest.raises(MRNetVLADError, match="quotes, backslashes or control characters"):
         c.add([('x.png"; name="top_k', img)])  # rewrote the form: 400 "no image uploaded"

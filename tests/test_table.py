@@ -23,6 +23,10 @@ def test_markdown_marks_best_and_second():
     row_b = next(line for line in md.splitlines() if line.startswith("| B "))
     assert "*50.0*" in row_a and "**90.0**" in row_a and "**70.0**" in row_b and "*80.0*" in row_b
     assert "**100.0**" in row_a and "**100.0**" in row_b  # ties share the mark
+    # a dimension that differs between datasets (DenseVLAD's follows the database) is shown per dataset
+    cells["e"] = {lb: {**c, "descriptor_dim": 8 if lb != "C" else 5} for lb, c in cells["d"].items()}
+    md = format_markdown(cells, TableConfig(datasets=["d", "e"]), ["A", "B", "C"])
+    assert "| A | 8 |" in md and "| C | 8 / 5 |" in md
 
 
 @pytest.mark.realdata

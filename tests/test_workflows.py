@@ -376,6 +376,18 @@ def test_files_respect_the_umask(umask, mode, places, tmp_path):
         os.umask(old)
     for name in ("a.txt", "b.json", "c.h5", "d.npz", "e.h5", "e.h5.vocabulary.npz"):
         assert (tmp_path / name).stat().st_mode & 0o777 == mode, name
+    # written again under the other umask (a re-run, a resumed extract): each keeps its own mode, as
+    # open() keeps it (a 0600 file re-run under umask 022 became 0644)
+    os.umask(0o077 if umask == 0o022 else 0o022)
+    try:
+        atomic_write_text(tmp_path / "a.txt", "y")
+        write_json(tmp_path / "b.json", {"a": 2})
+        extract.main({"weights": "random", "scales": "1,2", "resize": "64x48", "batch_size": 4}, places / "db",
+                     tmp_path / "e.h5", progress=False)
+    finally:
+        os.umask(old)
+    for name in ("a.txt", "b.json", "e.h5"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == mode, name
 
 
 def test_writes_go_through_symlinks_and_refuse_special_files(tmp_path):

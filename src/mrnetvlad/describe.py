@@ -98,7 +98,7 @@ def describe_paths(
         have = [i for i in range(len(paths)) if encoded is not None and i in encoded]
         have_set = set(have)
         todo = [i for i in range(len(paths)) if i not in have_set]
-        bar = tqdm(total=len(paths), desc=desc, unit="img", disable=not progress, leave=False)
+        bar = tqdm(total=len(paths), desc=desc, unit="img", disable=not progress or None, leave=False)
         multires = "BR+MLR" in variants
         for s in range(0, len(have), batch_size):
             idx = have[s : s + batch_size]

@@ -101,7 +101,7 @@ def add_model_args(p: argparse.ArgumentParser, resize_default: str | None = "640
 
 def add_vocabulary_seed_arg(p: argparse.ArgumentParser, aliases: tuple[str, ...] = ()) -> None:
     """--vocabulary-seed: ``cluster.seed``, the k-means vocabulary's (its images, features and start)."""
-    p.add_argument("--vocabulary-seed", *aliases, dest="cluster.seed", type=int, default=None,
+    p.add_argument("--vocabulary-seed", *aliases, dest="cluster.seed", type=int, default=None, metavar="N",
                    help=f"seed of the k-means vocabulary fitted when there is no checkpoint: which features are "
                    f"sampled and where k-means starts (default {ClusterConfig().seed})")
 

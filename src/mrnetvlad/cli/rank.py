@@ -44,5 +44,6 @@ def run(args) -> int:
 
     doc = main(conf_from_args(RankConfig, args), args.queries_dir, args.database_dir, args.out)
     print(f"rank: {doc['num_queries']} queries x {doc['num_database']} database images, model {doc['fingerprint']}")
-    print(f"wrote {args.out / 'predictions.json'}, {args.out / 'pairs.txt'}")
+    figure = f", {args.out / 'matches.png'}" if (args.out / "matches.png").is_file() else ""
+    print(f"wrote {args.out / 'predictions.json'}, {args.out / 'pairs.txt'}{figure}")
     return 0

@@ -50,11 +50,13 @@ def positives_within_radius(
     if not np.isfinite(q).all() or not np.isfinite(d).all():
         raise MRNetVLADError("positions: non-finite coordinates (NaN or inf)")
     if radius is None or not radius > 0:
-        raise MRNetVLADError(f"radius must be > 0, got {radius}")
+        raise MRNetVLADError(f"radius: expected > 0 metres between positions, got {radius} (a radius of 0 is for "
+                             "traverse datasets: the same frame)")
     from scipy.spatial import cKDTree  # imported on use: 0.3 s of every command's start
 
     tree = cKDTree(d)
-    hits = tree.query_ball_point(q, r=float(radius))
+    # inclusive: a distance of exactly `radius` (15-20-25 m) computed a last bit above it was left out
+    hits = tree.query_ball_point(q, r=float(radius) * (1 + 1e-9))  # 25 nm at 25 m
     return [np.sort(np.asarray(h, dtype=np.int64)) for h in hits]
 
 

@@ -348,16 +348,16 @@ def load_dataset(
 
     Args:
         spec: ``FORMAT:ARGS`` or a named dataset.
-        radius: positive radius overriding the dataset's default (metres; frames for traverse
-            formats, where it is the tolerance).
+        radius: radius overriding the dataset's default (metres, > 0; frames for traverse
+            formats, where it is the tolerance and 0 is the same frame).
         data_root: root of the named datasets; default ``$MRNETVLAD_DATA``.
         check_images: verify that every listed image file exists (formats that list names).
 
     Raises:
         MRNetVLADError: unknown spec, missing files, or any mismatch between the parts.
     """
-    if radius is not None and not radius > 0:
-        raise MRNetVLADError(f"radius: expected > 0 (metres; frames for traverses), got {radius:g}")
+    if radius is not None and not radius >= 0:  # 0 is a traverse's "the same frame" (as `traverses:Q,DB,0`)
+        raise MRNetVLADError(f"radius: expected >= 0 (metres, > 0; frames for traverses), got {radius:g}")
     spec = spec.strip()
     kind, sep, rest = spec.partition(":")
     # A Windows drive letter ("C:\...") is not a format prefix.

@@ -81,8 +81,9 @@ class RunResults:
 
     @property
     def width(self) -> int:
-        """Candidates per query in the predictions (the longest row; 0 without predictions)."""
-        return 0 if self.predictions is None else prediction_width(self.predictions)
+        """Candidates per query in the predictions (the longest row; distinct places, the fewest
+        of any row, where ``db_group_size`` > 1; 0 without predictions)."""
+        return 0 if self.predictions is None else prediction_width(self.predictions, self.db_group_size)
 
 
 def _paper_label(path: Path) -> tuple[str, str]:

@@ -9,8 +9,9 @@ occurrence of every place (order kept), and N counts *places*, not crops. A pred
 correct when its place holds any positive. The paper's released Tokyo predictions are already
 one crop per panorama (100 distinct panoramas per query), so on them the de-duplication is a
 no-op and N counts list positions; either ``db_group_size`` (1 or 12) reproduces the released
-recalls exactly. When scoring raw crop rankings, use :func:`dedup_predictions` first (or
-retrieve enough crops) so that each query has at least ``max(ns)`` distinct places.
+recalls exactly. Raw crop rankings must hold at least ``max(ns)`` distinct places in every row
+(``evaluate`` retrieves ``top_k * db_group_size`` crops); a larger N is refused, not scored as a
+lower bound (:func:`prediction_width`).
 
 Queries without positives: by default (``no_positives="miss"``) they stay in the denominator
 and are never correct, like the NetVLAD and Patch-NetVLAD evaluation code that divides by the
@@ -143,20 +144,26 @@ def recall_from_ranks(
     return out
 
 
-def prediction_width(predictions: np.ndarray | Sequence[Sequence[int]]) -> int:
-    """Candidates per query of a ranking: its columns, or the longest row of a list of lists."""
+def prediction_width(predictions: np.ndarray | Sequence[Sequence[int]], db_group_size: int = 1) -> int:
+    """Candidates per query of a ranking: its columns, or the longest row of a list of lists.
+    With ``db_group_size`` > 1 N counts places, so the width is the fewest distinct places any
+    query's row holds (100 crops of Tokyo's 12 per place may be only 9 places)."""
+    if db_group_size > 1:
+        return min((len(_dedup_row(np.asarray(row), db_group_size)[0]) for row in _rows(predictions)), default=0)
     if isinstance(predictions, np.ndarray) and predictions.ndim == 2:
         return int(predictions.shape[1])
     return max((len(row) for row in predictions), default=0)
 
 
-def check_ns_within(width: int, ns: Sequence[int]) -> None:
+def check_ns_within(width: int, ns: Sequence[int], db_group_size: int = 1) -> None:
     """Raise :class:`MRNetVLADError` unless every N of ``ns`` fits rankings of ``width``
-    candidates (a Recall@N past them would be a lower bound shown as a value)."""
+    candidates (places where ``db_group_size`` > 1: :func:`prediction_width`), as a Recall@N
+    past them would be a lower bound shown as a value."""
     too_big = [int(n) for n in ns if int(n) > width]
     if too_big:
+        what = "candidates" if db_group_size <= 1 else f"distinct places (of {db_group_size} entries each)"
         raise MRNetVLADError(
-            f"predictions hold {width} candidates per query; cannot compute Recall@{max(too_big)}"
+            f"predictions hold {width} {what} per query; cannot compute Recall@{max(too_big)}"
         )
 
 
@@ -177,7 +184,7 @@ def recall_at_n(
         no_positives: ``"miss"`` (default), ``"exclude"`` or ``"error"``; see module doc.
     """
     rows = _rows(predictions)
-    check_ns_within(prediction_width(rows), ns)
+    check_ns_within(prediction_width(rows, db_group_size), ns, db_group_size)
     ranks = first_correct_rank(rows, positives, db_group_size)
     has_pos = np.array([np.asarray(p).size > 0 for p in positives], dtype=bool)
     return recall_from_ranks(ranks, ns, has_pos, no_positives)

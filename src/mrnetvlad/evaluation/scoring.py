@@ -71,7 +71,7 @@ def score_ranking(
         confidence, seed: of the bootstrap.
     """
     ns = [int(n) for n in ns]
-    check_ns_within(prediction_width(predictions), ns)
+    check_ns_within(prediction_width(predictions, db_group_size), ns, db_group_size)
     ranks = first_correct_rank(predictions, positives, db_group_size)
     recalls = recall_from_ranks(ranks, ns)
     intervals = bootstrap_recall_intervals(ranks, ns, n_boot, confidence, seed) if n_boot > 0 else {}

@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import os
+import re
+import socket
 import stat
 import tempfile
 from collections.abc import Iterator
@@ -21,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io.modes import make_folders, remove_empty, settle
+from mrnetvlad.io.modes import kept_mode, make_folders, remove_empty, settle
 
 
 def check_writable_dir(path: Path, what: str = "output", folder: bool = False) -> None:
@@ -96,17 +99,47 @@ def check_distinct_outputs(outputs: dict[str, Path | None]) -> None:
         seen[real] = flag
 
 
+#: Which machine wrote a temporary file (a folder on a network file system is shared by hosts)
+_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:6]
+
+
+def _short_name(path: Path) -> str:
+    # a name near NAME_MAX (255 bytes) gets a shorter one: `.NAME.XXXXXXXX.tmp` was too long
+    return path.name if len(path.name.encode()) <= 200 else path.name.encode()[:200].decode(errors="ignore")
+
+
 def temp_prefix(path: Path) -> str:
-    """How :func:`atomic_path`'s temporary files for ``path`` begin (8 random characters and the
-    suffix follow). A name near NAME_MAX (255 bytes) gets a shorter one: `.NAME.XXXXXXXX.tmp` was
-    too long."""
-    name = path.name if len(path.name.encode()) <= 200 else path.name.encode()[:200].decode(errors="ignore")
-    return f".{name}."
+    """How :func:`atomic_path`'s temporary files for ``path`` begin: ``.NAME.HOST-PID.`` (8 random
+    characters and the suffix follow), so that a later write can tell a killed writer's from a
+    running one's (:func:`remove_stale_temps`)."""
+    return f".{_short_name(path)}.{_HOST}-{os.getpid()}."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temps(path: Path) -> None:
+    """Remove the temporary files of earlier writes of ``path`` on this host whose process is gone
+    (a SIGKILL skips their cleanup: a killed export left its 59 MB graph beside the next)."""
+    base = f".{_short_name(path)}."
+    own = re.compile(re.escape(base + _HOST) + r"-(\d+)\.[^.]{8}")
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(path.parent):
+            found = own.match(entry.name) if entry.name.startswith(base) else None
+            if found and int(found[1]) != os.getpid() and not _alive(int(found[1])):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False,
-                keep_mode: bool = False) -> Iterator[Path]:
+def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = False) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success it replaces ``path``.
 
     Whatever was written at the temporary path (by ``open``, h5py, ``np.savez``, ``torch.save``,
@@ -115,13 +148,11 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
     a failed write removes them again. ``exclusive``: never replace a file, for files that are
     written once (a vocabulary cache): the temporary file is hard-linked to ``path``, and
     ``FileExistsError`` is raised when another process made ``path`` in the meantime (where the
-    file system has no hard links: replaced unless it exists). ``keep_mode``: a file rewritten in
-    place keeps its own mode (``fit-pca`` of a 0600 checkpoint made it 0644 under umask 022)."""
+    file system has no hard links: replaced unless it exists). A file written again keeps its own
+    mode (:func:`mrnetvlad.io.modes.kept_mode`, as ``open()`` keeps it)."""
     path = write_target(Path(path))
-    mode = None
-    if keep_mode:
-        with contextlib.suppress(OSError):
-            mode = stat.S_IMODE(os.stat(path).st_mode)
+    mode = kept_mode(path)
+    remove_stale_temps(path)
     try:
         made = make_folders(path.parent)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=suffix or ".tmp")

@@ -15,7 +15,6 @@ instead of keeping their old descriptors as done, and drops those no longer in t
 from __future__ import annotations
 
 import contextlib
-import glob
 import json
 import os
 import shutil
@@ -26,7 +25,7 @@ import h5py
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path, temp_prefix
+from mrnetvlad.io import atomic_path
 from mrnetvlad.io.features import (
     CONFIG_ATTR,
     DATASET,
@@ -132,10 +131,9 @@ class PartWriter:
         """Write every part into ``out`` (appending to an existing file, whose descriptors named
         in ``drop`` are removed first), atomically; returns how many descriptors were written."""
         written = 0
-        # Temporary files of an earlier assembly that was killed (SIGKILL skips their cleanup);
-        # mkstemp's 8 random characters, so that another output's (`OUT.b.h5`) are not taken.
-        for stale in self.out.parent.glob(f"{glob.escape(temp_prefix(self.out))}{'?' * 8}.h5.tmp"):
-            stale.unlink(missing_ok=True)
+        if not drop and self._up_to_date(num_batches):  # a re-run with nothing new: the file is left as it is
+            shutil.rmtree(self.dir, ignore_errors=True)  # (a copy grew it by 4 KiB and replaced it each time)
+            return 0
         with atomic_path(self.out, ".h5.tmp") as tmp:
             if self.out.is_file() and drop:
                 copy_without(self.out, tmp, drop)
@@ -162,6 +160,18 @@ class PartWriter:
                             written += 1
         shutil.rmtree(self.dir, ignore_errors=True)
         return written
+
+
+    def _up_to_date(self, num_batches: int) -> bool:
+        """Whether ``out`` exists with this run's configuration and fingerprint and no part is to add."""
+        if not self.out.is_file() or any(self.part_path(b).is_file() for b in range(num_batches)):
+            return False
+        try:
+            with h5py.File(self.out, "r") as fh:
+                return (fh.attrs.get(CONFIG_ATTR) == json.dumps(self.config, sort_keys=True)
+                        and (self.fingerprint is None or fh.attrs.get(FINGERPRINT_ATTR) == self.fingerprint))
+        except OSError:
+            return False
 
 
 def copy_without(src: Path, dst: Path, drop: set[str] | frozenset[str]) -> None:

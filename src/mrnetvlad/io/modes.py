@@ -60,6 +60,19 @@ def file_mode() -> int:
     return folder[0] & 0o666 if folder else 0o666 & ~current_umask()
 
 
+def kept_mode(path: str | Path) -> int | None:
+    """The permission bits a file written again at ``path`` keeps: its own, as ``open(path, "w")``
+    keeps them (a 0600 file re-run under umask 022 became 0644); None for a new file, and inside
+    :func:`like_folder`, where the folder's mode wins."""
+    if _FOLDER.get() is not None:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return stat.S_IMODE(st.st_mode) if stat.S_ISREG(st.st_mode) else None
+
+
 def folder_mode(parent: str | Path | None = None) -> int:
     """The mode a new folder gets here; it keeps the set-group-id bit of ``parent`` (where new
     files take the folder's group: a group's shared folder), which an explicit ``chmod`` drops."""

@@ -59,6 +59,7 @@ class Map:
         self.device = device
         self._rw = ReadWriteLock()
         self._writer_mutex = threading.Lock()
+        self._identity = store.identity(self.root)
         self._snap = self._load_snapshot()
 
     # -- what the map is ---------------------------------------------------------------------
@@ -155,7 +156,11 @@ class Map:
                         state.get("threshold"), covered)
 
     def refresh(self) -> bool:
-        """Reload when another process committed a change; returns whether it did."""
+        """Reload when another process committed a change; returns whether it did. A map replaced
+        at this path (rebuilt, copied over) is another model's: refused, never searched or added to."""
+        if store.identity(self.root) != self._identity:
+            raise store.Unavailable(f"map {self.root}: was replaced since it was opened (built or copied anew at this "
+                                    "path, maybe by another model); open it again (restart `mrnetvlad serve`)")
         con = store.connect(self.root)
         try:
             row = con.execute("SELECT value FROM state WHERE key = 'generation'").fetchone()

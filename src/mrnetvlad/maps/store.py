@@ -85,6 +85,16 @@ SCHEMA = (
 )
 
 
+def identity(root: Path) -> tuple[int, int]:
+    """Which map database ``root`` holds now: its file's (device, inode). A map rebuilt or copied
+    to the same path has another; commits, adds and removes keep it (SQLite writes in place)."""
+    try:
+        st = os.stat(Path(root) / DATABASE)
+    except OSError:
+        raise Unavailable(f"map {root}: has no {DATABASE}") from None
+    return st.st_dev, st.st_ino
+
+
 def connect(root: Path, create: bool = False) -> sqlite3.Connection:
     """A connection to the map's SQLite database (rollback journal, full sync: a commit survives
     a crash).

@@ -66,15 +66,15 @@ def check_loadable(obj, where: str, path: str | Path) -> None:
                              "give plain numbers, strings, lists, dicts or tensors")
 
 
-def save_checkpoint(model: MRNetVLAD, path: str | Path, *, keep_mode: bool = False, **extra) -> Path:
-    """Write a checkpoint atomically (a crash never leaves a half-written file in its place),
-    refusing first what its safe loader would not read (:func:`check_loadable`); ``keep_mode``:
-    a checkpoint rewritten in place keeps its file mode."""
+def save_checkpoint(model: MRNetVLAD, path: str | Path, **extra) -> Path:
+    """Write a checkpoint atomically (a crash never leaves a half-written file in its place; one
+    written again keeps its file mode), refusing first what its safe loader would not read
+    (:func:`check_loadable`)."""
     data = checkpoint_dict(model, **extra)
     for key, value in data.items():
         if key != "state_dict":
             check_loadable(value, key, path)
-    with atomic_path(path, ".pth.tmp", keep_mode=keep_mode) as tmp:
+    with atomic_path(path, ".pth.tmp") as tmp:
         torch.save(data, tmp)
     return Path(path)
 

@@ -58,7 +58,7 @@ from mrnetvlad.pipelines.loop_closure import (
 )
 from mrnetvlad.pipelines.methods import BASELINE_METHODS, MethodOutput, check_method, run_baseline
 from mrnetvlad.pipelines.rerank import Reranker, make_reranker, model_of_settings
-from mrnetvlad.pipelines.rerank_settings import asked_keys, parse_rerank
+from mrnetvlad.pipelines.rerank_settings import check_k_within
 from mrnetvlad.pipelines.score import VariantRun, score_variant
 from mrnetvlad.retrieval.search import check_index
 from mrnetvlad.training.clustering import ClusterConfig, load_vocabulary_file
@@ -93,10 +93,8 @@ class EvaluateConfig(ModelSettings):
         twice = first_repeat(self.variants)
         if twice is not None:  # with --features, `--variant BR --variant BR` was "not used"
             raise MRNetVLADError(f"variants: {twice} given twice")
-        if self.rerank and "k" in asked_keys(self.rerank) and parse_rerank(self.rerank).k > self.top_k:
-            k = parse_rerank(self.rerank).k  # re-ranked only the --top-k kept, recorded as such
-            raise MRNetVLADError(f"--rerank k={k}: more candidates than the {self.top_k} predictions kept per query "
-                                 f"(--top-k); raise --top-k to {k} or lower k")
+        if self.rerank:
+            check_k_within(self.rerank, self.top_k)
 
 
 default_conf = to_dict(EvaluateConfig())
@@ -297,6 +295,10 @@ def check_unchanged(paths: list[Path], features: FeatureFile, rows: list[int]) -
                if (made := stamps.get(features.names[row])) is not None and made[0] != (now := image_file_size(path))]
     if changed:
         path, then, now = changed[0]
+        folder, side = (features.config or {}).get("folder"), common_folder(paths).resolve()
+        if folder and Path(folder) != side and Path(folder) not in side.parents:  # not "changed since": other images
+            raise MRNetVLADError(f"feature file {features.path}: holds the images of {folder}, not those of {side} "
+                                 f"({len(changed)} differ, e.g. {path}: {now} bytes, {then} there); extract {side}")
         raise MRNetVLADError(f"feature file {features.path}: {len(changed)} of its descriptors were made from files that "
                              f"changed since (e.g. {path}: {then} bytes then, {now} now); extract them again")
 

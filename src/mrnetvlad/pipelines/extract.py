@@ -134,7 +134,7 @@ def _extract(conf: ExtractConfig, images_dir: Path, paths: list[Path], out: Path
     log.info("extract: %d images: %d described in %s, %d batches to describe%s", len(paths), len(done & set(now)),
              out.name, len(todo), "".join("; " + n for n in notes))
     dtype = np.float16 if conf.dtype == "float16" else np.float32
-    bar = tqdm(total=sum(len(batches[b]) for b in todo), desc="extract", unit="img", disable=not progress)
+    bar = tqdm(total=sum(len(batches[b]) for b in todo), desc="extract", unit="img", disable=not progress or None)
     model.eval()
     try:
         _extract_batches(model, conf, writer, todo, batches, paths, names, stamps, dtype, bar, kept)

@@ -35,6 +35,7 @@ from mrnetvlad.evaluation.pr import (
     pr_summary,
     ranking_pr,
 )
+from mrnetvlad.evaluation.recall import prediction_width
 from mrnetvlad.evaluation.scoring import ns_within, score_ranking
 from mrnetvlad.evaluation.sequence import (
     DEFAULT_METHOD,
@@ -118,12 +119,15 @@ def check_loop_closure(loop: LoopClosureConfig, dataset: Dataset | None = None, 
                                  f"bytes, above max_similarity_bytes={loop.max_similarity_bytes}")
 
 
-def similarity_matrix(queries: np.ndarray, database: np.ndarray, block: int = 1024) -> np.ndarray:
-    """``queries @ database.T`` as float32, the database a block of rows at a time."""
-    q = np.asarray(queries, dtype=np.float32)
-    out = np.empty((len(q), len(database)), dtype=np.float32)
+def similarity_matrix(queries: np.ndarray, database: np.ndarray, block: int = 512) -> np.ndarray:
+    """``queries @ database.T`` as float32, summed in float64 a block of rows of each at a time:
+    a float32 GEMM sums each column in its own order, so two equal database images differed in
+    the last bit and did not tie (the multi-match curve takes exact ties together)."""
+    out = np.empty((len(queries), len(database)), dtype=np.float32)
     for s in range(0, len(database), block):
-        out[:, s:s + block] = q @ np.asarray(database[s:s + block], dtype=np.float32).T
+        d = np.asarray(database[s:s + block], dtype=np.float64).T
+        for r in range(0, len(queries), block):
+            out[r:r + block, s:s + block] = np.asarray(queries[r:r + block], dtype=np.float64) @ d
     return out
 
 
@@ -148,7 +152,7 @@ def sequence_entry(dataset: Dataset, similarity: np.ndarray, length: int, loop: 
     scores = sequence_scores(similarity, length, method.name, velocities, loop.seq_window, loop.seq_centre)
     preds, sims = top_k(scores, k)
     seconds = round(time.perf_counter() - t0, 3)
-    ranked = score_ranking(preds, dataset.positives, ns_within(preds.shape[1]), dataset.db_group_size,
+    ranked = score_ranking(preds, dataset.positives, ns_within(prediction_width(preds, dataset.db_group_size)), dataset.db_group_size,
                            n_boot=bootstrap, seed=seed)
     pr = ranking_pr(ranked.ranks, sims[:, 0], dataset.positives, loop.precision_at_recalls, loop.target_precision)
     entry = {

@@ -165,7 +165,7 @@ def load_arrays(paths: Sequence[Path], resize: Sequence[int] | None, desc: str, 
     from PIL import Image
 
     out = []
-    for p in tqdm(paths, desc=desc, unit="img", disable=not progress, leave=False):
+    for p in tqdm(paths, desc=desc, unit="img", disable=not progress or None, leave=False):
         img = load_image(p)
         if resize is not None and img.size != tuple(resize):
             img = img.resize(tuple(resize), Image.BILINEAR)
@@ -198,5 +198,7 @@ def run_baseline(method: str, dataset: Dataset, conf, top_k: int, progress: bool
         check_search(db.shape[1])
     q = impl.describe(load_arrays(dataset.queries, size, "query images", progress))
     info = {**impl.info(), **used, "describe_seconds": round(time.perf_counter() - t0, 2)}
-    ranked = None if impl.uses_inner_product else impl.rank(q, db, top_k)
+    # as score_variant: top_k places need top_k * db_group_size database entries
+    k = min(len(db), int(top_k) * int(dataset.db_group_size))
+    ranked = None if impl.uses_inner_product else impl.rank(q, db, k)
     return MethodOutput("BR", q, db, info, ranked)

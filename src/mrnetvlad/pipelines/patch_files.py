@@ -96,7 +96,7 @@ def describe_patches(model: MRNetVLAD, paths: Sequence[Path], settings: RerankSe
     """The patches of each image file (maps of ``kept`` images are not encoded again)."""
     spec, cell = settings.spec(), model.encoder.stride
     out: list[PatchSet | None] = [None] * len(paths)
-    bar = tqdm(total=len(paths), desc=desc, unit="img", disable=not progress, leave=False)
+    bar = tqdm(total=len(paths), desc=desc, unit="img", disable=not progress or None, leave=False)
     for i, maps in (kept or {}).items():
         out[i] = image_patches(model.pool, maps, spec, cell, pca, str(paths[i]))
         bar.update(1)

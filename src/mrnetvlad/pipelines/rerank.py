@@ -52,7 +52,7 @@ def rerank_predictions(store: PatchStore, q_names: Sequence[str], db_names: Sequ
     db_groups: dict[int, list] = {}
     preds, sims = predictions.copy(), similarities.copy()
     t0 = time.perf_counter()
-    for qi in tqdm(range(len(q_names)), desc="re-rank", unit="query", disable=not progress, leave=False):
+    for qi in tqdm(range(len(q_names)), desc="re-rank", unit="query", disable=not progress or None, leave=False):
         cands = predictions[qi, :k]
         for c in cands:
             if int(c) not in db_groups:

@@ -33,6 +33,7 @@ from mrnetvlad.evaluation.recall import (
     DEFAULT_NS,
     check_ns_within,
     first_correct_rank,
+    prediction_width,
     recall_from_ranks,
 )
 from mrnetvlad.evaluation.report import format_compare_table, format_recall_table
@@ -88,12 +89,13 @@ def score_variant(
     if not np.isfinite(q_desc).all() or not np.isfinite(db_desc).all():
         raise MRNetVLADError(f"{variant}: descriptors contain NaN or inf (check the weights)")
     if ranked is None:
-        sims, preds, info = search_with_info(db_desc, q_desc, conf.top_k, index=conf.index,
-                                             index_params=conf.index_params)
+        # N counts places: top_k of them need top_k * db_group_size crops (12 per Tokyo panorama)
+        k = min(len(db_desc), int(conf.top_k) * int(dataset.db_group_size))
+        sims, preds, info = search_with_info(db_desc, q_desc, k, index=conf.index, index_params=conf.index_params)
     else:
         preds, sims = ranked
         info = {"index": "method similarity", "k": int(preds.shape[1])}
-    ns = ns_within(preds.shape[1]) if ns is None else tuple(int(n) for n in ns)
+    ns = ns_within(prediction_width(preds, dataset.db_group_size)) if ns is None else tuple(int(n) for n in ns)
     scores = score_ranking(preds, dataset.positives, ns, dataset.db_group_size, n_boot=conf.bootstrap, seed=conf.seed)
     loop = getattr(conf, "loop", None)
     best = np.where(preds[:, 0] >= 0, sims[:, 0], np.nan) if preds.shape[1] else np.full(len(preds), np.nan)
@@ -239,7 +241,7 @@ def compare_runs(
     check_same_queries(a, b)
     width = min(a.width, b.width)
     ns = ns_within(width) if ns is None else ns
-    check_ns_within(width, ns)
+    check_ns_within(width, ns, max(a.db_group_size, b.db_group_size))
     ra = first_correct_rank(a.predictions, a.positives, a.db_group_size)
     rb = first_correct_rank(b.predictions, b.positives, b.db_group_size)
     recall_a, recall_b = recall_from_ranks(ra, ns), recall_from_ranks(rb, ns)

@@ -160,6 +160,9 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
     def metadata(metadata: Annotated[str | None, Form()] = None) -> dict:
         """Change the metadata of images in the map: ``metadata`` a JSON list of objects, each
         with a ``name`` and the fields to set (null clears one), all or none."""
+        if metadata is None:  # a JSON body instead of the form was "not valid JSON (Expecting value ...)"
+            raise ServiceError(422, "metadata", "metadata: missing; send it as the multipart form field 'metadata' "
+                               "(a JSON list of objects, each with a name and the fields to set), not as the body")
         try:
             records = parse_metadata_updates(metadata)
             changed = m.set_metadata(records)

@@ -83,8 +83,10 @@ class ClusterConfig:
 
     def key_fields(self) -> dict:
         """The settings that identify a cached vocabulary (``per_image`` only when set, so keys
-        made before it existed still match)."""
+        made before it existed still match; not ``batch_size``, which batches the same features:
+        a resumed ``extract --batch-size 4`` was refused its own vocabulary)."""
         fields = dict(vars(self))
+        del fields["batch_size"]
         if fields["per_image"] is None:
             del fields["per_image"]
         return fields
@@ -308,7 +310,7 @@ def build_vocabulary(
     samples: list = [[] for _ in range(model.pool.num_levels)] if scale_specific else []
     was_training = model.training
     model.eval()
-    bar = tqdm(total=n_img, desc="vocabulary features", unit="img", disable=not progress, leave=False)
+    bar = tqdm(total=n_img, desc="vocabulary features", unit="img", disable=not progress or None, leave=False)
     with torch.inference_mode(), contextlib.closing(bar):  # closed on errors too
         for idx, levels in source([paths[i] for i in chosen]):
             if scale_specific:

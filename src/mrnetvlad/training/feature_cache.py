@@ -122,7 +122,7 @@ class PrefixCache:
         spec = PyramidSpec("stride", tuple(model.pyramid.factors[i] for i in todo)) if model.pyramid.mode == "stride" else None
         picks = list(range(len(todo))) if spec is not None else todo
         store: dict[str, torch.Tensor] = {}
-        bar = tqdm(total=len(self.paths), desc="prefix cache", unit="img", disable=not progress, leave=False)
+        bar = tqdm(total=len(self.paths), desc="prefix cache", unit="img", disable=not progress or None, leave=False)
         for idx, batch in iter_batches(self.paths, self.resize, batch_size):
             maps = model.encode_levels(batch, spec=spec, part="prefix", source=f"image {self.paths[idx[0]]}")
             if len(maps) < (len(todo) if spec is not None else len(all_keys)):

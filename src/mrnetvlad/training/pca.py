@@ -64,4 +64,4 @@ def append_pca(checkpoint: str | Path, model: MRNetVLAD, out: str | Path | None 
     """Write ``checkpoint`` (every extra entry kept) with ``model``'s PCA layers added."""
     data = read_checkpoint(checkpoint)
     extras = {k: v for k, v in data.items() if k not in ("format", "version", "config", "state_dict", "whitening")}
-    return save_checkpoint(model, out or checkpoint, keep_mode=out is None, **extras)  # in place: its own mode
+    return save_checkpoint(model, out or checkpoint, **extras)  # in place: it keeps its own mode

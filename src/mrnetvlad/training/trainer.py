@@ -292,7 +292,7 @@ class Trainer:
             order = order[: conf.queries_per_epoch]
         losses, skipped = [], 0
         bar = tqdm(total=len(order), desc=f"epoch {self.epoch + 1}", unit="q",
-                   disable=not (self.progress and self.rank == 0), leave=False)
+                   disable=not (self.progress and self.rank == 0) or None, leave=False)
         for start in range(0, len(order), conf.cache_refresh):
             chunk = order[start : start + conf.cache_refresh]
             q_feats, db_feats = self.refresh()

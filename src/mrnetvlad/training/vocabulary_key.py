@@ -65,11 +65,20 @@ def cache_key(model, paths: Sequence[Path], conf) -> str:
 
 
 def _fields(key: str) -> dict | None:
+    """A key's fields, the clustering settings as ``cluster.NAME`` (``batch_size``, in the keys of
+    earlier releases, left out: it never changed the vocabulary)."""
     try:
         data = json.loads(key)
     except ValueError:
         return None
-    return data if isinstance(data, dict) else None
+    if not isinstance(data, dict):
+        return None
+    conf = data.pop("conf", None)
+    if isinstance(conf, dict):
+        data.update({f"cluster.{k}": v for k, v in conf.items() if k != "batch_size"})
+    elif conf is not None:
+        data["conf"] = conf
+    return data
 
 
 def same_key(stored: str, key: str) -> bool:
