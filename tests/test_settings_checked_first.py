@@ -89,7 +89,7 @@ COUNTS = [  # (settings, the one line)
     ({"batch_size": 0}, "batch_size: expected >= 1, got 0"),  # was: a traceback (range step 0)
     ({"seed": -1}, "seed: expected >= 0, got -1"),  # was: numpy's traceback
     ({"cluster": {"seed": -1}}, "cluster.seed: expected >= 0, got -1"),
-    ({"radius": -1}, "radius: expected > 0"),
+    ({"radius": -1}, "radius: expected >= 0"),
     ({"radius": 2.5, "tolerance": None}, "tolerance is in frames; expected an integer, got 2.5"),  # was: cut to 2
     ({"radius": 3}, "sets the tolerance (0 frames), so --radius 3 is not used"),  # was: dropped
 ]
