@@ -579,5 +579,5 @@ CASES: list[Case] = [
     Case("yaml-key-twice", "YAML config with a key given twice (the later one ran)", _yaml_twice,
          ("train.yaml", "'num_clusters' given twice (line 3)")),
     Case("rerank-k-over-top-k", "evaluate --rerank patches:k=3 with --top-k 2 (re-ranked 2, silently)",
-         _rerank_over_top_k, ("--rerank k=3", "--top-k", "raise --top-k to 3")),
+         _rerank_over_top_k, ("--rerank k=3", "the 2 predictions kept", "raise --top-k")),
 ]

@@ -132,31 +132,39 @@ def test_stale_parts_of_a_changed_folder_are_redone(tmp_path: Path) -> None:
 @pytest.mark.parametrize("name", ["f[1].h5", "x" * 220 + ".h5"])
 def test_a_write_removes_the_temporary_files_killed_writers_left(tmp_path: Path, name: str) -> None:
     """The next write of an output removes a killed writer's temporary file (SIGKILL skips its
-    cleanup: a killed export left 59 MB), also for a name with glob characters and one long enough
-    to get a shortened temporary name, and never a running writer's or another output's."""
+    cleanup: a killed export left 59 MB) and an earlier release's old one, also for a name with
+    glob characters and one long enough to get a shortened temporary name; never a running
+    writer's, another PID namespace's (its PIDs are not this one's) or another output's."""
     import subprocess
     import sys
 
-    from mrnetvlad.io import _HOST, _short_name, atomic_write_text
+    from mrnetvlad.io import _TAG, STALE_UNTAGGED_SECONDS, _short_name, atomic_write_text
     from mrnetvlad.io.feature_parts import PartWriter
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True, check=True).stdout.strip()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
 
-    def temp(target: Path, pid: str) -> Path:
-        return tmp_path / f".{_short_name(target)}.{_HOST}-{pid}.abcd1234.h5.tmp"
+    def temp(target: Path, writer: str) -> Path:
+        return tmp_path / f".{_short_name(target)}.{writer}abcd1234.h5.tmp"
 
     out = tmp_path / name
-    stale, running, other = temp(out, dead), temp(out, "1"), temp(tmp_path / ("b" + name), dead)
-    for p in (stale, running, other):
-        p.write_bytes(b"left")
-    writer = PartWriter(out, {"a": 1})
-    writer.write(0, ["a.png"], np.zeros((1, 4), np.float32))
-    assert writer.finalise(1) == 1
-    assert not stale.exists() and running.exists() and other.exists() and out.is_file()
-    stale.write_bytes(b"left")
-    atomic_write_text(tmp_path / ("b" + name), "x")  # any atomic write: here the other output's
-    assert stale.exists() and not other.exists() and running.exists()
+    stale, old_release, recent = temp(out, f"{_TAG}-{dead}."), temp(out, ""), tmp_path / f".{_short_name(out)}.wxyz9876.h5.tmp"
+    kept = [temp(out, f"{_TAG}-{live.pid}."), temp(out, f"{'0' if _TAG[0] != '0' else '1'}{_TAG[1:]}-{dead}."), recent,
+            temp(tmp_path / ("b" + name), f"{_TAG}-{dead}.")]
+    try:
+        for p in (stale, old_release, *kept):
+            p.write_bytes(b"left")
+        os.utime(old_release, (0, time.time() - STALE_UNTAGGED_SECONDS - 60))
+        writer = PartWriter(out, {"a": 1})
+        writer.write(0, ["a.png"], np.zeros((1, 4), np.float32))
+        assert writer.finalise(1) == 1 and out.is_file()
+        assert not stale.exists() and not old_release.exists() and all(p.exists() for p in kept), kept
+        atomic_write_text(tmp_path / ("b" + name), "x")  # any atomic write: here the other output's
+        assert not kept[-1].exists() and all(p.exists() for p in kept[:-1])
+    finally:
+        live.kill()
+        live.wait()
 
 
 def test_checkpoint_write_interrupted_keeps_previous(tmp_path: Path, monkeypatch) -> None:

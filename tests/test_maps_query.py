@@ -145,6 +145,15 @@ def test_sequence_threshold_is_stored_per_settings(frames, tmp_path: Path, capsy
     assert verify_map(m_dir)["ok"]
 
 
+def test_a_clipped_window_is_recorded_as_it_ran(frames, tmp_path: Path) -> None:
+    q = frames["root"] / "q"
+    wide = query_json(frames["map"], q, tmp_path / "w.json", "--sequence", "3", "--seq-window", "50")
+    fit = query_json(frames["map"], q, tmp_path / "f.json", "--sequence", "3", "--seq-window", "11")
+    assert (wide["sequence"]["window"], wide["sequence"]["window_asked"]) == (11, 50)  # 12 frames: 11 each side
+    assert fit["sequence"]["window"] == 11 and "window_asked" not in fit["sequence"]
+    assert [r["matches"] for r in wide["queries"]] == [r["matches"] for r in fit["queries"]]
+
+
 def test_frame_order_of_build_and_add_and_the_out_of_order_warning(frames, tmp_path: Path, caplog) -> None:
     import logging
     import shutil

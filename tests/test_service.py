@@ -215,13 +215,21 @@ def test_query_names_apart_and_map_state_errors_as_json(served, tmp_path: Path) 
             assert err.value.status == 503 and err.value.field is None and "meta.sqlite" in err.value.error
         # the map rebuilt or copied anew at its path: the service answered from the old one, and its
         # /add wrote the old model's descriptors into the new map
-        shutil.rmtree(empty)
-        shutil.copytree(served["map"], empty)
-        before = digest(empty)
-        for call in (client.health, lambda: client.add([("n.png", img)]), lambda: client.query([("q.png", img)])):
-            with pytest.raises(ServiceError) as err:
-                call()
-            assert err.value.status == 503 and "was replaced since it was opened" in err.value.error
-        assert digest(empty) == before
+        rebuilt = tmp_path / "rebuilt"  # the same images and model, another build
+        assert main(["map", "build", str(served["root"] / "refs"), "--out", str(rebuilt), "--checkpoint",
+                     str(served["root"] / "tiny.pth"), "--resize", "64x48"]) == 0
+        for how in ("copied over its files", "removed and copied anew"):
+            if how == "copied over its files":  # meta.sqlite keeps its inode: the manifest tells
+                for f in rebuilt.iterdir():
+                    shutil.copyfile(f, empty / f.name)
+            else:
+                shutil.rmtree(empty)
+                shutil.copytree(served["map"], empty)
+            before = digest(empty)
+            for call in (client.health, lambda: client.add([("n.png", img)]), lambda: client.query([("q.png", img)])):
+                with pytest.raises(ServiceError) as err:
+                    call()
+                assert err.value.status == 503 and "was replaced since it was opened" in err.value.error, how
+            assert digest(empty) == before
     with pytest.raises(MRNetVLADError, match="quotes, backslashes or control characters"):
         c.add([('x.png"; name="top_k', img)])  # rewrote the form: 400 "no image uploaded"

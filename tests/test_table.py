@@ -27,6 +27,13 @@ def test_markdown_marks_best_and_second():
     cells["e"] = {lb: {**c, "descriptor_dim": 8 if lb != "C" else 5} for lb, c in cells["d"].items()}
     md = format_markdown(cells, TableConfig(datasets=["d", "e"]), ["A", "B", "C"])
     assert "| A | 8 |" in md and "| C | 8 / 5 |" in md
+    cells["f"] = {"C": {**cells["e"]["C"], "descriptor_dim": 3}}  # A and B not run on f: its place says so
+    md = format_markdown(cells, TableConfig(datasets=["d", "e", "f"]), ["A", "B", "C"])
+    assert "| A | 8 |" in md and "| C | 8 / 5 / 3 |" in md
+    cells["f"] = {"B": cells["d"]["B"]}
+    cells["d"].pop("B")
+    assert "| B | – / 8 / 8 |" not in (md := format_markdown(cells, TableConfig(datasets=["d", "e", "f"]), ["A", "B", "C"]))
+    assert "| B | 8 |" in md
 
 
 @pytest.mark.realdata

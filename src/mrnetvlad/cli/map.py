@@ -53,7 +53,8 @@ def register(sub) -> None:
     b.add_argument("--patches", nargs="?", const="", default=None, metavar="KEY=VALUE,...",
                    help="also store patch descriptors for `map query --rerank` (keys: sizes, strides, levels, dim, "
                    "whiten, pca_samples, pca_images; the patch PCA is fitted on the map's images)")
-    _frame_order_arg(b, "the order the images are stored in, which --sequence matches along")
+    _frame_order_arg(b, "the order the images are stored in, which --sequence matches along (and, without "
+                        "--checkpoint, the order k-means samples them in: another order fits another vocabulary)")
     add_config_args(b, MapBuildConfig, "map-build")
     b.set_defaults(func=run_build)
 

@@ -19,6 +19,7 @@ import re
 import socket
 import stat
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -69,6 +70,8 @@ def write_target(path: Path, what: str = "output") -> Path:
     if kind:
         raise MRNetVLADError(f"{what} {path}: is {kind}, not a regular file; give a file name (atomic writes "
                              "replace the file they write)")
+    if path.is_dir():  # the rename failed after the work, with a traceback
+        raise MRNetVLADError(f"{what} {path}: is a folder, expected a file name")
     return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
@@ -99,8 +102,18 @@ def check_distinct_outputs(outputs: dict[str, Path | None]) -> None:
         seen[real] = flag
 
 
-#: Which machine wrote a temporary file (a folder on a network file system is shared by hosts)
-_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:6]
+def _writer_tag() -> str:
+    """Which host and PID namespace a temporary file's PID belongs to (a folder may be shared by
+    hosts, or by containers of one host whose PIDs are numbered apart)."""
+    try:
+        ns = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        ns = ""
+    return hashlib.sha256(f"{socket.gethostname()}\0{ns}".encode()).hexdigest()[:6]
+
+
+_TAG = _writer_tag()
+STALE_UNTAGGED_SECONDS = 3600  # an earlier release's temporary file (no PID in its name) is stale after this
 
 
 def _short_name(path: Path) -> str:
@@ -109,10 +122,10 @@ def _short_name(path: Path) -> str:
 
 
 def temp_prefix(path: Path) -> str:
-    """How :func:`atomic_path`'s temporary files for ``path`` begin: ``.NAME.HOST-PID.`` (8 random
-    characters and the suffix follow), so that a later write can tell a killed writer's from a
+    """How :func:`atomic_path`'s temporary files for ``path`` begin: ``.NAME.TAG-PID.`` (8 random
+    characters and the suffix follow), so that a later write tells a killed writer's from a
     running one's (:func:`remove_stale_temps`)."""
-    return f".{_short_name(path)}.{_HOST}-{os.getpid()}."
+    return f".{_short_name(path)}.{_TAG}-{os.getpid()}."
 
 
 def _alive(pid: int) -> bool:
@@ -126,14 +139,24 @@ def _alive(pid: int) -> bool:
 
 
 def remove_stale_temps(path: Path) -> None:
-    """Remove the temporary files of earlier writes of ``path`` on this host whose process is gone
-    (a SIGKILL skips their cleanup: a killed export left its 59 MB graph beside the next)."""
+    """Remove the temporary files earlier writes of ``path`` left when killed (SIGKILL skips their
+    cleanup: a killed export left its 59 MB graph beside the next): those of this host and PID
+    namespace whose process is gone, and an earlier release's (no PID in the name) not written to
+    for :data:`STALE_UNTAGGED_SECONDS`. Another host's or container's are left to it."""
     base = f".{_short_name(path)}."
-    own = re.compile(re.escape(base + _HOST) + r"-(\d+)\.[^.]{8}")
+    tagged = re.compile(re.escape(base) + r"(?P<tag>[0-9a-f]{6})-(?P<pid>\d+)\.[a-z0-9_]{8}")
+    untagged = re.compile(re.escape(base) + r"[a-z0-9_]{8}(\.|$)")
+    now = time.time()
     with contextlib.suppress(OSError):
         for entry in os.scandir(path.parent):
-            found = own.match(entry.name) if entry.name.startswith(base) else None
-            if found and int(found[1]) != os.getpid() and not _alive(int(found[1])):
+            if not entry.name.startswith(base) or not entry.is_file(follow_symlinks=False):
+                continue
+            found = tagged.match(entry.name)
+            if found:
+                stale = found["tag"] == _TAG and int(found["pid"]) != os.getpid() and not _alive(int(found["pid"]))
+            else:
+                stale = bool(untagged.match(entry.name)) and now - entry.stat().st_mtime > STALE_UNTAGGED_SECONDS
+            if stale:
                 with contextlib.suppress(OSError):
                     os.unlink(entry.path)
 
@@ -199,9 +222,14 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def json_text(data: Any) -> str:
+    """``data`` as the JSON text :func:`write_json` writes (indent 2, keys in insertion order)."""
+    return json.dumps(data, indent=2, default=_json_default) + "\n"
+
+
 def write_json(path: str | Path, data: Any) -> Path:
     """Write JSON atomically (indent 2, keys in insertion order)."""
-    return atomic_write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n")
+    return atomic_write_text(path, json_text(data))
 
 
 TRUST_HINT = "a pickle of another project you trust converts with `mrnetvlad convert --trust-checkpoint`"

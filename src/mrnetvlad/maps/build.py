@@ -14,6 +14,7 @@ import os
 import shutil
 import tempfile
 import time
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -179,6 +180,7 @@ def _write_parts(root: Path, model, variant, names, descriptors, metadata, index
         "image_root": str(Path(image_root).resolve()) if image_root else None,
         "shard": shard,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "build": uuid.uuid4().hex,  # which build: a rebuild at the same path within the second is another map
         "mrnetvlad": __version__,
         **({"patches": patch_entry} if patch_entry else {}),
     }

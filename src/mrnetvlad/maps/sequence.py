@@ -34,6 +34,7 @@ from mrnetvlad.evaluation.sequence import (
     check_sequence_settings,
     get_sequence_method,
     match_last_frames,
+    window_used,
 )
 from mrnetvlad.io.names import first_out_of_name_order
 from mrnetvlad.maps.map import Map
@@ -187,6 +188,9 @@ def sequence_match(m: Map, descriptors: np.ndarray, names: Sequence[str], settin
             results.append({"name": names[j], "frames": frames, "matches": matches, "accepted": accepted})
     entry = {**s.key(), "map_order": order,
              "sequences": len(groups), "searched_sequences": len(searched), "threshold": threshold}
+    if entry["window"] is not None:  # as evaluate records it: the window that ran (each sequence clips it)
+        used = window_used(s.window, max(len(g) for g in searched))
+        entry.update(window=used, **({"window_asked": s.window} if used != s.window else {}))
     return results, entry
 
 

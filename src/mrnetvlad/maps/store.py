@@ -18,6 +18,7 @@ leaves the previous state complete and the next writer drops the uncommitted tai
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -85,14 +86,17 @@ SCHEMA = (
 )
 
 
-def identity(root: Path) -> tuple[int, int]:
-    """Which map database ``root`` holds now: its file's (device, inode). A map rebuilt or copied
-    to the same path has another; commits, adds and removes keep it (SQLite writes in place)."""
+def identity(root: Path) -> tuple[int, int, str]:
+    """Which map ``root`` holds now: its database file's (device, inode) and a digest of its
+    manifest (written once, by the build: its model, its creation time and build id). A map
+    rebuilt, moved or copied to the same path, even over the old one's files, differs in one;
+    commits, adds and removes keep both (SQLite writes in place)."""
     try:
         st = os.stat(Path(root) / DATABASE)
-    except OSError:
-        raise Unavailable(f"map {root}: has no {DATABASE}") from None
-    return st.st_dev, st.st_ino
+        manifest = (Path(root) / MANIFEST).read_bytes()
+    except OSError as err:
+        raise Unavailable(f"map {root}: has no {Path(err.filename or DATABASE).name}") from None
+    return st.st_dev, st.st_ino, hashlib.sha256(manifest).hexdigest()
 
 
 def connect(root: Path, create: bool = False) -> sqlite3.Connection:

@@ -93,8 +93,6 @@ class EvaluateConfig(ModelSettings):
         twice = first_repeat(self.variants)
         if twice is not None:  # with --features, `--variant BR --variant BR` was "not used"
             raise MRNetVLADError(f"variants: {twice} given twice")
-        if self.rerank:
-            check_k_within(self.rerank, self.top_k)
 
 
 default_conf = to_dict(EvaluateConfig())
@@ -272,6 +270,8 @@ def main(conf: EvaluateConfig | dict, json_path: Path | None = None, progress: b
     reranker = make_reranker(conf, json_path, progress) if conf.rerank else None
     dataset = load_dataset(conf.dataset, radius=conf.radius)
     check_loop_closure(conf.loop, dataset)
+    if conf.rerank:  # k counts the entries kept: top_k x db_group_size (Tokyo's 12 crops per place)
+        check_k_within(conf.rerank, conf.top_k * dataset.db_group_size)
     read = [*dataset.queries, *dataset.database, *dataset.meta.get("files", []),
             *(str(conf.features).split(",") if conf.features else [])]
     for out, flag in ((json_path, "--json"), (conf.loop.save_similarity, "--save-similarity")):

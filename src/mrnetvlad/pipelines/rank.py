@@ -28,9 +28,9 @@ from mrnetvlad.config import check_at_least, check_variant, from_dict, parse_res
 from mrnetvlad.data.images import list_images
 from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path, check_writable_dir, write_json
+from mrnetvlad.io import atomic_path, check_writable_dir, json_text, write_target
 from mrnetvlad.io.names import common_folder, relative_names
-from mrnetvlad.io.pairs import check_pair_names, write_pairs
+from mrnetvlad.io.pairs import check_pair_names, format_pairs
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.pipelines.common import (
     ModelSettings,
@@ -102,6 +102,8 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     q_paths = _outside(list_images(queries_dir, "query folder", recursive=True), out, "query folder", queries_dir)
     db_paths = _outside(list_images(database_dir, "database folder", recursive=True), out, "database folder", database_dir)
     check_writable_dir(out / "predictions.json", "rank output")
+    for name in ("predictions.json", "pairs.txt", "matches.png"):  # a folder in the way, before any work
+        write_target(out / name, "rank output")
     root = common_folder([*q_paths, *db_paths])
     q_names, db_names = relative_names(q_paths, root), relative_names(db_paths, root)
     check_pair_names([*q_names, *db_names], "hloc")  # its pairs.txt: refused after k-means and every image before
@@ -137,11 +139,11 @@ def main(conf: RankConfig | dict | None, queries_dir: Path, database_dir: Path, 
     with contextlib.ExitStack() as outputs:
         doc_tmp = outputs.enter_context(atomic_path(out / "predictions.json", ".json"))
         pairs_tmp = outputs.enter_context(atomic_path(out / "pairs.txt", ".txt"))
-        write_pairs(pairs_tmp, ranking.rows, "hloc")
+        pairs_tmp.write_text(format_pairs(ranking.rows, "hloc"), encoding="utf-8")  # into the held temporary files
         if conf.grid_queries > 0:
             png_tmp = outputs.enter_context(atomic_path(out / "matches.png", ".png"))
             _draw_grid(q_paths, db_paths, q_names, db_names, ranking, png_tmp, conf.grid_queries, v)
-        write_json(doc_tmp, doc)
+        doc_tmp.write_text(json_text(doc), encoding="utf-8")
     log.info("rank: %d queries x %d database images, top-%d, model %s; wrote %s", len(q_names), len(db_names),
              ranking.index_info["k"], fingerprint, out)
     return doc

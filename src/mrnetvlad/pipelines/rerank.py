@@ -77,7 +77,8 @@ def rerank_run(dataset: Dataset, run: VariantRun, store: PatchStore, q_names: Se
     pr = None if run.pr is None else ranking_pr(scores.ranks, best, dataset.positives)
     new = dataclasses.replace(run, recalls=scores.recalls, intervals=scores.intervals, predictions=preds,
                               similarities=sims, pr=pr)
-    info = {"method": "patches", "settings": dataclasses.asdict(settings), "k": int(min(settings.k, preds.shape[1])),
+    k = int(min(settings.k, preds.shape[1]))  # what ran, in the settings too (they said the default 100)
+    info = {"method": "patches", "settings": {**dataclasses.asdict(settings), "k": k}, "k": k,
             "cell": store.cell, "seconds_per_query": round(per_query, 4), "patch_seconds": round(store.seconds, 2),
             "patches_per_image": round(float(np.mean([len(p) for p in store.patches.values()])), 1),
             "patch_bytes_per_image": round(store.bytes_per_image(), 1)}

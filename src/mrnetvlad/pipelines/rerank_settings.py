@@ -120,13 +120,13 @@ def parse_rerank(spec: str, sizes_known: bool = True) -> RerankSettings:
     return settings
 
 
-def check_k_within(spec: str, top_k: int) -> None:
-    """Refuse a ``k`` asked for over the ``top_k`` predictions ``evaluate`` keeps (it re-ranked
-    those, silently); the default ``k`` is held to them and recorded so."""
+def check_k_within(spec: str, kept: int) -> None:
+    """Refuse a ``k`` asked for over the ``kept`` predictions per query ``evaluate`` keeps (it
+    re-ranked those, silently); the default ``k`` is held to them and recorded so."""
     k = parse_rerank(spec).k
-    if "k" in _given(spec) and k > top_k:
-        raise MRNetVLADError(f"--rerank k={k}: more candidates than the {top_k} predictions kept per query (--top-k); "
-                             f"raise --top-k to {k} or lower k")
+    if "k" in _given(spec) and k > kept:
+        raise MRNetVLADError(f"--rerank k={k}: more candidates than the {kept} predictions kept per query (--top-k); "
+                             f"raise --top-k or lower k")
 
 
 def check_settings(s: RerankSettings, sizes_known: bool = True) -> None:

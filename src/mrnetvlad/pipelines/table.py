@@ -247,10 +247,11 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
     marks = {ds: {n: dict(zip(labels, _rank_marks([cells[ds].get(lb, {}).get("recalls", {}).get(n) for lb in labels])))
                   for n in ns} for ds in cells}
     for lb in labels:
-        dims = [str(cells[ds][lb]["descriptor_dim"]) for ds in cells if lb in cells[ds]]
+        dims = [str(cells[ds][lb]["descriptor_dim"]) if lb in cells[ds] else "–" for ds in cells]
         # one value where every dataset's is the same, else each in the datasets' order (DenseVLAD's
         # PCA dimension follows the database size: the second dataset's was shown as the first's)
-        row = [lb, dims[0] if len(set(dims)) == 1 else " / ".join(dims)]
+        known = {d for d in dims if d != "–"}
+        row = [lb, known.pop() if len(known) == 1 else " / ".join(dims)]
         for ds in cells:
             c = cells[ds].get(lb)
             if c is None:
