@@ -21,6 +21,7 @@ from mrnetvlad.models.backbones import (
 )
 from mrnetvlad.models.backbones.resnet import ResNet50
 from mrnetvlad.models.checkpoint import save_checkpoint
+from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 
 
@@ -147,6 +148,26 @@ def test_backbone_recipe(tmp_path):
         class Broken(Backbone):
             out_dim, stride, default_trainable = 4, 2, "all"
             trainable_groups = {"none": (), "all": ()}
+
+    # another class under a taken name was a silent replacement with the same fingerprint; one's own
+    # backbone's layers are part of its fingerprint (ReLU and Tanh, same weights, had one)
+    class Tanh(Toy):
+        def __init__(self) -> None:
+            super().__init__()
+            self.features[1] = nn.Tanh()
+
+    with pytest.raises(TypeError, match=r"register_backbone\('toy-test'\): the name is .*Toy's"):
+        register_backbone("toy-test")(Tanh)
+    with pytest.raises(TypeError, match=r"the name is mrnetvlad\.models\.backbones\.vgg16\.VGG16's"):
+        register_backbone("vgg16")(Tanh)
+    register_backbone("toy-tanh-test")(Tanh)
+    other = MRNetVLAD({"backbone": "toy-tanh-test", "num_clusters": 2, "scales": "1,2", "resize": None})
+    model.encoder.out_dim = 8
+    other.load_state_dict(model.state_dict())
+    assert model_fingerprint(other, "BR") != model_fingerprint(model, "BR")
+    other.encoder.features[0].bias.data.fill_(float("nan"))  # a NaN in one's own backbone: named, not passed on
+    with pytest.raises(MRNetVLADError, match="backbone toy-tanh-test: returned NaN or inf values"):
+        other.encoder(torch.rand(1, 3, 8, 8))
 
 
 def test_trainable_groups_freeze_the_rest():

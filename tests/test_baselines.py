@@ -332,3 +332,37 @@ def test_image_checks_and_rank() -> None:
     np.testing.assert_array_equal(idx, np.argsort(-full, axis=1)[:, :3])
     np.testing.assert_allclose(val, np.take_along_axis(full, idx, axis=1), rtol=1e-6)
     assert method.rank(q, d, k=50)[0].shape == (7, 11)
+
+
+def test_what_a_method_similarity_returns_is_checked() -> None:
+    """A similarity with a NaN column ranked anywhere (R@5 73.3 against 80.0, without a word), and
+    one a column short was an IndexError in rank that named no method."""
+    import dataclasses
+
+    from mrnetvlad.baselines.base import BaselineMethod
+
+    @dataclasses.dataclass
+    class Conf:
+        how: str = "nan"
+
+    class Odd(BaselineMethod):
+        name, config_class, uses_inner_product = "odd", Conf, False
+
+        def describe(self, images):
+            return np.eye(len(images), 3, dtype=np.float32)
+
+        @property
+        def dim(self) -> int:
+            return 3
+
+        def similarity(self, q, d):
+            s = q @ d.T
+            if self.conf.how == "nan":
+                s[:, 1] = np.nan
+            return s if self.conf.how == "nan" else s[:, :-1]
+
+    q = db = np.eye(3, dtype=np.float32)
+    with pytest.raises(MRNetVLADError, match="odd: similarity returned NaN or inf"):
+        Odd().rank(q, db, 2)
+    with pytest.raises(MRNetVLADError, match=r"odd: similarity returned shape \(3, 2\), expected \(3, 3\)"):
+        Odd({"how": "short"}).rank(q, db, 2)

@@ -70,6 +70,17 @@ def test_dataset_recipe(tmp_path, monkeypatch, request):
         load_dataset(f"toy:{places},extra")
     with pytest.raises(MRNetVLADError, match="no such file"):
         load_dataset(f"toy:{tmp_path / 'missing.txt'}")
+    with pytest.raises(MRNetVLADError, match="--radius 5 is not used"):  # it was recorded, and ignored
+        load_dataset(f"toy:{places}", radius=5)
+    from mrnetvlad.data.dataset import Dataset
+
+    def takes_radius(path: str, radius: float | None = None) -> Dataset:  # takes it, uses it not
+        return Dataset("t", [tmp_path / "img" / "q0.png"], [tmp_path / "img" / "d0.png"], [np.array([0])])
+
+    register_format("toyr", "toyr:FILE", takes_radius)
+    assert load_dataset(f"toyr:{places}").num_queries == 1
+    with pytest.raises(MRNetVLADError, match=r"reader made its ground truth with radius None .*--radius 5 is not used"):
+        load_dataset(f"toyr:{places}", radius=5)
     evaluate = next(a for a in build_parser()._actions if a.dest == "command").choices["evaluate"]
     assert "toy:FILE" in evaluate.format_help()
 
@@ -173,6 +184,9 @@ def test_index_recipe(tmp_path, monkeypatch, request):
         search(db, queries, 5, index="sq8", index_params={"bits": 5})
     with pytest.raises(MRNetVLADError, match=r"index 'sq8': unknown parameter\(s\) colour"):
         search(db, queries, 5, index="sq8", index_params={"colour": 1})
+    with pytest.raises(MRNetVLADError, match=r"index 'sq8': its plan \(SQ8\) sets none, so --index-param nprobe=4 "
+                                             "is not used"):  # it ran without, recorded as asked
+        search(db, queries, 5, index="sq8", index_params={"nprobe": 4})
     evaluate = next(a for a in build_parser()._actions if a.dest == "command").choices["evaluate"]
     assert "sq8 (scalar-quantised vectors" in " ".join(evaluate.format_help().split())
 

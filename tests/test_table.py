@@ -98,3 +98,28 @@ def test_table_refuses_before_any_method_runs(tmp_path, conf, msg):
     with pytest.raises(MRNetVLADError, match=msg):
         main(conf, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_the_cache_key_holds_the_implementation(request):
+    """A baseline registered again under its name (other class, other defaults) reused the old
+    one's cached descriptors and printed its numbers."""
+    import dataclasses
+
+    from mrnetvlad.baselines import BASELINES, register_method
+    from mrnetvlad.baselines.hog import HOGMethod
+    from mrnetvlad.pipelines.table import implementation
+
+    saved = dict(BASELINES)
+    request.addfinalizer(lambda: (BASELINES.clear(), BASELINES.update(saved)))
+    before = implementation("hog", None)
+    assert "HOGMethod" in before and implementation("mrnetvlad", None).endswith("vgg16:VGG16")
+
+    @dataclasses.dataclass
+    class Coarser(HOGMethod.config_class):
+        cell_size: int = 64
+
+    class MyHOG(HOGMethod):
+        config_class = Coarser
+
+    register_method("hog", MyHOG, "HOG")
+    assert implementation("hog", None) != before

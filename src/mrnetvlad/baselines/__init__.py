@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -136,6 +137,13 @@ def method_class(name: str) -> type[BaselineMethod]:
         module, _, attr = entry.target.partition(":")
         return getattr(importlib.import_module(module), attr)
     return entry.target
+
+
+def method_identity(name: str) -> str:
+    """Which implementation ``name`` is now: its class and default settings (a cache key part: a
+    method registered again under its name, other class or defaults, reused the old descriptors)."""
+    cls = method_class(name)
+    return f"{cls.__module__}:{cls.__qualname__}:{json.dumps(cls.default_conf, sort_keys=True, default=str)}"
 
 
 def method_arguments(name: str) -> dict[str, bool]:

@@ -229,8 +229,14 @@ class BaselineMethod(abc.ABC):
         if chunk_size < 1:
             raise MRNetVLADError(f"chunk_size: expected a positive integer, got {chunk_size}")
         for start in range(0, len(query_desc), chunk_size):
-            scores = self.similarity(query_desc[start : start + chunk_size], db_desc)
-            yield start, np.asarray(scores, dtype=np.float32)
+            scores = np.asarray(self.similarity(query_desc[start : start + chunk_size], db_desc), dtype=np.float32)
+            want = (min(chunk_size, len(query_desc) - start), len(db_desc))
+            if scores.shape != want:  # a column short was an IndexError in rank, naming no method
+                raise MRNetVLADError(f"{self.name}: similarity returned shape {scores.shape}, expected {want} "
+                                     "(queries, database)")
+            if not np.isfinite(scores).all():  # NaN sorted anywhere: R@5 73.3 against 80.0, without a word
+                raise MRNetVLADError(f"{self.name}: similarity returned NaN or inf values")
+            yield start, scores
 
     def rank(
         self, query_desc: np.ndarray, db_desc: np.ndarray, k: int, chunk_size: int = 256

@@ -150,6 +150,9 @@ def read_spec(kind: str, rest: str, radius: float | None = None, check_images: b
             f"dataset format '{kind}': its reader returned {type(dataset).__name__}, expected a Dataset"
         )
     dataset.validate()  # positives within the database, one row per query
+    if radius is not None and dataset.radius != radius:  # a reader taking radius= and not using it
+        raise UnusedSetting("radius", f"dataset format '{kind}''s reader made its ground truth with radius "
+                            f"{dataset.radius} (Dataset.radius)", f"--radius {radius:g}")
     return dataset
 
 

@@ -103,6 +103,10 @@ def model_fingerprint(model, variant: str | None = None) -> str:
 
     conf = asdict(model.config)
     settings = {k: conf.get(k) for k in DESCRIPTOR_FIELDS}
+    encoder = getattr(model, "encoder", None)
+    if encoder is not None and not type(encoder).__module__.startswith("mrnetvlad."):
+        # a backbone of one's own: its layers too (two classes of one name, ReLU and Tanh, had one fingerprint)
+        settings["backbone_layers"] = hashlib.sha256(repr(encoder).encode()).hexdigest()[:16]
     full = model.state_dict()
     state = {k: v for k, v in full.items() if not k.startswith("whitening.")}
     if variant is not None:

@@ -19,20 +19,24 @@ from pathlib import Path
 
 import numpy as np
 
+from mrnetvlad.baselines import method_identity
 from mrnetvlad.config import from_dict, to_dict
 from mrnetvlad.data.registry import load_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir
 from mrnetvlad.io.file_cache import files_digest
+from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
 from mrnetvlad.pipelines.methods import (
+    MODEL_METHODS,
     MethodOutput,
     check_method,
     ignored_settings,
     method_names,
     table_rows,
+    uses_encoder,
 )
 from mrnetvlad.pipelines.score import score_variant
 
@@ -105,6 +109,16 @@ def _cached_outputs(cache: Path, key: dict, compute) -> dict[str, MethodOutput]:
     return outs
 
 
+def implementation(method: str, backbone: str | None) -> str:
+    """The classes that describe ``method``'s cells: its baseline's (with its defaults) and the
+    backbone's where it runs the encoder."""
+    parts = [] if method in MODEL_METHODS else [method_identity(method)]
+    if method in MODEL_METHODS or uses_encoder(method):
+        cls = backbone_class(backbone or "vgg16")
+        parts.append(f"{cls.__module__}:{cls.__qualname__}")
+    return "|".join(parts)
+
+
 def method_config(conf: TableConfig, method: str, ds_name: str) -> EvaluateConfig:
     """The evaluation of ``method`` on dataset ``ds_name`` in the table: every variant of it the
     table has, and only the model settings the method uses (HOG runs no encoder, so one cache of
@@ -154,6 +168,8 @@ def main(conf: TableConfig | dict, out: Path, progress: bool = True) -> dict:
                    "images": files_digest([*dataset.queries, *dataset.database]),
                    "variants": ev.variants, "resize": ev.resize, "weights": ev.weights, "backbone": ev.backbone,
                    "precision": ev.precision, "checkpoint": ev.checkpoint, "seed": conf.seed,
+                   # which code: a baseline or backbone registered again under its name reused the old descriptors
+                   "implementation": implementation(method, ev.backbone),
                    # `auto` weights follow MRNETVLAD_WEIGHTS: cached descriptors of another encoder were reused
                    "weights_env": os.environ.get("MRNETVLAD_WEIGHTS") if ev.weights in (None, "", "auto") else None}
 

@@ -1,10 +1,8 @@
 """Nearest-neighbour search of query descriptors in a database with faiss.
 
-Exact search (``index="flat"``) is inner product on L2-normalised float32 vectors, i.e. cosine
-similarity, which for unit descriptors ranks exactly like Euclidean distance. The queries are
-searched in chunks of ``chunk_size`` rows and the database is read in blocks of at most 64 MiB,
-each converted to float32 on its own: a float16 descriptor file is never expanded whole, and no
-float64 matrix of the database is ever made.
+Exact search (``index="flat"``) is inner product on L2-normalised float32 vectors (cosine, which
+ranks unit descriptors as Euclidean distance does), queries in chunks of ``chunk_size`` rows, the
+database in float32 blocks of at most 64 MiB: a float16 file is never expanded whole.
 
 For databases too large for float32 in memory, or to search many times faster, ``index`` may
 name a compressed faiss index, always with the inner-product metric, trained on (a seeded sample
@@ -22,10 +20,9 @@ of) the database. Index types (:mod:`mrnetvlad.retrieval.indexes`) are registere
 * any faiss factory string (``"IVF1024,PQ64"``, ``"HNSW32"``, ...), used as given.
 
 The parameters used are returned by :func:`search_with_info` / :func:`resolve_index_config` (for
-the results); :func:`check_index` refuses an unusable index before any descriptor is made.
-
-``k`` larger than the database is clamped to its size (``num_database`` columns). Compressed indices
-may find fewer than ``k`` candidates: those slots hold index ``-1``, similarity ``-inf`` (not scored).
+the results); :func:`check_index` refuses an unusable index before any descriptor is made. ``k``
+is clamped to the database size; compressed indices may find fewer than ``k`` candidates: those
+slots hold index ``-1``, similarity ``-inf`` (not scored).
 """
 
 from __future__ import annotations
@@ -92,11 +89,8 @@ def parse_index_setting(text: str) -> tuple[str, int | float | str]:
 
 
 def parse_index_spec(spec: str) -> tuple[str, dict]:
-    """``"NAME[@KEY=VALUE;KEY=VALUE...]"`` as ``(name, index_params)``.
-
-    E.g. ``"ivfpq-refine@nprobe=48;refine=SQ8"``; ``;`` separates settings because faiss factory
-    strings contain commas.
-    """
+    """``"NAME[@KEY=VALUE;KEY=VALUE...]"`` as ``(name, index_params)``, e.g.
+    ``"ivfpq-refine@nprobe=48;refine=SQ8"`` (``;``: faiss factory strings contain commas)."""
     name, _, settings = spec.partition("@")
     if not name.strip():
         raise MRNetVLADError(f"index spec '{spec}': no index name before '@'")
@@ -133,9 +127,12 @@ def index_types() -> dict[str, str]:
     return {name: text.splitlines()[0] if text else "" for name, text in doc.items()}
 
 
-def _check_plan(plan: object, name: str) -> IndexPlan:
+def _check_plan(plan: object, name: str, asked: dict | None = None) -> IndexPlan:
     if not isinstance(plan, IndexPlan):
         raise MRNetVLADError(f"index '{name}': its index type returned {type(plan).__name__}, expected an IndexPlan")
+    dropped = [f"--index-param {k}={v}" for k, v in (asked or {}).items() if v is not None and getattr(plan, k) is None]
+    if dropped:  # an index type of one's own whose plan sets it not: recorded as asked, run without
+        raise UnusedSetting(f"index '{name}'", f"its plan ({plan.factory}) sets none", " ".join(dropped))
     if not isinstance(plan.factory, str) or not plan.factory.strip():
         raise MRNetVLADError(f"index '{name}': factory {plan.factory!r} is not a faiss factory string")
     n, k = plan.nprobe, plan.k_factor
@@ -165,7 +162,8 @@ def resolve_index_config(
     if index_type is None:  # a faiss factory string, used as given
         plan = _check_plan(IndexPlan(name, nprobe, k_factor), name)
     else:
-        plan = _check_plan(index_type(num_database, dim, params, nprobe=nprobe, k_factor=k_factor), name)
+        plan = _check_plan(index_type(num_database, dim, params, nprobe=nprobe, k_factor=k_factor), name,
+                           {"nprobe": nprobe, "k_factor": k_factor})
     factory, nprobe, k_factor = plan.factory, plan.nprobe, plan.k_factor
     if params:
         raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")

@@ -171,6 +171,9 @@ class Backbone(nn.Module):
             raise MRNetVLADError(
                 f"backbone {self.name}: returned shape {tuple(out.shape)}, expected (B, {self.out_dim}, h, w)"
             )
+        if not type(self).__module__.startswith("mrnetvlad.") and not torch.isfinite(out).all():
+            # one's own backbone's NaN reached k-means (a faiss traceback) or the descriptors (silently)
+            raise MRNetVLADError(f"backbone {self.name}: returned NaN or inf values")
         return out
 
     def prefix(self, x: torch.Tensor) -> torch.Tensor:
@@ -253,6 +256,13 @@ def register_backbone(name: str) -> Callable[[type[Backbone]], type[Backbone]]:
         if not (isinstance(cls, type) and issubclass(cls, Backbone)):
             raise TypeError(f"register_backbone({name!r}): {cls!r} is not a Backbone subclass")
         _check_class(cls)
+        if not cls.__module__.startswith(f"{__package__}."):  # the shipped ones first: their names are taken
+            _load_package_modules()
+        have = _REGISTRY.get(name)
+        if have is not None and (have.__module__, have.__qualname__) != (cls.__module__, cls.__qualname__):
+            # replaced silently, with the same fingerprint: a checkpoint of one described with the other
+            raise TypeError(f"register_backbone({name!r}): the name is {have.__module__}.{have.__qualname__}'s; "
+                            "give this backbone another name")
         cls.name = name
         _REGISTRY[name] = cls
         return cls
