@@ -165,6 +165,12 @@ def test_backbone_recipe(tmp_path):
     model.encoder.out_dim = 8
     other.load_state_dict(model.state_dict())
     assert model_fingerprint(other, "BR") != model_fingerprint(model, "BR")
+    class Misnamed(Toy):
+        trainable_groups = {"none": (), "all": ("0", "7")}  # trained nothing of layer 7, silently
+
+    register_backbone("toy-misnamed-test")(Misnamed)
+    with pytest.raises(TypeError, match="trainable group 'all' names '7', which is not a layer of features"):
+        Misnamed()
     other.encoder.features[0].bias.data.fill_(float("nan"))  # a NaN in one's own backbone: named, not passed on
     with pytest.raises(MRNetVLADError, match="backbone toy-tanh-test: returned NaN or inf values"):
         other.encoder(torch.rand(1, 3, 8, 8))

@@ -240,7 +240,7 @@ def _ours(conf: TableConfig, cells: dict) -> str:
     (``auto`` may resolve to random weights: MRNETVLAD_WEIGHTS=random)."""
     if conf.checkpoint:
         return f"checkpoint {Path(conf.checkpoint).name}"
-    net = {"resnet50": "ResNet-50"}.get(conf.backbone or "", "VGG-16")
+    net = {"resnet50": "ResNet-50", "vgg16": "VGG-16", "": "VGG-16"}.get(conf.backbone or "", conf.backbone)
     resolved = next((str(c["config"]["weights_resolved"]) for row in cells.values() for c in row.values()
                      if (c or {}).get("config", {}).get("weights_resolved")), "")
     source, _, path = resolved.partition(": ")

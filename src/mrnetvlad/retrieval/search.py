@@ -15,8 +15,7 @@ of) the database. Index types (:mod:`mrnetvlad.retrieval.indexes`) are registere
   (``refine="SQ8"``: 8-bit, half the memory, slightly coarser order). About 2.1 kB per 1024-D
   vector (4 kB as float32); on real descriptors padded to 200k distractors it is ~30x faster
   than exact search without losing Recall@1 (benchmark P5, ``docs/performance.md``).
-* ``"ivfpq"``: plain IVF-PQ with parameters picked from the database size and dimension (one
-  stage, 8-bit PQ codes: smaller, but its ranking drifts from the exact one).
+* ``"ivfpq"``: plain IVF-PQ sized from the database (8-bit PQ: smaller; its ranking drifts).
 * any faiss factory string (``"IVF1024,PQ64"``, ``"HNSW32"``, ...), used as given.
 
 The parameters used are returned by :func:`search_with_info` / :func:`resolve_index_config` (for
@@ -123,8 +122,8 @@ register_index(ivfpq, "ivfpq")
 
 def index_types() -> dict[str, str]:
     """Registered index names and their one-line help (aliases left out)."""
-    doc = {fn.index_names[0]: (fn.__doc__ or "").strip() for fn in dict.fromkeys(INDEX_TYPES.values())}
-    return {name: text.splitlines()[0] if text else "" for name, text in doc.items()}
+    return {fn.index_names[0]: ((fn.__doc__ or "").strip().splitlines() or [""])[0]
+            for fn in dict.fromkeys(INDEX_TYPES.values())}
 
 
 def _check_plan(plan: object, name: str, asked: dict | None = None) -> IndexPlan:
@@ -162,8 +161,11 @@ def resolve_index_config(
     if index_type is None:  # a faiss factory string, used as given
         plan = _check_plan(IndexPlan(name, nprobe, k_factor), name)
     else:
-        plan = _check_plan(index_type(num_database, dim, params, nprobe=nprobe, k_factor=k_factor), name,
-                           {"nprobe": nprobe, "k_factor": k_factor})
+        try:
+            plan = index_type(num_database, dim, params, nprobe=nprobe, k_factor=k_factor)
+        except (ValueError, TypeError) as err:  # an index type of one's own reading `bits=abc`: a traceback
+            raise MRNetVLADError(f"index '{name}': {err}") from None
+        plan = _check_plan(plan, name, {"nprobe": nprobe, "k_factor": k_factor})
     factory, nprobe, k_factor = plan.factory, plan.nprobe, plan.k_factor
     if params:
         raise MRNetVLADError(f"index '{name}': unknown parameter(s) {', '.join(sorted(params))}")

@@ -234,8 +234,19 @@ class Backbone(nn.Module):
         """Store the weights channels-last, the layout the model feeds them.
 
         Each conv call would otherwise reorder its NCHW kernel into its input's layout (59 MB per
-        pass over VGG-16, paid once per pyramid level); ``load_state_dict`` keeps the layout.
+        pass over VGG-16, paid once per pyramid level); ``load_state_dict`` keeps the layout. The
+        declared groups and split are checked against ``features`` here (a group naming no layer
+        trained nothing, silently).
         """
+        layers = {name for name, _ in self.features.named_children()}
+        for group, names in self.trainable_groups.items():
+            missing = [n for n in names if n not in layers]
+            if missing:
+                raise TypeError(f"backbone {self.name}: trainable group {group!r} names {missing[0]!r}, which is not "
+                                f"a layer of features ({', '.join(sorted(layers))})")
+        if not 0 <= int(self.prefix_split) <= len(self.features):
+            raise TypeError(f"backbone {self.name}: prefix_split {self.prefix_split} is past its {len(self.features)} "
+                            "layers")
         self.to(memory_format=torch.channels_last)
 
 
@@ -245,8 +256,8 @@ def _check_class(cls: type[Backbone]) -> None:
             raise TypeError(f"backbone {cls.__name__}: class attribute {attr!r} is missing")
     if not {"none", "all", cls.default_trainable} <= set(cls.trainable_groups):
         raise TypeError(f"backbone {cls.__name__}: trainable_groups needs 'none', 'all' and its default_trainable")
-    if int(cls.out_dim) < 1 or int(cls.stride) < 1:
-        raise TypeError(f"backbone {cls.__name__}: out_dim and stride must be positive")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (cls.out_dim, cls.stride)):
+        raise TypeError(f"backbone {cls.__name__}: out_dim and stride must be positive integers")
 
 
 def register_backbone(name: str) -> Callable[[type[Backbone]], type[Backbone]]:
