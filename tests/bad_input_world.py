@@ -1,7 +1,7 @@
 """What every row of the bad-input table shares: tiny images, a checkpoint, the row type.
 
 :func:`build_world` makes the files once per test session; :class:`Case` is one row
-(``tests/bad_input_rows.py`` holds the rows, ``tests/test_bad_inputs.py`` runs them).
+(``tests/bad_input_cases.py`` holds the rows, ``tests/test_bad_inputs.py`` runs them).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ line on stderr of the form ``mrnetvlad CMD: error: ...`` naming the file or fiel
 output file, no temporary file, no ``OUT.parts/`` folder). Working rows (non-image file skipped,
 RGBA / greyscale / palette / 16-bit PNG converted to RGB) check the descriptors instead.
 
-The rows are :data:`bad_input_rows.CASES`; ``scripts/bad_inputs_table.py`` runs them through
+The rows are :data:`bad_input_cases.CASES`; ``scripts/bad_inputs_table.py`` runs them through
 :func:`run_case` and prints ``docs/bad_inputs.md`` from the real messages.
 """
 
@@ -23,7 +23,8 @@ import h5py
 import numpy as np
 import pytest
 
-from bad_input_rows import CASES, scales_row
+from bad_input_cases import CASES
+from bad_input_rows import scales_row
 from bad_input_world import MODEL, SIZE, Case, World, build_world, save_png
 from mrnetvlad.cli.main import main
 

@@ -96,6 +96,12 @@ def test_onnx_export_matches_extract(tiny_checkpoint, tmp_path):
     assert got.shape == ref.shape and np.abs(got - ref).max() <= 1e-4
     got1 = session.run(None, {"images": batch[:1]})[0]
     assert np.abs(got1 - ref[:1]).max() <= 1e-4
+    # the graph says where it came from (a graph beside a refitted checkpoint looked fresh)
+    meta = session.get_modelmeta().custom_metadata_map
+    with h5py.File(tmp_path / "x.h5") as fh:
+        made = fh.attrs["mrnetvlad_fingerprint"]
+    assert meta["mrnetvlad.fingerprint.BR+MLR"] == made and meta["mrnetvlad.checkpoint"] == str(ckpt.resolve())
+    assert (meta["mrnetvlad.variant"], meta["mrnetvlad.size"]) == ("BR+MLR", "64x48") and "mrnetvlad.fingerprint.BR" in meta
 
 
 def test_export_refuses_what_it_cannot(tiny_checkpoint, tmp_path, capsys):

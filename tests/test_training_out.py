@@ -84,3 +84,17 @@ def test_resume_with_another_seed_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "(seed 3), so --seed 5 is not used" in err and "\n" not in err
     assert (tmp_path / "run" / "last.pth").read_bytes() == before
+
+
+def test_a_training_runs_results_are_read_as_results(tmp_path):
+    """`plot recall RUN/results.json` (training's test section) said "expected a results object"."""
+    from mrnetvlad.cli.main import main as cli
+    from mrnetvlad.evaluation.reader import load_all_results
+    from mrnetvlad.evaluation.writer import write_results
+
+    entry = {"recalls": {"1": 0.5, "5": 0.75}, "num_queries": 4, "intervals": {"1": [0.25, 0.75]}}
+    write_results(tmp_path / "results.json", {"test": {"BR": entry, "BR+MLR": {**entry, "recalls": {"1": 0.75}}}})
+    runs = load_all_results(tmp_path / "results.json")
+    assert [(r.label, r.recalls["1"]) for r in runs] == [("results BR", 0.5), ("results BR+MLR", 0.75)]
+    assert cli(["plot", "recall", f"{tmp_path / 'results.json'}#BR", "--out", str(tmp_path / "r.png")]) == 0
+    assert (tmp_path / "r.png").stat().st_size > 1000

@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from mrnetvlad.describe import describe_paths
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.whitening import fit_pca_whitening
@@ -129,11 +131,20 @@ def test_fit_pca_on_a_checkpoint_of_an_untrained_run(tmp_path):
     data = read_checkpoint(best)
     assert data["whitening"] == {"BR": [4 * 512, 3], "BR_MLR": [4 * 512, 3]}
     assert json.loads(data["train_config"]) == recorded  # the record survives the PCA append
+    from mrnetvlad.models.fingerprint import model_fingerprint
+
+    assert data["fingerprint"] == model_fingerprint(load_checkpoint(best))  # it kept the pre-PCA one
     # --frames picks rows of the recorded training dataset (it was once replaced by the recorded frames)
     from mrnetvlad.pipelines import fit_pca
 
     res = fit_pca.main({"frames": [0, 4], "dim": 2, "variants": ["BR"]}, best, tmp_path / "f.pth", progress=False)
     assert res["train_database"] == 4 and res["dataset"] == spec
+    # --out over another model (a trained checkpoint) was replaced silently; a re-run of the same is fine
+    fit_pca.main({"frames": [0, 4], "dim": 2, "variants": ["BR"]}, best, tmp_path / "f.pth", progress=False)
+    before = (tmp_path / "f.pth").read_bytes()
+    with pytest.raises(MRNetVLADError, match=r"--out .*f.pth: holds another model \(fingerprint"):
+        fit_pca.main({"frames": [0, 3], "dim": 2, "variants": ["BR"]}, best, tmp_path / "f.pth", progress=False)
+    assert (tmp_path / "f.pth").read_bytes() == before
     # --scales with no multi-resolution variant to fit is refused, nothing written
     assert cli(["fit-pca", "--checkpoint", str(best), "--variant", "BR", "--scales", "1,2", "--out",
                 str(tmp_path / "g.pth")]) == 2

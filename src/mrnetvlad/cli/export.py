@@ -16,7 +16,8 @@ def register(sub) -> None:
                    "ImageNet weights becomes one with `mrnetvlad cluster --checkpoint-out`)")
     p.add_argument("--format", choices=["onnx"], help="graph format")
     add_variant_arg(p)
-    p.add_argument("--resize", help="the graph's input size WxH")
+    p.add_argument("--resize", help="the graph's input size WxH (default: the size the checkpoint was made at, "
+                   "else %(default)s)")
     p.add_argument("--scales", help="pyramid for BR+MLR (default: the checkpoint's)")
     p.add_argument("--int8-calibration", metavar="DIR", help="also write an int8 graph calibrated on these images")
     p.add_argument("--calibration-images", type=int, help="how many calibration images to use")

@@ -54,7 +54,8 @@ def register(sub) -> None:
     c.add_argument("image", type=Path, help="the image")
     c.add_argument("--database", type=Path, default=None, help="image folder to fit a k-means vocabulary (no checkpoint)")
     c.add_argument("--out", type=output_file, required=True, help="PNG file to write")
-    add_model_args(c, resize_default="320x240", without=("batch_size", "seed"))  # one image; k-means has its own seed
+    # one image; k-means has its own seed; --resize: a checkpoint's own size, else 320x240 (run_clusters)
+    add_model_args(c, resize_default=None, without=("batch_size", "seed"))
     c.set_defaults(func=run_clusters)
 
     m = kinds.add_parser(
@@ -86,11 +87,14 @@ def run_resolution(args) -> int:
 
 
 def run_clusters(args) -> int:
+    from mrnetvlad.cli.common import checkpoint_resize
     from mrnetvlad.data.images import list_images
     from mrnetvlad.pipelines.figures import cluster_assignments
 
     database = list_images(args.database) if args.database else None
-    out = cluster_assignments(args.image, database, args.out, args.resize, args.scales, args.weights, args.checkpoint,
+    # as every command: a checkpoint is described at the size it was made at unless --resize says otherwise
+    resize = args.resize or (checkpoint_resize(args.checkpoint) if args.checkpoint else None) or "320x240"
+    out = cluster_assignments(args.image, database, args.out, resize, args.scales, args.weights, args.checkpoint,
                               backbone=args.backbone, precision=args.precision, skip_small_levels=args.skip_small_levels)
     print(f"wrote {out}")
     return 0

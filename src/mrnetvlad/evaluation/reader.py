@@ -272,7 +272,7 @@ def _read_doc(path: Path) -> dict:
             doc = json.loads(doc)
     except json.JSONDecodeError as err:
         raise MRNetVLADError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from err
-    if not isinstance(doc, dict) or not {"recalls", "variants", "cells"} & set(doc):
+    if not isinstance(doc, dict) or not ({"recalls", "variants", "cells"} & set(doc) or isinstance(doc.get("test"), dict)):
         raise MRNetVLADError(f"{path}: expected a results object with 'recalls'")
     return doc
 
@@ -295,10 +295,12 @@ def _version(path: Path, doc: dict) -> int | None:
 
 
 def _entries(doc: dict) -> dict[str, dict] | None:
-    """Named entries of a multi-run file (``variants``, or ``cells`` flattened to
-    ``DATASET/LABEL``); ``None`` for a one-run file."""
+    """Named entries of a multi-run file (``variants``, a training run's ``test``, or ``cells``
+    flattened to ``DATASET/LABEL``); ``None`` for a one-run file."""
     if isinstance(doc.get("variants"), dict):
         return doc["variants"]
+    if isinstance(doc.get("test"), dict) and "recalls" not in doc:  # a training run's results.json: its test
+        return doc["test"]
     if isinstance(doc.get("cells"), dict):
         return {f"{ds}/{label}": entry for ds, row in doc["cells"].items() if isinstance(row, dict)
                 for label, entry in row.items()}

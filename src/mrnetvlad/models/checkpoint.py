@@ -41,9 +41,26 @@ def checkpoint_dict(model: MRNetVLAD, **extra) -> dict:
         "config": to_dict(model.config),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "whitening": model.whitening_shapes(),
-        "fingerprint": model_fingerprint(model),
         **extra,
+        # last: the extras of a checkpoint rewritten with a new PCA (fit-pca, train) carried its old one
+        "fingerprint": model_fingerprint(model),
     }
+
+
+def check_replaceable(path: str | Path, model: MRNetVLAD, what: str) -> None:
+    """Refuse to write ``model`` over a file at ``path`` that holds another model (``convert`` and
+    ``fit-pca --out`` replaced a trained checkpoint, its optimiser and state, without a word); one
+    holding this very model (a re-run) may be written again."""
+    path = Path(path)
+    if not path.exists():
+        return
+    try:
+        held = read_checkpoint(path).get("fingerprint")
+    except MRNetVLADError:
+        held = None
+    if held != model_fingerprint(model):
+        what_is = f"another model (fingerprint {held})" if held else "something that is not a checkpoint of this model"
+        raise MRNetVLADError(f"{what} {path}: holds {what_is}; give another {what} or delete it first")
 
 
 _PLAIN = (str, int, float, bool, type(None))

@@ -25,7 +25,7 @@ from torch import nn
 
 from mrnetvlad.config import check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import iter_batches, list_images
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.io import atomic_path, check_not_input, check_writable_dir
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.int8 import (
@@ -73,8 +73,12 @@ class DescriptorGraph(nn.Module):
         return tuple(out[v] for v in self.variants)
 
 
-def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path, opset: int = 17) -> Path:
-    """Trace ``model``'s ``variant`` at ``size`` (width, height) into ``out`` (atomic)."""
+def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path, opset: int = 17,
+                source: str | None = None) -> Path:
+    """Trace ``model``'s ``variant`` at ``size`` (width, height) into ``out`` (atomic), recording
+    where it came from in the graph's metadata: ``mrnetvlad.fingerprint.VARIANT`` of each output,
+    ``variant``, ``size``, ``scales`` and ``checkpoint`` (``source``; a graph beside a checkpoint
+    refitted since could not be told from a fresh one)."""
     check_variant(variant)
     if variant == "BR+SPC":
         raise MRNetVLADError("variant: BR+SPC is not exported (688k-D descriptors); export BR or BR+MLR")
@@ -93,6 +97,15 @@ def export_onnx(model: MRNetVLAD, variant: str, size: tuple[int, int], out: Path
         torch.onnx.export(graph, (example,), str(tmp), input_names=[INPUT], output_names=outputs,
                           dynamic_axes={INPUT: {0: "batch"}, **{o: {0: "batch"} for o in outputs}}, opset_version=opset,
                           dynamo=False)
+        import onnx
+
+        graph_file = onnx.load(str(tmp))
+        meta = {**{f"mrnetvlad.fingerprint.{o}": model_fingerprint(model, o) for o in (variant, *outputs[1:])},
+                "mrnetvlad.variant": variant, "mrnetvlad.size": f"{size[0]}x{size[1]}",
+                "mrnetvlad.scales": str(model.config.scales), "mrnetvlad.checkpoint": source or ""}
+        for key, value in meta.items():
+            graph_file.metadata_props.add(key=key, value=value)
+        onnx.save(graph_file, str(tmp))
     return Path(out)
 
 
@@ -172,6 +185,11 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
     check_variant(conf.variant)
     if conf.calibration_images < 1:  # -5 calibrated on all but the last five
         raise MRNetVLADError(f"calibration_images: expected >= 1, got {conf.calibration_images}")
+    if conf.int8_calibration is None and conf.calibration_images != ExportConfig.calibration_images:
+        raise UnusedSetting("calibration_images", "no int8 graph is calibrated without --int8-calibration DIR",
+                            f"--calibration-images {conf.calibration_images}")
+    if conf.scales is not None and conf.variant != "BR+MLR":  # BR's graph has no pyramid
+        raise UnusedSetting("scales", f"the {conf.variant} graph describes one resolution", f"--scales {conf.scales}")
     size = parse_resize(conf.resize)
     if size is None:
         raise MRNetVLADError("resize: an exported graph has a fixed input size; give --resize WxH")
@@ -187,7 +205,7 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
     if conf.int8_calibration is not None:
         images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]
     model = make_model("auto", conf.checkpoint, conf.scales, conf.resize)
-    export_onnx(model, conf.variant, size, out, conf.opset)
+    export_onnx(model, conf.variant, size, out, conf.opset, source=os.path.abspath(conf.checkpoint))
     result = {"onnx": str(out), "variant": conf.variant, "size": list(size), "dim": model.descriptor_dim(conf.variant)}
     if images is not None:
         variants = (conf.variant, *EXTRA_OUTPUTS.get(conf.variant, ()))

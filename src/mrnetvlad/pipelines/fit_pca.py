@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from mrnetvlad.config import check_at_least, from_dict
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.io.locks import update_lock
-from mrnetvlad.models.checkpoint import read_checkpoint
+from mrnetvlad.models.checkpoint import check_replaceable, read_checkpoint
 from mrnetvlad.training.pca import append_pca, fit_pca
 
 
@@ -58,5 +59,7 @@ def main(conf: FitPCAConfig | dict | None, checkpoint: str | Path, out: str | Pa
     with update_lock(checkpoint, busy) if in_place else contextlib.nullcontext():
         model = load_checkpoint(checkpoint)
         dims = fit_pca(model, train_set.database, variants, dim, scales, None, batch_size, progress)
+        if out is not None and os.path.realpath(out) != os.path.realpath(checkpoint):
+            check_replaceable(out, model, "--out")  # in place is the checkpoint itself, rewritten with its PCA
         path = append_pca(checkpoint, model, out)
     return {"checkpoint": str(path), "dims": dims, "train_database": train_set.num_database, "dataset": dataset}

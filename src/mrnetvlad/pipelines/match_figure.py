@@ -44,8 +44,8 @@ def _entry(path: Path, variant: str | None) -> dict:
 def plot_matches(results: str | Path, out: str | Path, query: int = 0) -> Path:
     """Draw query ``query`` of a re-ranked results file and its top candidate; returns ``out``."""
     path, variant = split_variant(str(results))
+    run = load_results(str(results))  # first: its one-line errors (a missing file was a traceback)
     entry = _entry(path, variant)
-    run = load_results(str(results))
     if not 0 <= query < len(run.predictions):
         raise MRNetVLADError(f"--query {query}: the run has queries 0..{len(run.predictions) - 1}")
     info = entry["rerank"]

@@ -280,6 +280,8 @@ def plot_recall_files(
     """Recall@N curves of several results files (ours and/or the paper's) in one PNG."""
     if not paths:
         raise MRNetVLADError("plot recall: give at least one results file")
+    if max_n is not None and max_n < 1:  # drew an empty plot
+        raise MRNetVLADError(f"--max-n: expected >= 1, got {max_n}")
     runs: dict[str, dict[str, float]] = {}
     bands: dict[str, dict] = {}
     loaded = [r for p in paths for r in load_all_results(p, dataset_ground_truth)]

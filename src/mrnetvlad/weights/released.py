@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import torch
@@ -29,7 +30,7 @@ import torch
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import load_torch_file
 from mrnetvlad.models.checkpoint import FORMAT as CHECKPOINT_FORMAT
-from mrnetvlad.models.checkpoint import save_checkpoint
+from mrnetvlad.models.checkpoint import check_replaceable, save_checkpoint
 from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.models.whitening import PCAWhitening
@@ -143,5 +144,6 @@ def convert(src: str | Path, out: str | Path, wpca: str | Path | None = None, fl
     state = load_foreign(src, trust)
     pca = load_foreign(wpca, trust) if wpca is not None else None
     model = convert_state(state, pca, scales or scales_from_flags(flags), str(src), resize)
-    save_checkpoint(model, out, meta={"converted_from": str(src), "wpca": str(wpca) if wpca else ""})
+    check_replaceable(out, model, "--out")
+    save_checkpoint(model, out, meta={"converted_from": os.path.abspath(src), "wpca": os.path.abspath(wpca) if wpca else ""})
     return model
