@@ -145,7 +145,8 @@ def remove_stale_temps(path: Path) -> None:
     for :data:`STALE_UNTAGGED_SECONDS`. Another host's or container's are left to it."""
     base = f".{_short_name(path)}."
     tagged = re.compile(re.escape(base) + r"(?P<tag>[0-9a-f]{6})-(?P<pid>\d+)\.[a-z0-9_]{8}")
-    untagged = re.compile(re.escape(base) + r"[a-z0-9_]{8}(\.|$)")
+    # an earlier release's: 8 random characters and a suffix (.tmp, .h5.tmp) only, not another output's name
+    untagged = re.compile(re.escape(base) + r"[a-z0-9_]{8}(\.[a-z0-9]+){0,2}$")
     now = time.time()
     with contextlib.suppress(OSError):
         for entry in os.scandir(path.parent):
