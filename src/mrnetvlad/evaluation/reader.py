@@ -155,14 +155,14 @@ def load_predictions(path: str | Path, sha256: str | None = None, results: Path 
     try:
         raw = path.read_bytes()
         if sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
-            kept = _previous_bytes(path, sha256)
-            if kept is not None:  # a re-run was killed before its results: this run's predictions are kept
-                log.warning("predictions file %s: replaced by a re-run that did not finish; reading the copy %s "
-                            "kept of the one %s names", path, previous_copy(path).name, results)
-                raw = kept
-        if sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
-            raise MRNetVLADError(f"predictions file {path}: is not the one {results} was written with (its SHA-256 "
-                                 "differs: another run's, or a second run wrote it meanwhile); run evaluate again")
+            raw = _previous_bytes(path, sha256)  # checked against sha256 there: hashed once either way
+            if raw is None:
+                raise MRNetVLADError(f"predictions file {path}: is not the one {results} was written with (its "
+                                     "SHA-256 differs: another run's, or a second run wrote it meanwhile); run "
+                                     "evaluate again")
+            # a re-run was killed before its results: this run's predictions are kept
+            log.warning("predictions file %s: replaced by a re-run that did not finish; reading the copy %s "
+                        "kept of the one %s names", path, previous_copy(path).name, results)
         with np.load(io.BytesIO(raw), allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError as err:

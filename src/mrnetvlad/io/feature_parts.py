@@ -140,7 +140,7 @@ class PartWriter:
             elif self.out.is_file():
                 shutil.copyfile(self.out, tmp)
             with h5py.File(tmp, "a") as fh:
-                fh.attrs[CONFIG_ATTR] = json.dumps(self.config, sort_keys=True)
+                fh.attrs[CONFIG_ATTR] = self._config_text()
                 if self.fingerprint is not None:
                     fh.attrs[FINGERPRINT_ATTR] = self.fingerprint
                 for b in range(num_batches):
@@ -161,6 +161,8 @@ class PartWriter:
         shutil.rmtree(self.dir, ignore_errors=True)
         return written
 
+    def _config_text(self) -> str:
+        return json.dumps(self.config, sort_keys=True)  # as the file's attribute holds it
 
     def _up_to_date(self, num_batches: int) -> bool:
         """Whether ``out`` exists with this run's configuration and fingerprint and no part is to add."""
@@ -168,7 +170,7 @@ class PartWriter:
             return False
         try:
             with h5py.File(self.out, "r") as fh:
-                return (fh.attrs.get(CONFIG_ATTR) == json.dumps(self.config, sort_keys=True)
+                return (fh.attrs.get(CONFIG_ATTR) == self._config_text()
                         and (self.fingerprint is None or fh.attrs.get(FINGERPRINT_ATTR) == self.fingerprint))
         except OSError:
             return False

@@ -41,10 +41,11 @@ from mrnetvlad.maps.map import Map
 from mrnetvlad.maps.metadata import public_fields
 from mrnetvlad.retrieval.search import normalize_chunk
 
+log = logging.getLogger(__name__)
+
 #: The largest (L x map images) float32 similarity rows one query's sequence search holds
 #: (2^24 cells: 64 MiB; the search makes a few arrays of that size).
 MAX_SEQUENCE_CELLS = 2**24
-log = logging.getLogger(__name__)
 STATE_KEY = "sequence_thresholds"
 
 
@@ -107,16 +108,20 @@ def map_frames(m: Map) -> tuple[list[np.ndarray], str]:
     return out, "sequence,frame" if have else "insertion"
 
 
-_said: set[tuple[str, tuple[str, str]]] = set()
+_said: set[tuple[str, tuple[str, str]]] = set()  # once per map and process: the service matches per request
+_looked_at: set[tuple[str, int]] = set()  # (map, generation): its names are sorted again only once it changed
 
 
 def say_out_of_name_order(m: Map, rows: Sequence[dict], groups: Sequence[np.ndarray]) -> None:
     """Warn when frames matched in insertion order are not in name order: a folder of f1 .. f10
     built without ``--frame-order name`` stores f10 before f2, and its sequences run that way."""
+    if (str(m.root), m.generation) in _looked_at:
+        return
+    _looked_at.add((str(m.root), m.generation))
     for g in groups:
         swapped = first_out_of_name_order([rows[int(i)]["name"] for i in g])
         if swapped is not None and (str(m.root), swapped) not in _said:
-            _said.add((str(m.root), swapped))  # once per map and process: the service matches per request
+            _said.add((str(m.root), swapped))
             log.warning("map %s: sequences run in insertion order, where %r comes before %r; if the names are the "
                         "frame order, rebuild (or add) with --frame-order name, or set each image's 'frame' "
                         "metadata (`map metadata`)", m.root, *swapped)

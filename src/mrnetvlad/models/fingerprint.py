@@ -21,6 +21,7 @@ import torch
 from mrnetvlad.config import check_variant
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import file_cache
+from mrnetvlad.models.backbones.base import is_shipped
 
 #: The configuration fields that change descriptors (``weights`` names are left out: the
 #: tensors themselves are hashed).
@@ -104,7 +105,7 @@ def model_fingerprint(model, variant: str | None = None) -> str:
     conf = asdict(model.config)
     settings = {k: conf.get(k) for k in DESCRIPTOR_FIELDS}
     encoder = getattr(model, "encoder", None)
-    if encoder is not None and not type(encoder).__module__.startswith("mrnetvlad."):
+    if encoder is not None and not is_shipped(type(encoder)):
         # a backbone of one's own: its layers too (two classes of one name, ReLU and Tanh, had one fingerprint)
         settings["backbone_layers"] = hashlib.sha256(repr(encoder).encode()).hexdigest()[:16]
     full = model.state_dict()

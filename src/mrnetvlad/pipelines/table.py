@@ -27,6 +27,7 @@ from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import atomic_path, atomic_write_text, check_writable_dir
 from mrnetvlad.io.file_cache import files_digest
 from mrnetvlad.models.backbones import backbone_class
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.precision import PRECISIONS
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, variant_results
 from mrnetvlad.pipelines.methods import (
@@ -114,7 +115,7 @@ def implementation(method: str, backbone: str | None) -> str:
     backbone's where it runs the encoder."""
     parts = [] if method in MODEL_METHODS else [method_identity(method)]
     if method in MODEL_METHODS or uses_encoder(method):
-        cls = backbone_class(backbone or "vgg16")
+        cls = backbone_class(backbone or ModelConfig.backbone)
         parts.append(f"{cls.__module__}:{cls.__qualname__}")
     return "|".join(parts)
 

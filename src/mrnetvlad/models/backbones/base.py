@@ -171,7 +171,7 @@ class Backbone(nn.Module):
             raise MRNetVLADError(
                 f"backbone {self.name}: returned shape {tuple(out.shape)}, expected (B, {self.out_dim}, h, w)"
             )
-        if not type(self).__module__.startswith("mrnetvlad.") and not torch.isfinite(out).all():
+        if not is_shipped(type(self)) and not torch.isfinite(out).all():
             # one's own backbone's NaN reached k-means (a faiss traceback) or the descriptors (silently)
             raise MRNetVLADError(f"backbone {self.name}: returned NaN or inf values")
         return out
@@ -250,6 +250,11 @@ class Backbone(nn.Module):
         self.to(memory_format=torch.channels_last)
 
 
+def is_shipped(cls: type) -> bool:
+    """Whether a backbone class is one of this package's (not one's own, registered from outside)."""
+    return cls.__module__.startswith(f"{__package__}.")
+
+
 def _check_class(cls: type[Backbone]) -> None:
     for attr in ("out_dim", "stride", "trainable_groups", "default_trainable", "prefix_split"):
         if not hasattr(cls, attr):
@@ -267,7 +272,7 @@ def register_backbone(name: str) -> Callable[[type[Backbone]], type[Backbone]]:
         if not (isinstance(cls, type) and issubclass(cls, Backbone)):
             raise TypeError(f"register_backbone({name!r}): {cls!r} is not a Backbone subclass")
         _check_class(cls)
-        if not cls.__module__.startswith(f"{__package__}."):  # the shipped ones first: their names are taken
+        if not is_shipped(cls):  # the shipped ones first: their names are taken
             _load_package_modules()
         have = _REGISTRY.get(name)
         if have is not None and (have.__module__, have.__qualname__) != (cls.__module__, cls.__qualname__):
