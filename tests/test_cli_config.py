@@ -112,6 +112,21 @@ def test_train_scales_reach_the_model():
     assert conf.model.num_clusters == 16  # from the preset
 
 
+def test_a_number_of_scales_in_a_config_is_the_levels_one_to_l(tmp_path):
+    # YAML's `scales: 3` became the text "3", the single factor 3, not parse_scales(3)'s 1..3
+    from mrnetvlad.models.config import ModelConfig
+
+    for data, shown in (({"scales": 3}, "1-3"), ({"scales": [1, 2, 4]}, "1,2,4"), ({"scales": "3"}, "3")):
+        assert from_dict(EvaluateConfig, {"dataset": "corridor", **data}).scales == shown
+    model = from_dict(ModelConfig, {"scales": 3})
+    model.validate()
+    assert model.scales == "1-3"
+    with pytest.raises(MRNetVLADError, match="scales: L must be >= 1"):
+        from_dict(EvaluateConfig, {"dataset": "corridor", "scales": 0})
+    with pytest.raises(MRNetVLADError, match="scales: expected"):
+        from_dict(EvaluateConfig, {"dataset": "corridor", "scales": {"a": 1}})
+
+
 @pytest.mark.parametrize("command,conf_class", [("extract", ExtractConfig), ("evaluate", EvaluateConfig)])
 def test_shipped_presets_load(command, conf_class):
     names = command_presets(command)

@@ -35,6 +35,18 @@ def test_same_state_same_fingerprint_and_changes_differ():
     assert model_fingerprint(model) != base
 
 
+def test_one_pyramid_one_fingerprint_however_spelled():
+    # set_scales writes '1,2,3' for a '1-3' pyramid: the same model must keep its identity
+    base = model_fingerprint(_model(scales="1-3"), "BR+MLR")
+    for spelling in ("1,2,3", "1, 2, 3", 3, [1, 2, 3]):
+        assert model_fingerprint(_model(scales=spelling), "BR+MLR") == base, spelling
+    moved = _model(scales="1-3")
+    moved.set_scales("1,2,3")
+    assert model_fingerprint(moved, "BR+MLR") == base
+    assert model_fingerprint(_model(scales="3,2,1"), "BR+MLR") != base  # another order is another pyramid order
+    assert model_fingerprint(_model(scales="gaussian"), "BR+MLR") == model_fingerprint(_model(scales="gaussian:2"), "BR+MLR")
+
+
 def test_variant_and_its_pca():
     model = _model()
     br, mlr = model_fingerprint(model, "BR"), model_fingerprint(model, "BR+MLR")

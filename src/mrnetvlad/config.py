@@ -14,7 +14,7 @@ import types
 import typing
 from importlib import resources
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import yaml
 
@@ -57,6 +57,27 @@ def first_repeat(values):
     return None
 
 
+def scales_text(value: Any, name: str) -> str:
+    """A pyramid setting given in a config file, as the text ``--scales`` takes: a number L is
+    the levels 1..L (as :func:`mrnetvlad.models.pyramid.parse_scales` reads an int; YAML's
+    ``scales: 3`` was the text "3", the single factor 3), a list its factors in order."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        if value < 1:
+            raise MRNetVLADError(f"{name}: L must be >= 1, got {value}")
+        return f"1-{int(value)}"
+    if isinstance(value, (list, tuple)) and value and all(
+            isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in value):
+        return ",".join(str(int(v)) for v in value)
+    if not isinstance(value, str):
+        raise MRNetVLADError(f"{name}: expected e.g. '1-10', '1,2,4', 'gaussian:2', an integer L or a list of factors, "
+                             f"got {value!r}")
+    return value
+
+
+#: A config field holding a pyramid (``scales: 10`` is 1..10, ``scales: [1, 2, 4]`` its factors).
+ScalesText = Annotated[str, scales_text]
+
+
 def check_variant(variant: str) -> str:
     """Return ``variant`` if it is one of BR, BR+MLR, BR+SPC, else raise naming the field."""
     if variant not in VARIANTS:
@@ -66,12 +87,17 @@ def check_variant(variant: str) -> str:
 
 def _coerce(tp: Any, value: Any, name: str) -> Any:
     origin = typing.get_origin(tp)
+    if origin is Annotated:  # a field with its own reading (ScalesText)
+        return tp.__metadata__[0](value, name)
     if dataclasses.is_dataclass(tp):
         return from_dict(tp, value, prefix=f"{name}.")
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
+        given = [arg for arg in args if arg is not type(None)]
+        if len(given) == 1:  # X | None: X's own message ("expected a number, got 'a'")
+            return _coerce(given[0], value, name)
         for arg in args:
             if arg is type(None):
                 continue
@@ -121,7 +147,7 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
         return data
     if not isinstance(data, dict):
         raise MRNetVLADError(f"{prefix or cls.__name__}: expected a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:

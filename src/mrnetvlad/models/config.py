@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from mrnetvlad.config import parse_resize
+from mrnetvlad.config import ScalesText, parse_resize
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.preprocessing import PreprocessingConfig
-from mrnetvlad.models.pyramid import parse_scales
+from mrnetvlad.models.pyramid import canonical_scales, parse_scales
 from mrnetvlad.models.spc import SPC_REGION_RULES
 
 
@@ -21,7 +21,7 @@ class ModelConfig:
     backbone: str = "vgg16"
     # D, read from the backbone (None until validated); a checkpoint records it.
     encoder_dim: int | None = None
-    scales: str = "1-10"
+    scales: ScalesText = "1-10"
     # [W, H] (or "WxH" / "none", made a list by validate); None: each image's own size
     resize: list[int] | str | None = field(default_factory=lambda: [640, 480])
     # Which backbone groups train (None: the backbone's default, conv4+conv5 for VGG-16).
@@ -66,6 +66,7 @@ class ModelConfig:
                 f"{sorted(backbone.trainable_groups)}"
             )
         spec = parse_scales(self.scales)
+        self.scales = canonical_scales(spec)  # one spelling: keys and records compare as text
         if self.scale_clusters is not None:
             self._validate_scale_clusters(spec)
         if self.resize is not None:

@@ -35,6 +35,7 @@ from mrnetvlad.models.preprocessing import Normalize
 from mrnetvlad.models.pyramid import (
     PyramidSpec,
     build_pyramid,
+    canonical_scales,
     check_image_size,
     level_size,
     parse_scales,
@@ -144,7 +145,7 @@ class MRNetVLAD(nn.Module):
                 f"scales: a scale-specific vocabulary is tied to its pyramid {self.pyramid}; cannot switch to {spec}"
             )
         self.pyramid = spec
-        self.config.scales = str(self.pyramid) if self.pyramid.mode == "gaussian" else ",".join(map(str, self.pyramid.factors))
+        self.config.scales = canonical_scales(self.pyramid)
 
     def set_precision(self, precision: str | None, checkpoint: str | Path | None = None) -> str:
         """Run the encoder in ``fp32``, ``bf16`` or ``auto`` (bf16 where native), or the whole

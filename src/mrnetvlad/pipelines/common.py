@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mrnetvlad.config import changed, check_at_least, parse_resize
+from mrnetvlad.config import ScalesText, changed, check_at_least, parse_resize
 from mrnetvlad.describe import KeptLevels
 from mrnetvlad.errors import UnusedSetting
 from mrnetvlad.factory import load_model
@@ -76,7 +76,7 @@ class ModelSettings:
     weights: str = "auto"
     checkpoint: str | None = None
     backbone: str | None = None
-    scales: str | None = None
+    scales: ScalesText | None = None
     resize: str | None = "640x480"
     skip_small_levels: bool = False
     precision: str | None = "fp32"

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import VARIANTS, check_at_least, check_variant, from_dict, to_dict
+from mrnetvlad.config import VARIANTS, ScalesText, check_at_least, check_variant, from_dict, to_dict
 from mrnetvlad.data.registry import locate_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.report import format_table
@@ -36,7 +36,7 @@ class DemoConfig:
     """Settings of the demo (chosen to finish in <= 5 minutes on a 2-core CPU)."""
 
     resize: str = "320x240"
-    scales: str = "1-10"
+    scales: ScalesText = "1-10"
     variants: list[str] = field(default_factory=lambda: list(VARIANTS))
     weights: str = "auto"
     backbone: str | None = None

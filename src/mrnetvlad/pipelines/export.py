@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mrnetvlad.config import check_variant, from_dict, parse_resize
+from mrnetvlad.config import ScalesText, check_variant, from_dict, parse_resize
 from mrnetvlad.data.images import iter_batches, list_images
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.io import atomic_path, check_not_input, check_writable_dir
@@ -51,7 +51,7 @@ class ExportConfig:
     checkpoint: str | None = None  # required: the exported model (its encoder, vocabulary and PCA)
     variant: str = "BR"
     resize: str | None = "640x480"
-    scales: str | None = None
+    scales: ScalesText | None = None
     format: str = "onnx"
     opset: int = 17
     # int8: static quantisation calibrated on the images of this folder (e.g. the database)

@@ -12,7 +12,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import check_at_least, from_dict
+from mrnetvlad.config import ScalesText, check_at_least, from_dict
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.factory import load_checkpoint
 from mrnetvlad.io.locks import update_lock
@@ -28,7 +28,7 @@ class FitPCAConfig:
     frames: list[int] | None = None
     dim: int = 4096
     variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
-    scales: str | None = None  # pyramid for BR+MLR (default: the checkpoint's test scales)
+    scales: ScalesText | None = None  # pyramid for BR+MLR (default: the checkpoint's test scales)
     batch_size: int = 8
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from mrnetvlad.config import (
+    ScalesText,
     check_at_least,
     check_variant,
     from_dict,
@@ -68,7 +69,7 @@ class TrainConfig(TrainerConfig):
     test_dataset: str | None = None
     test_frames: list[int] | None = None
     test_variants: list[str] = field(default_factory=lambda: ["BR", "BR+MLR"])
-    test_scales: str | None = "1-10"
+    test_scales: ScalesText | None = "1-10"
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     vocabulary: str | None = None
     train: bool = True
