@@ -366,3 +366,31 @@ def test_what_a_method_similarity_returns_is_checked() -> None:
         Odd().rank(q, db, 2)
     with pytest.raises(MRNetVLADError, match=r"odd: similarity returned shape \(3, 2\), expected \(3, 3\)"):
         Odd({"how": "short"}).rank(q, db, 2)
+
+
+def test_a_method_searched_by_inner_product_returns_unit_rows() -> None:
+    """A row of length 3 outranked every unit row by its length: refused; 0 (nothing to describe) passes."""
+    import dataclasses
+
+    from mrnetvlad.baselines.base import BaselineMethod
+
+    @dataclasses.dataclass
+    class Conf:
+        scale: float = 3.0
+
+    class Long(BaselineMethod):
+        name, config_class = "long", Conf
+
+        def describe(self, images):
+            out = np.eye(len(images), 3, dtype=np.float32)
+            out[-1] *= self.conf.scale
+            return out
+
+        @property
+        def dim(self) -> int:
+            return 3
+
+    imgs = [np.zeros((4, 4, 3), np.uint8)] * 2
+    with pytest.raises(MRNetVLADError, match="long: describe returned row 1 of L2 norm 3, expected L2-normalised"):
+        Long().describe(imgs)
+    assert Long({"scale": 0.0}).describe(imgs)[1].sum() == 0 and Long({"scale": 1.0}).describe(imgs).shape == (2, 3)

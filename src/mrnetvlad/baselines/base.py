@@ -99,8 +99,10 @@ def l2_normalize(x: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarra
     return x / np.maximum(norm, eps)
 
 
-def check_descriptors(desc: Any, num_images: int, dim: int, method: str) -> np.ndarray:
-    """Check that a describe returned float32 ``[num_images, dim]`` finite descriptors."""
+def check_descriptors(desc: Any, num_images: int, dim: int, method: str, unit_rows: bool = False) -> np.ndarray:
+    """Check that a describe returned float32 ``[num_images, dim]`` finite descriptors, and with
+    ``unit_rows`` (a method searched by inner product) rows of L2 norm 1 or 0 (an image with
+    nothing to describe): a longer row outranked better matches by its length alone."""
     if not isinstance(desc, np.ndarray):
         raise MRNetVLADError(f"{method}: describe returned {type(desc).__name__}, expected a numpy array")
     if desc.dtype != np.float32:
@@ -111,6 +113,12 @@ def check_descriptors(desc: Any, num_images: int, dim: int, method: str) -> np.n
         )
     if not np.isfinite(desc).all():
         raise MRNetVLADError(f"{method}: describe returned NaN or inf values")
+    if unit_rows and len(desc):
+        norms = np.linalg.norm(desc.astype(np.float64), axis=1)
+        bad = np.flatnonzero((np.abs(norms - 1.0) > 1e-3) & (norms > 1e-6))
+        if len(bad):
+            raise MRNetVLADError(f"{method}: describe returned row {bad[0]} of L2 norm {norms[bad[0]]:.6g}, expected "
+                                 "L2-normalised rows (norm 1; it is searched by inner product)")
     return desc
 
 
@@ -118,7 +126,7 @@ def _checked(describe):
     @functools.wraps(describe)
     def wrapper(self: BaselineMethod, images: Sequence[np.ndarray]) -> np.ndarray:
         out = describe(self, images)
-        return check_descriptors(out, len(images), self.dim, self.name or type(self).__name__)
+        return check_descriptors(out, len(images), self.dim, self.name or type(self).__name__, self.uses_inner_product)
 
     wrapper._checks_output = True
     return wrapper
@@ -131,7 +139,8 @@ class BaselineMethod(abc.ABC):
     settings) and implement :meth:`describe` and :attr:`dim`; methods that learn something
     from the database (a vocabulary, a PCA) implement :meth:`fit`. What a subclass's
     ``describe`` / ``fit_describe`` returns is checked (:func:`check_descriptors`): float32
-    ``[len(images), dim]``, finite; anything else raises :class:`MRNetVLADError` naming the method.
+    ``[len(images), dim]``, finite, and for a method searched by inner product rows of L2 norm 1
+    (or 0); anything else raises :class:`MRNetVLADError` naming the method.
 
     Attributes:
         name: registry name (``"hog"``, ``"cohog"``, ...).
