@@ -14,16 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mrnetvlad.data.registry import load_dataset
+from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation import writer
 from mrnetvlad.evaluation.pr import ranking_pr
 from mrnetvlad.evaluation.scoring import ns_within, score_ranking
-from mrnetvlad.evaluation.sequence import top_k
+from mrnetvlad.evaluation.sequence import check_similarity, top_k
 from mrnetvlad.pipelines.loop_closure import (
     LoopClosureConfig,
     check_loop_closure,
@@ -53,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     check_loop_closure(loop, ds)
     entries = {}
     for v in info["variants"]:
-        sim = np.load(args.folder / f"S_{v.replace('+', '_')}.npy")
+        path = args.folder / f"S_{v.replace('+', '_')}.npy"
+        sim = check_similarity(np.load(path), f"similarity {path}")
         t0 = time.perf_counter()
         preds, sims = top_k(sim, 100)
         scores = score_ranking(preds, ds.positives, ns_within(preds.shape[1]), ds.db_group_size, n_boot=args.bootstrap, seed=0)
@@ -75,4 +78,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except MRNetVLADError as err:  # one line and exit 2, as the CLI's
+        print(f"loop_closure_score: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None

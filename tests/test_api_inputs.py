@@ -53,6 +53,11 @@ def test_model_inputs(world) -> None:
         m(x.numpy())
     with torch.inference_mode():
         assert torch.allclose(m(x.double()), m(x), atol=1e-6)
+    # a float batch of 0..255 (cosine 0.76 to the right descriptor) and NaN (an all-NaN one): refused
+    with pytest.raises(MRNetVLADError, match=r"expected RGB values in \[0, 1\], got values in .*divide it by 255"):
+        m(x * 255)
+    with pytest.raises(MRNetVLADError, match="got NaN or inf values"):
+        m(torch.full_like(x, float("nan")))
 
 
 def test_describe_paths_arguments(world) -> None:
@@ -60,7 +65,9 @@ def test_describe_paths_arguments(world) -> None:
     for kwargs, msg in (({"paths": str(paths[0])}, "expected a list of image files"),
                         ({"paths": paths, "variants": "BR"}, "expected a list such as \\['BR'\\]"),
                         ({"paths": paths, "dtype": np.int32}, "expected a floating type"),
-                        ({"paths": paths[::-1], "encoded": world["kept"]}, "feature maps given are of 6 other")):
+                        ({"paths": paths[::-1], "encoded": world["kept"]}, "feature maps given are of 6 other"),
+                        ({"paths": None}, "paths: expected a list of image files, got NoneType"),
+                        ({"paths": [paths[0], np.zeros((4, 4, 3))]}, r"paths\[1\]: expected an image file's path, got ndarray")):
         with pytest.raises(MRNetVLADError, match=msg):
             describe_paths(m, progress=False, **{"variants": ["BR"], **kwargs})
     kept = describe_paths(m, paths, ["BR"], encoded=world["kept"], progress=False)["BR"]

@@ -17,6 +17,8 @@ import pytest
 import torch
 from PIL import Image
 
+from mrnetvlad.errors import MRNetVLADError
+
 NUM_IMAGES = 16
 KILLS = 5
 
@@ -127,6 +129,8 @@ def test_stale_parts_of_a_changed_folder_are_redone(tmp_path: Path) -> None:
     writer.write(0, ["a.png", "b.png"], np.zeros((2, 4), np.float32))
     assert writer.done(0) and writer.done(0, ["a.png", "b.png"])
     assert not writer.done(0, ["a.png", "c.png"])
+    with pytest.raises(MRNetVLADError, match=r"another configuration \(differs in a\)"):  # named the field of none
+        PartWriter(out, {"a": 2})
 
 
 @pytest.mark.parametrize("name", ["f[1].h5", "x" * 220 + ".h5"])

@@ -274,6 +274,7 @@ def test_a_window_over_the_database_is_recorded_as_it_ran(traverse, tmp_path):
     (["--target-precision", "0"], "outside (0, 1]"),
     (["--target-precision", "1.5"], "outside (0, 1]"),
     (["--save-similarity", "S.npy", "--max-similarity-bytes", "100"], "max_similarity_bytes=100"),
+    (["--max-similarity-bytes", "1000"], "no similarity matrix is made"),  # recorded, nothing it bounds
     (["--sequence", "3", "--dataset-not-ordered"], "not ordered frames"),
     (["--velocities", "1,2"], "--velocities 1,2 set sequence matching, which runs only with --sequence L"),
     (["--seq-method", "seqmatch", "--seq-window", "5", "--seq-centre"],
@@ -307,3 +308,20 @@ def test_equal_database_images_tie_exactly_in_the_similarity_matrix():
     S = similarity_matrix(q, db)
     assert S.dtype == np.float32 and np.array_equal(S[:, 5], S[:, 650])
     np.testing.assert_allclose(S, q.astype(np.float64) @ db.astype(np.float64).T, rtol=1e-6, atol=1e-5)
+
+
+def test_a_similarity_matrix_with_nan_or_inf_is_refused():
+    """One NaN cell made every seqslam score NaN (the missing history costs the matrix's mean):
+    R@1 77.5 -> 4.5; an infinite best score was taken for "no match" (AUC 0.824 -> 0.8145)."""
+    from mrnetvlad.errors import MRNetVLADError
+    from mrnetvlad.evaluation.pr import ranking_pr
+
+    sim = np.random.default_rng(0).uniform(-1, 1, (12, 12)).astype(np.float32)
+    sim[3, 5] = np.nan
+    for call in (lambda: sequence_scores(sim, 3), lambda: match_last_frames(sim[:4], k=2)):
+        with pytest.raises(MRNetVLADError, match="similarity: holds NaN or inf \\(first at row 3, column 5\\)"):
+            call()
+    positives = [np.array([0]), np.array([1])]
+    with pytest.raises(MRNetVLADError, match="best_similarity: 1 score"):
+        ranking_pr(np.array([0, 0]), np.array([np.inf, 0.5]), positives)
+    assert ranking_pr(np.array([0, 0]), np.array([np.nan, 0.5]), positives)["auc_pr"] >= 0  # NaN: no match, as before

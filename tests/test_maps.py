@@ -203,7 +203,7 @@ def test_interrupted_write_leaves_the_last_commit(world, tmp_path: Path) -> None
     assert main(["map", "add", str(m_dir), str(world["new"])]) == 0
     assert desc.stat().st_size == 13 * m.dim * 2 and not (m_dir / "index.9.faiss").exists()
     assert verify_map(m_dir) == {"map": str(m_dir), "images": 13, "generation": 1, "uncommitted_bytes": 0, "index_file_rows": None,
-                               "uncommitted_files": [], "uncommitted_file_bytes": 0, "ok": True}
+                               "uncommitted_files": [], "uncommitted_file_bytes": 0, "uploads_without_image": [], "ok": True}
 
 
 def test_store_layout_constants_name_real_files(world, tmp_path: Path) -> None:

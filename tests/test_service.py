@@ -70,6 +70,7 @@ def test_bad_requests_are_4xx_json_naming_the_field(served) -> None:
         ("add", [("../escape.png", img)], {}, 400, "images"),
         ("add", [("/etc/abs.png", img)], {}, 400, "images"),
         ("add", [("ok.png", img)], {"metadata": "{not json"}, 400, "metadata"),
+        ("add", [("ok.png", img)], {"metadata": "[" * 5000 + "]" * 5000}, 400, "metadata"),  # a RecursionError: 500
         ("add", [("ok.png", img)], {"metadata": '[{"frame": 1}, {"frame": 2}]'}, 400, "metadata"),
         ("add", [("ok.png", img)], {"metadata": '[{"colour": "red"}]'}, 400, "metadata"),
         ("add", [("ok.png", img)], {"metadata": '[{"name": "../x.png"}]'}, 400, "metadata"),

@@ -22,22 +22,33 @@ from mrnetvlad.errors import MRNetVLADError
 
 
 class ServiceError(Exception):
-    """The service refused a request: HTTP ``status``, its ``error`` message and ``field``."""
+    """The service refused a request: HTTP ``status``, its ``error`` message and ``field``;
+    ``status`` None: no answer came (no service at the address, a timeout)."""
 
-    def __init__(self, status: int, error: str, field: str | None = None) -> None:
-        super().__init__(f"HTTP {status}: {error}")
+    def __init__(self, status: int | None, error: str, field: str | None = None) -> None:
+        super().__init__(f"HTTP {status}: {error}" if status is not None else error)
         self.status, self.error, self.field = status, error, field
 
 
 Image = str | Path | tuple[str, bytes]  # a file, or (file name, encoded image bytes)
 
 
+def sent_name(path: str | Path) -> str:
+    """The name a file is sent under: a relative path as written (``seq2/0001.jpg``: the map keeps
+    the folder, which told two sequences' ``0001.jpg`` apart), else its file name."""
+    posix = Path(path).as_posix()
+    relative = not Path(path).is_absolute() and ".." not in Path(path).parts
+    return posix.removeprefix("./") if relative else Path(path).name
+
+
 def encode_multipart(files: Sequence[Image], fields: dict[str, str]) -> tuple[bytes, str]:
     """A multipart/form-data body: ``files`` in field ``images``, then the text ``fields``."""
+    if isinstance(files, (str, Path, bytes)):  # "q.jpg" was sent as the files q, ., j, p, g
+        raise MRNetVLADError(f"images: expected a list of image files, got one {type(files).__name__} {str(files)!r}")
     boundary = uuid.uuid4().hex
     parts: list[bytes] = []
     for i, item in enumerate(files):
-        name, data = (item[0], item[1]) if isinstance(item, tuple) else (Path(item).name, Path(item).read_bytes())
+        name, data = (item[0], item[1]) if isinstance(item, tuple) else (sent_name(item), Path(item).read_bytes())
         if any(c in name for c in '"\\') or any(ord(c) < 32 or ord(c) == 127 for c in name):
             # sent as is, "a\r\nX: y.jpg" was stored as '"a' and 'x.jpg"; name="top_k' rewrote the form
             raise MRNetVLADError(f"images[{i}] {name!r}: a name with quotes, backslashes or control characters "
@@ -71,6 +82,9 @@ class Client:
             except ValueError:
                 doc = {"error": raw.decode(errors="replace")[:200]}
             raise ServiceError(err.code, str(doc.get("error", doc)), doc.get("field")) from None
+        except (urllib.error.URLError, OSError) as err:  # connection refused, a timeout: no answer at all
+            reason = getattr(err, "reason", err)
+            raise ServiceError(None, f"service {self.url}: no answer ({reason})") from None
 
     def health(self) -> dict:
         """``{"status": "ok", "images": N}``."""
@@ -88,7 +102,8 @@ class Client:
         return self._request("/query", body, kind)
 
     def add(self, images: Sequence[Image], metadata: Sequence[dict] | None = None) -> dict:
-        """Add images to the map (``metadata``: one dict per image, ``name`` overrides the file's)."""
+        """Add images to the map (``metadata``: one dict per image, ``name`` overrides the file's;
+        a file given by a relative path is named by it, ``seq2/0001.jpg``, an absolute one by its file name)."""
         fields = {} if metadata is None else {"metadata": json.dumps(list(metadata))}
         body, kind = encode_multipart(images, fields)
         return self._request("/add", body, kind)

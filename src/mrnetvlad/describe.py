@@ -9,7 +9,8 @@ frozen-prefix cache, come in through ``encoded`` and are aggregated without the 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -83,6 +84,13 @@ def describe_paths(
         raise MRNetVLADError(f"variants: expected a list such as [{variants!r}], got the string {variants!r}")
     if not np.issubdtype(np.dtype(dtype), np.floating):  # an integer array held zeros
         raise MRNetVLADError(f"dtype: expected a floating type (float32, float16), got {np.dtype(dtype)}")
+    if not isinstance(paths, Iterable):  # None: "'NoneType' object is not iterable"
+        raise MRNetVLADError(f"paths: expected a list of image files, got {type(paths).__name__}")
+    paths = list(paths)
+    odd = next((i for i, p in enumerate(paths) if not isinstance(p, str | os.PathLike)), None)
+    if odd is not None:  # a PIL image or an array: "expected str, bytes or os.PathLike object", naming nothing
+        raise MRNetVLADError(f"paths[{odd}]: expected an image file's path, got {type(paths[odd]).__name__} "
+                             "(images in memory: model(x) takes a (B, 3, H, W) tensor in [0, 1])")
     paths = [Path(p) for p in paths]
     kept_for = getattr(encoded, "paths", None)
     if kept_for is not None and kept_for != paths:  # the maps were matched by row: another list got them

@@ -15,6 +15,7 @@ of its own.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib
 import logging
 import os
@@ -87,6 +88,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"mrnetvlad {args.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as err:
+        if args.debug or err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        # a write outside io.atomic_path (a library's own file): one line, as for every other bad input
+        where = f" ({err.filename})" if err.filename else ""
+        print(f"mrnetvlad {args.command}: error: {os.strerror(err.errno).lower()}{where}; free some space and run it "
+              "again", file=sys.stderr)
+        return 2
     except BrokenPipeError:  # `mrnetvlad map info M | head -1`: the reader left; no traceback
         if args.debug:
             raise

@@ -232,6 +232,9 @@ def run_verify(args) -> int:
     if doc["uncommitted_files"]:
         notes.append(f"{len(doc['uncommitted_files'])} file(s) of an interrupted write ({doc['uncommitted_file_bytes']} "
                      f"bytes: {', '.join(doc['uncommitted_files'][:3])}), removed by the next add or remove")
+    if doc["uploads_without_image"]:
+        notes.append(f"{len(doc['uploads_without_image'])} file(s) under uploads/ that no image names (a service add "
+                     f"killed before its commit: {', '.join(doc['uploads_without_image'][:3])}); an add of the name replaces one")
     print(f"map {args.map}: ok, {doc['images']} images" + (f" ({'; '.join(notes)})" if notes else ""))
     return 0
 

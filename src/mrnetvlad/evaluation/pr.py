@@ -209,7 +209,10 @@ def ranking_pr(ranks: np.ndarray, best_similarity: np.ndarray, positives: Sequen
     rank per query (0: the best match is right), ``best_similarity`` the best match's score
     (NaN where a query has no match: never accepted)."""
     best = np.asarray(best_similarity, dtype=np.float64).copy()
-    missing = ~np.isfinite(best)
+    if np.isinf(best).any():  # taken for "no match", a right one counted wrong (AUC 0.8145 for 0.824)
+        raise MRNetVLADError(f"best_similarity: {int(np.isinf(best).sum())} score(s) are infinite, expected finite "
+                             "scores (NaN: a query without a match)")
+    missing = np.isnan(best)
     if missing.any():  # below every real match, so accepted last and never right
         best[missing] = (best[~missing].min() if (~missing).any() else 0.0) - 1.0
     correct = (np.asarray(ranks) == 0) & ~missing

@@ -194,13 +194,24 @@ def centre_on_queries(similarity: np.ndarray) -> np.ndarray:
     return sim
 
 
+def check_similarity(similarity: np.ndarray, what: str = "similarity") -> np.ndarray:
+    """``similarity`` as an array, refused when it holds NaN or inf: one such cell made every
+    sequence score NaN (the missing-history cost is the matrix's mean), and ranked first."""
+    sim = np.asarray(similarity)
+    if not np.isfinite(sim).all():
+        bad = np.argwhere(~np.isfinite(sim))[0]
+        raise MRNetVLADError(f"{what}: holds NaN or inf (first at row {bad[0]}, column {bad[-1]}); "
+                             "a similarity matrix must be finite")
+    return sim
+
+
 def sequence_scores(similarity: np.ndarray, length: int, method: str = "seqslam",
                     velocities: Sequence[float] | None = None, window: int = DEFAULT_WINDOW,
                     centre: bool = False) -> np.ndarray:
     """(queries x database) sequence scores, higher is better (minus the trajectory cost);
     ``centre``: traverse centring first (module docstring)."""
     m = get_sequence_method(method)
-    sim = np.asarray(similarity)
+    sim = check_similarity(similarity)
     vel = tuple(m.velocities if velocities is None else velocities)
     check_sequence_settings([length], vel, sim.shape[0], sim.shape[1], window)
     if centre:

@@ -196,11 +196,30 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
             _publish_once(tmp_path, path)
         else:
             os.replace(tmp_path, path)
-    except BaseException:
+    except BaseException as err:
+        full = _out_of_space(err, path.parent)  # asked before the unlink frees the space again
         with contextlib.suppress(OSError):
             tmp_path.unlink()
         remove_empty(made)  # a failed write leaves no empty folder either
+        if full:  # a traceback (torch.save's "unexpected pos 455232 vs 455120", np.savez's Errno 28)
+            raise MRNetVLADError(f"output {path}: {full} in {path.parent}; nothing was written, free some "
+                                 "space and run it again") from None
         raise
+
+
+def _out_of_space(err: BaseException, folder: Path) -> str | None:
+    """What a failed write ran into when it was the disk's space or the user's quota, else None."""
+    if not isinstance(err, (OSError, RuntimeError)):
+        return None
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return os.strerror(err.errno).lower()
+    if "No space left on device" in str(err) or "Disk quota exceeded" in str(err):  # h5py's text, no errno
+        return "no space left on device"
+    with contextlib.suppress(OSError):  # a library's own writer (torch's zip) reports only its short write
+        st = os.statvfs(folder)
+        if st.f_bavail * st.f_frsize < 1 << 20:
+            return "no space left on device"
+    return None
 
 
 def _publish_once(tmp: Path, path: Path) -> None:

@@ -25,7 +25,7 @@ import h5py
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io import atomic_path
+from mrnetvlad.io import atomic_path, write_target
 from mrnetvlad.io.features import (
     CONFIG_ATTR,
     DATASET,
@@ -58,8 +58,11 @@ def read_stamps(path: Path) -> dict[str, Stamp | None]:
 
 
 def parts_dir(out: str | Path) -> Path:
-    """``OUT.parts/``: where an extraction to ``out`` keeps its finished batches until assembly."""
-    return Path(out).with_name(Path(out).name + ".parts")
+    """``OUT.parts/``: where an extraction to ``out`` keeps its finished batches until assembly,
+    beside the file ``out`` names (through a symlink: two extracts to one file, one by a link,
+    took two locks, and the second's assembly replaced the first's descriptors)."""
+    target = write_target(Path(out), "feature file")
+    return target.with_name(target.name + ".parts")
 
 
 @contextlib.contextmanager
@@ -89,9 +92,12 @@ class PartWriter:
         cfg_file = self.dir / "config.json"
         if cfg_file.is_file():
             old = json.loads(cfg_file.read_text())
-            if old != as_recorded(old, config):  # parts of an extraction interrupted before an upgrade resume
+            now = as_recorded(old, config)  # parts of an extraction interrupted before an upgrade resume
+            if old != now:
+                diff = sorted(k for k in set(old) | set(now) if old.get(k) != now.get(k))
                 raise MRNetVLADError(
-                    f"{self.dir}: holds an interrupted extraction with another configuration; delete it or use the same settings"
+                    f"{self.dir}: holds an interrupted extraction with another configuration (differs in "
+                    f"{', '.join(diff)}); delete it or use the same settings"
                 )
         else:
             with atomic_path(cfg_file) as tmp:

@@ -125,6 +125,10 @@ def read_descriptors(path: Path, names: Iterable[str], dtype=np.float32) -> np.n
         raise
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:  # corrupt file, wrong shapes or types
         raise MRNetVLADError(f"feature file {path}: cannot read descriptors ({type(err).__name__}: {err})") from None
+    bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
+    if len(bad):  # named here: the search's "descriptors contain NaN (check the weights)" named neither
+        raise MRNetVLADError(f"feature file {path}: the descriptor of {names[bad[0]]!r} holds NaN or inf "
+                             f"({len(bad)} such); extract it again")
     return out
 
 

@@ -60,6 +60,10 @@ def _connect(create: bool) -> sqlite3.Connection | None:
         return None
     if create:
         folder.mkdir(parents=True, exist_ok=True)
+        # made here, 0666 less the umask: SQLite makes its files 0644 less it (0644 under umask 002,
+        # a group's shared cache its members could not write); its journals copy this mode
+        with contextlib.suppress(FileExistsError):
+            os.close(os.open(folder / FILE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     con = sqlite3.connect(folder / FILE, timeout=1.0)
     con.execute(_SCHEMA)
     return con

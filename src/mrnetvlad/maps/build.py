@@ -27,7 +27,7 @@ from mrnetvlad.errors import Conflict, MRNetVLADError
 from mrnetvlad.io.modes import folder_mode, like_folder
 from mrnetvlad.maps.locks import file_lock
 from mrnetvlad.maps.map import Map
-from mrnetvlad.maps.metadata import FIELDS, check_name, check_threshold
+from mrnetvlad.maps.metadata import FIELDS, check_name, check_records, check_threshold
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.maps.patches import (
     PatchData,
@@ -63,7 +63,7 @@ def check_map_settings(variant: str, dtype: str, threshold: float | None) -> Non
 def create_map(out: str | Path, model, variant: str, names: Sequence[str], descriptors: np.ndarray,
                metadata: Sequence[dict] | None = None, index: str = "flat", index_params: dict | None = None,
                dtype: str = "float16", image_root: str | Path | None = None, shard: dict | None = None,
-               threshold: float | None = None, precision: str = "fp32", patches: PatchData | None = None) -> Map:
+               threshold: float | None = None, precision: str | None = None, patches: PatchData | None = None) -> Map:
     """Write a new map at ``out`` (atomically) and return it opened (with ``model``).
 
     Args:
@@ -78,11 +78,14 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
         image_root: the folder the names are relative to (thumbnails in the service).
         shard: ``{"index": i, "count": n}`` for one part of a sharded build (``merge_maps``).
         threshold: accept threshold on the best match's similarity (None: none).
+        precision: the encoder's precision the descriptors were made in (None: the model's own,
+            ``model.precision``; it is what the map's queries and adds then use).
         patches: the patch store's settings, PCA and one patch set per image
             (:mod:`mrnetvlad.maps.patches`; None: the map stores no patches).
     """
     out = Path(out)
     check_map_settings(variant, dtype, threshold)
+    precision = precision or getattr(model, "precision", "fp32")
     names = [check_name(n) for n in names]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
@@ -93,7 +96,7 @@ def create_map(out: str | Path, model, variant: str, names: Sequence[str], descr
         raise MRNetVLADError(f"descriptors of shape {tuple(descriptors.shape)}, expected ({len(names)}, {dim})")
     if not names:
         raise MRNetVLADError(f"map {out}: no images to build it from")
-    metadata = list(metadata) if metadata is not None else [{} for _ in names]
+    metadata = check_records(metadata, len(names))
     check_new_map(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_killed_builds(out)

@@ -2,7 +2,7 @@
 
 Such a file is accepted only when it was made by the map's own model: its
 ``mrnetvlad_fingerprint`` attribute (written by ``extract``) is compared with the map's (one
-line when they differ).
+line when they differ), and from the images now in its folder (their sizes when described).
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.feature_parts import read_stamps
 from mrnetvlad.io.features import (
     list_names,
     precision_of,
@@ -31,4 +33,22 @@ def read_feature_file(path: str | Path, m: Map) -> tuple[list[str], np.ndarray]:
     say_mixed_precision(f"feature file {path}:", precision_of(read_config(path)), f"map {m.root}",
                         m.manifest.get("precision", "fp32"))
     names = list_names(path)
+    check_images_unchanged(path, names)
     return names, read_descriptors(path, names)
+
+
+def check_images_unchanged(path: Path, names: list[str]) -> None:
+    """Refuse a feature file whose images changed size since it was made, as ``evaluate
+    --features`` does (a map took a replaced image's old descriptor under its name, and the new
+    image then matched another place). Images no longer in their folder cannot be compared:
+    they are taken as described."""
+    config = read_config(path) or {}
+    folder, prefix = config.get("folder"), config.get("prefix", "")
+    if not folder or not Path(folder).is_dir():
+        return
+    stamps = read_stamps(path)
+    for name in names:
+        made, image = stamps.get(name), Path(folder) / name.removeprefix(prefix)
+        if made is not None and image.is_file() and image.stat().st_size != made[0]:
+            raise MRNetVLADError(f"feature file {path}: {name} was described from {image} when it held {made[0]} "
+                                 f"bytes; it holds {image.stat().st_size} now: extract it again")

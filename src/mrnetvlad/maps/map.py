@@ -24,7 +24,7 @@ from mrnetvlad.errors import Conflict, MRNetVLADError, NotFound
 from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps.index import add_rows, index_is_due, load_index
 from mrnetvlad.maps.locks import ReadWriteLock, file_lock
-from mrnetvlad.maps.metadata import check_name, check_threshold, public_fields
+from mrnetvlad.maps.metadata import check_name, check_records, check_threshold, public_fields
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.models.precision import say_mixed_precision
 from mrnetvlad.retrieval.search import normalize_chunk, search_index
@@ -59,6 +59,7 @@ class Map:
         self.device = device
         self._rw = ReadWriteLock()
         self._writer_mutex = threading.Lock()
+        self._writer_thread: int | None = None  # the thread inside writer()
         self._identity = store.identity(self.root)
         self._snap = self._load_snapshot()
 
@@ -126,29 +127,8 @@ class Map:
         return store.open_descriptors(self.root, snap.descriptors, self.manifest["dtype"], self.dim, snap.count)
 
     # -- loading -----------------------------------------------------------------------------
-    def _read_state(self) -> tuple[dict, list[dict]]:
-        con = store.connect(self.root)
-        try:
-            con.execute("BEGIN")
-            state = store.read_state(con)
-            if not {"count", "generation", "descriptors"} <= set(state):
-                raise MRNetVLADError(f"map {self.root}: {store.DATABASE} has no map state (count, generation)")
-            rows = store.read_rows(con, int(state["count"]))
-            con.execute("COMMIT")
-        except sqlite3.DatabaseError as err:
-            raise store.db_error(self.root, err) from None
-        finally:
-            con.close()
-        count = int(state["count"])
-        if [r["row"] for r in rows] != list(range(count)):
-            raise MRNetVLADError(
-                f"map {self.root}: {store.DATABASE} holds {len(rows)} image rows, but its state counts {count} "
-                "(metadata count mismatch)"
-            )
-        return state, rows
-
     def _load_snapshot(self, state_rows: tuple[dict, list[dict]] | None = None) -> Snapshot:
-        state, rows = state_rows or self._read_state()
+        state, rows = state_rows or store.read_snapshot(self.root)
         count = int(state["count"])
         desc = store.open_descriptors(self.root, state["descriptors"], self.manifest["dtype"], self.dim, count)
         fidx, covered = load_index(self.root, self.manifest["index"], self.dim, state, desc)
@@ -170,7 +150,7 @@ class Map:
             con.close()
         if row is None or int(row[0]) == self._snap.generation:
             return False
-        state, rows = self._read_state()
+        state, rows = store.read_snapshot(self.root)
         gen, count = int(state["generation"]), int(state["count"])
         with self._rw.write():  # decided under the lock: an add of this process may have committed meanwhile
             old = self._snap
@@ -213,6 +193,8 @@ class Map:
         ``accepted`` is whether the best similarity, as reported (6 decimals), reaches the map's
         threshold (None when the map has no threshold): a client reading the JSON gets the same answer.
         """
+        if isinstance(names, (str, bytes)) or len(names) != len(descriptors):  # zip dropped the extra queries
+            raise MRNetVLADError(f"match: {len(descriptors)} query descriptors, expected a list of as many names")
         with self._rw.read():
             snap = self._snap
             found = self.search(descriptors, k)
@@ -233,13 +215,24 @@ class Map:
     # -- writing -----------------------------------------------------------------------------
     @contextlib.contextmanager
     def writer(self) -> Iterator[None]:
-        """Be the map's one writer: the process's writer thread lock, then the file lock."""
-        with self._writer_mutex, like_folder(self.root), file_lock(self.root):  # a lock file made now: the map's mode
+        """Be the map's one writer: the process's writer thread lock, then the file lock (adds, rewrites
+        and commits outside it take it: an add on a map opened earlier truncated a CLI add's rows)."""
+        with self._writer_mutex, contextlib.ExitStack() as held:
+            store.identity(self.root)  # a map moved away: 503 "has no meta.sqlite", not like_folder's traceback
+            held.enter_context(like_folder(self.root))
+            held.enter_context(file_lock(self.root))  # a lock file made now: the map's mode
             self.refresh()
+            self._writer_thread = threading.get_ident()
+            held.callback(setattr, self, "_writer_thread", None)
             yield
+
+    def _in_writer(self) -> bool:  # whether this thread is inside writer()
+        return self._writer_thread == threading.get_ident()
 
     def check_new_names(self, names: Sequence[str]) -> list[str]:
         """``names`` checked: safe, distinct, and not in the map yet."""
+        if isinstance(names, (str, bytes)):  # 'abc' was three images a, b and c
+            raise MRNetVLADError(f"names: expected a list of image names, got the string {names!r}")
         names = [check_name(n) for n in names]
         seen: set[str] = set()
         for n in names:
@@ -255,19 +248,20 @@ class Map:
 
     def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None,
             state: dict | None = None) -> int:
-        """Append described images (call inside :meth:`writer`); returns how many were added.
-
-        ``state``: more state keys committed with them (a map with patches needs its
-        ``patch_segments``: :func:`mrnetvlad.maps.patches.add_with_patches`)."""
+        """Append described images as the map's writer; returns how many were added. ``state``: more
+        state keys committed with them (a map with patches: :func:`mrnetvlad.maps.patches.add_with_patches`)."""
+        if not self._in_writer():
+            with self.writer():
+                return self.add(names, descriptors, metadata, state)
         if self.manifest.get("patches") and "patch_segments" not in (state or {}):
             raise MRNetVLADError(f"map {self.root}: stores patches, so images are added with theirs: `mrnetvlad map add`"
                                  " (mrnetvlad.pipelines.maps.add)")
         names = self.check_new_names(names)
-        metadata = list(metadata) if metadata is not None else [{} for _ in names]
+        metadata = check_records(metadata, len(names))
         descriptors = np.asarray(descriptors)
-        if descriptors.shape != (len(names), self.dim) or len(metadata) != len(names):
-            raise MRNetVLADError(f"add: {len(names)} names, {len(metadata)} metadata and descriptors of shape "
-                                 f"{tuple(descriptors.shape)} (expected ({len(names)}, {self.dim}))")
+        if descriptors.shape != (len(names), self.dim):
+            raise MRNetVLADError(f"add: {len(names)} names and descriptors of shape {tuple(descriptors.shape)} "
+                                 f"(expected ({len(names)}, {self.dim}))")
         if not names:
             return 0
         snap, dtype = self._snap, self.manifest["dtype"]
@@ -310,8 +304,12 @@ class Map:
                         index_name or snap.index_file, snap.threshold, index_count)
 
     def rewrite(self, keep: Sequence[int], threshold: float | None) -> None:
-        """Keep only rows ``keep`` (in that order) under a new generation (call inside :meth:`writer`)."""
+        """Keep only rows ``keep`` (in that order) under a new generation (as the map's writer)."""
         import faiss
+
+        if not self._in_writer():
+            with self.writer():
+                return self.rewrite(keep, threshold)
 
         snap, dtype = self._snap, self.manifest["dtype"]
         gen = snap.generation + 1
@@ -369,7 +367,10 @@ class Map:
 
     def commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state) -> None:
         """``change(con)`` and ``state`` as the next generation in one transaction, then loaded (call
-        inside :meth:`writer`; stores beside the map's own, its sequence thresholds, commit this way)."""
+        as the map's writer; stores beside the map's own, its sequence thresholds, commit this way)."""
+        if not self._in_writer():
+            with self.writer():
+                return self.commit(change, **state)
         con = store.connect(self.root)
         try:
             con.execute("BEGIN IMMEDIATE")

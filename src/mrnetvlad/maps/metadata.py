@@ -80,6 +80,11 @@ def check_name(name: object, what: str = "name") -> str:
 
 
 def _pose(value: Any, what: str) -> str:
+    if isinstance(value, str) and value.strip().startswith("["):  # as stored (a JSON list): checked again as it is
+        try:
+            value = json.loads(value)
+        except (ValueError, RecursionError):
+            raise MRNetVLADError(f"{what}: expected numbers, got {value[:40]!r}") from None
     items = value.split() if isinstance(value, str) else value
     if not isinstance(items, (list, tuple)) or not items:
         raise MRNetVLADError(f"{what}: expected numbers (a list, or separated by spaces), got {value!r}")
@@ -135,6 +140,33 @@ def clean_fields(record: dict, what: str, typed: bool = False) -> dict:
                 raise MRNetVLADError(f"{where}: {value!r} is out of range, expected {low:g} .. {high:g}")
             out[key] = num
     return out
+
+
+def check_records(metadata: Sequence[dict] | None, count: int, what: str = "metadata") -> list[dict]:
+    """The metadata of ``count`` images given through Python (``create_map``, ``Map.add``): one
+    dict per image, checked and converted as the service's JSON (:func:`clean_fields`, typed), so
+    ``{"latitude": 999}`` or an unknown field is refused here too, not stored and lost on reopening."""
+    if metadata is None:
+        return [{} for _ in range(count)]
+    if isinstance(metadata, dict) or not isinstance(metadata, Sequence):
+        raise MRNetVLADError(f"{what}: expected a list of {count} dict(s), one per image, got {type(metadata).__name__}")
+    if len(metadata) != count:
+        raise MRNetVLADError(f"{what}: {len(metadata)} record(s) for {count} image(s), expected one per image")
+    out = []
+    for i, record in enumerate(metadata):
+        if isinstance(record, dict) and "name" in record:
+            raise MRNetVLADError(f"{what}[{i}].name: an image's name is given in names, not in its metadata")
+        out.append(clean_fields(record, f"{what}[{i}]", typed=True))
+    return out
+
+
+def _json(text: str, what: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError as err:
+        raise MRNetVLADError(f"{what}: not valid JSON ({err})") from None
+    except RecursionError:  # [[[[...]]]] 100000 deep: a 500
+        raise MRNetVLADError(f"{what}: not valid JSON (nested too deeply)") from None
 
 
 def public_fields(row: dict) -> dict:
@@ -201,10 +233,7 @@ def parse_metadata_json(text: str | None, names: list[str], what: str = "metadat
     """
     if text is None or not str(text).strip():
         return names, [{} for _ in names]
-    try:
-        data = json.loads(text)
-    except ValueError as err:
-        raise MRNetVLADError(f"{what}: not valid JSON ({err})") from None
+    data = _json(text, what)
     if not isinstance(data, list) or len(data) != len(names):
         raise MRNetVLADError(f"{what}: expected a JSON list of {len(names)} object(s), one per image")
     out_names, records = [], []
@@ -218,10 +247,7 @@ def parse_metadata_json(text: str | None, names: list[str], what: str = "metadat
 def parse_metadata_updates(text: str | None, what: str = "metadata") -> dict[str, dict]:
     """Metadata changes from a JSON list of objects, each with the ``name`` of an image and the
     fields to set (null clears one; fields it does not give stay): ``{name: {field: value}}``."""
-    try:
-        data = json.loads(text or "")
-    except ValueError as err:
-        raise MRNetVLADError(f"{what}: not valid JSON ({err})") from None
+    data = _json(text or "", what)
     if not isinstance(data, list) or not data:
         raise MRNetVLADError(f"{what}: expected a JSON list of objects, each with a name and the fields to set")
     out: dict[str, dict] = {}

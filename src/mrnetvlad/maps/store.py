@@ -191,6 +191,29 @@ def read_rows(con: sqlite3.Connection, count: int) -> list[dict]:
     return [dict(zip(COLUMNS, r)) for r in cur]
 
 
+def read_snapshot(root: Path) -> tuple[dict, list[dict]]:
+    """The committed state and the image rows of the map at ``root``, read in one transaction."""
+    con = connect(root)
+    try:
+        con.execute("BEGIN")
+        state = read_state(con)
+        if not {"count", "generation", "descriptors"} <= set(state):
+            raise MRNetVLADError(f"map {root}: {DATABASE} has no map state (count, generation)")
+        rows = read_rows(con, int(state["count"]))
+        con.execute("COMMIT")
+    except sqlite3.DatabaseError as err:
+        raise db_error(root, err) from None
+    finally:
+        con.close()
+    count = int(state["count"])
+    if [r["row"] for r in rows] != list(range(count)):
+        raise MRNetVLADError(
+            f"map {root}: {DATABASE} holds {len(rows)} image rows, but its state counts {count} "
+            "(metadata count mismatch)"
+        )
+    return state, rows
+
+
 def insert_rows(con: sqlite3.Connection, start: int, names: list[str], metadata: list[dict]) -> None:
     """Insert images ``start, start+1, ...`` (inside the caller's transaction)."""
     cols = ", ".join(COLUMNS)
@@ -290,8 +313,7 @@ UPLOADS = "uploads"
 
 def keep_uploads(root: Path, images: Sequence[tuple[str, Path]]) -> None:
     """Copy ``(name, image file)`` into ``MAP/uploads/NAME`` (the service page's thumbnails), in
-    the map's mode. The map is committed already: a copy that fails costs the thumbnail only,
-    and is logged."""
+    the map's mode. A copy that fails costs the thumbnail only, and is logged."""
     with like_folder(root):
         for name, src in images:
             try:

@@ -22,7 +22,8 @@ def verify_map(root: str | Path) -> dict:
     Returns a summary (``images``, ``generation``, ``uncommitted_bytes``: the tail an interrupted
     write left after the committed descriptors, dropped by the next writer; ``uncommitted_files``
     and their ``uncommitted_file_bytes``: files of a later generation that an interrupted write
-    left, removed by the next add or remove; ``index_file_rows``:
+    left, removed by the next add or remove; ``uploads_without_image``: files under ``uploads/`` no
+    image row names (a service add killed before its commit, a temporary copy); ``index_file_rows``:
     the rows a compressed map's index file holds, the rest added from the descriptors when it is
     opened, None for an exact map).
     """
@@ -57,10 +58,16 @@ def verify_map(root: str | Path) -> dict:
     index_rows = opened.snapshot_index_rows() if opened.snapshot_index_file() else None
     # files of a write after the committed generation that never committed (an interrupted remove's
     # rewritten descriptors, 7 MB, went unmentioned); older ones may be a reader's (add keeps the last index)
-    stale = [p for p in store.stale_files(root) if (store.generation_of(p.name) or 0) > opened.generation]
+    # temporary files too (a killed index rewrite's 237 MB .index.N.faiss...tmp went unmentioned)
+    stale = [p for p in store.stale_files(root) if (store.generation_of(p.name) or opened.generation + 1) > opened.generation]
+    uploads = root / store.UPLOADS
+    names = set(opened.names())
+    orphans = sorted(p.relative_to(uploads).as_posix() for p in uploads.rglob("*")
+                     if p.is_file() and p.relative_to(uploads).as_posix() not in names) if uploads.is_dir() else []
     return {"map": str(root), "images": opened.count, "generation": opened.generation,
             "uncommitted_bytes": int(size - opened.count * opened.dim * itemsize), "index_file_rows": index_rows,
             "uncommitted_files": [p.name for p in stale], "uncommitted_file_bytes": sum(_size(p) for p in stale),
+            "uploads_without_image": orphans,
             **verify_patches(opened), "ok": True}
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import logging
+import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -61,7 +62,8 @@ def run_encoder(encoder: nn.Module, x: torch.Tensor, precision: str) -> torch.Te
 
 def check_image_batch(images, source: str = "image") -> torch.Tensor:
     """A (B, 3, H, W) float RGB batch in [0, 1], as a float32 tensor (float64/16 are converted);
-    refused: a numpy array, a uint8 batch (0..255 was normalised as if it were 0..1)."""
+    refused: a numpy array, a uint8 batch or a float one in 0..255 (normalised as if it were 0..1:
+    cosine 0.76 to the right descriptor), NaN or inf (an all-NaN descriptor)."""
     if not isinstance(images, torch.Tensor):
         raise MRNetVLADError(f"{source}: expected a torch tensor (B, 3, H, W), got {type(images).__name__}")
     if images.dim() != 4 or images.shape[1] != 3:
@@ -69,6 +71,14 @@ def check_image_batch(images, source: str = "image") -> torch.Tensor:
     if not images.is_floating_point():
         raise MRNetVLADError(f"{source}: expected float RGB values in [0, 1], got {str(images.dtype).replace('torch.', '')} "
                              "(a uint8 batch: divide it by 255)")
+    if images.numel():
+        # a margin for resampling's overshoot; one pass over the batch, small beside the encoder
+        lo, hi = (float(v) for v in torch.aminmax(images.detach()))
+        if not (lo >= -0.5 and hi <= 1.5):  # False for NaN too
+            finite = math.isfinite(lo) and math.isfinite(hi)
+            what = f"values in [{lo:.4g}, {hi:.4g}]" if finite else "NaN or inf values"
+            raise MRNetVLADError(f"{source}: expected RGB values in [0, 1], got {what}"
+                                 + (" (a 0..255 batch: divide it by 255)" if finite and hi > 1.5 else ""))
     return images if images.dtype == torch.float32 else images.float()
 
 
@@ -335,4 +345,5 @@ class MRNetVLAD(nn.Module):
         self.whitening[whitening_key(variant)] = layer.to(self.device)
 
     def whitening_shapes(self) -> dict[str, list[int]]:
+        """Each fitted PCA-whitening layer's ``[in_dim, out_dim]``, by variant key (``BR_MLR``)."""
         return {k: [m.in_dim, m.out_dim] for k, m in self.whitening.items()}

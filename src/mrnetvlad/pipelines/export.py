@@ -177,6 +177,24 @@ def default_out(checkpoint: str | Path, variant: str, size: tuple[int, int]) -> 
         int8_graph_path(checkpoint, variant, *size).name.removesuffix(".int8.xml") + ".onnx")
 
 
+def check_graph_replaceable(out: Path, source: str) -> None:
+    """Refuse to replace a graph exported from another checkpoint (``m.pt`` and ``m.pth`` have one
+    default name: the second export replaced the first without a word). A graph of this
+    checkpoint (a re-export after a re-fit) or one that records none (an earlier release's) may go."""
+    if not out.is_file():
+        return
+    import onnx
+
+    try:
+        props = {p.key: p.value for p in onnx.load(str(out), load_external_data=False).metadata_props}
+    except Exception:  # not an ONNX file: the check below names it
+        props = None
+    held = None if props is None else props.get("mrnetvlad.checkpoint")
+    if props is None or (held and os.path.abspath(held) != source):
+        what = f"the graph of another checkpoint, {held}" if props is not None else "something that is not an ONNX graph"
+        raise MRNetVLADError(f"--out {out}: holds {what}; give another --out or delete it first")
+
+
 def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
     """Export the descriptor graph to ``out`` (and the int8 graph beside it when calibrating)."""
     conf = from_dict(ExportConfig, conf)
@@ -201,6 +219,7 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
         raise MRNetVLADError(f"--out {out}: expected an .onnx file name")
     check_writable_dir(out, "export")
     check_not_input(out, [conf.checkpoint], "--out")
+    check_graph_replaceable(out, os.path.abspath(conf.checkpoint))
     images = None  # the calibration images, listed before anything is exported (a bad folder left the .onnx)
     if conf.int8_calibration is not None:
         images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mrnetvlad.data.dataset import Dataset
-from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
 from mrnetvlad.evaluation.pr import (
     DEFAULT_PR_RECALLS,
@@ -89,6 +89,9 @@ def check_loop_closure(loop: LoopClosureConfig, dataset: Dataset | None = None, 
             raise MRNetVLADError(f"precision_at_recalls: {r} is outside (0, 1]")
     if loop.max_similarity_bytes < 1:
         raise MRNetVLADError(f"max_similarity_bytes: {loop.max_similarity_bytes} must be >= 1")
+    if loop.max_similarity_bytes != LoopClosureConfig.max_similarity_bytes and not needs_similarity(loop):
+        raise UnusedSetting("max_similarity_bytes", "no similarity matrix is made without --sequence, --multi-match "
+                            "or --save-similarity", f"--max-similarity-bytes {loop.max_similarity_bytes}")
     check_sequence_asked(loop.sequence, loop.seq_method, loop.velocities, loop.seq_window, loop.seq_centre)
     if loop.sequence:
         get_sequence_method(loop.seq_method)

@@ -149,10 +149,17 @@ def create_app(m: Map, settings: ServiceSettings | None = None) -> FastAPI:
             try:
                 with m.writer():
                     check_upload_targets(uploads, names)  # under the lock: no other add copies meanwhile
-                    added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
+                    m.check_new_names(names)  # a 409 copies nothing
+                    # the copies before the commit, under the lock: a kill between them left a committed
+                    # image without its thumbnail, and an add after the lock a clashing name through
+                    store.keep_uploads(m.root, [(name, f.path) for name, f in zip(names, files, strict=True)])
+                    try:
+                        added = add_images(m, [f.path for f in files], names, records, settings.batch_size)
+                    except BaseException:
+                        store.remove_uploads(m.root, names)
+                        raise
             except MRNetVLADError as err:  # 409 a clash, 403 not ours to change, 503 a broken map (no field)
                 raise ServiceError(err.status, "images" if err.status < 500 else None, str(err)) from None
-            store.keep_uploads(m.root, [(name, f.path) for name, f in zip(names, files, strict=True)])
         latencies.record("add", time.perf_counter() - start, len(files))
         return {"added": added, "images": m.count}
 

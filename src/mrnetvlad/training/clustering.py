@@ -299,6 +299,7 @@ def build_vocabulary(
         return alpha, {}
     rng = np.random.default_rng(conf.seed)
     n_img, per_image = conf.images_and_per_image(len(paths))
+    log.info("vocabulary: k-means on features of %d of %d images", n_img, len(paths))
     chosen = np.sort(rng.choice(len(paths), size=n_img, replace=False)) if n_img < len(paths) else np.arange(len(paths))
     generator = torch.Generator().manual_seed(conf.seed)
     source = level_batches or image_level_batches(model, conf.batch_size)
