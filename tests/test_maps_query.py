@@ -241,6 +241,12 @@ def test_rerank_query_gives_evaluates_reranked_order(patch_map, tmp_path: Path) 
     # a subset of the stored sizes re-ranks with those only
     one = query_json(patch_map["map"], patch_map["q"], tmp_path / "o.json", "--rerank", "patches:k=4,sizes=3,scoring=rapid")
     assert one["rerank"]["sizes"] == [3] and one["rerank"]["scoring"] == "rapid"
+    # the k that ran (k=500 over a map of 6 was recorded 500) and every setting, as evaluate records them
+    wide = query_json(patch_map["map"], patch_map["q"], tmp_path / "w.json", "--rerank",
+                      "patches:k=500,weights=1,2,global_weight=0.5", "--top-k", "3")
+    count = len(db)
+    assert wide["rerank"]["k"] == count and wide["rerank"]["settings"]["k"] == count
+    assert wide["rerank"]["settings"]["weights"] == [1.0, 2.0] and wide["rerank"]["settings"]["global_weight"] == 0.5
 
 
 def test_patches_follow_the_maps_commits(patch_map, tmp_path: Path, capsys, monkeypatch) -> None:

@@ -173,6 +173,8 @@ def test_fusion_standardises_each_size() -> None:
     assert np.allclose(z[:, 1], 0) and np.allclose(z[:, 0].mean(), 0) and np.allclose(z[:, 0].std(), 1)
     fused = fuse(scores, [0.5, 0.5], global_sims=np.array([0.0, 0.0, 9.0]), global_weight=1.0)
     assert np.argmax(fused) == 2 and np.argmin(fused) == 0
+    with pytest.raises(MRNetVLADError, match="weights >= 0 with a positive sum"):
+        fuse(scores, [-1.0, -1.0])
 
 
 def _patches(xy: np.ndarray, desc: np.ndarray, size: int = 2) -> PatchSet:
@@ -209,6 +211,23 @@ def test_patch_pca_from_a_patch_file_projects_as_the_fitted_one() -> None:
     assert torch.allclose(pca(t), again(t))
 
 
+def test_an_empty_slot_of_a_compressed_index_is_not_reranked() -> None:
+    """A -1 candidate (faiss's empty slot) was re-ranked as db_names[-1], the last image."""
+    from mrnetvlad.pipelines.patch_files import PatchStore
+    from mrnetvlad.pipelines.rerank import rerank_predictions
+    from mrnetvlad.pipelines.rerank_settings import RerankSettings
+
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(np.arange(4) * 16.0, np.arange(4) * 16.0), -1).reshape(-1, 2)
+    desc = rng.standard_normal((16, 8))
+    store = PatchStore({n: _patches(grid, desc + 0.1 * rng.standard_normal(desc.shape)) for n in ("q", "a", "b")},
+                       {}, 16)  # no patches for "last": reading them was a KeyError
+    preds = np.array([[1, 0, -1]])
+    new, sims, _ = rerank_predictions(store, ["q"], ["a", "b", "last"], preds, np.array([[0.9, 0.8, -np.inf]]),
+                                      RerankSettings(k=3, sizes=[2], scoring="rapid"), progress=False)
+    assert new[0, 2] == -1 and sorted(new[0, :2]) == [0, 1] and sims[0, 2] == -np.inf
+
+
 def test_rerank_settings_parse_lists_over_commas() -> None:
     s = parse_rerank("patches:sizes=2,5,8,levels=1,2,4,k=20,scoring=rapid,whiten=false,weights=1,1,2")
     assert (s.sizes, s.levels, s.k, s.scoring, s.whiten, s.weights) == ([2, 5, 8], [1, 2, 4], 20, "rapid", False,
@@ -228,6 +247,9 @@ def test_rerank_settings_parse_lists_over_commas() -> None:
     ("patches:model=projective", "model=projective"),
     ("patches:matmul_dtype=half", "matmul_dtype=half"),
     ("patches:strides=1,1", "strides=1,1: expected one stride or one per size"),
+    ("patches:sizes=2,5,weights=-1,-1", "expected weights >= 0 with a positive sum"),  # 1e12 times, reversed
+    ("patches:global_weight=-5", "global_weight >= 0"),
+    ("patches:dim=100000", "dim=100000: the PCA needs more than 100000 patch samples"),  # after describing
     ("sift:k=3", "unknown re-ranking 'sift'"),
 ])
 def test_bad_rerank_settings(spec: str, msg: str) -> None:
@@ -255,6 +277,7 @@ def test_evaluate_rerank_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert main(["evaluate", "--dataset", spec, *TINY, "--rerank", PATCHES, "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert set(doc["global_recalls"]) == set(doc["recalls"]) and doc["rerank"]["k"] == 4
+    assert doc["rerank"]["settings"]["weights"] == [0.45, 1.0]  # applied (Patch-NetVLAD's for 2, else 1): was []
     assert doc["rerank"]["patches_per_image"] == 9 + 4  # 4x4 map: 3x3 windows of 2, 2x2 of 3
     glob = json.loads((tmp_path / "r.global.json").read_text())
     assert glob["recalls"] == doc["global_recalls"] and "rerank" not in glob

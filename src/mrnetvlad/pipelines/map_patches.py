@@ -130,9 +130,10 @@ def rerank_results(m: Map, results: list[dict], paths: Sequence[Path], settings:
     stored = {n: p.select(spec.sizes, spec.levels) for n, p in read_patches(m, wanted).items()}
     cell = int(patch_config(m)["cell"])
     db_names = m.names()
-    seconds = 0.0
+    seconds, widest = 0.0, 0
     for i, r in enumerate(results):
         k = min(settings.k, len(r["matches"]))
+        widest = max(widest, k)
         if k < 2:
             continue
         key = f"\x00query {i}"  # map names hold no NUL, so no map image has this name
@@ -146,5 +147,8 @@ def rerank_results(m: Map, results: list[dict], paths: Sequence[Path], settings:
         seconds += per_query
         if r["accepted"] is not None:
             r["accepted"] = bool(r["matches"][0]["similarity"] >= m.threshold)
-    return {"method": "patches", "k": int(settings.k), "sizes": list(spec.sizes), "levels": list(spec.levels),
-            "scoring": settings.scoring, "seconds_per_query": round(seconds / max(1, len(results)), 4)}
+    # the k that ran (a map of 111 images re-ranks at most 111, k=500 was recorded) and every setting
+    # (fusion weights were used and not recorded), as evaluate records them
+    return {"method": "patches", "k": widest, "settings": settings.as_ran(widest), "sizes": list(spec.sizes),
+            "levels": list(spec.levels), "scoring": settings.scoring,
+            "seconds_per_query": round(seconds / max(1, len(results)), 4)}

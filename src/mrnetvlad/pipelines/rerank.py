@@ -53,13 +53,15 @@ def rerank_predictions(store: PatchStore, q_names: Sequence[str], db_names: Sequ
     preds, sims = predictions.copy(), similarities.copy()
     t0 = time.perf_counter()
     for qi in tqdm(range(len(q_names)), desc="re-rank", unit="query", disable=not progress or None, leave=False):
-        cands = predictions[qi, :k]
+        # a compressed index's empty slots (-1, last) stay out: db_names[-1] was the last image, moved to the top
+        kq = int((predictions[qi, :k] >= 0).sum())
+        cands = predictions[qi, :kq]
         for c in cands:
             if int(c) not in db_groups:
                 db_groups[int(c)] = size_groups(store.patches[db_names[int(c)]], spec.sizes, steps)
         query = size_groups(store.patches[q_names[qi]], spec.sizes, steps)
-        order, _ = rerank_query(query, [db_groups[int(c)] for c in cands], match, spec.sizes, similarities[qi, :k])
-        preds[qi, :k], sims[qi, :k] = cands[order], similarities[qi, :k][order]
+        order, _ = rerank_query(query, [db_groups[int(c)] for c in cands], match, spec.sizes, similarities[qi, :kq])
+        preds[qi, :kq], sims[qi, :kq] = cands[order], similarities[qi, :kq][order]
     per_query = (time.perf_counter() - t0) / max(1, len(q_names))
     return preds, sims, per_query
 
@@ -78,7 +80,7 @@ def rerank_run(dataset: Dataset, run: VariantRun, store: PatchStore, q_names: Se
     new = dataclasses.replace(run, recalls=scores.recalls, intervals=scores.intervals, predictions=preds,
                               similarities=sims, pr=pr)
     k = int(min(settings.k, preds.shape[1]))  # what ran, in the settings too (they said the default 100)
-    info = {"method": "patches", "settings": {**dataclasses.asdict(settings), "k": k}, "k": k,
+    info = {"method": "patches", "settings": settings.as_ran(k), "k": k,
             "cell": store.cell, "seconds_per_query": round(per_query, 4), "patch_seconds": round(store.seconds, 2),
             "patches_per_image": round(float(np.mean([len(p) for p in store.patches.values()])), 1),
             "patch_bytes_per_image": round(store.bytes_per_image(), 1)}

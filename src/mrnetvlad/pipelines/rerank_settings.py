@@ -49,6 +49,12 @@ class RerankSettings:
         return MatchSettings(self.scoring, self.model, self.threshold, self.iterations, weights, self.global_weight, seed,
                              matmul_dtype=self.matmul_dtype)
 
+    def as_ran(self, k: int) -> dict:
+        """The settings as recorded: ``k`` the candidates re-ranked, ``weights`` those applied
+        per size (the default was recorded as ``[]``)."""
+        match = self.match()
+        return {**dataclasses.asdict(self), "k": int(k), "weights": [match.weight(s) for s in self.sizes]}
+
     def patch_config(self) -> dict:
         """What decides the stored patch descriptors (a patch file must match it)."""
         spec = self.spec()
@@ -140,8 +146,15 @@ def check_settings(s: RerankSettings, sizes_known: bool = True) -> None:
     s.spec()  # sizes, strides and levels
     if sizes_known and s.weights and len(s.weights) != len(s.sizes):
         raise MRNetVLADError(f"--rerank weights: expected one per size ({len(s.sizes)}), got {len(s.weights)}")
+    if any(w < 0 for w in s.weights) or (s.weights and sum(s.weights) <= 0) or s.global_weight < 0:
+        # a negative sum was taken as 1e-12: scores 1e12 times larger and reversed, global_weight without effect
+        raise MRNetVLADError(f"--rerank weights={','.join(map(str, s.weights))}, global_weight={s.global_weight}: "
+                             "expected weights >= 0 with a positive sum, and global_weight >= 0")
     if s.dim < 1 or s.pca_samples < 2 or s.pca_images < 1 or s.iterations < 1 or s.threshold <= 0:
         raise MRNetVLADError("--rerank: dim, pca_images, iterations and threshold must be positive, pca_samples >= 2")
+    if s.dim >= s.pca_samples:  # found only after every image was described
+        raise MRNetVLADError(f"--rerank dim={s.dim}: the PCA needs more than {s.dim} patch samples, pca_samples is "
+                             f"{s.pca_samples}; raise pca_samples or lower dim")
     if s.iterations > MAX_ITERATIONS:  # 99999999999 asked for 2.9 TiB, a MemoryError (a 500 in the service)
         raise MRNetVLADError(f"--rerank iterations={s.iterations}: expected at most {MAX_ITERATIONS}")
     if s.scoring not in SCORINGS:

@@ -165,7 +165,9 @@ def fuse(per_size: np.ndarray, weights: Sequence[float], global_sims: np.ndarray
     """Weighted mean of the standardised per-size scores (K, S), plus ``global_weight`` times
     the standardised global similarity (1: patches and global count alike)."""
     w = np.asarray(weights, dtype=np.float64)
-    fused = standardise(per_size) @ (w / max(float(w.sum()), 1e-12))
+    if (w < 0).any() or not w.sum() > 0:  # a negative sum was taken as 1e-12: 1e12 times larger, reversed
+        raise MRNetVLADError(f"fuse: weights {w.tolist()}: expected weights >= 0 with a positive sum")
+    fused = standardise(per_size) @ (w / float(w.sum()))
     if global_sims is not None and global_weight:
         fused = fused + global_weight * standardise(np.asarray(global_sims, dtype=np.float64)[:, None])[:, 0]
     return fused
