@@ -29,6 +29,8 @@ class EncodedLevels(Protocol):
     def __contains__(self, index: object) -> bool: ...
 
     def levels(self, indices: Sequence[int], multires: bool) -> list[torch.Tensor]:
+        """The kept feature maps of ``indices`` batched per pyramid level, on the model's device
+        (``multires`` False: the base level only, as BR and BR+SPC aggregate)."""
         """The batch's maps: every pyramid level (``multires``) or the base level alone."""
         ...
 

@@ -40,6 +40,7 @@ from mrnetvlad.maps.patches import (
 from mrnetvlad.maps.sequence import sequence_thresholds
 from mrnetvlad.models.checkpoint import save_checkpoint
 from mrnetvlad.models.fingerprint import check_same_model, model_fingerprint
+from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.retrieval.search import build_index, resolve_index_config
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ def check_map_settings(variant: str, dtype: str, threshold: float | None) -> Non
     check_threshold(threshold)
 
 
-def create_map(out: str | Path, model, variant: str, names: Sequence[str], descriptors: np.ndarray,
+def create_map(out: str | Path, model: MRNetVLAD, variant: str, names: Sequence[str], descriptors: np.ndarray,
                metadata: Sequence[dict] | None = None, index: str = "flat", index_params: dict | None = None,
                dtype: str = "float16", image_root: str | Path | None = None, shard: dict | None = None,
                threshold: float | None = None, precision: str | None = None, patches: PatchData | None = None) -> Map:

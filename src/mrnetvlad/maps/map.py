@@ -117,7 +117,7 @@ class Map:
         """The leading rows the index file holds (the rest were added since: :mod:`mrnetvlad.maps.index`)."""
         return self._snap.index_count
 
-    def search_index(self):
+    def search_index(self) -> object:
         """The loaded faiss index of the committed state (read it, do not change it)."""
         return self._snap.index
 
@@ -365,7 +365,7 @@ class Map:
             self.commit(lambda con: store.update_rows(con, records))
         return len(records)
 
-    def commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state) -> None:
+    def commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state: object) -> None:
         """``change(con)`` and ``state`` as the next generation in one transaction, then loaded (call
         as the map's writer; stores beside the map's own, its sequence thresholds, commit this way)."""
         if not self._in_writer():

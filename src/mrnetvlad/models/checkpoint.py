@@ -33,7 +33,7 @@ FORMAT = "mrnetvlad-checkpoint"
 VERSION = 1
 
 
-def checkpoint_dict(model: MRNetVLAD, **extra) -> dict:
+def checkpoint_dict(model: MRNetVLAD, **extra: object) -> dict:
     """The checkpoint content of ``model`` plus ``extra`` entries (epoch, optimiser, ...)."""
     return {
         "format": FORMAT,
@@ -67,7 +67,7 @@ _PLAIN = (str, int, float, bool, type(None))
 _TORCH = (torch.Tensor, torch.Size, torch.dtype, torch.device)
 
 
-def check_loadable(obj, where: str, path: str | Path) -> None:
+def check_loadable(obj: object, where: str, path: str | Path) -> None:
     """Refuse content ``torch.load(weights_only=True)`` will not read back (a numpy array or
     scalar, a ``Path``): the file was written, replacing a good one, and then refused on load."""
     if isinstance(obj, dict):
@@ -83,7 +83,7 @@ def check_loadable(obj, where: str, path: str | Path) -> None:
                              "give plain numbers, strings, lists, dicts or tensors")
 
 
-def save_checkpoint(model: MRNetVLAD, path: str | Path, **extra) -> Path:
+def save_checkpoint(model: MRNetVLAD, path: str | Path, **extra: object) -> Path:
     """Write a checkpoint atomically (a crash never leaves a half-written file in its place; one
     written again keeps its file mode), refusing first what its safe loader would not read
     (:func:`check_loadable`)."""

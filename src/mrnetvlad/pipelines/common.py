@@ -90,7 +90,7 @@ class ModelSettings:
         if isinstance(getattr(self, "cluster", None), ClusterConfig):
             self.cluster.validate()
 
-    def build_model(self, **overrides) -> MRNetVLAD:
+    def build_model(self, **overrides: object) -> MRNetVLAD:
         """:func:`make_model` of these settings (checked first: :meth:`validate`); ``overrides``
         replace its arguments (e.g. the ``scales`` a run resolved, or ``num_clusters`` for a
         fitted vocabulary)."""
