@@ -58,6 +58,8 @@ def test_model_inputs(world) -> None:
         m(x * 255)
     with pytest.raises(MRNetVLADError, match="got NaN or inf values"):
         m(torch.full_like(x, float("nan")))
+    with pytest.raises(MRNetVLADError, match="normalised already"):  # "divide by 255" then passed, cosine 0.11
+        m((x - 0.45) / 0.226)
 
 
 def test_describe_paths_arguments(world) -> None:

@@ -35,16 +35,17 @@ def test_same_state_same_fingerprint_and_changes_differ():
     assert model_fingerprint(model) != base
 
 
-def test_one_pyramid_one_fingerprint_however_spelled():
-    # set_scales writes '1,2,3' for a '1-3' pyramid: the same model must keep its identity
-    base = model_fingerprint(_model(scales="1-3"), "BR+MLR")
-    for spelling in ("1,2,3", "1, 2, 3", 3, [1, 2, 3]):
-        assert model_fingerprint(_model(scales=spelling), "BR+MLR") == base, spelling
-    moved = _model(scales="1-3")
-    moved.set_scales("1,2,3")
-    assert model_fingerprint(moved, "BR+MLR") == base
-    assert model_fingerprint(_model(scales="3,2,1"), "BR+MLR") != base  # another order is another pyramid order
-    assert model_fingerprint(_model(scales="gaussian"), "BR+MLR") == model_fingerprint(_model(scales="gaussian:2"), "BR+MLR")
+def test_a_pyramid_is_hashed_as_spelled_so_recorded_files_keep_their_identity(tmp_path):
+    """One spelling for '1,2,3' and '1-3' changed the fingerprint of every map and checkpoint an
+    earlier release recorded with the other: they were refused as "the model file was replaced"."""
+
+    for spelling in ("1,2,3", "1-3"):
+        model = _model(scales=spelling)
+        ckpt = save_checkpoint(model, tmp_path / f"{spelling}.pth")
+        loaded = load_checkpoint(ckpt)
+        assert loaded.config.scales == spelling
+        assert model_fingerprint(loaded, "BR+MLR") == model_fingerprint(model, "BR+MLR")
+    assert _model(scales=3).config.scales == "1-3"  # a config's number L: the levels 1..L
 
 
 def test_variant_and_its_pca():

@@ -21,7 +21,7 @@ from mrnetvlad.io.features import read_descriptors
 
 def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, monkeypatch) -> None:
     out = tmp_path / "x.npz"
-    with pytest.raises(MRNetVLADError, match=f"output {out}: no space left on device in {tmp_path}; nothing was written"):
+    with pytest.raises(MRNetVLADError, match=f"output {out}: no space left on device in {tmp_path}; it was not written"):
         with atomic_path(out):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # np.savez's Errno 28
     # torch.save's own writer says only "unexpected pos 455232 vs 455120": the folder's free space tells
@@ -59,31 +59,32 @@ def test_the_digest_cache_is_made_in_the_umasks_mode(tmp_path: Path, monkeypatch
     assert file_cache.lookup(tmp_path / "a.pth", "id", "tensor-digest") == "abc"
 
 
-def test_an_export_over_another_checkpoints_graph_is_refused(tmp_path: Path) -> None:
+def test_an_export_over_another_models_graph_is_refused(tmp_path: Path) -> None:
     import onnx
     from onnx import TensorProto, helper
 
     from mrnetvlad.pipelines.export import check_graph_replaceable
 
-    def graph(path: Path, checkpoint: str | None) -> None:
+    def graph(path: Path, **meta: str) -> None:
         node = helper.make_node("Identity", ["x"], ["y"])
         g = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
         model = helper.make_model(g)
-        if checkpoint is not None:
-            model.metadata_props.add(key="mrnetvlad.checkpoint", value=checkpoint)
+        for key, value in meta.items():
+            model.metadata_props.add(key=f"mrnetvlad.{key}", value=value)
         onnx.save(model, str(path))
 
-    out = tmp_path / "m.BR.64x48.onnx"
-    graph(out, str(tmp_path / "m.pth"))
-    check_graph_replaceable(out, str(tmp_path / "m.pth"))  # a re-export of that checkpoint
-    with pytest.raises(MRNetVLADError, match=f"holds the graph of another checkpoint, {tmp_path / 'm.pth'}"):
-        check_graph_replaceable(out, str(tmp_path / "m.pt"))  # one default name for m.pt and m.pth
-    graph(out, None)
-    check_graph_replaceable(out, str(tmp_path / "m.pt"))  # an earlier release's: no record to tell
+    out, pth = tmp_path / "m.BR.64x48.onnx", str(tmp_path / "m.pth")
+    graph(out, checkpoint=pth, **{"fingerprint.BR": "aaaa"})
+    check_graph_replaceable(out, pth, "bbbb", "BR")  # a re-fit of that checkpoint: its graph is stale
+    check_graph_replaceable(out, str(tmp_path / "moved.pth"), "aaaa", "BR")  # the same model moved or linked
+    with pytest.raises(MRNetVLADError, match=f"holds the graph of another model \\(fingerprint aaaa, from {pth}"):
+        check_graph_replaceable(out, str(tmp_path / "m.pt"), "bbbb", "BR")  # one default name for m.pt and m.pth
+    graph(out)
+    check_graph_replaceable(out, str(tmp_path / "m.pt"), "bbbb", "BR")  # an earlier release's: no record to tell
     out.write_bytes(b"not onnx")
     with pytest.raises(MRNetVLADError, match="holds something that is not an ONNX graph"):
-        check_graph_replaceable(out, str(tmp_path / "m.pth"))
+        check_graph_replaceable(out, pth, "aaaa", "BR")
 
 
 def test_a_feature_files_nan_names_the_file_and_the_image(tmp_path: Path) -> None:

@@ -192,7 +192,7 @@ def test_checkpoint_write_interrupted_keeps_previous(tmp_path: Path, monkeypatch
     monkeypatch.setattr(ckmod.torch, "save", half_save)
     with torch.no_grad():
         model.pool.centroids.add_(1.0)
-    with pytest.raises(OSError):
+    with pytest.raises(MRNetVLADError, match="no space left on device in .*it was not written"):  # one line
         ckmod.save_checkpoint(model, path, epoch=2)
     assert path.read_bytes() == good
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pth"]  # temp file removed

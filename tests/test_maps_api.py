@@ -121,3 +121,18 @@ def test_the_client_sends_relative_names_and_says_when_no_service_answers(tmp_pa
     with pytest.raises(ServiceError, match="no answer") as err:  # a raw URLError before
         Client("http://127.0.0.1:9", timeout=5).health()
     assert err.value.status is None
+
+
+def test_a_reader_that_leaves_early_is_no_traceback(world, tmp_path: Path) -> None:
+    """`mrnetvlad map info M | head -c 1`: a BrokenPipeError traceback once the disk-full handler
+    (an OSError) came before its own."""
+    import subprocess
+
+    from tests.maps_fixtures import cli, env
+
+    m_dir = build(world, tmp_path / "map")
+    proc = subprocess.Popen(cli("map", "info", m_dir, "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=env())
+    proc.stdout.close()  # before the child writes: its first write meets a closed pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err

@@ -88,7 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"mrnetvlad {args.command}: interrupted", file=sys.stderr)
         return 130
-    except OSError as err:
+    except BrokenPipeError:  # `mrnetvlad map info M | head -1`: the reader left; no traceback
+        if args.debug:
+            raise
+        with contextlib.suppress(OSError, ValueError):  # and none at exit, when stdout is flushed again
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13  # as a shell reports SIGPIPE
+    except OSError as err:  # after BrokenPipeError, one of them
         if args.debug or err.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
         # a write outside io.atomic_path (a library's own file): one line, as for every other bad input
@@ -96,12 +102,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mrnetvlad {args.command}: error: {os.strerror(err.errno).lower()}{where}; free some space and run it "
               "again", file=sys.stderr)
         return 2
-    except BrokenPipeError:  # `mrnetvlad map info M | head -1`: the reader left; no traceback
-        if args.debug:
-            raise
-        with contextlib.suppress(OSError, ValueError):  # and none at exit, when stdout is flushed again
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 128 + 13  # as a shell reports SIGPIPE
     return int(result) if isinstance(result, int) else 0
 
 

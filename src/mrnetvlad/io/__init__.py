@@ -202,8 +202,9 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
             tmp_path.unlink()
         remove_empty(made)  # a failed write leaves no empty folder either
         if full:  # a traceback (torch.save's "unexpected pos 455232 vs 455120", np.savez's Errno 28)
-            raise MRNetVLADError(f"output {path}: {full} in {path.parent}; nothing was written, free some "
-                                 "space and run it again") from None
+            raise MRNetVLADError(f"output {path}: {full} in {path.parent}; it was not written (what was finished "
+                                 "before it is kept: an extract resumes from its parts), free some space and run it "
+                                 "again") from None
         raise
 
 

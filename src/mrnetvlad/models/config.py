@@ -8,7 +8,7 @@ from mrnetvlad.config import ScalesText, parse_resize
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import backbone_class
 from mrnetvlad.models.preprocessing import PreprocessingConfig
-from mrnetvlad.models.pyramid import canonical_scales, parse_scales
+from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.models.spc import SPC_REGION_RULES
 
 
@@ -66,7 +66,6 @@ class ModelConfig:
                 f"{sorted(backbone.trainable_groups)}"
             )
         spec = parse_scales(self.scales)
-        self.scales = canonical_scales(spec)  # one spelling: keys and records compare as text
         if self.scale_clusters is not None:
             self._validate_scale_clusters(spec)
         if self.resize is not None:

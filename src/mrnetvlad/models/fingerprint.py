@@ -22,7 +22,6 @@ from mrnetvlad.config import check_variant
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io import file_cache
 from mrnetvlad.models.backbones.base import is_shipped
-from mrnetvlad.models.pyramid import canonical_scales
 
 #: The configuration fields that change descriptors (``weights`` names are left out: the
 #: tensors themselves are hashed).
@@ -105,9 +104,8 @@ def model_fingerprint(model, variant: str | None = None) -> str:
 
     conf = asdict(model.config)
     settings = {k: conf.get(k) for k in DESCRIPTOR_FIELDS}
-    # '1,2,...,10' and '1-10' are one pyramid (set_scales spells it the first way)
-    if settings["scales"] is not None:
-        settings["scales"] = canonical_scales(settings["scales"])
+    # the pyramid as spelled, as every earlier release hashed it: maps and checkpoints it recorded
+    # ("1,2,3" and "1-3" alike) keep their identity (one spelling for both broke their fingerprint)
     encoder = getattr(model, "encoder", None)
     if encoder is not None and not is_shipped(type(encoder)):
         # a backbone of one's own: its layers too (two classes of one name, ReLU and Tanh, had one fingerprint)

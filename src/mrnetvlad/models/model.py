@@ -36,7 +36,6 @@ from mrnetvlad.models.preprocessing import Normalize
 from mrnetvlad.models.pyramid import (
     PyramidSpec,
     build_pyramid,
-    canonical_scales,
     check_image_size,
     level_size,
     parse_scales,
@@ -77,8 +76,10 @@ def check_image_batch(images, source: str = "image") -> torch.Tensor:
         if not (lo >= -0.5 and hi <= 1.5):  # False for NaN too
             finite = math.isfinite(lo) and math.isfinite(hi)
             what = f"values in [{lo:.4g}, {hi:.4g}]" if finite else "NaN or inf values"
-            raise MRNetVLADError(f"{source}: expected RGB values in [0, 1], got {what}"
-                                 + (" (a 0..255 batch: divide it by 255)" if finite and hi > 1.5 else ""))
+            # below -0.5: a batch normalised already ((x - mean) / std); dividing it by 255 "passed"
+            hint = ("" if not finite else " (normalised already? the model normalises itself: give the image in [0, 1])"
+                    if lo < -0.5 else " (a 0..255 batch: divide it by 255)")
+            raise MRNetVLADError(f"{source}: expected RGB values in [0, 1], got {what}{hint}")
     return images if images.dtype == torch.float32 else images.float()
 
 
@@ -155,7 +156,7 @@ class MRNetVLAD(nn.Module):
                 f"scales: a scale-specific vocabulary is tied to its pyramid {self.pyramid}; cannot switch to {spec}"
             )
         self.pyramid = spec
-        self.config.scales = canonical_scales(self.pyramid)
+        self.config.scales = str(self.pyramid) if self.pyramid.mode == "gaussian" else ",".join(map(str, self.pyramid.factors))
 
     def set_precision(self, precision: str | None, checkpoint: str | Path | None = None) -> str:
         """Run the encoder in ``fp32``, ``bf16`` or ``auto`` (bf16 where native), or the whole

@@ -113,18 +113,6 @@ def parse_scales(spec: str | int | list | tuple | PyramidSpec) -> PyramidSpec:
     return PyramidSpec("stride", tuple(factors))
 
 
-def canonical_scales(spec: str | int | list | tuple | PyramidSpec) -> str:
-    """One spelling per pyramid: ``"1-10"``, ``"1,2,3,...,10"`` and ``10`` are all ``"1-10"``
-    (an ascending run of three or more factors is a range; other factor sets are listed in their order),
-    ``"Gaussian"`` is ``"gaussian:2"``. What decides the descriptors is the pyramid, not how it
-    was spelled, so this is what identities (fingerprints) hash."""
-    parsed = parse_scales(spec)
-    factors = parsed.factors
-    if parsed.mode == "stride" and len(factors) > 2 and factors == tuple(range(factors[0], factors[-1] + 1)):
-        return f"{factors[0]}-{factors[-1]}"
-    return str(parsed)
-
-
 def level_size(height: int, width: int, spec: PyramidSpec, level: int) -> tuple[int, int]:
     """The (height, width) of pyramid level ``level`` for a base image of the given size."""
     if spec.mode == "stride":

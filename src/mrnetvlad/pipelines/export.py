@@ -177,22 +177,25 @@ def default_out(checkpoint: str | Path, variant: str, size: tuple[int, int]) -> 
         int8_graph_path(checkpoint, variant, *size).name.removesuffix(".int8.xml") + ".onnx")
 
 
-def check_graph_replaceable(out: Path, source: str) -> None:
-    """Refuse to replace a graph exported from another checkpoint (``m.pt`` and ``m.pth`` have one
-    default name: the second export replaced the first without a word). A graph of this
-    checkpoint (a re-export after a re-fit) or one that records none (an earlier release's) may go."""
+def check_graph_replaceable(out: Path, source: str, fingerprint: str, variant: str) -> None:
+    """Refuse to replace a graph of another model (``m.pt`` and ``m.pth`` have one default name:
+    the second export replaced the first without a word). The graph of this model (its
+    fingerprint; the checkpoint moved or linked), one exported from this checkpoint file before
+    (a re-fit: that graph is stale) or one recording neither (an earlier release's) may go."""
     if not out.is_file():
         return
     import onnx
 
     try:
         props = {p.key: p.value for p in onnx.load(str(out), load_external_data=False).metadata_props}
-    except Exception:  # not an ONNX file: the check below names it
-        props = None
-    held = None if props is None else props.get("mrnetvlad.checkpoint")
-    if props is None or (held and os.path.abspath(held) != source):
-        what = f"the graph of another checkpoint, {held}" if props is not None else "something that is not an ONNX graph"
-        raise MRNetVLADError(f"--out {out}: holds {what}; give another --out or delete it first")
+    except Exception:  # not an ONNX file
+        raise MRNetVLADError(f"--out {out}: holds something that is not an ONNX graph; give another --out or delete "
+                             "it first") from None
+    held, made_from = props.get(f"mrnetvlad.fingerprint.{variant}"), props.get("mrnetvlad.checkpoint")
+    same_file = bool(made_from) and os.path.realpath(made_from) == os.path.realpath(source)
+    if held and held != fingerprint and not same_file:
+        raise MRNetVLADError(f"--out {out}: holds the graph of another model (fingerprint {held}, from {made_from or '?'}); "
+                             "give another --out or delete it first")
 
 
 def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
@@ -219,11 +222,11 @@ def main(conf: ExportConfig | dict, out: str | Path | None = None) -> dict:
         raise MRNetVLADError(f"--out {out}: expected an .onnx file name")
     check_writable_dir(out, "export")
     check_not_input(out, [conf.checkpoint], "--out")
-    check_graph_replaceable(out, os.path.abspath(conf.checkpoint))
     images = None  # the calibration images, listed before anything is exported (a bad folder left the .onnx)
     if conf.int8_calibration is not None:
         images = list_images(Path(conf.int8_calibration), "calibration folder", recursive=True)[: conf.calibration_images]
     model = make_model("auto", conf.checkpoint, conf.scales, conf.resize)
+    check_graph_replaceable(out, os.path.abspath(conf.checkpoint), model_fingerprint(model, conf.variant), conf.variant)
     export_onnx(model, conf.variant, size, out, conf.opset, source=os.path.abspath(conf.checkpoint))
     result = {"onnx": str(out), "variant": conf.variant, "size": list(size), "dim": model.descriptor_dim(conf.variant)}
     if images is not None:
