@@ -393,3 +393,32 @@ def test_cli_plot_recall_mixes_ours_and_paper(reference_dir, tmp_path):
     out = tmp_path / "curves.png"
     rc = main(["plot", "recall", str(ours), str(paper), "--out", str(out), "--title", "test"])
     assert rc == 0 and out.stat().st_size > 2000
+
+
+def test_edited_results_files_are_refused_where_they_would_mislead(tmp_path, capsys):
+    """Found by a newcomer's probe: a word in 'recalls' was a ValueError traceback, percent was
+    printed as 8740.00%, `plot recall` drew an edited R@1 its predictions contradict, and
+    `compare` paired runs on two databases."""
+    ds = _dataset()
+    a = _evaluate(tmp_path / "a.json", ds, _predictions(ds, 0.5, 1))
+    doc = json.loads(a.read_text())
+    for value, shown in (("high", "'high'"), (87.4, "87.4"), (True, "True")):
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps({**doc, "recalls": {**doc["recalls"], "1": value}}))
+        assert main(["recall", str(bad), "--bootstrap", "0"]) == 2
+        assert f"recalls['1'] is {shown}, expected N >= 1 mapped to a fraction in [0, 1]" in capsys.readouterr().err
+    edited = tmp_path / "edited.json"
+    edited.write_text(json.dumps({**doc, "recalls": {**doc["recalls"], "1": 0.123}}))
+    assert main(["plot", "recall", str(a), str(edited), "--out", str(tmp_path / "p.png")]) == 2
+    assert "stores R@1 0.1230, but its predictions give" in capsys.readouterr().err
+    assert not (tmp_path / "p.png").exists()
+    assert main(["plot", "recall", str(a), str(a), "--out", str(tmp_path / "p.png")]) == 0  # labels apart by file
+    other_db = tmp_path / "grouped.json"
+    preds = np.load(tmp_path / doc["predictions_file"])
+    np.savez(tmp_path / "g.npz", **{**dict(preds), "db_group_size": np.int64(2)})
+    import hashlib
+
+    sha = hashlib.sha256((tmp_path / "g.npz").read_bytes()).hexdigest()
+    other_db.write_text(json.dumps({**doc, "predictions_file": "g.npz", "predictions_sha256": sha}))
+    with pytest.raises(MRNetVLADError, match="runs are on different databases: 1 entries per place"):
+        compare_runs(load_results(a), load_results(other_db), ns=(1,), n_boot=10)

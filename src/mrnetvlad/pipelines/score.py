@@ -134,9 +134,11 @@ def rescore(
         missing = [str(n) for n in ns if str(n) not in run.recalls]
         if missing:
             raise MRNetVLADError(f"{run.path}: has no predictions and no Recall@{missing[0]}")
+        stored_iv = (run.intervals or {}).get("recalls") or {}  # the file's own (a table cell's): shown, not "-"
         return {
             "recalls": {str(n): run.recalls[str(n)] for n in ns},
-            "intervals": None,
+            "intervals": {**run.intervals, "recalls": {str(n): stored_iv[str(n)] for n in ns if str(n) in stored_iv}}
+            if stored_iv else None,
             "ranks": None,
             "num_queries": run.num_queries,
             "stored_recalls": {str(n): run.recalls[str(n)] for n in ns},
@@ -203,7 +205,8 @@ def recall_file(
 
 def check_same_queries(a: RunResults, b: RunResults) -> None:
     """Raise :class:`MRNetVLADError` unless both runs score the same queries with the same
-    ground truth (query count, per-query positives, and query names when both carry them)."""
+    ground truth against one database (query count, per-query positives, the database's
+    grouping, and query and database names when both carry them)."""
     for run in (a, b):
         if not run.has_predictions:
             raise MRNetVLADError(
@@ -225,6 +228,16 @@ def check_same_queries(a: RunResults, b: RunResults) -> None:
                 f"runs are on different queries or ground truth: positives of query {i} differ "
                 f"between {a.path} and {b.path}"
             )
+    # positives are database indices: another database (or its crops grouped otherwise) pairs nothing
+    if a.db_group_size != b.db_group_size:
+        raise MRNetVLADError(f"runs are on different databases: {a.db_group_size} entries per place in {a.path}, "
+                             f"{b.db_group_size} in {b.path}")
+    if a.database_names is not None and b.database_names is not None and a.database_names != b.database_names:
+        i = next((i for i, (x, y) in enumerate(zip(a.database_names, b.database_names)) if x != y),
+                 min(len(a.database_names), len(b.database_names)))
+        shown = (lambda names: names[i] if i < len(names) else "none")
+        raise MRNetVLADError(f"runs are on different databases: database image {i} is {shown(a.database_names)} in "
+                             f"{a.path} but {shown(b.database_names)} in {b.path}")
 
 
 def compare_runs(
@@ -274,6 +287,21 @@ def compare_files(
     return format_compare_table(cmp), cmp
 
 
+def check_recalls_as_predicted(run: RunResults) -> None:
+    """Refuse to draw a file's recalls where its own predictions give others (an edited file:
+    R@1 50% was drawn while its predictions give 87.4%, and ``compare`` used the latter)."""
+    if not run.has_predictions:
+        return
+    ns = [n for n in default_ns(run) if str(n) in run.recalls]
+    if not ns:
+        return
+    got = rescore(run, ns, n_boot=0)
+    off = next((n for n, v in got["stored_recalls"].items() if abs(v - got["recalls"][n]) > 1e-9), None)
+    if off is not None:
+        raise MRNetVLADError(f"{run.path}: stores R@{off} {got['stored_recalls'][off]:.4f}, but its predictions give "
+                             f"{got['recalls'][off]:.4f} (an edited file?); `mrnetvlad recall` re-scores it")
+
+
 def plot_recall_files(
     paths: Sequence[str | Path], out: str | Path, title: str | None = None, max_n: int | None = None
 ) -> Path:
@@ -287,9 +315,12 @@ def plot_recall_files(
     loaded = [r for p in paths for r in load_all_results(p, dataset_ground_truth)]
     check_not_input(Path(out), files_read(loaded), "--out")
     for run in loaded:
+        check_recalls_as_predicted(run)
         label = run.label
         if run.dataset and run.dataset not in label:
             label = f"{label} [{run.dataset}]"
+        if label in runs:  # two one-run files: "BR [corridor]" and "BR [corridor] #2" named neither file
+            label = f"{run.path.stem} {label}"
         base, i = label, 2
         while label in runs:
             label, i = f"{base} #{i}", i + 1

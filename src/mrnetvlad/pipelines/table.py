@@ -224,10 +224,11 @@ def check_dataset_keys(conf: TableConfig) -> None:
 
 
 def _rank_marks(values: list[float | None]) -> list[str]:
-    """'b' for the best, 'i' for the second best (ties share the mark)."""
+    """'b' for the best, 'i' for the second best (ties share the mark; rows tied for the best
+    leave no second: five rows at 96.4 marked the sixth's 78.6 "second best")."""
     present = sorted({v for v in values if v is not None}, reverse=True)
     best = present[0] if present else None
-    second = present[1] if len(present) > 1 else None
+    second = present[1] if len(present) > 1 and values.count(best) == 1 else None
     return ["b" if v is not None and v == best else "i" if v is not None and v == second else "" for v in values]
 
 
@@ -287,7 +288,8 @@ def format_markdown(cells: dict, conf: TableConfig, labels: list[str]) -> str:
                       for ds in cells if cells[ds])
     lines += ["", f"Ours: {_ours(conf, cells)}; {sizes}. "
               "AUC = area under the single-best-match precision-recall curve, R@100P = recall at 100% precision (%). "
-              "s = wall seconds to describe database + queries on this machine. Best **bold**, second *italic*."]
+              "s = wall seconds to describe database + queries on this machine. Best **bold**, second *italic* "
+              "(none where several rows tie for the best)."]
     paper = [ds for ds in cells if PAPER_KEY.get(ds.split("/")[0]) in PAPER_VPRBENCH]
     if paper:
         lines += ["", "The paper's numbers (supplementary VPR-Bench table, R@1/R@5; trained on Pittsburgh 30k — "
