@@ -282,3 +282,35 @@ def test_yaml_key_twice_is_refused_and_merge_keys_still_override(tmp_path):
     (tmp_path / "t.yaml").write_text("model:\n  resize: 64x48\nlr: 0.1\nmodel:\n  resize: 80x60\n")
     with pytest.raises(MRNetVLADError, match=r"t.yaml: not valid YAML \(key 'model' given twice \(line 4\)\)"):
         load_yaml(tmp_path / "t.yaml")
+
+
+def test_yaml_floats_without_a_dot_and_nested_field_names(tmp_path):
+    """PyYAML (YAML 1.1) reads `lr: 1e-3` as the string '1e-3', which was refused as not a number;
+    `mining: hard` was refused as 'mining.: expected a mapping'."""
+    from mrnetvlad.pipelines.train import TrainConfig
+
+    assert from_dict(TrainConfig, {"lr": "1e-3"}).lr == 0.001
+    with pytest.raises(MRNetVLADError, match="^mining: expected a mapping, got str$"):
+        from_dict(TrainConfig, {"mining": "hard"})
+    with pytest.raises(MRNetVLADError, match="lr: expected a number, got 'fast'"):
+        from_dict(TrainConfig, {"lr": "fast"})
+
+
+def test_a_training_set_that_cannot_train_is_refused_before_any_work():
+    """Without positions, or where no query has both a positive and a negative (infinite radii),
+    the refusal came after the prefix cache and the k-means (two minutes)."""
+    import numpy as np
+
+    from mrnetvlad.data.dataset import Dataset
+    from mrnetvlad.training.mining import MiningConfig
+    from mrnetvlad.training.trainer import check_trainable
+
+    names = [f"{i}.png" for i in range(6)]
+    pos = [np.array([i]) for i in range(6)]
+    with pytest.raises(MRNetVLADError, match="training needs query and database positions"):
+        check_trainable(Dataset(name="nogps", queries=names, database=names, positives=pos), MiningConfig())
+    xy = np.stack([np.arange(6) * 30.0, np.zeros(6)], 1)
+    ds = Dataset(name="line", queries=names, database=names, positives=pos, query_positions=xy, db_positions=xy)
+    check_trainable(ds, MiningConfig())
+    with pytest.raises(MRNetVLADError, match="no query has both a positive and a negative"):
+        check_trainable(ds, MiningConfig(pos_radius=float("inf"), neg_radius=float("inf")))

@@ -275,6 +275,7 @@ def test_a_window_over_the_database_is_recorded_as_it_ran(traverse, tmp_path):
     (["--target-precision", "1.5"], "outside (0, 1]"),
     (["--save-similarity", "S.npy", "--max-similarity-bytes", "100"], "max_similarity_bytes=100"),
     (["--max-similarity-bytes", "1000"], "no similarity matrix is made"),  # recorded, nothing it bounds
+    (["--sequence", "0", "--seq-method", "seqmatch"], "length 0"),  # said --sequence was missing
     (["--sequence", "3", "--dataset-not-ordered"], "not ordered frames"),
     (["--velocities", "1,2"], "--velocities 1,2 set sequence matching, which runs only with --sequence L"),
     (["--seq-method", "seqmatch", "--seq-window", "5", "--seq-centre"],

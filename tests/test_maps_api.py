@@ -136,3 +136,21 @@ def test_a_reader_that_leaves_early_is_no_traceback(world, tmp_path: Path) -> No
     proc.stdout.close()  # before the child writes: its first write meets a closed pipe
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err
+
+
+def test_map_query_prints_every_match_and_names_a_repeated_image_apart(world, tmp_path: Path, capsys) -> None:
+    """Without --json the best match alone was printed (--top-k 3 had no effect) with Python's
+    None; one image given twice gave two results of one name."""
+    import json
+
+    m_dir = build(world, tmp_path / "map")
+    img = str(world["refs"] / "001.png")
+    capsys.readouterr()
+    assert main(["map", "query", str(m_dir), img, "--top-k", "3"]) == 0
+    line = capsys.readouterr().out.strip()
+    fields = line.split("\t")
+    assert fields[0] == "001.png" and fields[1] == "accepted=-" and len(fields) == 2 + 3
+    assert fields[2].startswith("001.png 1.0000") and "None" not in line
+    assert main(["map", "query", str(m_dir), img, img, "--json", str(tmp_path / "q.json")]) == 0
+    names = [q["name"] for q in json.loads((tmp_path / "q.json").read_text())["queries"]]
+    assert len(set(names)) == 2 and names[1].endswith("#2")

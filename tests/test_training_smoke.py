@@ -30,3 +30,9 @@ def test_nordland64_smoke_chain(data_dir, tmp_path, monkeypatch):
     best = load_checkpoint(tmp_path / "best.pth")  # the test's model is what the checkpoint describes (it was null)
     assert {v: e["fingerprint"] for v, e in res["test"].items()} == {v: model_fingerprint(best, v) for v in res["test"]}
     assert len(res["history"]) == 2
+    assert all(0.0 <= v["auc_pr"] <= 1.0 and "pr_curve" in v for v in res["test"].values())  # as evaluate's entries
+    # a finished run resumed at its own epoch count trained nothing, then refitted best.pth's PCA
+    # (in another precision) and replaced results.json: refused, both untouched
+    before = {f: (tmp_path / f).read_bytes() for f in ("best.pth", "results.json")}
+    assert main(["train", "--resume", str(tmp_path), "--epochs", "2", "--precision", "bf16", "--no-progress"]) == 2
+    assert {f: (tmp_path / f).read_bytes() for f in before} == before

@@ -85,6 +85,9 @@ def check_variant(variant: str) -> str:
     return variant
 
 
+_YAML11_FLOAT = re.compile(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+")
+
+
 def _coerce(tp: Any, value: Any, name: str) -> Any:
     origin = typing.get_origin(tp)
     if origin is Annotated:  # a field with its own reading (ScalesText)
@@ -121,6 +124,8 @@ def _coerce(tp: Any, value: Any, name: str) -> Any:
         if isinstance(value, bool):
             return value
         raise MRNetVLADError(f"{name}: expected true/false, got {value!r}")
+    if tp is float and isinstance(value, str) and _YAML11_FLOAT.fullmatch(value.strip()):
+        value = float(value)  # `lr: 1e-3`: PyYAML (YAML 1.1) reads a number without a dot as a string
     if tp in (int, float):
         # numbers.Real: numpy's scalars too (np.int64(8) became an object no safe loader reads)
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
@@ -146,7 +151,7 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
     if isinstance(data, cls):
         return data
     if not isinstance(data, dict):
-        raise MRNetVLADError(f"{prefix or cls.__name__}: expected a mapping, got {type(data).__name__}")
+        raise MRNetVLADError(f"{prefix.rstrip('.') or cls.__name__}: expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)

@@ -12,7 +12,7 @@ from mrnetvlad.pipelines.demo import DemoConfig
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="evaluate BR, BR+MLR, BR+SPC on Corridor and draw matches (~3 min on 2 cores)",
+    p = sub.add_parser("demo", help="evaluate BR, BR+MLR, BR+SPC on Corridor and draw matches (~25 s to 2 min on 2 cores)",
                        description="Builds a k-means vocabulary on Corridor's database with ImageNet VGG-16 weights, "
                        "evaluates BR, BR+MLR and BR+SPC, prints Recall@N, writes OUT/results.json and OUT/matches.png.")
     p.add_argument("--data", type=Path, default=None, help="Corridor folder (default: $MRNETVLAD_DATA/corridor)")

@@ -6,6 +6,10 @@ import argparse
 
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.sequence import SEQUENCE_METHODS
+from mrnetvlad.pipelines.loop_closure import LoopClosureConfig
+
+# the defaults shown in --help (the flags default to None: a flag not given leaves a --config's value)
+_LOOP = LoopClosureConfig()
 
 
 def add_loop_closure_args(p: argparse.ArgumentParser) -> None:
@@ -19,15 +23,15 @@ def add_loop_closure_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--save-similarity", default=None, metavar="S.npy",
                    help="write the queries x database similarity matrix (float32; several variants: S.VARIANT.npy)")
     g.add_argument("--max-similarity-bytes", type=int, default=None,
-                   help="the largest similarity matrix computed or written (bytes)")
+                   help=f"the largest similarity matrix computed or written (bytes; default {_LOOP.max_similarity_bytes})")
     g.add_argument("--sequence", default=None, metavar="L[,L2,...]",
                    help="sequence matching of L ordered frames (traverse datasets); several lengths: one run")
     g.add_argument("--seq-method", default=None,
-                   help="; ".join(f"{m.name}: {m.help}" for m in SEQUENCE_METHODS.values()))
+                   help="; ".join(f"{m.name}: {m.help}" for m in SEQUENCE_METHODS.values()) + f" (default {_LOOP.seq_method})")
     g.add_argument("--velocities", default=None, metavar="V[,V2,...]",
                    help="database frames per query frame tried by the sequence search (default: the method's)")
     g.add_argument("--seq-window", type=int, default=None,
-                   help="seqslam contrast enhancement: database frames on each side")
+                   help=f"seqslam contrast enhancement: database frames on each side (default {_LOOP.seq_window})")
     g.add_argument("--seq-centre", action="store_true", default=None,
                    help="centre each database frame's similarities on their mean over the query traverse "
                    "before the sequence search (= query descriptors centred on the traverse mean; offline)")

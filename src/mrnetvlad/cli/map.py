@@ -40,12 +40,12 @@ def register(sub) -> None:
     b.add_argument("images_dir", type=Path, help="folder of images (searched recursively); names are relative to it")
     b.add_argument("--out", type=Path, required=True, help="the map directory to create")
     add_variant_arg(b)
-    add_model_args(b)
+    add_model_args(b, int8=False)  # a map keeps model.pth, no int8 graph
     add_vocabulary_seed_arg(b)
     b.add_argument("--num-clusters", type=int, help="vocabulary size K when fitting (no --checkpoint)")
     _index_args(b)
     b.add_argument("--float32", dest="dtype", action="store_const", const="float32", default="float16",
-                   help="store descriptors as float32 (default float16)")
+                   help="store descriptors as float32 instead of float16")
     b.add_argument("--metadata", default=None, help="CSV with a 'name' column and metadata fields (docs/maps.md)")
     b.add_argument("--threshold", type=float, default=None, help="accept threshold on the best match's similarity")
     b.add_argument("--shard", default=None, metavar="I/N", help="describe only part I of N (needs --checkpoint); "
@@ -181,10 +181,12 @@ def run_query(args) -> int:
     conf = conf_from_args(MapQueryConfig, args, command="map-query")  # every option a config field (tested)
     doc = query(conf, args.map, args.images, args.json, args.pairs)
     if args.json is None:
+        accepted = {True: "yes", False: "no", None: "-"}  # "-": the map has no threshold for it
         for q in doc["queries"]:
-            best = q["matches"][0] if q["matches"] else {"name": "-", "similarity": float("nan")}
-            score = f"\tscore={best['score']:.4f}" if "score" in best else ""
-            print(f"{q['name']}\t{best['name']}\t{best['similarity']:.4f}{score}\taccepted={q['accepted']}")
+            # every match of --top-k (the best alone was printed, and Python's None for JSON's null)
+            hits = "\t".join(f"{h['name']} {h['similarity']:.4f}" + (f" score={h['score']:.4f}" if "score" in h else "")
+                              for h in q["matches"]) or "-"
+            print(f"{q['name']}\taccepted={accepted[q['accepted']]}\t{hits}")
     else:
         print(f"wrote {args.json} ({len(doc['queries'])} queries)")
     return 0
@@ -200,7 +202,7 @@ def run_info(args) -> int:
     model = doc["model"]
     since = index_tail(doc)
     print(f"map {doc['map']}: {doc['images']} images, {doc['variant']} {doc['dim']}-D {doc['dtype']}, "
-          f"index {doc['index']['factory']}{f' (its {since})' if since else ''}, threshold {doc['threshold']}")
+          f"index {doc['index']['factory']}{f' (its {since})' if since else ''}, threshold {'none' if doc['threshold'] is None else doc['threshold']}")
     print(f"model {doc['model_fingerprint']}: {model['backbone']} K={model['num_clusters']} resize={model['resize']} "
           f"scales={model['scales']} weights={model['weights']}")
     for t in doc["sequence_thresholds"]:  # docs/maps.md: info lists them (only --json did)

@@ -11,7 +11,7 @@ from mrnetvlad.models.precision import PRECISIONS
 def register(sub) -> None:
     p = sub.add_parser("serve", help="serve a map over HTTP (FastAPI + uvicorn; docs at /docs)",
                        description="Loads the map and its model once and answers GET /health, POST /query, "
-                       "POST /add, GET /stats and the page at GET /. Needs the 'service' extra.")
+                       "POST /add, POST /metadata, GET /stats, GET /image/NAME and the page at GET /. Needs the 'service' extra.")
     p.add_argument("map", type=Path, help="the map directory")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=8000, help="TCP port")

@@ -58,6 +58,11 @@ def run(args) -> int:
         if done is not None and conf.epochs < done:  # it exited 0 and recorded the smaller count
             raise MRNetVLADError(f"epochs: run {args.resume} has already trained {done} epochs; give --epochs >= {done} "
                                  "(the total to reach)")
+        if done is not None and conf.epochs == done and (Path(args.resume) / "results.json").is_file():
+            # it trained nothing, then fitted best.pth's PCA again and replaced results.json (in another precision)
+            raise MRNetVLADError(f"epochs: run {args.resume} has finished its {done} epochs and written its results; "
+                                 f"give --epochs > {done} to train on, or test it with `mrnetvlad evaluate --checkpoint "
+                                 f"{Path(args.resume) / 'best.pth'}`")
         out = Path(args.resume)
     else:
         if args.out is None:

@@ -67,8 +67,9 @@ DEFAULT_METHOD = "seqslam"
 def check_sequence_asked(lengths: Sequence[int] | int | None, method: str, velocities: Sequence[float] | None,
                          window: int, centre: bool = False) -> None:
     """Refuse sequence-matching settings given without a sequence length, and a window for a
-    method that enhances no contrast: nothing would use them (they were recorded as if used)."""
-    if lengths:
+    method that enhances no contrast: nothing would use them (they were recorded as if used).
+    A length given but invalid (``--sequence 0``) is left to the length check, which names it."""
+    if lengths is not None and lengths != [] and lengths != ():
         if window != DEFAULT_WINDOW and method in SEQUENCE_METHODS and not SEQUENCE_METHODS[method].enhance:
             raise UnusedSetting("seq_window", f"{method} enhances no contrast (its window is seqslam's)",
                                 f"--seq-window {window}")

@@ -34,3 +34,14 @@ def first_out_of_name_order(names: Sequence[str]) -> tuple[str, str] | None:
     """The first two neighbours of ``names`` that :func:`natural_key` would swap (None when
     the names are in that order)."""
     return next(((a, b) for a, b in zip(names, names[1:]) if natural_key(b) < natural_key(a)), None)
+
+
+def numbered(names: Sequence[str]) -> list[str]:
+    """``names`` with a repeat numbered ``NAME#2``, ``NAME#3``... (one image given twice), so that
+    each result of a query is told apart, in the JSON and in a pairs file."""
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if seen[n] == 1 else f"{n}#{seen[n]}")
+    return out

@@ -18,13 +18,22 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrnetvlad.config import VARIANTS, ScalesText, check_at_least, check_variant, from_dict, to_dict
+from mrnetvlad.config import (
+    VARIANTS,
+    ScalesText,
+    check_at_least,
+    check_variant,
+    from_dict,
+    parse_resize,
+    to_dict,
+)
 from mrnetvlad.data.registry import locate_dataset
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.evaluation.report import format_table
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.models.precision import PRECISIONS
+from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, model_descriptors, score_outputs
 from mrnetvlad.pipelines.methods import MethodOutput
 from mrnetvlad.training.clustering import ClusterConfig
@@ -33,7 +42,8 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class DemoConfig:
-    """Settings of the demo (chosen to finish in <= 5 minutes on a 2-core CPU)."""
+    """Settings of the demo (about 25 s on a 2-core CPU with AMX-BF16, 2 minutes in fp32 on one
+    without: README's *Results on real data*)."""
 
     resize: str = "320x240"
     scales: ScalesText = "1-10"
@@ -54,6 +64,8 @@ class DemoConfig:
 
     def validate(self) -> None:
         check_at_least(self, batch_size=1, grid_queries=1, seed=0)
+        parse_resize(self.resize)  # before "demo: settings: resize 64by48" was printed as if it ran
+        parse_scales(self.scales)
         self.cluster.validate()
         for v in self.variants:
             check_variant(v)

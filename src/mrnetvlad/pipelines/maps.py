@@ -25,7 +25,7 @@ from mrnetvlad.io import (
     write_json,
 )
 from mrnetvlad.io.features import check_prefix
-from mrnetvlad.io.names import common_folder, natural_key, relative_names
+from mrnetvlad.io.names import common_folder, natural_key, numbered, relative_names
 from mrnetvlad.io.pairs import format_pairs
 from mrnetvlad.maps import (
     Map,
@@ -326,7 +326,7 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     else:
         paths, names = collect_images(inputs)
         if len(set(names)) < len(names):  # q/0001.jpg and ref/0001.jpg were both "0001.jpg" in the results
-            names = relative_names(paths)
+            names = numbered(relative_names(paths))  # one file given twice: NAME#2, as the service names it
             log.info("map query: query file names repeat; named relative to %s", common_folder(paths))
         paths, names = in_frame_order(conf.frame_order, paths, names)
         desc = m.describe(paths, conf.batch_size)

@@ -235,9 +235,9 @@ def check_same_queries(a: RunResults, b: RunResults) -> None:
     if a.database_names is not None and b.database_names is not None and a.database_names != b.database_names:
         i = next((i for i, (x, y) in enumerate(zip(a.database_names, b.database_names)) if x != y),
                  min(len(a.database_names), len(b.database_names)))
-        shown = (lambda names: names[i] if i < len(names) else "none")
-        raise MRNetVLADError(f"runs are on different databases: database image {i} is {shown(a.database_names)} in "
-                             f"{a.path} but {shown(b.database_names)} in {b.path}")
+        na, nb = (names[i] if i < len(names) else "none" for names in (a.database_names, b.database_names))
+        raise MRNetVLADError(f"runs are on different databases: database image {i} is {na} in {a.path} but {nb} "
+                             f"in {b.path}")
 
 
 def compare_runs(

@@ -45,7 +45,7 @@ from mrnetvlad.models.pyramid import parse_scales
 from mrnetvlad.pipelines.common import seed_everything
 from mrnetvlad.training.clustering import ClusterConfig, build_vocabulary
 from mrnetvlad.training.feature_cache import PrefixCache
-from mrnetvlad.training.trainer import Trainer, TrainerConfig
+from mrnetvlad.training.trainer import Trainer, TrainerConfig, check_trainable
 from mrnetvlad.training.vocabulary_key import images_digest
 
 log = logging.getLogger(__name__)
@@ -198,7 +198,7 @@ def score(dataset: Dataset, q: np.ndarray, db: np.ndarray, ns: Sequence[int], bo
         dataset=dataset.name, variant=variant, method="mrnetvlad", recalls=run.recalls, intervals=run.intervals,
         num_queries=dataset.num_queries, num_database=dataset.num_database, descriptor_dim=run.dim,
         index=run.index_info, predictions_file=None, config={"bootstrap": bootstrap, "seed": seed, "recall_ns": list(ns)},
-        fingerprint=fingerprint,
+        fingerprint=fingerprint, pr=run.pr,  # precision-recall as evaluate's entries (docs/results.md): it had none
     )
 
 
@@ -336,6 +336,8 @@ def _run(conf: TrainConfig, out_dir: Path, resume: bool, progress: bool, dist: t
     train_set = load_split(conf.dataset, conf.frames)
     val_set = load_split(conf.val_dataset, conf.val_frames)
     test_set = load_split(conf.test_dataset, conf.test_frames)
+    if conf.train:
+        check_trainable(train_set, conf.mining)  # before the prefix cache and the k-means
     model = build_model(conf)
     prefix = prepare_prefix(conf, model, [train_set, val_set, test_set], progress)
     timings = {"prefix_seconds": round(time.perf_counter() - t0, 1)}

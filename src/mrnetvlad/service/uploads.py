@@ -9,6 +9,7 @@ from pathlib import Path, PurePosixPath
 
 from mrnetvlad.data.images import IMAGE_EXTENSIONS, load_image
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io.names import numbered
 
 
 class ServiceError(Exception):
@@ -89,12 +90,7 @@ def query_names(files: list[Upload]) -> list[str]:
     names = [PurePosixPath(f.filename).name or f"upload-{i}" for i, f in enumerate(files)]
     if len(set(names)) < len(names):
         names = [f.filename or n for f, n in zip(files, names, strict=True)]
-    seen: dict[str, int] = {}
-    out = []
-    for n in names:
-        seen[n] = seen.get(n, 0) + 1
-        out.append(n if seen[n] == 1 else f"{n}#{seen[n]}")
-    return out
+    return numbered(names)
 
 
 def save_uploads(files, folder: Path, field: str = "images") -> list[Upload]:

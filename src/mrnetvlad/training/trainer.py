@@ -120,6 +120,17 @@ class _Describe(nn.Module):
         return self._encoder.descriptors(indices, generator)
 
 
+def check_trainable(train_set: Dataset, mining: MiningConfig) -> None:
+    """Refuse a training set without positions, or one where no query has both a positive and
+    a negative under ``mining`` (e.g. infinite radii): asked before the prefix cache and the
+    k-means, which took two minutes before the refusal."""
+    if train_set.query_positions is None or train_set.db_positions is None:
+        raise MRNetVLADError(f"dataset '{train_set.name}': training needs query and database positions")
+    if TripletMiner(train_set.query_positions, train_set.db_positions, mining, HardNegativeCache()).trainable_queries().size == 0:
+        raise MRNetVLADError(f"dataset '{train_set.name}': no query has both a positive and a negative "
+                             f"(mining.pos_radius {mining.pos_radius}, neg_radius {mining.neg_radius})")
+
+
 class Trainer:
     """Trains ``model`` on ``train_set`` (its queries vs its database, positions required).
 
@@ -151,8 +162,7 @@ class Trainer:
         extras: dict | None = None,
     ) -> None:
         conf.validate()
-        if train_set.query_positions is None or train_set.db_positions is None:
-            raise MRNetVLADError(f"dataset '{train_set.name}': training needs query and database positions")
+        check_trainable(train_set, conf.mining)
         self.conf, self.model, self.train_set = conf, model, train_set
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.val_fn, self.progress, self.step_callback = val_fn, progress, step_callback
