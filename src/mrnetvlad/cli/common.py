@@ -28,7 +28,7 @@ from mrnetvlad.config import (
 )
 from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.models.backbones import backbone_names
-from mrnetvlad.models.precision import COMMAND_PRECISIONS, PRECISIONS
+from mrnetvlad.models.precision import COMMAND_PRECISIONS
 from mrnetvlad.training.clustering import ClusterConfig
 
 T = TypeVar("T")
@@ -68,19 +68,17 @@ def output_file(text: str) -> Path:
 
 
 def add_model_args(p: argparse.ArgumentParser, resize_default: str | None = "640x480",
-                   without: tuple[str, ...] = (), int8: bool = True) -> None:
+                   without: tuple[str, ...] = ()) -> None:
     """--backbone, --precision, --weights, --checkpoint, --scales, --resize, --batch-size,
     --skip-small-levels, --seed; ``without``: the dests of those a command has no use for (left
-    out, so argparse refuses them instead of their being silently ignored); ``int8`` False: a
-    command that needs the encoder's features (``map build``) offers no int8."""
+    out, so argparse refuses them instead of their being silently ignored)."""
     g = p.add_argument_group("model")
     options: list[tuple[str, dict[str, Any]]] = [
         ("--backbone", {"default": None, "choices": backbone_names(),
                         "help": "encoder the VLAD layer aggregates (default: a checkpoint's, else vgg16)"}),
-        ("--precision", {"default": None, "choices": list(COMMAND_PRECISIONS if int8 else PRECISIONS),
-                         "help": "encoder arithmetic: fp32, bf16, auto (bf16 where the CPU/GPU has it natively)"
-                         + (", or int8 (the graphs `mrnetvlad export --int8-calibration` wrote beside --checkpoint)"
-                            if int8 else "")}),
+        ("--precision", {"default": None, "choices": list(COMMAND_PRECISIONS),
+                         "help": "encoder arithmetic: fp32, bf16, auto (bf16 where the CPU/GPU has it natively), or "
+                         "int8 (the graphs `mrnetvlad export --int8-calibration` wrote beside --checkpoint)"}),
         ("--weights", {"default": "auto", "help": "encoder weights: FILE (torchvision .pth, Keras VGG-16 .onnx, "
                        "mrnetvlad checkpoint, NetVLAD *_struct.mat), 'netvlad-pitts30k' / 'netvlad-tokyotm' (trained "
                        "NetVLAD: vocabulary and PCA included), 'auto' (MRNETVLAD_WEIGHTS, torch hub cache, "

@@ -40,7 +40,7 @@ def register(sub) -> None:
     b.add_argument("images_dir", type=Path, help="folder of images (searched recursively); names are relative to it")
     b.add_argument("--out", type=Path, required=True, help="the map directory to create")
     add_variant_arg(b)
-    add_model_args(b, int8=False)  # a map keeps model.pth, no int8 graph
+    add_model_args(b)  # --precision int8 is refused with its reason (a map keeps model.pth, no int8 graph)
     add_vocabulary_seed_arg(b)
     b.add_argument("--num-clusters", type=int, help="vocabulary size K when fitting (no --checkpoint)")
     _index_args(b)

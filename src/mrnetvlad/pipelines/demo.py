@@ -114,6 +114,9 @@ def main(conf: DemoConfig | dict | None = None, data: Path | None = None, out: P
     print(f"demo: Corridor from {folder}: {dataset.num_queries} queries, {dataset.num_database} database images")
     print(f"demo: settings: resize {conf.resize}, scales {conf.scales}, weights {conf.weights} "
           "(a model without a vocabulary gets k-means on the database)")
+    # one line before the longest step: without a terminal (no progress bars) it was minutes of silence
+    print(f"demo: describing {dataset.num_database + dataset.num_queries} images, every variant from one encoder pass",
+          flush=True)
     q, db, extra = model_descriptors(dataset, ev, progress)
     outputs = {v: MethodOutput(v, q[v], db[v], extra) for v in conf.variants}
     variants, runs = score_outputs(dataset, outputs, ev, lambda v: out / f"predictions.{v.replace('+', '_')}.npz")
