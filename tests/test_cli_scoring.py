@@ -402,11 +402,12 @@ def test_edited_results_files_are_refused_where_they_would_mislead(tmp_path, cap
     ds = _dataset()
     a = _evaluate(tmp_path / "a.json", ds, _predictions(ds, 0.5, 1))
     doc = json.loads(a.read_text())
-    for value, shown in (("high", "'high'"), (87.4, "87.4"), (True, "True")):
+    for key, value, shown in (("1", "high", "'high'"), ("1", 87.4, "87.4"), ("1", True, "True"), ("0", 0.5, "0.5"),
+                              ("\u0661", 0.5, "0.5")):  # N 0, and an Arabic-Indic digit isdecimal() took
         bad = tmp_path / "bad.json"
-        bad.write_text(json.dumps({**doc, "recalls": {**doc["recalls"], "1": value}}))
+        bad.write_text(json.dumps({**doc, "recalls": {**doc["recalls"], key: value}}))
         assert main(["recall", str(bad), "--bootstrap", "0"]) == 2
-        assert f"recalls['1'] is {shown}, expected N >= 1 mapped to a fraction in [0, 1]" in capsys.readouterr().err
+        assert f"recalls[{key!r}] is {shown}, expected N >= 1 mapped to a fraction in [0, 1]" in capsys.readouterr().err
     edited = tmp_path / "edited.json"
     edited.write_text(json.dumps({**doc, "recalls": {**doc["recalls"], "1": 0.123}}))
     assert main(["plot", "recall", str(a), str(edited), "--out", str(tmp_path / "p.png")]) == 2

@@ -131,6 +131,11 @@ def test_demo_refuses_a_grid_variant_it_does_not_evaluate(tmp_path: Path) -> Non
 
     with pytest.raises(MRNetVLADError, match="grid_variant: 'BR\\+SPC' is not one of the variants evaluated"):
         main({"variants": ["BR"], "grid_variant": "BR+SPC"}, data=tmp_path, out=tmp_path / "out")
+    # refused before it printed its settings, loaded weights and ran k-means
+    for resize, msg in (("64by48", "is not WIDTHxHEIGHT"), ("10x10", "too small for pyramid level 1")):
+        with pytest.raises(MRNetVLADError, match=msg):
+            main({"resize": resize}, data=tmp_path, out=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 # -- table ---------------------------------------------------------------------------------------

@@ -167,6 +167,14 @@ def test_shards_merge_like_one_build(world, tmp_path: Path, capsys, caplog) -> N
     np.testing.assert_array_equal(np.asarray(mixed.descriptors())[3:6], np.asarray(open_map(odd).descriptors()))
     assert main(["map", "build", str(world["refs"]), "--out", str(tmp_path / "x"), "--shard", "0/2", *TINY]) == 2
     assert "--checkpoint" in capsys.readouterr().err
+    # one CSV of the whole folder serves each shard (a row of another shard's image was refused)
+    csv = tmp_path / "all.csv"
+    csv.write_text("name,frame\n" + "".join(f"{n},{i}\n" for i, n in enumerate(whole.names())))
+    with_meta = open_map(build(world, tmp_path / "m1", "--shard", "1/3", "--metadata", str(csv)))
+    assert [r["frame"] for r in with_meta.rows()] == [3, 4, 5]
+    csv.write_text("name,frame\nnot-there.png,1\n")
+    assert main(["map", "build", str(world["refs"]), "--out", str(tmp_path / "m2"), "--checkpoint", str(world["ckpt"]),
+                 "--resize", "64x48", "--shard", "1/3", "--metadata", str(csv)]) == 2  # a misspelt name still refused
 
 
 def test_ivfpq_refine_map_add_remove(world, tmp_path: Path) -> None:

@@ -151,6 +151,8 @@ def test_map_query_prints_every_match_and_names_a_repeated_image_apart(world, tm
     fields = line.split("\t")
     assert fields[0] == "001.png" and fields[1] == "accepted=-" and len(fields) == 2 + 3
     assert fields[2].startswith("001.png 1.0000") and "None" not in line
-    assert main(["map", "query", str(m_dir), img, img, "--json", str(tmp_path / "q.json")]) == 0
+    assert main(["map", "query", str(m_dir), img, img, "--json", str(tmp_path / "q.json"), "--pairs",
+                 str(tmp_path / "p.txt")]) == 0
     names = [q["name"] for q in json.loads((tmp_path / "q.json").read_text())["queries"]]
     assert len(set(names)) == 2 and names[1].endswith("#2")
+    assert "#" not in (tmp_path / "p.txt").read_text()  # hloc reads images by these names: file names

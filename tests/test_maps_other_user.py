@@ -103,7 +103,7 @@ def test_another_user_queries_a_map_and_cannot_change_it(shared_map):
         code, out, err = said[name]
         assert code == 0, f"{name}: {err}"
     best = said["query"][1].strip().split("\t")
-    assert len(best) == 4 and best[1].endswith(".png"), said["query"]  # its best match in the map
+    assert len(best) == 3 and best[2].split()[0].endswith(".png"), said["query"]  # name, accepted, its best match
     assert "5 images" in said["verify"][1]
     code, _, err = said["add"]
     assert code == 2 and f"map {m}: this user cannot change it" in err and "Traceback" not in err, err

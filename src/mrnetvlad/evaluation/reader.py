@@ -203,7 +203,7 @@ def _load_ours(path: Path, doc: dict, label: str | None, version: int | None,
     if not isinstance(doc.get("recalls"), dict):
         raise MRNetVLADError(f"{path}: 'recalls' must map N to a fraction")
     for n, v in doc["recalls"].items():  # "high" was a ValueError traceback, 87.4 printed as 8740.00%
-        if not str(n).isdecimal() or isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+        if not re.fullmatch(r"[1-9][0-9]*", str(n)) or isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
             raise MRNetVLADError(f"{path}: recalls[{n!r}] is {v!r}, expected N >= 1 mapped to a fraction in [0, 1] "
                                  "(never percent)")
     config = doc.get("config") or {}

@@ -214,12 +214,14 @@ def build(conf: MapBuildConfig | dict | None, images_dir: Path, out: Path, progr
     check_writable_dir(out, "map", folder=True)
     paths = list_images(images_dir, recursive=True)
     paths, names = in_frame_order(conf.frame_order, paths, [p.relative_to(images_dir).as_posix() for p in paths])
-    if shard:
-        part = shard_slice(len(paths), *shard)
-        paths, names = paths[part], names[part]
-        if not paths:
-            raise MRNetVLADError(f"shard {conf.shard}: holds no images (only {len(names)} in {images_dir})")
+    # the whole folder's CSV serves every shard: rows are checked against all its images (a misspelt
+    # name is still refused), each shard keeps its own (a row of another shard's image was refused)
     metadata = read_metadata_csv(Path(conf.metadata), names) if conf.metadata else None
+    if shard:
+        total, part = len(paths), shard_slice(len(paths), *shard)
+        paths, names, metadata = paths[part], names[part], metadata[part] if metadata else None
+        if not paths:
+            raise MRNetVLADError(f"shard {conf.shard}: holds no images (only {total} in {images_dir})")
     seed_everything(conf.seed)  # as evaluate: random weights from the seed (the vocabulary has conf.cluster.seed)
     model = conf.build_model(num_clusters=conf.num_clusters)
     check_index(conf.index, len(paths), model.descriptor_dim(conf.variant), conf.index_params)  # before any work
@@ -326,10 +328,12 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
     else:
         paths, names = collect_images(inputs)
         if len(set(names)) < len(names):  # q/0001.jpg and ref/0001.jpg were both "0001.jpg" in the results
-            names = numbered(relative_names(paths))  # one file given twice: NAME#2, as the service names it
+            names = relative_names(paths)
             log.info("map query: query file names repeat; named relative to %s", common_folder(paths))
         paths, names = in_frame_order(conf.frame_order, paths, names)
         desc = m.describe(paths, conf.batch_size)
+    # one file given twice: NAME#2 in the results, as the service names it; the pairs keep file names
+    file_names, names = names, numbered(names)
     top_k = int(conf.top_k)
     if seq is not None:
         results, entry = sequence_match(m, desc, names, seq, top_k)
@@ -338,7 +342,8 @@ def query(conf: MapQueryConfig | dict | None, map_path: Path, inputs: Sequence[P
         doc = match_document(m, desc, names, paths, top_k, rerank, conf.batch_size, conf.seed)
     # hloc's pairs, one `QUERY MATCH` line per match: made (names checked) before anything is written
     pairs = None if pairs_path is None else format_pairs(
-        [(q["name"], hit["name"], hit["similarity"]) for q in doc["queries"] for hit in q["matches"]], "hloc")
+        [(file_names[i], hit["name"], hit["similarity"]) for i, q in enumerate(doc["queries"]) for hit in q["matches"]],
+        "hloc")
     if json_path is not None:
         write_json(json_path, doc)
     if pairs is not None:

@@ -52,7 +52,7 @@ def flat(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) 
 
 
 def ivfpq_refine(num_database: int, dim: int, params: dict, nprobe=None, k_factor=None) -> IndexPlan:
-    """fast, keeps the exact order: IVF + 4-bit PQ of a PCA sketch, re-ranked on float16 vectors"""
+    """fast, close to the exact order: IVF + 4-bit PQ of a PCA sketch, candidates re-ranked on float16 vectors"""
     # The sketch keeps the scan cheap and the re-ranking keeps the order of the exact search.
     nlist = max(1, min(int(params.pop("nlist", _nlist_default(num_database))), num_database))
     sketch = int(params.pop("sketch_dim", min(256, dim)))
