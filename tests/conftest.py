@@ -94,3 +94,20 @@ def patch_map(tmp_path_factory) -> dict:
 def _deterministic_threads():
     torch.manual_seed(0)
     yield
+
+
+# -- the two-command workflows' world (tests/workflow_world.py), made once per module using it --
+@pytest.fixture(scope="module")
+def places(tmp_path_factory) -> Path:
+    """``db/`` and ``query/`` folders of eight places (each query its database image plus noise)."""
+    from workflow_world import make_places
+
+    return make_places(tmp_path_factory.mktemp("places"))
+
+
+@pytest.fixture(scope="module")
+def two_files(places, tmp_path_factory) -> dict:
+    """The database and queries of :func:`places` extracted apart (the queries read its vocabulary)."""
+    from workflow_world import make_two_files
+
+    return make_two_files(places, tmp_path_factory.mktemp("feats"))

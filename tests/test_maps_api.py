@@ -104,6 +104,9 @@ def test_verify_names_what_a_kill_left_and_a_moved_map_is_unavailable(world, tmp
     doc = verify_map(m_dir)
     assert doc["uncommitted_files"] == [".index.9.faiss.abc-1.tmpxyz.faiss.tmp"] and doc["uncommitted_file_bytes"] == 100
     assert doc["uploads_without_image"] == ["killed.png"]
+    assert main(["map", "remove", str(m_dir), "000.png"]) == 0  # generation 1
+    (m_dir / "index.0.faiss").write_bytes(b"x")  # an older generation's file (a reader's, maybe): not uncommitted
+    assert verify_map(m_dir)["uncommitted_files"] == []
     mp = open_map(m_dir)
     one = np.asarray(mp.descriptors()[:1], np.float32)
     m_dir.rename(tmp_path / "moved")

@@ -24,17 +24,7 @@ from mrnetvlad.models.checkpoint import read_checkpoint, save_checkpoint
 from mrnetvlad.models.fingerprint import model_fingerprint
 from mrnetvlad.models.model import MRNetVLAD
 from mrnetvlad.pipelines import extract
-from workflow_world import MODEL, N, make_places, make_two_files, run_cli
-
-
-@pytest.fixture(scope="module")
-def places(tmp_path_factory) -> Path:
-    return make_places(tmp_path_factory.mktemp("places"))
-
-
-@pytest.fixture(scope="module")
-def two_files(places, tmp_path_factory) -> dict:
-    return make_two_files(places, tmp_path_factory.mktemp("feats"))
+from workflow_world import MODEL, N, run_cli
 
 
 def test_queries_use_the_database_vocabulary_read_only(two_files):

@@ -15,17 +15,7 @@ from mrnetvlad.errors import MRNetVLADError
 from mrnetvlad.io.features import FINGERPRINT_ATTR, check_prefix, list_names
 from mrnetvlad.io.pairs import format_pairs, read_pairs
 from mrnetvlad.pipelines import pairs
-from workflow_world import MODEL, N, make_places, make_two_files, run_cli
-
-
-@pytest.fixture(scope="module")
-def places(tmp_path_factory) -> Path:
-    return make_places(tmp_path_factory.mktemp("places"))
-
-
-@pytest.fixture(scope="module")
-def two_files(places, tmp_path_factory) -> dict:
-    return make_two_files(places, tmp_path_factory.mktemp("feats"))
+from workflow_world import MODEL, N, run_cli
 
 
 @pytest.mark.parametrize("prefix", ["/abs/", "a//b/", "../x/", "q uery/", "a,b/"])

@@ -59,7 +59,8 @@ def verify_map(root: str | Path) -> dict:
     # files of a write after the committed generation that never committed (an interrupted remove's
     # rewritten descriptors, 7 MB, went unmentioned); older ones may be a reader's (add keeps the last index)
     # temporary files too (a killed index rewrite's 237 MB .index.N.faiss...tmp went unmentioned)
-    stale = [p for p in store.stale_files(root) if (store.generation_of(p.name) or opened.generation + 1) > opened.generation]
+    stale = [p for p in store.stale_files(root)
+             if (g := store.generation_of(p.name)) is None or g > opened.generation]  # generation 0 is older, not none
     uploads = root / store.UPLOADS
     names = set(opened.names())
     orphans = sorted(p.relative_to(uploads).as_posix() for p in uploads.rglob("*")
