@@ -4,13 +4,28 @@ a process (a read-write lock around the in-memory index)."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mrnetvlad.io.locks import writer_lock
 
 LOCK = "lock"
+
+
+def as_writer(method: Callable) -> Callable:
+    """A :class:`~mrnetvlad.maps.map.Map` method run as the map's writer: as it is inside
+    ``Map.writer()``, else taking the writer (and reloading) for the call (an add on a map opened
+    before another process's add took neither and truncated that add's rows)."""
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        if self._writer_thread == threading.get_ident():
+            return method(self, *args, **kwargs)
+        with self.writer():
+            return method(self, *args, **kwargs)
+
+    return run
 
 
 class ReadWriteLock:

@@ -23,7 +23,7 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import Conflict, MRNetVLADError, NotFound
 from mrnetvlad.io.modes import like_folder
 from mrnetvlad.maps.index import add_rows, index_is_due, load_index
-from mrnetvlad.maps.locks import ReadWriteLock, file_lock
+from mrnetvlad.maps.locks import ReadWriteLock, as_writer, file_lock
 from mrnetvlad.maps.metadata import check_name, check_records, check_threshold, public_fields
 from mrnetvlad.maps.model import load_map_model
 from mrnetvlad.models.precision import say_mixed_precision
@@ -215,8 +215,7 @@ class Map:
     # -- writing -----------------------------------------------------------------------------
     @contextlib.contextmanager
     def writer(self) -> Iterator[None]:
-        """Be the map's one writer: the process's writer thread lock, then the file lock (adds, rewrites
-        and commits outside it take it: an add on a map opened earlier truncated a CLI add's rows)."""
+        """Be the map's one writer: the process's thread lock, then the file lock (:func:`~mrnetvlad.maps.locks.as_writer`)."""
         with self._writer_mutex, contextlib.ExitStack() as held:
             store.identity(self.root)  # a map moved away: 503 "has no meta.sqlite", not like_folder's traceback
             held.enter_context(like_folder(self.root))
@@ -225,9 +224,6 @@ class Map:
             self._writer_thread = threading.get_ident()
             held.callback(setattr, self, "_writer_thread", None)
             yield
-
-    def _in_writer(self) -> bool:  # whether this thread is inside writer()
-        return self._writer_thread == threading.get_ident()
 
     def check_new_names(self, names: Sequence[str]) -> list[str]:
         """``names`` checked: safe, distinct, and not in the map yet."""
@@ -246,13 +242,11 @@ class Map:
                            "map add --prefix NAME/ keeps new names apart)")
         return names
 
+    @as_writer
     def add(self, names: Sequence[str], descriptors: np.ndarray, metadata: Sequence[dict] | None = None,
             state: dict | None = None) -> int:
         """Append described images as the map's writer; returns how many were added. ``state``: more
         state keys committed with them (a map with patches: :func:`mrnetvlad.maps.patches.add_with_patches`)."""
-        if not self._in_writer():
-            with self.writer():
-                return self.add(names, descriptors, metadata, state)
         if self.manifest.get("patches") and "patch_segments" not in (state or {}):
             raise MRNetVLADError(f"map {self.root}: stores patches, so images are added with theirs: `mrnetvlad map add`"
                                  " (mrnetvlad.pipelines.maps.add)")
@@ -303,13 +297,10 @@ class Map:
         return Snapshot(gen, snap.count + len(names), rows, snap.index, snap.descriptors,
                         index_name or snap.index_file, snap.threshold, index_count)
 
+    @as_writer
     def rewrite(self, keep: Sequence[int], threshold: float | None) -> None:
         """Keep only rows ``keep`` (in that order) under a new generation (as the map's writer)."""
         import faiss
-
-        if not self._in_writer():
-            with self.writer():
-                return self.rewrite(keep, threshold)
 
         snap, dtype = self._snap, self.manifest["dtype"]
         gen = snap.generation + 1
@@ -336,41 +327,38 @@ class Map:
                      threshold=threshold, **extra)
         store.remove_stale(self.root, {desc_name, index_name or ""})
 
+    @as_writer
     def remove(self, names: Sequence[str]) -> int:
         """Remove images by name (all or none: an unknown name changes nothing)."""
-        with self.writer():
-            by_name = {r["name"]: r["row"] for r in self._snap.rows}
-            missing = [n for n in names if n not in by_name]
-            if missing:
-                raise MRNetVLADError(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
-            drop = {by_name[n] for n in names}
-            self.rewrite([i for i in range(self._snap.count) if i not in drop], self._snap.threshold)
-            store.remove_uploads(self.root, names)
-            return len(drop)
+        by_name = {r["name"]: r["row"] for r in self._snap.rows}
+        missing = [n for n in names if n not in by_name]
+        if missing:
+            raise MRNetVLADError(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
+        drop = {by_name[n] for n in names}
+        self.rewrite([i for i in range(self._snap.count) if i not in drop], self._snap.threshold)
+        store.remove_uploads(self.root, names)
+        return len(drop)
 
     def set_threshold(self, similarity: float | None) -> None:
         """Store (or clear, with None) the accept threshold on the best match's similarity."""
-        check_threshold(similarity)
-        with self.writer():
-            self.commit(threshold=None if similarity is None else float(similarity))
+        check_threshold(similarity)  # before the lock, as before: a bad value is said first
+        self.commit(threshold=None if similarity is None else float(similarity))
 
+    @as_writer
     def set_metadata(self, records: dict[str, dict]) -> int:
         """Set the metadata fields of each record (by image name; None clears a field, fields it
         lacks stay), all in one commit; an unknown name changes nothing. Returns how many changed."""
-        with self.writer():
-            have = {r["name"] for r in self._snap.rows}
-            missing = [n for n in records if n not in have]
-            if missing:
-                raise NotFound(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
-            self.commit(lambda con: store.update_rows(con, records))
+        have = {r["name"] for r in self._snap.rows}
+        missing = [n for n in records if n not in have]
+        if missing:
+            raise NotFound(f"name {missing[0]!r}: not in map {self.root} ({len(missing)} unknown)")
+        self.commit(lambda con: store.update_rows(con, records))
         return len(records)
 
+    @as_writer
     def commit(self, change: Callable[[sqlite3.Connection], None] | None = None, **state: object) -> None:
         """``change(con)`` and ``state`` as the next generation in one transaction, then loaded (call
         as the map's writer; stores beside the map's own, its sequence thresholds, commit this way)."""
-        if not self._in_writer():
-            with self.writer():
-                return self.commit(change, **state)
         con = store.connect(self.root)
         try:
             con.execute("BEGIN IMMEDIATE")

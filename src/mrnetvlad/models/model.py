@@ -34,6 +34,7 @@ from mrnetvlad.models.netvlad import (
 from mrnetvlad.models.precision import check_feature_precision, encoder_precision, resolve_precision
 from mrnetvlad.models.preprocessing import Normalize
 from mrnetvlad.models.pyramid import (
+    BASE,
     PyramidSpec,
     build_pyramid,
     check_image_size,
@@ -43,8 +44,6 @@ from mrnetvlad.models.pyramid import (
 from mrnetvlad.models.whitening import PCAWhitening
 
 log = logging.getLogger(__name__)
-
-BASE = PyramidSpec("stride", (1,))
 
 
 def run_encoder(encoder: nn.Module, x: torch.Tensor, precision: str) -> torch.Tensor:

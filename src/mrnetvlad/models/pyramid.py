@@ -61,6 +61,10 @@ class PyramidSpec:
         return f"gaussian:{name}"
 
 
+#: The base resolution alone (BR and BR+SPC describe it; the one level every image must fit).
+BASE = PyramidSpec("stride", (1,))
+
+
 def parse_scales(spec: str | int | list | tuple | PyramidSpec) -> PyramidSpec:
     """Parse a scale specification.
 

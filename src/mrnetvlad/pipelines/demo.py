@@ -33,8 +33,9 @@ from mrnetvlad.evaluation.report import format_table
 from mrnetvlad.evaluation.writer import write_results
 from mrnetvlad.io import check_writable_dir
 from mrnetvlad.models.backbones import backbone_class
+from mrnetvlad.models.config import ModelConfig
 from mrnetvlad.models.precision import PRECISIONS
-from mrnetvlad.models.pyramid import PyramidSpec, check_image_size, parse_scales
+from mrnetvlad.models.pyramid import BASE, check_image_size, parse_scales
 from mrnetvlad.pipelines.evaluate import EvaluateConfig, model_descriptors, score_outputs
 from mrnetvlad.pipelines.methods import MethodOutput
 from mrnetvlad.training.clustering import ClusterConfig
@@ -68,8 +69,7 @@ class DemoConfig:
         size = parse_resize(self.resize)  # before "demo: settings: resize 64by48" was printed as if it ran
         parse_scales(self.scales)
         if size:  # the base level needs a conv5_3 map (deeper levels that have none are left out, said)
-            check_image_size(size[1], size[0], PyramidSpec("stride", (1,)), backbone_class(self.backbone or "vgg16").stride,
-                             "resize")
+            check_image_size(size[1], size[0], BASE, backbone_class(self.backbone or ModelConfig.backbone).stride, "resize")
         self.cluster.validate()
         for v in self.variants:
             check_variant(v)
