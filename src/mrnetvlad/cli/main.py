@@ -15,7 +15,6 @@ of its own.
 from __future__ import annotations
 
 import contextlib
-import errno
 import importlib
 import logging
 import os
@@ -25,6 +24,7 @@ from collections.abc import Iterator
 from mrnetvlad import __version__
 from mrnetvlad.cli.common import EXPLICIT, Parser, explicit_dests
 from mrnetvlad.errors import MRNetVLADError
+from mrnetvlad.io import OUT_OF_SPACE
 
 # Module names under mrnetvlad.cli, in the order they are listed in --help.
 COMMAND_MODULES = [
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + 13  # as a shell reports SIGPIPE
     except OSError as err:  # after BrokenPipeError, one of them
-        if args.debug or err.errno not in (errno.ENOSPC, errno.EDQUOT):
+        if args.debug or err.errno not in OUT_OF_SPACE:
             raise
         # a write outside io.atomic_path (a library's own file): one line, as for every other bad input
         where = f" ({err.filename})" if err.filename else ""

@@ -208,11 +208,15 @@ def atomic_path(path: str | Path, suffix: str | None = None, exclusive: bool = F
         raise
 
 
+#: The errors of a write that ran out of room: the disk's space or the user's quota.
+OUT_OF_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
 def _out_of_space(err: BaseException, folder: Path) -> str | None:
     """What a failed write ran into when it was the disk's space or the user's quota, else None."""
     if not isinstance(err, (OSError, RuntimeError)):
         return None
-    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+    if isinstance(err, OSError) and err.errno in OUT_OF_SPACE:
         return os.strerror(err.errno).lower()
     if "No space left on device" in str(err) or "Disk quota exceeded" in str(err):  # h5py's text, no errno
         return "no space left on device"

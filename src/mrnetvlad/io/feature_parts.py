@@ -18,7 +18,7 @@ import contextlib
 import json
 import os
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 import h5py
@@ -55,6 +55,22 @@ def read_stamps(path: Path) -> dict[str, Stamp | None]:
         return tuple(int(attrs[a]) for a in STAMP_ATTRS) if all(a in attrs for a in STAMP_ATTRS) else None
 
     return each_descriptor(path, read)
+
+
+def resized_since(path: Path, images: Iterable[tuple[str, Path]],
+                  size_of: Callable[[Path], int | None]) -> list[tuple[str, Path, int, int]]:
+    """``(name, image, size then, size now)`` of each image whose size differs from the one its
+    descriptor in feature file ``path`` was made from (``size_of`` None: not compared; a
+    descriptor of before stamps were recorded neither). Sizes only: a copy of the same files
+    (new modification times) is no change."""
+    stamps = read_stamps(path)
+    out = []
+    for name, image in images:
+        made = stamps.get(name)
+        now = None if made is None else size_of(image)
+        if now is not None and now != made[0]:
+            out.append((name, image, made[0], now))
+    return out
 
 
 def parts_dir(out: str | Path) -> Path:

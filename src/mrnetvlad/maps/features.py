@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from mrnetvlad.errors import MRNetVLADError
-from mrnetvlad.io.feature_parts import read_stamps
+from mrnetvlad.io.feature_parts import resized_since
 from mrnetvlad.io.features import (
     list_names,
     precision_of,
@@ -46,9 +46,9 @@ def check_images_unchanged(path: Path, names: list[str]) -> None:
     folder, prefix = config.get("folder"), config.get("prefix", "")
     if not folder or not Path(folder).is_dir():
         return
-    stamps = read_stamps(path)
-    for name in names:
-        made, image = stamps.get(name), Path(folder) / name.removeprefix(prefix)
-        if made is not None and image.is_file() and image.stat().st_size != made[0]:
-            raise MRNetVLADError(f"feature file {path}: {name} was described from {image} when it held {made[0]} "
-                                 f"bytes; it holds {image.stat().st_size} now: extract it again")
+    changed = resized_since(path, ((n, Path(folder) / n.removeprefix(prefix)) for n in names),
+                            lambda image: image.stat().st_size if image.is_file() else None)
+    if changed:
+        name, image, then, now = changed[0]
+        raise MRNetVLADError(f"feature file {path}: {name} was described from {image} when it held {then} "
+                             f"bytes; it holds {now} now: extract it again")

@@ -104,8 +104,8 @@ def model_fingerprint(model, variant: str | None = None) -> str:
 
     conf = asdict(model.config)
     settings = {k: conf.get(k) for k in DESCRIPTOR_FIELDS}
-    # the pyramid as spelled, as every earlier release hashed it: maps and checkpoints it recorded
-    # ("1,2,3" and "1-3" alike) keep their identity (one spelling for both broke their fingerprint)
+    # scales are hashed as spelled ('1,2,3' is not '1-3'): one spelling for both would change the
+    # fingerprint of every map and checkpoint recorded with the other
     encoder = getattr(model, "encoder", None)
     if encoder is not None and not is_shipped(type(encoder)):
         # a backbone of one's own: its layers too (two classes of one name, ReLU and Tanh, had one fingerprint)

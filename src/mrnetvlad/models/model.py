@@ -73,12 +73,12 @@ def check_image_batch(images, source: str = "image") -> torch.Tensor:
         # a margin for resampling's overshoot; one pass over the batch, small beside the encoder
         lo, hi = (float(v) for v in torch.aminmax(images.detach()))
         if not (lo >= -0.5 and hi <= 1.5):  # False for NaN too
-            finite = math.isfinite(lo) and math.isfinite(hi)
-            what = f"values in [{lo:.4g}, {hi:.4g}]" if finite else "NaN or inf values"
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise MRNetVLADError(f"{source}: expected RGB values in [0, 1], got NaN or inf values")
             # below -0.5: a batch normalised already ((x - mean) / std); dividing it by 255 "passed"
-            hint = ("" if not finite else " (normalised already? the model normalises itself: give the image in [0, 1])"
-                    if lo < -0.5 else " (a 0..255 batch: divide it by 255)")
-            raise MRNetVLADError(f"{source}: expected RGB values in [0, 1], got {what}{hint}")
+            hint = ("normalised already? the model normalises itself: give the image in [0, 1]" if lo < -0.5
+                    else "a 0..255 batch: divide it by 255")
+            raise MRNetVLADError(f"{source}: expected RGB values in [0, 1], got values in [{lo:.4g}, {hi:.4g}] ({hint})")
     return images if images.dtype == torch.float32 else images.float()
 
 

@@ -151,7 +151,6 @@ def ensure_vocabulary(
     """
     if bool(model.pool.initialised):
         return None
-    # the k-means itself is said where it runs: a re-run reuses the cache and said k-means first
     _, kept = build_vocabulary(model, images, conf, cache_file=cache_file, keep_levels=keep_levels, progress=progress,
                                cache_key=cache_key)
     return KeptLevels(kept, model, images) if kept else None

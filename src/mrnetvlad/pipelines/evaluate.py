@@ -39,7 +39,7 @@ from mrnetvlad.describe import describe_paths
 from mrnetvlad.errors import MRNetVLADError, UnusedSetting
 from mrnetvlad.evaluation import writer
 from mrnetvlad.io import check_not_input, check_writable_dir, write_target
-from mrnetvlad.io.feature_parts import read_stamps
+from mrnetvlad.io.feature_parts import resized_since
 from mrnetvlad.io.features import FeatureFile
 from mrnetvlad.io.names import common_folder, relative_names
 from mrnetvlad.models.fingerprint import model_fingerprint
@@ -290,11 +290,10 @@ def check_unchanged(paths: list[Path], features: FeatureFile, rows: list[int]) -
     """Refuse descriptors made from files of another size than the images now there (images
     replaced since the extract were scored with their old descriptors: R@1 40.0 against 100.0
     re-described). Sizes only: a copy (new modification times) of the same files is fine."""
-    stamps = read_stamps(features.path)
-    changed = [(path, made[0], now) for path, row in zip(paths, rows, strict=True)
-               if (made := stamps.get(features.names[row])) is not None and made[0] != (now := image_file_size(path))]
+    changed = resized_since(features.path, ((features.names[row], path) for path, row in zip(paths, rows, strict=True)),
+                            image_file_size)
     if changed:
-        path, then, now = changed[0]
+        _, path, then, now = changed[0]
         folder, side = (features.config or {}).get("folder"), common_folder(paths).resolve()
         if folder and Path(folder) != side and Path(folder) not in side.parents:  # not "changed since": other images
             raise MRNetVLADError(f"feature file {features.path}: holds the images of {folder}, not those of {side} "

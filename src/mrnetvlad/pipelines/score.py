@@ -203,6 +203,11 @@ def recall_file(
     return "\n\n".join(tables), doc
 
 
+def _first_difference(xs: Sequence, ys: Sequence) -> int:
+    """The first index where ``xs`` and ``ys`` differ (the shorter one's length when one is the other's start)."""
+    return next((i for i, (x, y) in enumerate(zip(xs, ys)) if x != y), min(len(xs), len(ys)))
+
+
 def check_same_queries(a: RunResults, b: RunResults) -> None:
     """Raise :class:`MRNetVLADError` unless both runs score the same queries with the same
     ground truth against one database (query count, per-query positives, the database's
@@ -217,7 +222,7 @@ def check_same_queries(a: RunResults, b: RunResults) -> None:
     if na != nb:
         raise MRNetVLADError(f"runs are on different queries: {a.path} has {na}, {b.path} has {nb}")
     if a.query_names is not None and b.query_names is not None and a.query_names != b.query_names:
-        i = next(i for i, (x, y) in enumerate(zip(a.query_names, b.query_names, strict=True)) if x != y)
+        i = _first_difference(a.query_names, b.query_names)
         raise MRNetVLADError(
             f"runs are on different queries: query {i} is {a.query_names[i]} in {a.path} but "
             f"{b.query_names[i]} in {b.path}"
@@ -233,8 +238,7 @@ def check_same_queries(a: RunResults, b: RunResults) -> None:
         raise MRNetVLADError(f"runs are on different databases: {a.db_group_size} entries per place in {a.path}, "
                              f"{b.db_group_size} in {b.path}")
     if a.database_names is not None and b.database_names is not None and a.database_names != b.database_names:
-        i = next((i for i, (x, y) in enumerate(zip(a.database_names, b.database_names)) if x != y),
-                 min(len(a.database_names), len(b.database_names)))
+        i = _first_difference(a.database_names, b.database_names)
         na, nb = (names[i] if i < len(names) else "none" for names in (a.database_names, b.database_names))
         raise MRNetVLADError(f"runs are on different databases: database image {i} is {na} in {a.path} but {nb} "
                              f"in {b.path}")

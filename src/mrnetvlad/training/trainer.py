@@ -120,15 +120,19 @@ class _Describe(nn.Module):
         return self._encoder.descriptors(indices, generator)
 
 
-def check_trainable(train_set: Dataset, mining: MiningConfig) -> None:
-    """Refuse a training set without positions, or one where no query has both a positive and
-    a negative under ``mining`` (e.g. infinite radii): asked before the prefix cache and the
-    k-means, which took two minutes before the refusal."""
+def check_trainable(train_set: Dataset, mining: MiningConfig, neg_cache: HardNegativeCache | None = None) -> TripletMiner:
+    """The triplet miner of ``train_set`` (over ``neg_cache``), refused for a training set without
+    positions, or one where no query has both a positive and a negative under ``mining`` (e.g.
+    infinite radii): asked before the prefix cache and the k-means, which took two minutes
+    before the refusal."""
     if train_set.query_positions is None or train_set.db_positions is None:
         raise MRNetVLADError(f"dataset '{train_set.name}': training needs query and database positions")
-    if TripletMiner(train_set.query_positions, train_set.db_positions, mining, HardNegativeCache()).trainable_queries().size == 0:
+    miner = TripletMiner(train_set.query_positions, train_set.db_positions, mining,
+                         HardNegativeCache() if neg_cache is None else neg_cache)  # an empty one is falsy
+    if miner.trainable_queries().size == 0:
         raise MRNetVLADError(f"dataset '{train_set.name}': no query has both a positive and a negative "
                              f"(mining.pos_radius {mining.pos_radius}, neg_radius {mining.neg_radius})")
+    return miner
 
 
 class Trainer:
@@ -162,7 +166,8 @@ class Trainer:
         extras: dict | None = None,
     ) -> None:
         conf.validate()
-        check_trainable(train_set, conf.mining)
+        self.neg_cache = HardNegativeCache()
+        self.miner = check_trainable(train_set, conf.mining, self.neg_cache)  # the one miner, checked first
         self.conf, self.model, self.train_set = conf, model, train_set
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.val_fn, self.progress, self.step_callback = val_fn, progress, step_callback
@@ -171,8 +176,6 @@ class Trainer:
         self.nq = train_set.num_queries
         self.paths = list(train_set.queries) + list(train_set.database)
         self.encoder = TrainEncoder(model, self.paths, prefix, conf.random_resize)
-        self.neg_cache = HardNegativeCache()
-        self.miner = TripletMiner(train_set.query_positions, train_set.db_positions, conf.mining, self.neg_cache)
         self.loss_fn = TripletLoss(conf.mining.margin, conf.mining.distance)
         self.params = [p for p in model.parameters() if p.requires_grad]
         if not self.params:
