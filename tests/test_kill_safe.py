@@ -51,6 +51,15 @@ def _read(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def _part_count(parts: Path) -> int:
+    """The finished batches in ``parts`` (0 once a run that finished meanwhile removed the folder:
+    a glob of a folder removed under it was a FileNotFoundError of the test, not of extract)."""
+    try:
+        return sum(1 for _ in parts.glob("batch_*.npz"))
+    except FileNotFoundError:
+        return 0
+
+
 def test_extract_survives_sigkill(tmp_path: Path) -> None:
     images = _images(tmp_path / "images")
     vocab = tmp_path / "vocab.npz"
@@ -81,8 +90,8 @@ def test_extract_survives_sigkill(tmp_path: Path) -> None:
         # random moment: after the start-up (parts folder exists), within a reference run's length
         # (the run has started computing: a new part file appeared)
         t_start = time.monotonic()
-        n_before = len(list(parts.glob("batch_*.npz")))
-        while (len(list(parts.glob("batch_*.npz"))) <= n_before and p.poll() is None
+        n_before = _part_count(parts)
+        while (_part_count(parts) <= n_before and p.poll() is None
                and time.monotonic() - t_start < 120):
             time.sleep(0.01)
         delay = float(rng.uniform(0.0, 1.2 * phase / (NUM_IMAGES // 2)))  # up to ~one batch's time
@@ -91,7 +100,7 @@ def test_extract_survives_sigkill(tmp_path: Path) -> None:
         if p.poll() is None:
             p.send_signal(signal.SIGKILL)
         p.wait(timeout=60)
-        n_parts = len(list(parts.glob("batch_*.npz"))) if parts.exists() else 0
+        n_parts = _part_count(parts)
         log.append((k, round(delay, 2), state, n_parts, out.exists()))
         if state != "killed":
             if sum(1 for entry in log if entry[2] == "killed") >= 3 or k >= KILLS:
